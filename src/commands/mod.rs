@@ -1,0 +1,59 @@
+//! One module per `dualpath` subcommand, plus the line reader they share.
+
+pub mod eval;
+pub mod validate;
+
+use std::fs::File;
+use std::io::{self, BufRead, BufReader, Read};
+use std::path::Path;
+
+use anyhow::Context;
+
+/// Logs go to stderr, filtered by `RUST_LOG` (default `warn`).
+pub fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+}
+
+/// One physical line of a JSON-lines input: its text, or why it is not text.
+pub enum InputLine {
+    /// The line without its `\n`.
+    Text(String),
+    /// The line is not valid UTF-8.
+    NotUtf8,
+}
+
+/// Opens `path` for line reading; `-` is standard input.
+pub fn open_input(path: &Path) -> anyhow::Result<Box<dyn BufRead>> {
+    if path == Path::new("-") {
+        return Ok(Box::new(BufReader::new(io::stdin())));
+    }
+    let file = File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    Ok(Box::new(BufReader::with_capacity(1 << 16, file)))
+}
+
+/// Calls `f` for every line of `reader`. A line that is not UTF-8 is passed as
+/// [`InputLine::NotUtf8`] so the caller can report it and go on; only a read
+/// error of the stream itself stops the loop.
+pub fn for_each_line(
+    mut reader: impl Read + BufRead,
+    name: &str,
+    mut f: impl FnMut(InputLine),
+) -> anyhow::Result<()> {
+    let mut buf = Vec::with_capacity(4096);
+    loop {
+        buf.clear();
+        let n = reader.read_until(b'\n', &mut buf).with_context(|| format!("cannot read {name}"))?;
+        if n == 0 {
+            return Ok(());
+        }
+        if buf.last() == Some(&b'\n') {
+            buf.pop();
+        }
+        match String::from_utf8(std::mem::take(&mut buf)) {
+            Ok(text) => f(InputLine::Text(text)),
+            Err(_) => f(InputLine::NotUtf8),
+        }
+    }
+}

@@ -4,7 +4,7 @@ pub mod eval;
 pub mod validate;
 
 use std::fs::File;
-use std::io::{self, BufRead, BufReader, Read};
+use std::io::{self, BufRead, BufReader};
 use std::path::Path;
 
 use anyhow::Context;
@@ -37,7 +37,7 @@ pub fn open_input(path: &Path) -> anyhow::Result<Box<dyn BufRead>> {
 /// [`InputLine::NotUtf8`] so the caller can report it and go on; only a read
 /// error of the stream itself stops the loop.
 pub fn for_each_line(
-    mut reader: impl Read + BufRead,
+    mut reader: impl BufRead,
     name: &str,
     mut f: impl FnMut(InputLine),
 ) -> anyhow::Result<()> {

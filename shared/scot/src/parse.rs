@@ -198,29 +198,53 @@ impl KeyedLine<'_> {
 
 /// The non-blank lines of the input, trimmed, with their 1-based numbers.
 struct Lines<'a> {
-    inner: std::iter::Peekable<Box<dyn Iterator<Item = (usize, &'a str)> + 'a>>,
-    last_line: usize,
+    text: &'a str,
+    rest: std::str::Split<'a, char>,
+    number: usize,
+    peeked: Option<(usize, &'a str)>,
 }
 
 impl<'a> Lines<'a> {
     fn new(text: &'a str) -> Self {
-        let last_line = text.split('\n').count();
-        let iter: Box<dyn Iterator<Item = (usize, &'a str)> + 'a> = Box::new(
-            text.split('\n').enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty()),
-        );
-        Lines { inner: iter.peekable(), last_line }
+        let mut lines = Lines { text, rest: text.split('\n'), number: 0, peeked: None };
+        lines.peeked = lines.advance();
+        lines
+    }
+
+    fn advance(&mut self) -> Option<(usize, &'a str)> {
+        for raw in self.rest.by_ref() {
+            self.number += 1;
+            let line = raw.trim();
+            if !line.is_empty() {
+                return Some((self.number, line));
+            }
+        }
+        None
+    }
+
+    fn next(&mut self) -> Option<(usize, &'a str)> {
+        let current = self.peeked.take();
+        if current.is_some() {
+            self.peeked = self.advance();
+        }
+        current
+    }
+
+    /// The line number after the last line, for "the text ends early" errors.
+    fn end_line(&self) -> usize {
+        self.text.bytes().filter(|b| *b == b'\n').count() + 2
     }
 
     /// The key of the next non-blank line, as written (may be invalid).
-    fn peek_key(&mut self) -> Option<&'a str> {
-        self.inner.peek().map(|(_, l)| l.split_once(':').map_or(*l, |(k, _)| k.trim()))
+    fn peek_key(&self) -> Option<&'a str> {
+        self.peeked.map(|(_, l)| l.split_once(':').map_or(l, |(k, _)| k.trim()))
     }
 
     /// Reads the next line, which must be `expected: <non-empty body>`.
     fn expect(&mut self, expected: &'static str) -> Result<KeyedLine<'a>, ParseError> {
-        let Some((number, line)) = self.inner.next() else {
+        let Some((number, line)) = self.next() else {
             return Err(ParseError {
-                line: self.last_line + 1,
+                line: self.end_line(),
                 field: expected.into(),
                 kind: ParseErrorKind::MissingLine(expected),
             });
@@ -246,7 +270,7 @@ impl<'a> Lines<'a> {
     }
 
     fn expect_end(&mut self) -> Result<(), ParseError> {
-        match self.inner.next() {
+        match self.next() {
             None => Ok(()),
             Some((number, _)) => {
                 Err(ParseError { line: number, field: String::new(), kind: ParseErrorKind::TextAfterAction })
@@ -272,22 +296,25 @@ fn classify_key(
     unknown(found.to_owned())
 }
 
-/// Splits `body` on `sep`, trimming items; an empty item is an error.
-fn items<'a>(
-    line: &KeyedLine<'a>,
-    body: &'a str,
-    sep: char,
-    field: &dyn Fn(usize) -> String,
-) -> Result<Vec<&'a str>, ParseError> {
-    let mut out = Vec::with_capacity(8);
-    for (i, item) in body.split(sep).enumerate() {
-        let item = item.trim();
-        if item.is_empty() {
-            return Err(line.error(field(i), ParseErrorKind::EmptyItem));
+/// Where a `key=value` list sits, for error messages: a line, or the `i`-th
+/// object (0-based). Rendered only when an error is reported.
+#[derive(Clone, Copy)]
+enum Scope {
+    Line(&'static str),
+    Object(usize),
+}
+
+impl Scope {
+    fn name(self) -> String {
+        match self {
+            Scope::Line(key) => key.to_owned(),
+            Scope::Object(i) => format!("critical_objects[{}]", i + 1),
         }
-        out.push(item);
     }
-    Ok(out)
+
+    fn field(self, key: &str) -> String {
+        format!("{}.{key}", self.name())
+    }
 }
 
 /// Parses `k1=v1 <sep> k2=v2 ...` with exactly `keys`, in order; returns the values.
@@ -296,46 +323,49 @@ fn pairs<'a, const N: usize>(
     body: &'a str,
     sep: char,
     keys: [&'static str; N],
-    prefix: &str,
+    scope: Scope,
 ) -> Result<[&'a str; N], ParseError> {
-    let field = |k: &str| format!("{prefix}.{k}");
     let mut values = [""; N];
-    let items = items(line, body, sep, &|i| field(keys.get(i).copied().unwrap_or("?")))?;
-    for (i, item) in items.iter().enumerate() {
+    let mut count = 0;
+    for (i, item) in body.split(sep).enumerate() {
+        count = i + 1;
+        let item = item.trim();
+        let at = keys.get(i).copied().unwrap_or(keys[N - 1]);
+        if item.is_empty() {
+            return Err(line.error(scope.field(at), ParseErrorKind::EmptyItem));
+        }
         let Some((key, value)) = item.split_once('=') else {
-            let at = keys.get(i).copied().unwrap_or(keys[N - 1]);
-            return Err(line.error(field(at), ParseErrorKind::MissingEquals((*item).to_owned())));
+            return Err(line.error(scope.field(at), ParseErrorKind::MissingEquals(item.to_owned())));
         };
         let key = key.trim();
         let value = value.trim();
         let Some(&expected) = keys.get(i) else {
             let kind = match keys.iter().find(|k| **k == key) {
                 Some(known) => ParseErrorKind::DuplicatePairKey(known),
-                None => ParseErrorKind::ExtraPair((*item).to_owned()),
+                None => ParseErrorKind::ExtraPair(item.to_owned()),
             };
-            return Err(line.error(prefix.to_owned(), kind));
+            return Err(line.error(scope.name(), kind));
         };
         if key != expected {
-            let kind = if keys[..i].contains(&key) {
-                ParseErrorKind::DuplicatePairKey(keys[..i].iter().find(|k| **k == key).unwrap())
-            } else {
-                classify_key(
+            let kind = match keys[..i].iter().find(|k| **k == key) {
+                Some(earlier) => ParseErrorKind::DuplicatePairKey(earlier),
+                None => classify_key(
                     key,
                     &keys,
                     |found| ParseErrorKind::UnknownPairKey { found, expected },
                     |found| ParseErrorKind::PairOutOfOrder { expected, found },
-                )
+                ),
             };
-            return Err(line.error(field(expected), kind));
+            return Err(line.error(scope.field(expected), kind));
         }
         if value.is_empty() {
-            return Err(line.error(field(expected), ParseErrorKind::MissingValue(expected)));
+            return Err(line.error(scope.field(expected), ParseErrorKind::MissingValue(expected)));
         }
         values[i] = value;
     }
-    if items.len() < N {
-        let missing = keys[items.len()];
-        return Err(line.error(field(missing), ParseErrorKind::MissingPair(missing)));
+    if count < N {
+        let missing = keys[count];
+        return Err(line.error(scope.field(missing), ParseErrorKind::MissingPair(missing)));
     }
     Ok(values)
 }
@@ -350,7 +380,7 @@ fn value<T: FromStr<Err = UnknownValue>>(
 }
 
 fn parse_environment(line: &KeyedLine<'_>) -> Result<Environment, ParseError> {
-    let [w, l, v, s, z] = pairs(line, line.body, ';', ENVIRONMENT_KEYS, line.key)?;
+    let [w, l, v, s, z] = pairs(line, line.body, ';', ENVIRONMENT_KEYS, Scope::Line(line.key))?;
     let f = |k: &'static str| move || format!("environment.{k}");
     Ok(Environment {
         weather: value(line, w, f("weather"))?,
@@ -362,7 +392,7 @@ fn parse_environment(line: &KeyedLine<'_>) -> Result<Environment, ParseError> {
 }
 
 fn parse_lanes(line: &KeyedLine<'_>) -> Result<Lanes, ParseError> {
-    let [l, c, r, route] = pairs(line, line.body, ';', LANES_KEYS, line.key)?;
+    let [l, c, r, route] = pairs(line, line.body, ';', LANES_KEYS, Scope::Line(line.key))?;
     let f = |k: &'static str| move || format!("lanes.{k}");
     Ok(Lanes {
         left: value(line, l, f("left"))?,
@@ -373,7 +403,7 @@ fn parse_lanes(line: &KeyedLine<'_>) -> Result<Lanes, ParseError> {
 }
 
 fn parse_action(line: &KeyedLine<'_>) -> Result<MetaAction, ParseError> {
-    let [lat, lon] = pairs(line, line.body, ';', ACTION_KEYS, line.key)?;
+    let [lat, lon] = pairs(line, line.body, ';', ACTION_KEYS, Scope::Line(line.key))?;
     Ok(MetaAction {
         lateral: value(line, lat, || "action.lateral".into())?,
         longitudinal: value(line, lon, || "action.longitudinal".into())?,
@@ -384,49 +414,69 @@ fn parse_objects(line: &KeyedLine<'_>) -> Result<Vec<CriticalObject>, ParseError
     if line.body == "none" {
         return Ok(Vec::new());
     }
-    let field = |i: usize| format!("critical_objects[{}]", i + 1);
-    let items = items(line, line.body, ';', &field)?;
-    if items.len() > MAX_CRITICAL_OBJECTS {
-        return Err(line.error("critical_objects", ParseErrorKind::TooManyObjects(items.len())));
+    let count = line.body.bytes().filter(|b| *b == b';').count() + 1;
+    if count > MAX_CRITICAL_OBJECTS {
+        return Err(line.error("critical_objects", ParseErrorKind::TooManyObjects(count)));
     }
-    items
-        .iter()
-        .enumerate()
-        .map(|(i, item)| {
-            let prefix = field(i);
-            let syntax = |why| line.error(prefix.clone(), ParseErrorKind::ObjectSyntax(why));
-            let Some((class, rest)) = item.split_once('(') else {
-                return Err(syntax("no `(` after the class"));
-            };
-            let Some((inner, after)) = rest.rsplit_once(')') else {
-                return Err(syntax("no closing `)`"));
-            };
-            if !after.trim().is_empty() {
-                return Err(syntax("text after `)`"));
-            }
-            if inner.contains(['(', ')']) {
-                return Err(syntax("nested parentheses"));
-            }
-            let class = value(line, class.trim(), || format!("{prefix}.class"))?;
-            let [r, d, m, c] = pairs(line, inner.trim(), ',', OBJECT_KEYS, &prefix)?;
-            Ok(CriticalObject {
-                class,
-                region: value(line, r, || format!("{prefix}.region"))?,
-                distance: value(line, d, || format!("{prefix}.distance"))?,
-                motion: value(line, m, || format!("{prefix}.motion"))?,
-                certainty: value(line, c, || format!("{prefix}.certainty"))?,
-            })
-        })
-        .collect()
+    let mut objects = Vec::with_capacity(count);
+    for (i, item) in line.body.split(';').enumerate() {
+        let scope = Scope::Object(i);
+        let item = item.trim();
+        let syntax = |why| line.error(scope.name(), ParseErrorKind::ObjectSyntax(why));
+        if item.is_empty() {
+            return Err(line.error(scope.name(), ParseErrorKind::EmptyItem));
+        }
+        if item == "none" {
+            return Err(syntax("`none` cannot be combined with objects"));
+        }
+        let Some((class, rest)) = item.split_once('(') else {
+            return Err(syntax("no `(` after the class"));
+        };
+        let Some((inner, after)) = rest.rsplit_once(')') else {
+            return Err(syntax("no closing `)`"));
+        };
+        if !after.trim().is_empty() {
+            return Err(syntax("text after `)`"));
+        }
+        if inner.contains(['(', ')']) {
+            return Err(syntax("nested parentheses"));
+        }
+        let class = value(line, class.trim(), || scope.field("class"))?;
+        let [r, d, m, c] = pairs(line, inner.trim(), ',', OBJECT_KEYS, scope)?;
+        objects.push(CriticalObject {
+            class,
+            region: value(line, r, || scope.field("region"))?,
+            distance: value(line, d, || scope.field("distance"))?,
+            motion: value(line, m, || scope.field("motion"))?,
+            certainty: value(line, c, || scope.field("certainty"))?,
+        });
+    }
+    Ok(objects)
 }
 
 fn parse_intention(line: &KeyedLine<'_>) -> Result<Intention, ParseError> {
-    let words = items(line, line.body, ',', &|_| "intention".into())?;
-    let mut verbs = Vec::with_capacity(2);
-    for word in words {
-        verbs.push(value::<Verb>(line, word, || "intention".into())?);
+    let mut verbs = [Verb::KeepLane; 3];
+    let mut count = 0;
+    for word in line.body.split(',') {
+        let word = word.trim();
+        if word.is_empty() {
+            return Err(line.error("intention", ParseErrorKind::EmptyItem));
+        }
+        let verb = value::<Verb>(line, word, || "intention".into())?;
+        if count == verbs.len() {
+            // Only the count matters past three; keep counting for the message.
+            count += 1;
+            continue;
+        }
+        verbs[count] = verb;
+        count += 1;
     }
-    Intention::new(verbs).map_err(|e| line.error("intention", e.into()))
+    let result = if count > verbs.len() {
+        Err(ScotValueError::TooManyVerbs(count))
+    } else {
+        Intention::new(verbs[..count].iter().copied())
+    };
+    result.map_err(|e| line.error("intention", e.into()))
 }
 
 fn parse_reasoning(line: &KeyedLine<'_>) -> Result<Reasoning, ParseError> {

@@ -202,8 +202,8 @@ impl RecordDecoder {
         let skip = |reason: String| LineOutcome::Skipped(SkippedLine { line, reason });
         let raw: R = match serde_json::from_str(text) {
             Ok(raw) => raw,
-            Err(e) if e.is_data() => return skip(format!("bad field: {e}")),
-            Err(e) => return skip(format!("not valid JSON: {e}")),
+            Err(e) if e.is_data() => return skip(format!("bad field: {}", json_reason(&e))),
+            Err(e) => return skip(format!("not valid JSON: {}", json_reason(&e))),
         };
         let (id, record) = match build(raw) {
             Ok(ok) => ok,
@@ -215,6 +215,15 @@ impl RecordDecoder {
         self.seen.insert(id, line);
         LineOutcome::Record(record)
     }
+}
+
+/// serde_json's message with its position given as a column of this line
+/// (its "line 1" would be misread as the file's line 1).
+fn json_reason(e: &serde_json::Error) -> String {
+    let text = e.to_string();
+    let suffix = format!(" at line {} column {}", e.line(), e.column());
+    let reason = text.strip_suffix(&suffix).unwrap_or(&text);
+    format!("{reason} (column {})", e.column())
 }
 
 #[cfg(test)]

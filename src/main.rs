@@ -23,6 +23,22 @@ enum Command {
     Validate(commands::validate::Args),
     /// Score predictions against labels (scot.md section 5).
     Eval(commands::eval::Args),
+    /// Qwen3-VL image preprocessing: an image to `pixel_values` + `image_grid_thw`.
+    Preprocess(commands::preprocess::Args),
+    /// Run a Qwen3-VL checkpoint's vision tower: embeddings + DeepStack levels.
+    Encode(commands::encode::Args),
+    /// One causal prefill of a Qwen3-VL checkpoint over token ids: logits.
+    Forward(commands::forward::Args),
+    /// Qwen3-VL checkpoints: `model init` writes a random one.
+    Model(commands::model::Args),
+    /// The scene-complexity Arbiter: `arbiter init` writes a random one, `arbiter score` runs it.
+    Arbiter(commands::arbiter::Args),
+    /// Generate a synthetic dataset: images, masks, depth, priors, ground truth (docs/world.md).
+    Datagen(commands::datagen::Args),
+    /// Run the data engine: facts, complexity labels, S-CoT annotation, splits, audit (docs/dataengine.md).
+    Annotate(commands::annotate::Args),
+    /// Rule-based baselines that `dualpath eval` scores (`idm-mobil`).
+    Baseline(commands::baseline::Args),
 }
 
 fn main() -> ExitCode {
@@ -31,6 +47,14 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Validate(args) => commands::validate::run(args),
         Command::Eval(args) => commands::eval::run(args),
+        Command::Preprocess(args) => commands::preprocess::run(args),
+        Command::Encode(args) => commands::encode::run(args),
+        Command::Forward(args) => commands::forward::run(args),
+        Command::Model(args) => commands::model::run(args),
+        Command::Arbiter(args) => commands::arbiter::run(args),
+        Command::Datagen(args) => commands::datagen::run(args),
+        Command::Annotate(args) => commands::annotate::run(args),
+        Command::Baseline(args) => commands::baseline::run(args),
     };
     match result {
         Ok(code) => code,

@@ -1,6 +1,14 @@
 //! One module per `dualpath` subcommand, plus the line reader they share.
 
+pub mod annotate;
+pub mod arbiter;
+pub mod baseline;
+pub mod datagen;
+pub mod encode;
 pub mod eval;
+pub mod forward;
+pub mod model;
+pub mod preprocess;
 pub mod validate;
 
 use std::fs::File;

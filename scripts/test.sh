@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# The project's test command (README, .ci/run). Works on a fresh machine: the only
+# thing the tests need beyond cargo is the ONNX Runtime library, which comes from the
+# `onnxruntime` PyPI wheel (ort loads it at run time; no prebuilt download).
+#   scripts/test.sh [extra cargo test args]
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+if [ -z "${ORT_DYLIB_PATH:-}" ]; then
+    if ! lib="$(scripts/ort-dylib.sh 2>/dev/null)"; then
+        echo "test.sh: installing onnxruntime into .venv-ort (once)" >&2
+        python3 -m venv .venv-ort
+        .venv-ort/bin/pip install --quiet --disable-pip-version-check 'onnxruntime>=1.31'
+        lib="$(scripts/ort-dylib.sh)"
+    fi
+    export ORT_DYLIB_PATH="$lib"
+fi
+exec cargo test --workspace "$@"

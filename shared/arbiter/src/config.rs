@@ -1,0 +1,155 @@
+//! The Arbiter's `config.json`: shapes of the query Transformer, read with serde.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ArbiterError, Result};
+
+/// Names of the M feature maps in encoder output files, in level order: the final visual
+/// embeddings first, then the DeepStack levels in `deepstack_visual_indexes` order.
+pub const QWEN3VL_FEATURE_NAMES: [&str; 4] = ["embeds", "deepstack_0", "deepstack_1", "deepstack_2"];
+
+fn default_feature_names() -> Vec<String> {
+    QWEN3VL_FEATURE_NAMES.iter().map(|s| s.to_string()).collect()
+}
+
+/// Shapes and constants of one Arbiter network (the folder's `config.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArbiterConfig {
+    /// K: number of learnable queries, the global complexity token `q_cls` included (>= 2).
+    pub num_queries: usize,
+    /// Number of Transformer blocks.
+    pub depth: usize,
+    /// Attention heads (cross- and self-attention alike); must divide `d_model`.
+    pub num_heads: usize,
+    /// Width of the queries and of every block.
+    pub d_model: usize,
+    /// M: number of feature maps read per frame.
+    pub num_levels: usize,
+    /// Width of each incoming feature map (Qwen3-VL's `out_hidden_size`).
+    pub feature_dim: usize,
+    /// Hidden width of each block's MLP as a multiple of `d_model`.
+    pub mlp_ratio: f64,
+    /// Hidden width of the classification head `MLP_head`.
+    pub head_hidden_dim: usize,
+    /// Epsilon of every LayerNorm.
+    pub norm_eps: f64,
+    /// Tensor names of the M maps in a features file, in level order.
+    #[serde(default = "default_feature_names")]
+    pub feature_names: Vec<String>,
+}
+
+impl ArbiterConfig {
+    /// The `tiny` preset: reads the tiny Qwen3-VL preset's features (`out_hidden_size` 64).
+    pub fn tiny() -> Self {
+        Self {
+            num_queries: 4,
+            depth: 2,
+            num_heads: 2,
+            d_model: 32,
+            num_levels: 4,
+            feature_dim: 64,
+            mlp_ratio: 4.0,
+            head_hidden_dim: 32,
+            norm_eps: 1e-6,
+            feature_names: default_feature_names(),
+        }
+    }
+
+    /// The `qwen3vl-4b` preset: the paper's shape, M = 4 maps of width 2560 and queries of
+    /// width d_model = 2560; K = 16 (q_cls + 15 local), 2 blocks, 20 heads of 128.
+    pub fn qwen3vl_4b() -> Self {
+        Self {
+            num_queries: 16,
+            depth: 2,
+            num_heads: 20,
+            d_model: 2560,
+            num_levels: 4,
+            feature_dim: 2560,
+            mlp_ratio: 4.0,
+            head_hidden_dim: 640,
+            norm_eps: 1e-6,
+            feature_names: default_feature_names(),
+        }
+    }
+
+    /// A preset by name: `tiny` or `qwen3vl-4b`.
+    pub fn preset(name: &str) -> Result<Self> {
+        match name {
+            "tiny" => Ok(Self::tiny()),
+            "qwen3vl-4b" | "4b" => Ok(Self::qwen3vl_4b()),
+            other => Err(ArbiterError::UnknownPreset(other.to_string())),
+        }
+    }
+
+    /// Hidden width of each block's MLP: `round(d_model * mlp_ratio)`.
+    pub fn mlp_hidden_dim(&self) -> usize {
+        (self.d_model as f64 * self.mlp_ratio).round() as usize
+    }
+
+    /// Width of one attention head.
+    pub fn head_dim(&self) -> usize {
+        self.d_model / self.num_heads.max(1)
+    }
+
+    /// Checks the relations the network relies on; the message names the field.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(ArbiterError::InvalidConfig(m));
+        if self.num_queries < 2 {
+            return bad(format!(
+                "num_queries ({}) must be at least 2: q_cls plus at least one local query",
+                self.num_queries
+            ));
+        }
+        if self.depth == 0 {
+            return bad("depth must be at least 1".into());
+        }
+        if self.d_model == 0 || self.num_heads == 0 || self.d_model % self.num_heads != 0 {
+            return bad(format!(
+                "d_model ({}) must be a positive multiple of num_heads ({})",
+                self.d_model, self.num_heads
+            ));
+        }
+        if self.num_levels == 0 {
+            return bad("num_levels must be at least 1".into());
+        }
+        if self.feature_dim == 0 {
+            return bad("feature_dim must be positive".into());
+        }
+        if !(self.mlp_ratio.is_finite() && self.mlp_hidden_dim() > 0) {
+            return bad(format!("mlp_ratio ({}) must give a positive MLP width", self.mlp_ratio));
+        }
+        if self.head_hidden_dim == 0 {
+            return bad("head_hidden_dim must be positive".into());
+        }
+        if !(self.norm_eps.is_finite() && self.norm_eps > 0.0) {
+            return bad(format!("norm_eps ({}) must be positive", self.norm_eps));
+        }
+        if self.feature_names.len() != self.num_levels {
+            return bad(format!(
+                "feature_names has {} entries, num_levels is {}",
+                self.feature_names.len(),
+                self.num_levels
+            ));
+        }
+        Ok(())
+    }
+
+    /// Reads and validates a `config.json`.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| ArbiterError::io(path, e))?;
+        let cfg: Self = serde_json::from_str(&text)
+            .map_err(|cause| ArbiterError::ConfigParse { path: path.to_path_buf(), cause })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Writes the config as pretty JSON.
+    pub fn to_file(&self, path: &Path) -> Result<()> {
+        let text = serde_json::to_string_pretty(self)
+            .map_err(|cause| ArbiterError::ConfigParse { path: path.to_path_buf(), cause })?;
+        std::fs::write(path, text + "\n").map_err(|e| ArbiterError::io(path, e))
+    }
+}

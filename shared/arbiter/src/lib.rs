@@ -1,0 +1,43 @@
+//! The dualpath Arbiter: a lightweight query Transformer that estimates scene complexity,
+//! `P_complex` in [0, 1], from Qwen3-VL's multilevel visual features before any language
+//! decoding (paper, "Scene Arbiter Module").
+//!
+//! It owns the network (config, weights layout, random init, forward pass, `save`/`load`
+//! of a model folder). It does not touch the vision encoder that produces the features,
+//! the routing threshold (the supervisor's gate) or training (a later issue; the forward
+//! pass is built from candle `Var`s and differentiable ops so it can be trained).
+//!
+//! A model folder holds `config.json` ([`ArbiterConfig`]) and `model.safetensors` (tensor
+//! names in [`weights`]). Inputs are M = `num_levels` maps per frame, in the order of
+//! `feature_names` (for Qwen3-VL: `embeds`, `deepstack_0`, `deepstack_1`, `deepstack_2`).
+//!
+//! ```
+//! use candle_core::{Device, Tensor};
+//! use dualpath_arbiter::{Arbiter, ArbiterConfig, FeatureMaps};
+//! let dev = Device::Cpu;
+//! let cfg = ArbiterConfig::tiny();
+//! let arbiter = Arbiter::init(cfg.clone(), 0, &dev)?;
+//! let maps = (0..cfg.num_levels)
+//!     .map(|_| Tensor::randn(0f32, 1.0, (16, cfg.feature_dim), &dev))
+//!     .collect::<Result<Vec<_>, _>>()?;
+//! let p = arbiter.score(&FeatureMaps::new(maps)?)?;
+//! assert!((0.0..=1.0).contains(&p));
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+
+pub mod attention;
+pub mod block;
+pub mod config;
+pub mod error;
+pub mod features;
+pub mod layer_norm;
+pub mod mlp;
+pub mod model;
+pub mod weights;
+
+/// The tensor library the API is written in (re-exported so callers need no extra dependency).
+pub use candle_core;
+pub use config::{ArbiterConfig, QWEN3VL_FEATURE_NAMES};
+pub use error::{ArbiterError, Result};
+pub use features::FeatureMaps;
+pub use model::{Arbiter, CONFIG_FILE, WEIGHTS_FILE};

@@ -1,0 +1,516 @@
+//! Hugging Face Qwen3-VL checkpoint folders: loading as is, and writing random ones.
+//!
+//! A folder holds `config.json`, `model.safetensors` or `model.safetensors.index.json`
+//! with its shards, and optionally `tokenizer.json`. Tensor names are transformers'
+//! (`model.visual.*`, `model.language_model.*`, `lm_head.weight` unless tied). Every
+//! missing file or tensor, and every tensor of the wrong shape, is an error naming it.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use rand::{Rng, SeedableRng};
+
+use crate::config::{Preset, Qwen3VLConfig};
+use crate::tokenizer::{project_tokenizer_json, Tokenizer, SPECIAL_TOKENS};
+use crate::Error;
+
+/// A name -> tensor map read from a checkpoint, with shape-checked lookups.
+#[derive(Debug)]
+pub struct Weights {
+    tensors: HashMap<String, Tensor>,
+    origin: PathBuf,
+    dtype: DType,
+}
+
+impl Weights {
+    /// Wraps tensors; lookups convert them to `dtype`. `origin` names them in errors.
+    pub fn new(tensors: HashMap<String, Tensor>, origin: PathBuf, dtype: DType) -> Self {
+        Self { tensors, origin, dtype }
+    }
+
+    /// The tensor `name`, checked to have `shape`, in the compute dtype.
+    pub fn get(&self, name: &str, shape: &[usize]) -> Result<Tensor, Error> {
+        let t = self.tensors.get(name).ok_or_else(|| Error::Checkpoint {
+            path: self.origin.clone(),
+            reason: format!("tensor `{name}` is missing"),
+        })?;
+        if t.dims() != shape {
+            return Err(Error::Checkpoint {
+                path: self.origin.clone(),
+                reason: format!("tensor `{name}` has shape {:?}, config implies {shape:?}", t.dims()),
+            });
+        }
+        Ok(t.to_dtype(self.dtype)?)
+    }
+
+    /// Whether the checkpoint has `name`.
+    pub fn contains(&self, name: &str) -> bool {
+        self.tensors.contains_key(name)
+    }
+
+    /// Compute dtype of lookups.
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+}
+
+/// A loaded checkpoint folder.
+#[derive(Debug)]
+pub struct Checkpoint {
+    /// The folder.
+    pub dir: PathBuf,
+    /// Its `config.json`.
+    pub config: Qwen3VLConfig,
+    /// All its tensors.
+    pub weights: Weights,
+}
+
+impl Checkpoint {
+    /// Loads `dir` as is (tensors placed on `device`, looked up as `dtype`).
+    #[tracing::instrument(level = "info", skip(device), fields(dir = %dir.display()))]
+    pub fn load(dir: &Path, device: &Device, dtype: DType) -> Result<Self, Error> {
+        let cfg_path = dir.join("config.json");
+        if !cfg_path.is_file() {
+            return Err(Error::Checkpoint {
+                path: dir.to_path_buf(),
+                reason: "config.json is missing".into(),
+            });
+        }
+        let config = Qwen3VLConfig::from_file(&cfg_path)?;
+        let files = weight_files(dir)?;
+        let mut tensors = HashMap::new();
+        for file in &files {
+            let loaded = candle_core::safetensors::load(file, device).map_err(|e| Error::Checkpoint {
+                path: file.clone(),
+                reason: format!("cannot read safetensors: {e}"),
+            })?;
+            tensors.extend(loaded);
+        }
+        Ok(Self { dir: dir.to_path_buf(), config, weights: Weights::new(tensors, dir.to_path_buf(), dtype) })
+    }
+
+    /// The folder's `tokenizer.json`.
+    pub fn tokenizer(&self) -> Result<Tokenizer, Error> {
+        Tokenizer::from_file(&self.dir.join("tokenizer.json"))
+    }
+}
+
+#[derive(serde::Deserialize)]
+struct ShardIndex {
+    weight_map: BTreeMap<String, String>,
+}
+
+/// The safetensors files of a folder: the single file, or every shard the index names
+/// (each checked to exist).
+fn weight_files(dir: &Path) -> Result<Vec<PathBuf>, Error> {
+    let single = dir.join("model.safetensors");
+    if single.is_file() {
+        return Ok(vec![single]);
+    }
+    let index = dir.join("model.safetensors.index.json");
+    if !index.is_file() {
+        return Err(Error::Checkpoint {
+            path: dir.to_path_buf(),
+            reason: "neither model.safetensors nor model.safetensors.index.json is present".into(),
+        });
+    }
+    let text = std::fs::read_to_string(&index).map_err(|e| Error::io(&index, e))?;
+    let idx: ShardIndex = serde_json::from_str(&text)
+        .map_err(|e| Error::Checkpoint { path: index.clone(), reason: format!("bad index: {e}") })?;
+    let mut shards: Vec<String> = idx.weight_map.values().cloned().collect();
+    shards.sort();
+    shards.dedup();
+    let mut out = Vec::new();
+    for s in shards {
+        let p = dir.join(&s);
+        if !p.is_file() {
+            return Err(Error::Checkpoint {
+                path: p,
+                reason: "shard named by model.safetensors.index.json is missing".into(),
+            });
+        }
+        out.push(p);
+    }
+    Ok(out)
+}
+
+/// Every tensor name and shape of a Qwen3-VL checkpoint for `cfg`, in transformers'
+/// naming (`lm_head.weight` only when not tied).
+pub fn tensor_shapes(cfg: &Qwen3VLConfig) -> Vec<(String, Vec<usize>)> {
+    let v = &cfg.vision_config;
+    let t = &cfg.text_config;
+    let mut out: Vec<(String, Vec<usize>)> = Vec::new();
+    let mut add = |n: String, s: Vec<usize>| out.push((n, s));
+    let h = v.hidden_size;
+    add(
+        "model.visual.patch_embed.proj.weight".into(),
+        vec![h, v.in_channels, v.temporal_patch_size, v.patch_size, v.patch_size],
+    );
+    add("model.visual.patch_embed.proj.bias".into(), vec![h]);
+    add("model.visual.pos_embed.weight".into(), vec![v.num_position_embeddings, h]);
+    for i in 0..v.depth {
+        let p = format!("model.visual.blocks.{i}");
+        for n in ["norm1", "norm2"] {
+            add(format!("{p}.{n}.weight"), vec![h]);
+            add(format!("{p}.{n}.bias"), vec![h]);
+        }
+        add(format!("{p}.attn.qkv.weight"), vec![3 * h, h]);
+        add(format!("{p}.attn.qkv.bias"), vec![3 * h]);
+        add(format!("{p}.attn.proj.weight"), vec![h, h]);
+        add(format!("{p}.attn.proj.bias"), vec![h]);
+        add(format!("{p}.mlp.linear_fc1.weight"), vec![v.intermediate_size, h]);
+        add(format!("{p}.mlp.linear_fc1.bias"), vec![v.intermediate_size]);
+        add(format!("{p}.mlp.linear_fc2.weight"), vec![h, v.intermediate_size]);
+        add(format!("{p}.mlp.linear_fc2.bias"), vec![h]);
+    }
+    let m = h * v.spatial_merge_size * v.spatial_merge_size;
+    let merger = |p: String, norm: usize, add: &mut dyn FnMut(String, Vec<usize>)| {
+        add(format!("{p}.norm.weight"), vec![norm]);
+        add(format!("{p}.norm.bias"), vec![norm]);
+        add(format!("{p}.linear_fc1.weight"), vec![m, m]);
+        add(format!("{p}.linear_fc1.bias"), vec![m]);
+        add(format!("{p}.linear_fc2.weight"), vec![v.out_hidden_size, m]);
+        add(format!("{p}.linear_fc2.bias"), vec![v.out_hidden_size]);
+    };
+    merger("model.visual.merger".into(), h, &mut add);
+    for j in 0..v.deepstack_visual_indexes.len() {
+        merger(format!("model.visual.deepstack_merger_list.{j}"), m, &mut add);
+    }
+    let (d, hd) = (t.hidden_size, t.head_dim);
+    add("model.language_model.embed_tokens.weight".into(), vec![t.vocab_size, d]);
+    for i in 0..t.num_hidden_layers {
+        let p = format!("model.language_model.layers.{i}");
+        add(format!("{p}.self_attn.q_proj.weight"), vec![t.num_attention_heads * hd, d]);
+        add(format!("{p}.self_attn.k_proj.weight"), vec![t.num_key_value_heads * hd, d]);
+        add(format!("{p}.self_attn.v_proj.weight"), vec![t.num_key_value_heads * hd, d]);
+        add(format!("{p}.self_attn.o_proj.weight"), vec![d, t.num_attention_heads * hd]);
+        if t.attention_bias {
+            add(format!("{p}.self_attn.q_proj.bias"), vec![t.num_attention_heads * hd]);
+            add(format!("{p}.self_attn.k_proj.bias"), vec![t.num_key_value_heads * hd]);
+            add(format!("{p}.self_attn.v_proj.bias"), vec![t.num_key_value_heads * hd]);
+            add(format!("{p}.self_attn.o_proj.bias"), vec![d]);
+        }
+        add(format!("{p}.self_attn.q_norm.weight"), vec![hd]);
+        add(format!("{p}.self_attn.k_norm.weight"), vec![hd]);
+        add(format!("{p}.mlp.gate_proj.weight"), vec![t.intermediate_size, d]);
+        add(format!("{p}.mlp.up_proj.weight"), vec![t.intermediate_size, d]);
+        add(format!("{p}.mlp.down_proj.weight"), vec![d, t.intermediate_size]);
+        add(format!("{p}.input_layernorm.weight"), vec![d]);
+        add(format!("{p}.post_attention_layernorm.weight"), vec![d]);
+    }
+    add("model.language_model.norm.weight".into(), vec![d]);
+    if !cfg.tied() {
+        add("lm_head.weight".into(), vec![t.vocab_size, d]);
+    }
+    out
+}
+
+/// Standard normal samples (Box-Muller; `rand` alone has no normal distribution).
+fn normals(rng: &mut impl Rng, n: usize, std: f32, mean: f32) -> Vec<f32> {
+    let mut out = Vec::with_capacity(n);
+    while out.len() < n {
+        let u1: f32 = rng.random::<f32>().max(f32::MIN_POSITIVE);
+        let u2: f32 = rng.random::<f32>();
+        let r = (-2.0 * u1.ln()).sqrt();
+        let a = std::f32::consts::TAU * u2;
+        out.push(mean + std * r * a.cos());
+        if out.len() < n {
+            out.push(mean + std * r * a.sin());
+        }
+    }
+    out
+}
+
+/// Random tensors for `cfg`. Linear weights have std 1/sqrt(fan_in) so activations stay
+/// O(1) through the tiny model (fixtures then test real signal, not near-zero noise);
+/// norm weights are 1 + noise and biases small noise, so none is a no-op.
+pub fn random_tensors(cfg: &Qwen3VLConfig, seed: u64) -> Result<Vec<(String, Tensor)>, Error> {
+    let mut out = Vec::new();
+    for_each_random_tensor(cfg, seed, |name, shape, data| {
+        out.push((name, Tensor::from_vec(data, shape, &Device::Cpu)?));
+        Ok(())
+    })?;
+    Ok(out)
+}
+
+/// Draws the random tensors one at a time (same draws as [`random_tensors`]), so a
+/// large preset never holds two copies of its weights.
+fn for_each_random_tensor(
+    cfg: &Qwen3VLConfig,
+    seed: u64,
+    mut f: impl FnMut(String, Vec<usize>, Vec<f32>) -> Result<(), Error>,
+) -> Result<(), Error> {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    for (name, shape) in tensor_shapes(cfg) {
+        let n: usize = shape.iter().product();
+        let is_norm = name.contains("norm");
+        let data = if name.ends_with(".bias") && !is_norm {
+            normals(&mut rng, n, 0.02, 0.0)
+        } else if is_norm {
+            normals(&mut rng, n, 0.1, if name.ends_with(".bias") { 0.0 } else { 1.0 })
+        } else if name.contains("embed_tokens") || name.contains("pos_embed") || name == "lm_head.weight" {
+            normals(&mut rng, n, 0.5, 0.0)
+        } else {
+            let fan_in: usize = shape[1..].iter().product();
+            normals(&mut rng, n, 1.0 / (fan_in as f32).sqrt(), 0.0)
+        };
+        f(name, shape, data)?;
+    }
+    Ok(())
+}
+
+/// f32 -> bf16 bits, round to nearest even (as torch's `.to(torch.bfloat16)`).
+fn bf16_bits(x: f32) -> u16 {
+    let b = x.to_bits();
+    if x.is_nan() {
+        return 0x7fc0;
+    }
+    let round = 0x7fff + ((b >> 16) & 1);
+    ((b + round) >> 16) as u16
+}
+
+/// The configuration `init` writes for a preset: the tiny and mid presets use the
+/// project tokenizer (vocabulary rounded up to a multiple of 64, special-token ids
+/// from it); 2B/4B keep Qwen's real vocabulary and ids.
+pub fn preset_config(preset: Preset) -> Qwen3VLConfig {
+    match preset {
+        Preset::Tiny | Preset::Mid => {
+            let tok = Tokenizer::project();
+            let vocab = tok.vocab_size().div_ceil(64) * 64;
+            let mut cfg = Qwen3VLConfig::preset(preset, Some(vocab));
+            let id = |s: &str| tok.token_id(s).expect("project tokenizer has its special tokens");
+            cfg.image_token_id = id("<|image_pad|>");
+            cfg.video_token_id = id("<|video_pad|>");
+            cfg.vision_start_token_id = id("<|vision_start|>");
+            cfg.vision_end_token_id = id("<|vision_end|>");
+            let t = &mut cfg.text_config.extra;
+            t.insert("bos_token_id".into(), serde_json::json!(id("<|endoftext|>")));
+            t.insert("eos_token_id".into(), serde_json::json!(id("<|im_end|>")));
+            cfg
+        }
+        _ => Qwen3VLConfig::preset(preset, None),
+    }
+}
+
+fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), Error> {
+    let text = serde_json::to_string_pretty(value).expect("JSON values serialize");
+    std::fs::write(path, text + "\n").map_err(|e| Error::io(path, e))
+}
+
+/// Writes a random checkpoint of `preset` into `out`: `config.json`,
+/// `model.safetensors`, `generation_config.json`, `preprocessor_config.json`, and for
+/// tiny/mid the project `tokenizer.json` + `tokenizer_config.json`.
+#[tracing::instrument(level = "info", skip(out), fields(out = %out.display()))]
+pub fn init_checkpoint(preset: Preset, out: &Path, seed: u64) -> Result<Qwen3VLConfig, Error> {
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let cfg = preset_config(preset);
+    cfg.validate().map_err(Error::Config)?;
+    let mut config_json = serde_json::to_value(&cfg).expect("config serializes");
+    config_json["transformers_version"] = serde_json::json!("4.57.1");
+    config_json["dtype"] = serde_json::json!("float32");
+    write_json(&out.join("config.json"), &config_json)?;
+
+    // The real-shape presets are written in bf16, as Qwen's own checkpoints (half the
+    // disk and memory); tiny and mid in f32 so fixtures are exact.
+    let bf16 = matches!(preset, Preset::Qwen2B | Preset::Qwen4B);
+    let mut data: Vec<(String, Vec<u8>, Vec<usize>)> = Vec::new();
+    for_each_random_tensor(&cfg, seed, |name, shape, v| {
+        let bytes = if bf16 {
+            v.iter().flat_map(|x| bf16_bits(*x).to_le_bytes()).collect()
+        } else {
+            v.iter().flat_map(|x| x.to_le_bytes()).collect()
+        };
+        data.push((name, bytes, shape));
+        Ok(())
+    })?;
+    let st = out.join("model.safetensors");
+    let mut meta = HashMap::new();
+    meta.insert("format".to_string(), "pt".to_string());
+    let dtype = if bf16 { safetensors::Dtype::BF16 } else { safetensors::Dtype::F32 };
+    write_safetensors(&data, dtype, &st, meta)?;
+    if bf16 {
+        config_json["dtype"] = serde_json::json!("bfloat16");
+        write_json(&out.join("config.json"), &config_json)?;
+    }
+
+    write_json(
+        &out.join("preprocessor_config.json"),
+        &serde_json::json!({
+            "image_processor_type": "Qwen2VLImageProcessor",
+            "processor_class": "Qwen3VLProcessor",
+            "do_resize": true, "do_rescale": true, "do_normalize": true, "do_convert_rgb": true,
+            "resample": 3, "rescale_factor": 1.0 / 255.0,
+            "image_mean": [0.5, 0.5, 0.5], "image_std": [0.5, 0.5, 0.5],
+            "patch_size": cfg.vision_config.patch_size,
+            "temporal_patch_size": cfg.vision_config.temporal_patch_size,
+            "merge_size": cfg.vision_config.spatial_merge_size,
+            "size": {"shortest_edge": 65536, "longest_edge": 16777216}
+        }),
+    )?;
+    let eos = cfg.text_config.extra.get("eos_token_id").cloned().unwrap_or(serde_json::json!(151645));
+    write_json(
+        &out.join("generation_config.json"),
+        &serde_json::json!({"eos_token_id": eos, "do_sample": false, "transformers_version": "4.57.1"}),
+    )?;
+    if matches!(preset, Preset::Tiny | Preset::Mid) {
+        write_json(&out.join("tokenizer.json"), &project_tokenizer_json())?;
+        write_json(
+            &out.join("tokenizer_config.json"),
+            &serde_json::json!({
+                "tokenizer_class": "PreTrainedTokenizerFast",
+                "eos_token": "<|im_end|>",
+                "pad_token": "<|endoftext|>",
+                "additional_special_tokens": SPECIAL_TOKENS,
+                "model_max_length": 262144,
+                "chat_template": crate::prompts::CHAT_TEMPLATE
+            }),
+        )?;
+    }
+    Ok(cfg)
+}
+
+/// Writes tensors as safetensors with metadata (transformers expects `format: pt`).
+#[cfg(test)]
+fn save_safetensors(
+    map: &HashMap<String, Tensor>,
+    path: &Path,
+    meta: HashMap<String, String>,
+) -> Result<(), Error> {
+    let mut names: Vec<&String> = map.keys().collect();
+    names.sort();
+    let mut data: Vec<(String, Vec<u8>, Vec<usize>)> = Vec::new();
+    for n in names {
+        let t = &map[n];
+        let v: Vec<f32> = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+        data.push((n.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect(), t.dims().to_vec()));
+    }
+    write_safetensors(&data, safetensors::Dtype::F32, path, meta)
+}
+
+fn write_safetensors(
+    data: &[(String, Vec<u8>, Vec<usize>)],
+    dtype: safetensors::Dtype,
+    path: &Path,
+    meta: HashMap<String, String>,
+) -> Result<(), Error> {
+    let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = data
+        .iter()
+        .map(|(n, b, s)| {
+            (n.clone(), safetensors::tensor::TensorView::new(dtype, s.clone(), b).expect("sizes match"))
+        })
+        .collect();
+    safetensors::serialize_to_file(views, Some(meta), path).map_err(|e| Error::Checkpoint {
+        path: path.to_path_buf(),
+        reason: format!("cannot write safetensors: {e}"),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tmpdir(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("qwen3vl-ckpt-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    #[test]
+    fn init_then_load_round_trips_and_names_missing_pieces() {
+        let dir = tmpdir("rt");
+        let cfg = init_checkpoint(Preset::Tiny, &dir, 7).unwrap();
+        let ck = Checkpoint::load(&dir, &Device::Cpu, DType::F32).unwrap();
+        assert_eq!(ck.config, {
+            let mut c = cfg.clone();
+            c.extra = ck.config.extra.clone();
+            c
+        });
+        for (name, shape) in tensor_shapes(&cfg) {
+            ck.weights.get(&name, &shape).unwrap();
+        }
+        assert!(!ck.weights.contains("lm_head.weight"), "tied preset writes no lm_head");
+        let tok = ck.tokenizer().unwrap();
+        assert_eq!(tok.require("<|image_pad|>").unwrap(), cfg.image_token_id);
+        assert!(tok.vocab_size() <= cfg.text_config.vocab_size);
+
+        let err = ck.weights.get("model.visual.nope", &[1]).unwrap_err();
+        assert!(err.to_string().contains("model.visual.nope"));
+        let err = ck.weights.get("model.language_model.norm.weight", &[3]).unwrap_err();
+        assert!(err.to_string().contains("shape"), "{err}");
+
+        std::fs::remove_file(dir.join("model.safetensors")).unwrap();
+        let err = Checkpoint::load(&dir, &Device::Cpu, DType::F32).unwrap_err();
+        assert!(err.to_string().contains("model.safetensors"), "{err}");
+        std::fs::write(
+            dir.join("model.safetensors.index.json"),
+            r#"{"metadata": {}, "weight_map": {"a": "model-00001-of-00002.safetensors"}}"#,
+        )
+        .unwrap();
+        let err = Checkpoint::load(&dir, &Device::Cpu, DType::F32).unwrap_err();
+        assert!(err.to_string().contains("model-00001-of-00002"), "{err}");
+        std::fs::remove_file(dir.join("config.json")).unwrap();
+        let err = Checkpoint::load(&dir, &Device::Cpu, DType::F32).unwrap_err();
+        assert!(err.to_string().contains("config.json"), "{err}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn bf16_checkpoints_load_as_f32() {
+        assert_eq!(bf16_bits(1.0), 0x3f80);
+        assert_eq!(bf16_bits(-2.0), 0xc000);
+        // 1 + 2^-8 is halfway between two bf16 values: ties to even (1.0).
+        assert_eq!(bf16_bits(1.0 + 1.0 / 256.0), 0x3f80);
+        assert_eq!(bf16_bits(1.0 + 3.0 / 256.0), 0x3f82);
+        let dir = tmpdir("bf16");
+        std::fs::create_dir_all(&dir).unwrap();
+        let vals = [1.0f32, -2.0, 0.5, 3.0];
+        let bytes = vals.iter().flat_map(|x| bf16_bits(*x).to_le_bytes()).collect();
+        let file = dir.join("w.safetensors");
+        write_safetensors(
+            &[("w".into(), bytes, vec![2, 2])],
+            safetensors::Dtype::BF16,
+            &file,
+            HashMap::new(),
+        )
+        .unwrap();
+        let t = candle_core::safetensors::load(&file, &Device::Cpu).unwrap();
+        let w = Weights::new(t, file.clone(), DType::F32);
+        let got: Vec<f32> = w.get("w", &[2, 2]).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(got, vals);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn sharded_folders_load() {
+        let dir = tmpdir("shard");
+        let cfg = init_checkpoint(Preset::Tiny, &dir, 1).unwrap();
+        let ck = Checkpoint::load(&dir, &Device::Cpu, DType::F32).unwrap();
+        // Split the single file into two shards plus an index.
+        let names: Vec<(String, Vec<usize>)> = tensor_shapes(&cfg);
+        let (a, b) = names.split_at(names.len() / 2);
+        let mut weight_map = BTreeMap::new();
+        for (part, file) in [(a, "model-00001-of-00002.safetensors"), (b, "model-00002-of-00002.safetensors")]
+        {
+            let mut m = HashMap::new();
+            for (n, s) in part {
+                m.insert(n.clone(), ck.weights.get(n, s).unwrap());
+                weight_map.insert(n.clone(), file.to_string());
+            }
+            save_safetensors(&m, &dir.join(file), HashMap::new()).unwrap();
+        }
+        std::fs::remove_file(dir.join("model.safetensors")).unwrap();
+        write_json(
+            &dir.join("model.safetensors.index.json"),
+            &serde_json::json!({"metadata": {}, "weight_map": weight_map}),
+        )
+        .unwrap();
+        let ck2 = Checkpoint::load(&dir, &Device::Cpu, DType::F32).unwrap();
+        for (n, s) in &names {
+            let x: Vec<f32> = ck2.weights.get(n, s).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let y: Vec<f32> = ck.weights.get(n, s).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            assert_eq!(x, y, "{n}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -1,0 +1,128 @@
+//! Qwen3-VL for dualpath: the model compute behind the preprocess, encoder and decoder
+//! stages.
+//!
+//! This crate owns: Qwen3-VL's image preprocessing ([`preprocess`]), the Hugging Face
+//! checkpoint format ([`config`], [`checkpoint`], [`tokenizer`]), the vision tower with
+//! its DeepStack levels ([`vision`]), the text decoder with interleaved MRoPE, DeepStack
+//! injection, KV cache and sampling ([`text`]), and the prompt templates ([`prompts`]).
+//! It implements Qwen3-VL on candle-core/candle-nn itself rather than using
+//! candle-transformers' `qwen3_vl` (private vision tower, no causal prefill mask, 1-D
+//! RoPE). It must not touch transport, routing, validation or the Arbiter: those live in
+//! other crates and read this crate's tensors.
+//!
+//! CPU runs f32; the `cuda` feature compiles the same code for a GPU.
+
+use std::path::{Path, PathBuf};
+
+pub mod checkpoint;
+pub mod config;
+pub mod io;
+mod ops;
+pub mod preprocess;
+pub mod prompts;
+pub mod text;
+pub mod tokenizer;
+pub mod vision;
+
+/// The candle version the crate's tensors come from (for callers without their own dependency).
+pub use candle_core;
+pub use checkpoint::{init_checkpoint, Checkpoint};
+pub use config::{Preset, Qwen3VLConfig};
+pub use preprocess::{ImageProcessorConfig, Preprocessed};
+pub use text::{GenerateOptions, Generation, TextModel};
+pub use vision::{VisionModel, VisionOutput};
+
+/// Everything that can fail in this crate; each variant names the file, tensor or field.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A file could not be read or written.
+    #[error("{path}: {error}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The OS error (not a `source`: the message already carries it).
+        error: std::io::Error,
+    },
+    /// An image file is not a decodable PNG or JPEG.
+    #[error("{path}: unreadable image: {reason}")]
+    Unreadable {
+        /// The file.
+        path: PathBuf,
+        /// What the decoder said.
+        reason: String,
+    },
+    /// An image with a zero width or height.
+    #[error("{path}: zero-sized image")]
+    ZeroSized {
+        /// The file.
+        path: PathBuf,
+    },
+    /// An image whose header declares more pixels than allowed (not decoded).
+    #[error("{path}: image declares {width} x {height} pixels, over the limit of {limit}")]
+    OverPixelLimit {
+        /// The file.
+        path: PathBuf,
+        /// Declared width.
+        width: u32,
+        /// Declared height.
+        height: u32,
+        /// The configured limit in pixels.
+        limit: u64,
+    },
+    /// A decoded image the processor cannot take (e.g. aspect ratio over 200).
+    #[error("{path}: {reason}")]
+    Image {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+    /// A bad or inconsistent configuration value.
+    #[error("bad config: {0}")]
+    Config(String),
+    /// A checkpoint folder is missing a file, a tensor, or has a tensor of the wrong shape.
+    #[error("checkpoint {path}: {reason}")]
+    Checkpoint {
+        /// The folder or file.
+        path: PathBuf,
+        /// What is missing or inconsistent.
+        reason: String,
+    },
+    /// The tokenizer failed to load, encode or decode.
+    #[error("tokenizer: {0}")]
+    Tokenizer(String),
+    /// Inputs that do not fit the model (wrong shapes, token counts, ids).
+    #[error("bad input: {0}")]
+    Input(String),
+    /// A tensor operation failed.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+}
+
+impl Error {
+    pub(crate) fn io(path: &Path, error: std::io::Error) -> Self {
+        Self::Io { path: path.to_path_buf(), error }
+    }
+}
+
+/// Result alias of this crate.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// The device the crate's models run on: CUDA 0 with the `cuda` feature when present,
+/// otherwise the CPU.
+pub fn default_device() -> candle_core::Device {
+    #[cfg(feature = "cuda")]
+    if let Ok(d) = candle_core::Device::new_cuda(0) {
+        return d;
+    }
+    candle_core::Device::Cpu
+}
+
+/// Compute dtype for a device: f32 on CPU (candle has no bf16 matmul there), bf16 on GPU.
+pub fn compute_dtype(device: &candle_core::Device) -> candle_core::DType {
+    if device.is_cpu() {
+        candle_core::DType::F32
+    } else {
+        candle_core::DType::BF16
+    }
+}

@@ -1,0 +1,501 @@
+//! Image preprocessing, exactly as Qwen3-VL's image processor.
+//!
+//! Mirrors transformers' slow `Qwen2VLImageProcessor` with Qwen3-VL's
+//! `preprocessor_config.json` (patch 16, merge 2, temporal patch 2, mean = std = 0.5):
+//! decode, convert to RGB (alpha dropped, as PIL's `convert("RGB")`), smart resize to
+//! multiples of 32, PIL's 8-bit bicubic resampling (reproduced in fixed point, so the
+//! resized pixels are bit-identical to PIL's), rescale 1/255, normalise, repeat the
+//! frame to the temporal patch, flatten patches in the processor's element order.
+
+use std::path::Path;
+
+use serde::Deserialize;
+
+use crate::Error;
+
+/// Settings of the image processor.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImageProcessorConfig {
+    /// Lower bound of resized pixels (`size.shortest_edge`, which is a pixel count).
+    pub min_pixels: usize,
+    /// Upper bound of resized pixels (`size.longest_edge`, a pixel count).
+    pub max_pixels: usize,
+    /// Spatial patch side.
+    pub patch_size: usize,
+    /// Patches merged per side by the vision merger.
+    pub merge_size: usize,
+    /// Frames per temporal patch; a still image is repeated to fill it.
+    pub temporal_patch_size: usize,
+    /// Per-channel mean after rescaling.
+    pub image_mean: [f32; 3],
+    /// Per-channel standard deviation after rescaling.
+    pub image_std: [f32; 3],
+    /// Largest `width * height` a file header may declare before it is decoded
+    /// (decompression-bomb guard; not part of Hugging Face's processor).
+    pub max_input_pixels: u64,
+}
+
+impl Default for ImageProcessorConfig {
+    /// Qwen3-VL's `preprocessor_config.json`, with a 64-megapixel input limit.
+    fn default() -> Self {
+        Self {
+            min_pixels: 65536,
+            max_pixels: 16_777_216,
+            patch_size: 16,
+            merge_size: 2,
+            temporal_patch_size: 2,
+            image_mean: [0.5; 3],
+            image_std: [0.5; 3],
+            max_input_pixels: 64 * 1024 * 1024,
+        }
+    }
+}
+
+#[derive(Deserialize)]
+struct SizeJson {
+    shortest_edge: Option<usize>,
+    longest_edge: Option<usize>,
+}
+
+#[derive(Deserialize)]
+struct PreprocessorJson {
+    size: Option<SizeJson>,
+    min_pixels: Option<usize>,
+    max_pixels: Option<usize>,
+    patch_size: Option<usize>,
+    merge_size: Option<usize>,
+    temporal_patch_size: Option<usize>,
+    image_mean: Option<[f32; 3]>,
+    image_std: Option<[f32; 3]>,
+}
+
+impl ImageProcessorConfig {
+    /// Reads a Hugging Face `preprocessor_config.json`; absent keys keep Qwen3-VL's defaults.
+    pub fn from_file(path: &Path) -> Result<Self, Error> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let j: PreprocessorJson =
+            serde_json::from_str(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+        let mut c = Self::default();
+        if let Some(s) = j.size {
+            c.min_pixels = s.shortest_edge.unwrap_or(c.min_pixels);
+            c.max_pixels = s.longest_edge.unwrap_or(c.max_pixels);
+        }
+        c.min_pixels = j.min_pixels.unwrap_or(c.min_pixels);
+        c.max_pixels = j.max_pixels.unwrap_or(c.max_pixels);
+        c.patch_size = j.patch_size.unwrap_or(c.patch_size);
+        c.merge_size = j.merge_size.unwrap_or(c.merge_size);
+        c.temporal_patch_size = j.temporal_patch_size.unwrap_or(c.temporal_patch_size);
+        c.image_mean = j.image_mean.unwrap_or(c.image_mean);
+        c.image_std = j.image_std.unwrap_or(c.image_std);
+        c.validate().map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
+        Ok(c)
+    }
+
+    /// Checks the settings; the message names the bad one.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.patch_size == 0 || self.merge_size == 0 || self.temporal_patch_size == 0 {
+            return Err("patch_size, merge_size and temporal_patch_size must be positive".into());
+        }
+        if self.min_pixels > self.max_pixels {
+            return Err(format!(
+                "min_pixels ({}) is larger than max_pixels ({})",
+                self.min_pixels, self.max_pixels
+            ));
+        }
+        let f = self.factor();
+        if self.max_pixels < f * f {
+            return Err(format!("max_pixels ({}) is below one merged patch ({f} x {f})", self.max_pixels));
+        }
+        if self.image_std.iter().any(|&s| s == 0.0 || !s.is_finite()) {
+            return Err("image_std must be finite and non-zero".into());
+        }
+        Ok(())
+    }
+
+    /// Side multiple of the resized image: patch x merge (32 for Qwen3-VL).
+    pub fn factor(&self) -> usize {
+        self.patch_size * self.merge_size
+    }
+
+    /// Values per flattened patch: 3 x temporal x patch x patch.
+    pub fn patch_dim(&self) -> usize {
+        3 * self.temporal_patch_size * self.patch_size * self.patch_size
+    }
+}
+
+/// The processor's output for one image.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Preprocessed {
+    /// Row-major `[grid_t * grid_h * grid_w, patch_dim]`.
+    pub pixel_values: Vec<f32>,
+    /// Values per row (1536 for Qwen3-VL).
+    pub patch_dim: usize,
+    /// `(t, h, w)` in patches.
+    pub grid_thw: [usize; 3],
+}
+
+impl Preprocessed {
+    /// Number of patch rows.
+    pub fn num_patches(&self) -> usize {
+        self.grid_thw.iter().product()
+    }
+
+    /// `pixel_values` as a `[N, patch_dim]` f32 tensor.
+    pub fn to_tensor(&self, device: &candle_core::Device) -> candle_core::Result<candle_core::Tensor> {
+        candle_core::Tensor::from_slice(&self.pixel_values, (self.num_patches(), self.patch_dim), device)
+    }
+}
+
+/// Hugging Face's `smart_resize`: `(height, width)` rounded to multiples of `factor`
+/// and rescaled into `[min_pixels, max_pixels]`, keeping the aspect ratio.
+/// Python's `round` rounds half to even, hence `round_ties_even`.
+pub fn smart_resize(
+    height: usize,
+    width: usize,
+    factor: usize,
+    min_pixels: usize,
+    max_pixels: usize,
+) -> Result<(usize, usize), String> {
+    if height == 0 || width == 0 {
+        return Err("image has a zero side".into());
+    }
+    let (h, w, f) = (height as f64, width as f64, factor as f64);
+    let ratio = h.max(w) / h.min(w);
+    if ratio > 200.0 {
+        return Err(format!("absolute aspect ratio must be smaller than 200, got {ratio}"));
+    }
+    let mut h_bar = (h / f).round_ties_even() * f;
+    let mut w_bar = (w / f).round_ties_even() * f;
+    if h_bar * w_bar > max_pixels as f64 {
+        let beta = ((h * w) / max_pixels as f64).sqrt();
+        h_bar = f.max((h / beta / f).floor() * f);
+        w_bar = f.max((w / beta / f).floor() * f);
+    } else if h_bar * w_bar < min_pixels as f64 {
+        let beta = (min_pixels as f64 / (h * w)).sqrt();
+        h_bar = (h * beta / f).ceil() * f;
+        w_bar = (w * beta / f).ceil() * f;
+    }
+    Ok((h_bar as usize, w_bar as usize))
+}
+
+/// Fixed-point bits of PIL's 8-bit resampler (`PRECISION_BITS` in Resample.c).
+const PRECISION_BITS: u32 = 32 - 8 - 2;
+
+/// PIL's bicubic kernel (a = -0.5).
+fn bicubic(x: f64) -> f64 {
+    const A: f64 = -0.5;
+    let x = x.abs();
+    if x < 1.0 {
+        ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0
+    } else if x < 2.0 {
+        (((x - 5.0) * x + 8.0) * x - 4.0) * A
+    } else {
+        0.0
+    }
+}
+
+/// Per output sample: first input index, tap count, and fixed-point taps (`precompute_coeffs`
+/// followed by `normalize_coeffs_8bpc`).
+struct Coeffs {
+    ksize: usize,
+    bounds: Vec<(usize, usize)>,
+    taps: Vec<i32>,
+}
+
+fn precompute_coeffs(in_size: usize, out_size: usize) -> Coeffs {
+    let scale = in_size as f64 / out_size as f64;
+    let filterscale = scale.max(1.0);
+    let support = 2.0 * filterscale;
+    let ksize = support.ceil() as usize * 2 + 1;
+    let mut bounds = Vec::with_capacity(out_size);
+    let mut taps = vec![0i32; out_size * ksize];
+    let mut k = vec![0f64; ksize];
+    for xx in 0..out_size {
+        let center = (xx as f64 + 0.5) * scale;
+        let ss = 1.0 / filterscale;
+        // C's `(int)` truncates toward zero; negatives clamp to 0 either way.
+        let xmin = ((center - support + 0.5) as i64).max(0) as usize;
+        let xmax = ((center + support + 0.5) as i64).min(in_size as i64) as usize;
+        let n = xmax - xmin;
+        let mut ww = 0.0;
+        for (x, kx) in k.iter_mut().enumerate().take(n) {
+            let w = bicubic((x as f64 + xmin as f64 - center + 0.5) * ss);
+            *kx = w;
+            ww += w;
+        }
+        for x in 0..n {
+            let v = if ww != 0.0 { k[x] / ww } else { k[x] };
+            let fixed = v * (1u32 << PRECISION_BITS) as f64;
+            taps[xx * ksize + x] = if v < 0.0 { (-0.5 + fixed) as i32 } else { (0.5 + fixed) as i32 };
+        }
+        bounds.push((xmin, n));
+    }
+    Coeffs { ksize, bounds, taps }
+}
+
+fn clip8(v: i64) -> u8 {
+    (v >> PRECISION_BITS).clamp(0, 255) as u8
+}
+
+/// PIL's `Image.resize(..., BICUBIC)` on an 8-bit RGB buffer (`ImagingResampleInner`):
+/// a horizontal pass over the needed rows, then a vertical pass, each rounding to u8.
+pub fn resize_bicubic_rgb8(src: &[u8], width: usize, height: usize, out_w: usize, out_h: usize) -> Vec<u8> {
+    if out_w == width && out_h == height {
+        return src.to_vec();
+    }
+    let horiz = precompute_coeffs(width, out_w);
+    let vert = precompute_coeffs(height, out_h);
+    let need_h = out_w != width;
+    let need_v = out_h != height;
+    let half = 1i64 << (PRECISION_BITS - 1);
+
+    // Horizontal pass, only over the rows the vertical pass reads.
+    let (tmp, tmp_w, row0) = if need_h {
+        let first = vert.bounds[0].0;
+        let last = vert.bounds[out_h - 1].0 + vert.bounds[out_h - 1].1;
+        let rows = if need_v { first..last } else { 0..height };
+        let mut out = vec![0u8; rows.len() * out_w * 3];
+        for (oy, y) in rows.clone().enumerate() {
+            let line = &src[y * width * 3..(y + 1) * width * 3];
+            for xx in 0..out_w {
+                let (xmin, n) = horiz.bounds[xx];
+                let k = &horiz.taps[xx * horiz.ksize..xx * horiz.ksize + n];
+                let mut ss = [half; 3];
+                for (x, &kx) in k.iter().enumerate() {
+                    let p = &line[(xmin + x) * 3..(xmin + x) * 3 + 3];
+                    for c in 0..3 {
+                        ss[c] += p[c] as i64 * kx as i64;
+                    }
+                }
+                for c in 0..3 {
+                    out[(oy * out_w + xx) * 3 + c] = clip8(ss[c]);
+                }
+            }
+        }
+        (out, out_w, rows.start)
+    } else {
+        (src.to_vec(), width, 0)
+    };
+    if !need_v {
+        return tmp;
+    }
+    let mut out = vec![0u8; out_w * out_h * 3];
+    for yy in 0..out_h {
+        let (ymin, n) = vert.bounds[yy];
+        let k = &vert.taps[yy * vert.ksize..yy * vert.ksize + n];
+        for xx in 0..out_w {
+            let mut ss = [half; 3];
+            for (y, &ky) in k.iter().enumerate() {
+                let p = &tmp[((ymin - row0 + y) * tmp_w + xx) * 3..][..3];
+                for c in 0..3 {
+                    ss[c] += p[c] as i64 * ky as i64;
+                }
+            }
+            for c in 0..3 {
+                out[(yy * out_w + xx) * 3 + c] = clip8(ss[c]);
+            }
+        }
+    }
+    out
+}
+
+/// Runs the processor on an already decoded RGB8 image (`width * height * 3` bytes).
+pub fn preprocess_rgb8(
+    rgb: &[u8],
+    width: usize,
+    height: usize,
+    cfg: &ImageProcessorConfig,
+) -> Result<Preprocessed, String> {
+    cfg.validate()?;
+    if rgb.len() != width * height * 3 {
+        return Err(format!("buffer has {} bytes, expected {width} x {height} x 3", rgb.len()));
+    }
+    let (rh, rw) = smart_resize(height, width, cfg.factor(), cfg.min_pixels, cfg.max_pixels)?;
+    let resized = resize_bicubic_rgb8(rgb, width, height, rw, rh);
+    // numpy: `astype(float64) * (1/255)` then float32, then `(x - mean) / std` in float32.
+    let mut lut = [[0f32; 256]; 3];
+    for (c, row) in lut.iter_mut().enumerate() {
+        for (v, out) in row.iter_mut().enumerate() {
+            let x = (v as f64 * (1.0 / 255.0)) as f32;
+            *out = (x - cfg.image_mean[c]) / cfg.image_std[c];
+        }
+    }
+    let (p, m, t) = (cfg.patch_size, cfg.merge_size, cfg.temporal_patch_size);
+    let (gh, gw) = (rh / p, rw / p);
+    let dim = cfg.patch_dim();
+    let mut values = vec![0f32; gh * gw * dim];
+    // Row order (gh/m, gw/m, m, m); within a row (C, T, p, p): the processor's
+    // transpose(0, 3, 6, 4, 7, 2, 1, 5, 8) with grid_t = 1.
+    let mut row = 0;
+    for bh in 0..gh / m {
+        for bw in 0..gw / m {
+            for mh in 0..m {
+                for mw in 0..m {
+                    let y0 = (bh * m + mh) * p;
+                    let x0 = (bw * m + mw) * p;
+                    let base = row * dim;
+                    for c in 0..3 {
+                        for ti in 0..t {
+                            for py in 0..p {
+                                for px in 0..p {
+                                    let v = resized[((y0 + py) * rw + x0 + px) * 3 + c];
+                                    values[base + ((c * t + ti) * p + py) * p + px] = lut[c][v as usize];
+                                }
+                            }
+                        }
+                    }
+                    row += 1;
+                }
+            }
+        }
+    }
+    Ok(Preprocessed { pixel_values: values, patch_dim: dim, grid_thw: [1, gh, gw] })
+}
+
+/// Decodes a PNG or JPEG file and runs the processor. The header's declared size is
+/// checked against `cfg.max_input_pixels` before any pixel is decoded.
+#[tracing::instrument(level = "debug", skip(cfg), fields(path = %path.display()))]
+pub fn preprocess_file(path: &Path, cfg: &ImageProcessorConfig) -> Result<Preprocessed, Error> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    preprocess_bytes(&bytes, path, cfg)
+}
+
+/// As [`preprocess_file`], on the file's bytes (`path` names it in errors).
+pub fn preprocess_bytes(
+    bytes: &[u8],
+    path: &Path,
+    cfg: &ImageProcessorConfig,
+) -> Result<Preprocessed, Error> {
+    let img = decode_rgb8(bytes, path, cfg.max_input_pixels)?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    preprocess_rgb8(img.as_raw(), w, h, cfg)
+        .map_err(|reason| Error::Image { path: path.to_path_buf(), reason })
+}
+
+/// Decodes PNG/JPEG bytes to RGB8 (alpha dropped), refusing zero-sized images and
+/// headers that declare more than `max_pixels`.
+pub fn decode_rgb8(bytes: &[u8], path: &Path, max_pixels: u64) -> Result<image::RgbImage, Error> {
+    let unreadable = |reason: String| Error::Unreadable { path: path.to_path_buf(), reason };
+    let format = image::guess_format(bytes).map_err(|e| unreadable(e.to_string()))?;
+    if !matches!(format, image::ImageFormat::Png | image::ImageFormat::Jpeg) {
+        return Err(unreadable(format!("{format:?} is not PNG or JPEG")));
+    }
+    // The png crate refuses a zero side as a generic format error; read IHDR first so
+    // the error says what is wrong.
+    if format == image::ImageFormat::Png && bytes.len() >= 24 && &bytes[12..16] == b"IHDR" {
+        let w = u32::from_be_bytes([bytes[16], bytes[17], bytes[18], bytes[19]]);
+        let h = u32::from_be_bytes([bytes[20], bytes[21], bytes[22], bytes[23]]);
+        if w == 0 || h == 0 {
+            return Err(Error::ZeroSized { path: path.to_path_buf() });
+        }
+    }
+    let cursor = std::io::Cursor::new(bytes);
+    let decoder: Box<dyn ImageDecoderDyn> = match format {
+        image::ImageFormat::Png => {
+            Box::new(image::codecs::png::PngDecoder::new(cursor).map_err(|e| unreadable(e.to_string()))?)
+        }
+        _ => Box::new(image::codecs::jpeg::JpegDecoder::new(cursor).map_err(|e| unreadable(e.to_string()))?),
+    };
+    let (w, h) = decoder.dims();
+    if w == 0 || h == 0 {
+        return Err(Error::ZeroSized { path: path.to_path_buf() });
+    }
+    let declared = w as u64 * h as u64;
+    if declared > max_pixels {
+        return Err(Error::OverPixelLimit {
+            path: path.to_path_buf(),
+            width: w,
+            height: h,
+            limit: max_pixels,
+        });
+    }
+    let img = decoder.into_image().map_err(unreadable)?;
+    Ok(img.to_rgb8())
+}
+
+/// Object-safe view of the two concrete decoders (the `image` trait consumes `self: Box`).
+trait ImageDecoderDyn {
+    fn dims(&self) -> (u32, u32);
+    fn into_image(self: Box<Self>) -> Result<image::DynamicImage, String>;
+}
+
+impl<T: image::ImageDecoder> ImageDecoderDyn for T {
+    fn dims(&self) -> (u32, u32) {
+        self.dimensions()
+    }
+    fn into_image(self: Box<Self>) -> Result<image::DynamicImage, String> {
+        image::DynamicImage::from_decoder(*self).map_err(|e| e.to_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn smart_resize_matches_hugging_face_cases() {
+        // Values computed with transformers' smart_resize(factor=32).
+        assert_eq!(smart_resize(480, 640, 32, 65536, 16777216).unwrap(), (480, 640));
+        assert_eq!(smart_resize(100, 100, 32, 65536, 16777216).unwrap(), (256, 256));
+        // 48 / 32 = 1.5 rounds to even (2), 80 / 32 = 2.5 rounds to even (2).
+        assert_eq!(smart_resize(48, 80, 32, 1024, 16777216).unwrap(), (64, 64));
+        assert_eq!(smart_resize(1000, 1000, 32, 1024, 65536).unwrap(), (256, 256));
+        assert!(smart_resize(10, 2100, 32, 1024, 65536).is_err());
+    }
+
+    #[test]
+    fn resize_to_same_size_is_identity_and_constant_stays_constant() {
+        let src: Vec<u8> = (0..5 * 7 * 3).map(|i| (i * 7 % 256) as u8).collect();
+        assert_eq!(resize_bicubic_rgb8(&src, 5, 7, 5, 7), src);
+        let flat = vec![77u8; 9 * 4 * 3];
+        let out = resize_bicubic_rgb8(&flat, 9, 4, 32, 13);
+        assert!(out.iter().all(|&v| v == 77));
+    }
+
+    #[test]
+    fn patch_layout_follows_the_processor_transpose() {
+        // A 64x64 image whose pixel encodes its coordinates: row r of the output must
+        // hold patch (bh*2+mh, bw*2+mw), channel-major, both temporal copies equal.
+        let (w, h) = (64usize, 64usize);
+        let mut rgb = vec![0u8; w * h * 3];
+        for y in 0..h {
+            for x in 0..w {
+                rgb[(y * w + x) * 3] = y as u8;
+                rgb[(y * w + x) * 3 + 1] = x as u8;
+                rgb[(y * w + x) * 3 + 2] = 200;
+            }
+        }
+        let cfg = ImageProcessorConfig { min_pixels: 1024, ..Default::default() };
+        let out = preprocess_rgb8(&rgb, w, h, &cfg).unwrap();
+        assert_eq!(out.grid_thw, [1, 4, 4]);
+        let unnorm = |v: f32| ((v * 0.5 + 0.5) * 255.0).round() as usize;
+        // Row 3 = block (0,0), (mh, mw) = (1, 1): pixel rows 16.., cols 16..
+        let r = &out.pixel_values[3 * 1536..4 * 1536];
+        assert_eq!(unnorm(r[0]), 16); // c=0 (y), t=0, py=0, px=0
+        assert_eq!(unnorm(r[256 * 2 + 5]), 16 + 5); // c=1 (x), t=0, py=0, px=5
+        assert_eq!(unnorm(r[256 + 17]), 17); // c=0, t=1, py=1, px=1
+        assert_eq!(unnorm(r[5 * 256]), 200); // c=2, t=1
+                                             // Row 4 = block (0, 1), (0, 0): cols 32..
+        let r = &out.pixel_values[4 * 1536..5 * 1536];
+        assert_eq!(unnorm(r[2 * 256]), 32);
+    }
+
+    #[test]
+    fn rejects_garbage_zero_and_oversized_headers() {
+        let p = Path::new("x.png");
+        let cfg = ImageProcessorConfig::default();
+        assert!(matches!(preprocess_bytes(b"not an image", p, &cfg), Err(Error::Unreadable { .. })));
+        // A valid PNG of 2000 x 2000 against a 1-megapixel limit: refused from the header.
+        let mut png = Vec::new();
+        image::RgbImage::new(2000, 2000)
+            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+            .unwrap();
+        let small = ImageProcessorConfig { max_input_pixels: 1_000_000, ..Default::default() };
+        let err = preprocess_bytes(&png, p, &small).unwrap_err();
+        assert!(matches!(err, Error::OverPixelLimit { width: 2000, .. }), "{err}");
+        assert!(err.to_string().contains("x.png"));
+        // Truncated PNG: unreadable, named.
+        let err = preprocess_bytes(&png[..png.len() / 2], p, &cfg).unwrap_err();
+        assert!(err.to_string().contains("x.png"), "{err}");
+    }
+}

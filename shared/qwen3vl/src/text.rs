@@ -1,0 +1,590 @@
+//! Qwen3-VL's text decoder: Qwen3 layers (q/k RMSNorm, GQA), DeepStack injection,
+//! interleaved MRoPE with Qwen3-VL's 3-D rope index, causal prefill, a resettable KV
+//! cache, and greedy / seeded temperature + top-p generation.
+//!
+//! Follows `Qwen3VLTextModel` and `Qwen3VLModel.get_rope_index` of transformers 4.57.
+//! The model holds one sequence at a time (batch 1): the planner decodes one frame per
+//! call and resets the cache between frames.
+
+use std::time::{Duration, Instant};
+
+use candle_core::{DType, Device, Module, Tensor};
+use rand::{Rng, SeedableRng};
+
+use crate::checkpoint::Weights;
+use crate::config::Qwen3VLConfig;
+use crate::vision::{rope, Linear, VisionOutput};
+use crate::Error;
+
+#[derive(Debug, Clone)]
+struct RmsNorm {
+    w: Tensor,
+    eps: f32,
+}
+
+impl RmsNorm {
+    fn load(w: &Weights, name: &str, dim: usize, eps: f64) -> Result<Self, Error> {
+        Ok(Self { w: w.get(name, &[dim])?, eps: eps as f32 })
+    }
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        candle_nn::ops::rms_norm(x, &self.w, self.eps)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Layer {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    o: Linear,
+    q_norm: RmsNorm,
+    k_norm: RmsNorm,
+    gate: Linear,
+    up: Linear,
+    down: Linear,
+    ln1: RmsNorm,
+    ln2: RmsNorm,
+}
+
+/// 3-D MRoPE positions of a prompt (Qwen3-VL's `get_rope_index`) and the delta that
+/// continues them for generated tokens (`position = cache_len + delta`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RopeIndex {
+    /// `[3][seq]`: temporal, height, width positions.
+    pub positions: [Vec<i64>; 3],
+    /// `max position + 1 - seq_len`.
+    pub delta: i64,
+}
+
+/// Qwen3-VL's rope index for one sequence. `grids` are the images' `(t, h, w)` in patch
+/// units, in prompt order. As transformers does, the images given 3-D positions are
+/// those announced by a `<|vision_start|>` directly followed by `image_token_id`; each
+/// takes the `t * h * w / merge^2` tokens from the next image token on, and every other
+/// token (image tokens without a `<|vision_start|>` included) gets text positions.
+pub fn rope_index(
+    ids: &[u32],
+    grids: &[[usize; 3]],
+    image_token_id: u32,
+    vision_start_token_id: u32,
+    merge: usize,
+) -> Result<RopeIndex, Error> {
+    let total: usize = grids.iter().map(|g| g[0] * g[1] * g[2] / (merge * merge)).sum();
+    let n_img = ids.iter().filter(|&&t| t == image_token_id).count();
+    if n_img != total {
+        return Err(Error::Input(format!(
+            "{n_img} image tokens in the prompt, the image grids {grids:?} need {total}"
+        )));
+    }
+    let announced =
+        ids.windows(2).filter(|w| w[0] == vision_start_token_id && w[1] == image_token_id).count();
+    if announced > grids.len() {
+        return Err(Error::Input(format!(
+            "{announced} images announced by <|vision_start|>, {} grids given",
+            grids.len()
+        )));
+    }
+    let mut pos: [Vec<i64>; 3] = Default::default();
+    let mut st = 0usize;
+    let mut next = 0i64;
+    for g in &grids[..announced] {
+        let ed = st
+            + ids[st..]
+                .iter()
+                .position(|&t| t == image_token_id)
+                .ok_or_else(|| Error::Input("fewer image-token runs than images".into()))?;
+        let (t, h, w) = (g[0], g[1] / merge, g[2] / merge);
+        for (k, _) in (st..ed).enumerate() {
+            for p in pos.iter_mut() {
+                p.push(next + k as i64);
+            }
+        }
+        let base = next + (ed - st) as i64;
+        for ti in 0..t {
+            for hi in 0..h {
+                for wi in 0..w {
+                    pos[0].push(base + ti as i64);
+                    pos[1].push(base + hi as i64);
+                    pos[2].push(base + wi as i64);
+                }
+            }
+        }
+        if ed + t * h * w > ids.len() {
+            return Err(Error::Input(format!(
+                "image {g:?} needs {} tokens from position {ed}, the prompt ends first",
+                t * h * w
+            )));
+        }
+        st = ed + t * h * w;
+        next = pos.iter().map(|p| *p.last().unwrap_or(&-1)).max().unwrap_or(-1) + 1;
+    }
+    for k in 0..ids.len() - st {
+        for p in pos.iter_mut() {
+            p.push(next + k as i64);
+        }
+    }
+    let max = pos.iter().flat_map(|p| p.iter()).copied().max().unwrap_or(-1);
+    Ok(RopeIndex { delta: max + 1 - ids.len() as i64, positions: pos })
+}
+
+/// Sampling settings of [`TextModel::generate`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct GenerateOptions {
+    /// Most tokens to generate.
+    pub max_new_tokens: usize,
+    /// 0 = greedy; otherwise logits are divided by it before sampling.
+    pub temperature: f64,
+    /// Nucleus mass kept when sampling (1.0 keeps everything).
+    pub top_p: f64,
+    /// Seed of the sampler (same seed, same inputs: same tokens).
+    pub seed: u64,
+    /// Generation ends after any of these (e.g. `<|im_end|>`); it is included in the output.
+    pub stop_tokens: Vec<u32>,
+}
+
+impl Default for GenerateOptions {
+    fn default() -> Self {
+        Self { max_new_tokens: 64, temperature: 0.0, top_p: 1.0, seed: 0, stop_tokens: Vec::new() }
+    }
+}
+
+/// The result of one [`TextModel::generate`] call.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Generation {
+    /// Generated ids (the stop token included when one ended the call).
+    pub tokens: Vec<u32>,
+    /// Whether a stop token ended it (rather than `max_new_tokens`).
+    pub stopped: bool,
+    /// Prompt length.
+    pub prompt_tokens: usize,
+    /// Time from the call to the first generated token (prefill + first sample).
+    pub ttft: Duration,
+    /// Whole call.
+    pub total: Duration,
+}
+
+impl Generation {
+    /// Prefill throughput in prompt tokens per second.
+    pub fn prefill_tokens_per_s(&self) -> f64 {
+        self.prompt_tokens as f64 / self.ttft.as_secs_f64().max(1e-9)
+    }
+    /// Decode throughput: tokens after the first, per second after the first.
+    pub fn decode_tokens_per_s(&self) -> f64 {
+        let n = self.tokens.len().saturating_sub(1);
+        let t = (self.total - self.ttft).as_secs_f64();
+        if n == 0 || t <= 0.0 {
+            0.0
+        } else {
+            n as f64 / t
+        }
+    }
+}
+
+/// The decoder with its KV cache.
+#[derive(Debug, Clone)]
+pub struct TextModel {
+    cfg: Qwen3VLConfig,
+    embed: Tensor,
+    layers: Vec<Layer>,
+    norm: RmsNorm,
+    lm_head: Linear,
+    inv_freq: Vec<f32>,
+    cache: Vec<Option<(Tensor, Tensor)>>,
+    cache_len: usize,
+    rope_delta: i64,
+    device: Device,
+    dtype: DType,
+}
+
+impl TextModel {
+    /// Loads `model.language_model.*` and `lm_head` (the embeddings when tied).
+    pub fn load(w: &Weights, cfg: &Qwen3VLConfig, device: &Device) -> Result<Self, Error> {
+        let t = &cfg.text_config;
+        let (d, hd) = (t.hidden_size, t.head_dim);
+        let p = "model.language_model";
+        let embed = w.get(&format!("{p}.embed_tokens.weight"), &[t.vocab_size, d])?;
+        let mut layers = Vec::with_capacity(t.num_hidden_layers);
+        for i in 0..t.num_hidden_layers {
+            let l = format!("{p}.layers.{i}");
+            let (nq, nkv) = (t.num_attention_heads * hd, t.num_key_value_heads * hd);
+            let b = t.attention_bias;
+            layers.push(Layer {
+                q: Linear::load(w, &format!("{l}.self_attn.q_proj"), nq, d, b)?,
+                k: Linear::load(w, &format!("{l}.self_attn.k_proj"), nkv, d, b)?,
+                v: Linear::load(w, &format!("{l}.self_attn.v_proj"), nkv, d, b)?,
+                o: Linear::load(w, &format!("{l}.self_attn.o_proj"), d, nq, b)?,
+                q_norm: RmsNorm::load(w, &format!("{l}.self_attn.q_norm.weight"), hd, t.rms_norm_eps)?,
+                k_norm: RmsNorm::load(w, &format!("{l}.self_attn.k_norm.weight"), hd, t.rms_norm_eps)?,
+                gate: Linear::load(w, &format!("{l}.mlp.gate_proj"), t.intermediate_size, d, false)?,
+                up: Linear::load(w, &format!("{l}.mlp.up_proj"), t.intermediate_size, d, false)?,
+                down: Linear::load(w, &format!("{l}.mlp.down_proj"), d, t.intermediate_size, false)?,
+                ln1: RmsNorm::load(w, &format!("{l}.input_layernorm.weight"), d, t.rms_norm_eps)?,
+                ln2: RmsNorm::load(w, &format!("{l}.post_attention_layernorm.weight"), d, t.rms_norm_eps)?,
+            });
+        }
+        let norm = RmsNorm::load(w, &format!("{p}.norm.weight"), d, t.rms_norm_eps)?;
+        let lm_head = if cfg.tied() {
+            Linear::from_weight(&embed)?
+        } else {
+            Linear::load(w, "lm_head", t.vocab_size, d, false)?
+        };
+        // Default RoPE init: 1 / theta^(arange(0, hd, 2) / hd), in f32.
+        let inv_freq =
+            (0..hd).step_by(2).map(|i| 1.0 / (t.rope_theta as f32).powf(i as f32 / hd as f32)).collect();
+        Ok(Self {
+            cfg: cfg.clone(),
+            embed,
+            layers,
+            norm,
+            lm_head,
+            inv_freq,
+            cache: vec![None; t.num_hidden_layers],
+            cache_len: 0,
+            rope_delta: 0,
+            device: device.clone(),
+            dtype: w.dtype(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &Qwen3VLConfig {
+        &self.cfg
+    }
+
+    /// Drops the KV cache, ready for a new sequence.
+    pub fn reset(&mut self) {
+        self.cache.iter_mut().for_each(|c| *c = None);
+        self.cache_len = 0;
+        self.rope_delta = 0;
+    }
+
+    /// Tokens in the KV cache.
+    pub fn cache_len(&self) -> usize {
+        self.cache_len
+    }
+
+    /// cos/sin `[seq, hd / 2]` for 3-D positions with interleaved MRoPE: frequency j
+    /// takes the H axis when j % 3 == 1 and j < 3*section[1], W when j % 3 == 2 and
+    /// j < 3*section[2], else T (`apply_interleaved_mrope`).
+    fn mrope(&self, pos: &[Vec<i64>; 3]) -> Result<(Tensor, Tensor), Error> {
+        let sec = self.cfg.text_config.mrope_section();
+        let hd = self.cfg.text_config.head_dim;
+        let seq = pos[0].len();
+        let axis: Vec<usize> = (0..hd / 2)
+            .map(|j| {
+                if j % 3 == 1 && j < 3 * sec[1] {
+                    1
+                } else if j % 3 == 2 && j < 3 * sec[2] {
+                    2
+                } else {
+                    0
+                }
+            })
+            .collect();
+        let mut cos = Vec::with_capacity(seq * hd / 2);
+        let mut sin = Vec::with_capacity(seq * hd / 2);
+        for ((&t, &h), &w) in pos[0].iter().zip(&pos[1]).zip(&pos[2]) {
+            let p = [t, h, w];
+            let f: Vec<f32> = (0..hd / 2).map(|j| p[axis[j]] as f32 * self.inv_freq[j]).collect();
+            cos.extend(f.iter().map(|v| v.cos()));
+            sin.extend(f.iter().map(|v| v.sin()));
+        }
+        // [seq, hd / 2]: the second half of `cat(freqs, freqs)` is implied by `rope`.
+        let cos = Tensor::from_vec(cos, (seq, hd / 2), &self.device)?.to_dtype(self.dtype)?;
+        let sin = Tensor::from_vec(sin, (seq, hd / 2), &self.device)?.to_dtype(self.dtype)?;
+        Ok((cos, sin))
+    }
+
+    /// Runs `embeds` (`[seq, d]`) at positions `pos` through the layers, appending to the
+    /// cache; DeepStack level i is added at rows `visual_rows` after layer i. Returns the
+    /// final-normed hidden states `[seq, d]`.
+    fn run(
+        &mut self,
+        embeds: Tensor,
+        pos: &[Vec<i64>; 3],
+        visual_rows: Option<(&Tensor, &[Tensor])>,
+    ) -> Result<Tensor, Error> {
+        let t = &self.cfg.text_config;
+        let seq = embeds.dim(0)?;
+        let (nh, nkv, hd) = (t.num_attention_heads, t.num_key_value_heads, t.head_dim);
+        let (cos, sin) = self.mrope(pos)?;
+        let past = self.cache_len;
+        let mask = if seq > 1 {
+            // Causal over the new tokens; every cached token is visible.
+            let m: Vec<f32> = (0..seq)
+                .flat_map(|i| {
+                    (0..past + seq).map(move |j| if j > past + i { f32::NEG_INFINITY } else { 0.0 })
+                })
+                .collect();
+            Some(Tensor::from_vec(m, (1, 1, seq, past + seq), &self.device)?.to_dtype(self.dtype)?)
+        } else {
+            None
+        };
+        let scale = (hd as f64).powf(-0.5);
+        let mut x = embeds.unsqueeze(0)?;
+        for (li, layer) in self.layers.iter().enumerate() {
+            let h = layer.ln1.forward(&x)?;
+            let q = layer.q.forward(&h)?.reshape((1, seq, nh, hd))?;
+            let k = layer.k.forward(&h)?.reshape((1, seq, nkv, hd))?;
+            let v = layer.v.forward(&h)?.reshape((1, seq, nkv, hd))?;
+            let q = layer.q_norm.forward(&q)?.transpose(1, 2)?.contiguous()?;
+            let k = layer.k_norm.forward(&k)?.transpose(1, 2)?.contiguous()?;
+            let v = v.transpose(1, 2)?.contiguous()?;
+            let q = rope(&q, &cos, &sin)?;
+            let k = rope(&k, &cos, &sin)?;
+            let (k, v) = match &self.cache[li] {
+                Some((pk, pv)) => (Tensor::cat(&[pk, &k], 2)?, Tensor::cat(&[pv, &v], 2)?),
+                None => (k, v),
+            };
+            self.cache[li] = Some((k.clone(), v.clone()));
+            // GQA: query head group g reads kv head g; grouping queries as
+            // [nkv, rep * seq] keeps one matmul per kv head without copying K/V.
+            let rep = nh / nkv;
+            let kv_len = k.dim(2)?;
+            let qg = q.reshape((1, nkv, rep * seq, hd))?;
+            let att = (qg.matmul(&k.t()?)? * scale)?.reshape((1, nh, seq, kv_len))?;
+            let att = match &mask {
+                Some(m) => att.broadcast_add(m)?,
+                None => att,
+            };
+            let att = candle_nn::ops::softmax_last_dim(&att)?;
+            let o = att
+                .reshape((1, nkv, rep * seq, kv_len))?
+                .matmul(&v)?
+                .reshape((1, nh, seq, hd))?
+                .transpose(1, 2)?
+                .reshape((1, seq, nh * hd))?;
+            x = (x + layer.o.forward(&o)?)?;
+            let h = layer.ln2.forward(&x)?;
+            let g = crate::ops::silu(&layer.gate.forward(&h)?)?;
+            let u = layer.up.forward(&h)?;
+            x = (x + layer.down.forward(&(g * u)?)?)?;
+            if let Some((rows, levels)) = visual_rows {
+                if let Some(level) = levels.get(li) {
+                    x = x.squeeze(0)?.index_add(rows, &level.to_dtype(self.dtype)?, 0)?.unsqueeze(0)?;
+                }
+            }
+        }
+        self.cache_len += seq;
+        Ok(self.norm.forward(&x)?.squeeze(0)?)
+    }
+
+    /// Causal prefill of a prompt after [`reset`](Self::reset): image-token rows take the
+    /// visual embeddings (in order), DeepStack levels are injected, positions follow the
+    /// rope index. Returns logits for every position, `[seq, vocab]` (f32).
+    #[tracing::instrument(level = "debug", skip_all, fields(seq = ids.len()))]
+    pub fn prefill(
+        &mut self,
+        ids: &[u32],
+        vision: Option<(&VisionOutput, &[[usize; 3]])>,
+    ) -> Result<Tensor, Error> {
+        let h = self.prefill_hidden(ids, vision)?;
+        Ok(self.lm_head.forward(&h)?.to_dtype(DType::F32)?)
+    }
+
+    /// As [`prefill`](Self::prefill), returning only the last position's logits `[vocab]`.
+    pub fn prefill_last(
+        &mut self,
+        ids: &[u32],
+        vision: Option<(&VisionOutput, &[[usize; 3]])>,
+    ) -> Result<Tensor, Error> {
+        let h = self.prefill_hidden(ids, vision)?;
+        let last = h.narrow(0, h.dim(0)? - 1, 1)?;
+        Ok(self.lm_head.forward(&last)?.squeeze(0)?.to_dtype(DType::F32)?)
+    }
+
+    fn prefill_hidden(
+        &mut self,
+        ids: &[u32],
+        vision: Option<(&VisionOutput, &[[usize; 3]])>,
+    ) -> Result<Tensor, Error> {
+        self.reset();
+        if ids.is_empty() {
+            return Err(Error::Input("empty prompt".into()));
+        }
+        let vocab = self.cfg.text_config.vocab_size;
+        if let Some(&bad) = ids.iter().find(|&&t| t as usize >= vocab) {
+            return Err(Error::Input(format!("token id {bad} is outside the vocabulary ({vocab})")));
+        }
+        let image_tok = self.cfg.image_token_id;
+        let merge = self.cfg.vision_config.spatial_merge_size;
+        let ids_t = Tensor::from_slice(ids, ids.len(), &self.device)?;
+        let mut embeds = self.embed.index_select(&ids_t, 0)?;
+        let grids: &[[usize; 3]] = vision.map(|(_, g)| g).unwrap_or(&[]);
+        let ri = rope_index(ids, grids, image_tok, self.cfg.vision_start_token_id, merge)?;
+        let rows: Vec<u32> =
+            ids.iter().enumerate().filter(|(_, &t)| t == image_tok).map(|(i, _)| i as u32).collect();
+        let rows_t;
+        let visual = match vision {
+            Some((v, _)) if !rows.is_empty() => {
+                if v.embeds.dim(0)? != rows.len() {
+                    return Err(Error::Input(format!(
+                        "{} image tokens but {} visual embeddings",
+                        rows.len(),
+                        v.embeds.dim(0)?
+                    )));
+                }
+                rows_t = Tensor::from_slice(&rows, rows.len(), &self.device)?;
+                // masked_scatter: zero the placeholder rows, then add the embeddings.
+                let keep: Vec<f32> = ids.iter().map(|&t| if t == image_tok { 0.0 } else { 1.0 }).collect();
+                let keep = Tensor::from_vec(keep, (ids.len(), 1), &self.device)?.to_dtype(self.dtype)?;
+                embeds =
+                    embeds.broadcast_mul(&keep)?.index_add(&rows_t, &v.embeds.to_dtype(self.dtype)?, 0)?;
+                Some((&rows_t, v.deepstack.as_slice()))
+            }
+            _ => None,
+        };
+        let h = self.run(embeds, &ri.positions, visual)?;
+        self.rope_delta = ri.delta;
+        Ok(h)
+    }
+
+    /// One decode step for `token` after a prefill: logits `[vocab]` (f32).
+    pub fn decode_step(&mut self, token: u32) -> Result<Tensor, Error> {
+        if self.cache_len == 0 {
+            return Err(Error::Input("decode_step before prefill".into()));
+        }
+        let vocab = self.cfg.text_config.vocab_size;
+        if token as usize >= vocab {
+            return Err(Error::Input(format!("token id {token} is outside the vocabulary ({vocab})")));
+        }
+        let p = self.cache_len as i64 + self.rope_delta;
+        let pos = [vec![p], vec![p], vec![p]];
+        let ids = Tensor::from_slice(&[token], 1, &self.device)?;
+        let e = self.embed.index_select(&ids, 0)?;
+        let h = self.run(e, &pos, None)?;
+        Ok(self.lm_head.forward(&h)?.squeeze(0)?.to_dtype(DType::F32)?)
+    }
+
+    /// Prefill + decode until a stop token or `max_new_tokens`, timing the first token.
+    #[tracing::instrument(level = "info", skip_all, fields(prompt = ids.len()))]
+    pub fn generate(
+        &mut self,
+        ids: &[u32],
+        vision: Option<(&VisionOutput, &[[usize; 3]])>,
+        opts: &GenerateOptions,
+    ) -> Result<Generation, Error> {
+        let start = Instant::now();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(opts.seed);
+        let mut logits = self.prefill_last(ids, vision)?;
+        let mut tokens = Vec::new();
+        let mut ttft = Duration::ZERO;
+        let mut stopped = false;
+        while tokens.len() < opts.max_new_tokens {
+            let tok = sample(&logits, opts, &mut rng)?;
+            if tokens.is_empty() {
+                ttft = start.elapsed();
+            }
+            tokens.push(tok);
+            if opts.stop_tokens.contains(&tok) {
+                stopped = true;
+                break;
+            }
+            if tokens.len() == opts.max_new_tokens {
+                break;
+            }
+            logits = self.decode_step(tok)?;
+        }
+        let total = start.elapsed();
+        let g = Generation { tokens, stopped, prompt_tokens: ids.len(), ttft, total };
+        tracing::info!(
+            ttft_ms = g.ttft.as_secs_f64() * 1e3,
+            decode_tps = g.decode_tokens_per_s(),
+            n = g.tokens.len(),
+            "generated"
+        );
+        Ok(g)
+    }
+}
+
+/// Greedy (temperature 0) or temperature + top-p sampling from `[vocab]` logits.
+pub fn sample(logits: &Tensor, opts: &GenerateOptions, rng: &mut impl Rng) -> Result<u32, Error> {
+    let v: Vec<f32> = logits.to_dtype(DType::F32)?.to_vec1()?;
+    if v.is_empty() || v.iter().any(|x| x.is_nan()) {
+        return Err(Error::Input("logits are empty or NaN".into()));
+    }
+    let argmax = || {
+        // First maximum, as torch.argmax.
+        let mut best = 0;
+        for (i, &x) in v.iter().enumerate() {
+            if x > v[best] {
+                best = i;
+            }
+        }
+        best as u32
+    };
+    if opts.temperature <= 0.0 {
+        return Ok(argmax());
+    }
+    let t = opts.temperature as f32;
+    let max = v.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+    let mut p: Vec<(usize, f64)> =
+        v.iter().enumerate().map(|(i, &x)| (i, (((x - max) / t) as f64).exp())).collect();
+    let z: f64 = p.iter().map(|x| x.1).sum();
+    p.iter_mut().for_each(|x| x.1 /= z);
+    p.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
+    // Keep the smallest prefix whose mass reaches top_p (at least one token).
+    let mut kept = 0;
+    let mut mass = 0.0;
+    for x in &p {
+        kept += 1;
+        mass += x.1;
+        if mass >= opts.top_p {
+            break;
+        }
+    }
+    let p = &p[..kept];
+    let mut u = rng.random::<f64>() * mass;
+    for x in p {
+        u -= x.1;
+        if u <= 0.0 {
+            return Ok(x.0 as u32);
+        }
+    }
+    Ok(p[kept - 1].0 as u32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rope_index_matches_qwen3_vl_layout() {
+        // text(2) <vs> 4 image tokens (grid 1x4x4, merge 2 -> 2x2) <ve> text(1)
+        let (img, vs, ve) = (9u32, 8u32, 7u32);
+        let ids = [1, 2, vs, img, img, img, img, ve, 3];
+        let ri = rope_index(&ids, &[[1, 4, 4]], img, vs, 2).unwrap();
+        assert_eq!(ri.positions[0], vec![0, 1, 2, 3, 3, 3, 3, 5, 6]);
+        assert_eq!(ri.positions[1], vec![0, 1, 2, 3, 3, 4, 4, 5, 6]);
+        assert_eq!(ri.positions[2], vec![0, 1, 2, 3, 4, 3, 4, 5, 6]);
+        assert_eq!(ri.delta, 7 - 9);
+        assert!(rope_index(&ids, &[[1, 4, 8]], img, vs, 2).is_err());
+        let plain = rope_index(&[1, 2, 3], &[], img, vs, 2).unwrap();
+        assert_eq!(plain.positions[1], vec![0, 1, 2]);
+        assert_eq!(plain.delta, 0);
+        // Image tokens not announced by <|vision_start|>: text positions (as transformers).
+        let bare = [1, 2, ve, img, img, img, img, ve, 3];
+        let ri = rope_index(&bare, &[[1, 4, 4]], img, vs, 2).unwrap();
+        assert_eq!(ri.positions[1], (0..9).collect::<Vec<i64>>());
+    }
+
+    #[test]
+    fn sampling_is_greedy_at_zero_and_seeded_otherwise() {
+        let logits = Tensor::new(&[0.1f32, 2.0, 1.9, -1.0], &Device::Cpu).unwrap();
+        let greedy = GenerateOptions::default();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        assert_eq!(sample(&logits, &greedy, &mut rng).unwrap(), 1);
+        let hot = GenerateOptions { temperature: 1.0, top_p: 0.9, seed: 3, ..Default::default() };
+        let draw = |seed| {
+            let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+            (0..64).map(|_| sample(&logits, &hot, &mut rng).unwrap()).collect::<Vec<_>>()
+        };
+        assert_eq!(draw(5), draw(5));
+        let d = draw(5);
+        // top_p 0.9 keeps tokens 1, 2 and 0 (mass of 1 and 2 alone is ~0.84); never 3.
+        assert!(d.iter().all(|&t| t != 3));
+        assert!(d.contains(&1) && d.contains(&2));
+        let narrow = GenerateOptions { top_p: 0.1, ..hot };
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        assert!((0..32).all(|_| sample(&logits, &narrow, &mut rng).unwrap() == 1));
+    }
+}

@@ -1,0 +1,400 @@
+//! Qwen3-VL's vision tower: patch embedding, interpolated learned positions, 2-D rotary
+//! attention blocks, the merger and the DeepStack mergers.
+//!
+//! Follows `Qwen3VLVisionModel` of transformers 4.57: the Conv3d patch embedding is a
+//! matmul over the flattened `(C, T, p, p)` patch rows; patches arrive in merge-block
+//! order (each 4 consecutive rows form one visual token), which the position tables
+//! follow too. Output: the merged embeddings and one map per DeepStack index, each
+//! `[N / merge^2, out_hidden_size]`.
+
+use candle_core::{DType, Device, IndexOp, Module, Tensor};
+
+use crate::checkpoint::Weights;
+use crate::config::VisionConfig;
+use crate::Error;
+
+/// A dense layer `x W^T + b` (weights as transformers stores them: `[out, in]`).
+#[derive(Debug, Clone)]
+pub(crate) struct Linear {
+    w_t: Tensor,
+    b: Option<Tensor>,
+}
+
+impl Linear {
+    pub(crate) fn load(w: &Weights, prefix: &str, out: usize, inp: usize, bias: bool) -> Result<Self, Error> {
+        // Transposed once at load so every forward is a plain contiguous matmul.
+        let w_t = w.get(&format!("{prefix}.weight"), &[out, inp])?.t()?.contiguous()?;
+        let b = if bias { Some(w.get(&format!("{prefix}.bias"), &[out])?) } else { None };
+        Ok(Self { w_t, b })
+    }
+
+    pub(crate) fn from_weight(weight: &Tensor) -> Result<Self, Error> {
+        Ok(Self { w_t: weight.t()?.contiguous()?, b: None })
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        // Leading dims are folded into rows: one 2-D GEMM, no broadcast copy of W.
+        let y = match x.rank() {
+            2 => x.matmul(&self.w_t)?,
+            _ => {
+                let dims = x.dims().to_vec();
+                let rows: usize = dims[..dims.len() - 1].iter().product();
+                let mut out = dims.clone();
+                *out.last_mut().expect("rank >= 1") = self.w_t.dim(1)?;
+                x.reshape((rows, dims[dims.len() - 1]))?.matmul(&self.w_t)?.reshape(out)?
+            }
+        };
+        match &self.b {
+            Some(b) => y.broadcast_add(b),
+            None => Ok(y),
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+struct LayerNorm {
+    w: Tensor,
+    b: Tensor,
+}
+
+impl LayerNorm {
+    fn load(w: &Weights, prefix: &str, dim: usize) -> Result<Self, Error> {
+        Ok(Self {
+            w: w.get(&format!("{prefix}.weight"), &[dim])?,
+            b: w.get(&format!("{prefix}.bias"), &[dim])?,
+        })
+    }
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        // transformers' LayerNorm eps for the vision tower is 1e-6.
+        candle_nn::ops::layer_norm(x, &self.w, &self.b, 1e-6)
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Act {
+    GeluTanh,
+    GeluErf,
+    Silu,
+}
+
+impl Act {
+    fn parse(name: &str) -> Result<Self, Error> {
+        match name {
+            "gelu_pytorch_tanh" => Ok(Self::GeluTanh),
+            "gelu" => Ok(Self::GeluErf),
+            "silu" => Ok(Self::Silu),
+            other => Err(Error::Config(format!("vision_config.hidden_act `{other}` is not supported"))),
+        }
+    }
+    fn apply(self, x: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            Self::GeluTanh => crate::ops::gelu_tanh(x),
+            Self::GeluErf => x.gelu_erf(),
+            Self::Silu => crate::ops::silu(x),
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Block {
+    norm1: LayerNorm,
+    norm2: LayerNorm,
+    qkv: Linear,
+    proj: Linear,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+#[derive(Debug, Clone)]
+struct Merger {
+    norm: LayerNorm,
+    postshuffle: bool,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Merger {
+    fn load(w: &Weights, prefix: &str, cfg: &VisionConfig, postshuffle: bool) -> Result<Self, Error> {
+        let m = cfg.hidden_size * cfg.spatial_merge_size * cfg.spatial_merge_size;
+        Ok(Self {
+            norm: LayerNorm::load(
+                w,
+                &format!("{prefix}.norm"),
+                if postshuffle { m } else { cfg.hidden_size },
+            )?,
+            postshuffle,
+            fc1: Linear::load(w, &format!("{prefix}.linear_fc1"), m, m, true)?,
+            fc2: Linear::load(w, &format!("{prefix}.linear_fc2"), cfg.out_hidden_size, m, true)?,
+        })
+    }
+
+    /// `x`: `[N, hidden]` in merge-block order -> `[N / merge^2, out_hidden]`.
+    fn forward(&self, x: &Tensor, group: usize) -> candle_core::Result<Tensor> {
+        let (n, h) = x.dims2()?;
+        let x = if self.postshuffle {
+            self.norm.forward(&x.reshape((n / group, h * group))?)?
+        } else {
+            self.norm.forward(x)?.reshape((n / group, h * group))?
+        };
+        // The merger's activation is nn.GELU() (erf), unlike the blocks' tanh GELU.
+        self.fc2.forward(&self.fc1.forward(&x)?.gelu_erf()?)
+    }
+}
+
+/// Output of the vision tower for one or more images.
+#[derive(Debug, Clone)]
+pub struct VisionOutput {
+    /// Merged visual embeddings, `[N, out_hidden_size]` (N = patches / merge^2).
+    pub embeds: Tensor,
+    /// One map per `deepstack_visual_indexes` entry, each `[N, out_hidden_size]`.
+    pub deepstack: Vec<Tensor>,
+}
+
+impl VisionOutput {
+    /// The embeddings followed by the DeepStack levels: the M feature maps the Arbiter reads.
+    pub fn feature_maps(&self) -> Vec<&Tensor> {
+        std::iter::once(&self.embeds).chain(self.deepstack.iter()).collect()
+    }
+}
+
+/// The vision tower.
+#[derive(Debug, Clone)]
+pub struct VisionModel {
+    cfg: VisionConfig,
+    patch_w_t: Tensor,
+    patch_b: Tensor,
+    pos_embed: Tensor,
+    blocks: Vec<Block>,
+    merger: Merger,
+    deepstack: Vec<Merger>,
+    act: Act,
+    device: Device,
+    dtype: DType,
+}
+
+impl VisionModel {
+    /// Loads `model.visual.*` from a checkpoint's weights.
+    pub fn load(w: &Weights, cfg: &VisionConfig, device: &Device) -> Result<Self, Error> {
+        let h = cfg.hidden_size;
+        let pd = cfg.patch_dim();
+        let p = "model.visual";
+        let patch_w = w.get(
+            &format!("{p}.patch_embed.proj.weight"),
+            &[h, cfg.in_channels, cfg.temporal_patch_size, cfg.patch_size, cfg.patch_size],
+        )?;
+        let patch_w_t = patch_w.reshape((h, pd))?.t()?.contiguous()?;
+        let patch_b = w.get(&format!("{p}.patch_embed.proj.bias"), &[h])?;
+        let pos_embed = w.get(&format!("{p}.pos_embed.weight"), &[cfg.num_position_embeddings, h])?;
+        let mut blocks = Vec::with_capacity(cfg.depth);
+        for i in 0..cfg.depth {
+            let b = format!("{p}.blocks.{i}");
+            blocks.push(Block {
+                norm1: LayerNorm::load(w, &format!("{b}.norm1"), h)?,
+                norm2: LayerNorm::load(w, &format!("{b}.norm2"), h)?,
+                qkv: Linear::load(w, &format!("{b}.attn.qkv"), 3 * h, h, true)?,
+                proj: Linear::load(w, &format!("{b}.attn.proj"), h, h, true)?,
+                fc1: Linear::load(w, &format!("{b}.mlp.linear_fc1"), cfg.intermediate_size, h, true)?,
+                fc2: Linear::load(w, &format!("{b}.mlp.linear_fc2"), h, cfg.intermediate_size, true)?,
+            });
+        }
+        let merger = Merger::load(w, &format!("{p}.merger"), cfg, false)?;
+        let deepstack = (0..cfg.deepstack_visual_indexes.len())
+            .map(|j| Merger::load(w, &format!("{p}.deepstack_merger_list.{j}"), cfg, true))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            patch_w_t,
+            patch_b,
+            pos_embed,
+            blocks,
+            merger,
+            deepstack,
+            act: Act::parse(&cfg.hidden_act)?,
+            device: device.clone(),
+            dtype: w.dtype(),
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &VisionConfig {
+        &self.cfg
+    }
+
+    /// Bilinear interpolation of the learned position table to each grid, rows in
+    /// merge-block order (transformers' `fast_pos_embed_interpolate`, same f32 math).
+    fn pos_embeds(&self, grids: &[[usize; 3]]) -> Result<Tensor, Error> {
+        let side = (self.cfg.num_position_embeddings as f64).sqrt() as usize;
+        let m = self.cfg.spatial_merge_size;
+        let mut idx: [Vec<u32>; 4] = Default::default();
+        let mut wts: [Vec<f32>; 4] = Default::default();
+        for &[t, h, w] in grids {
+            let hs = linspace_f32(0.0, (side - 1) as f32, h);
+            let ws = linspace_f32(0.0, (side - 1) as f32, w);
+            // Rows of the (h, w) grid, reordered to (t, h/m, w/m, m, m).
+            for _ in 0..t {
+                for bh in 0..h / m {
+                    for bw in 0..w / m {
+                        for mh in 0..m {
+                            for mw in 0..m {
+                                let (y, x) = (bh * m + mh, bw * m + mw);
+                                let (fy, fx) = (hs[y] as i64 as usize, ws[x] as i64 as usize);
+                                let cy = (fy + 1).min(side - 1);
+                                let cx = (fx + 1).min(side - 1);
+                                let dh = hs[y] - fy as f32;
+                                let dw = ws[x] - fx as f32;
+                                let cells = [(fy, fx), (fy, cx), (cy, fx), (cy, cx)];
+                                let ww = [(1.0 - dh) * (1.0 - dw), (1.0 - dh) * dw, dh * (1.0 - dw), dh * dw];
+                                for k in 0..4 {
+                                    idx[k].push((cells[k].0 * side + cells[k].1) as u32);
+                                    wts[k].push(ww[k]);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let n = idx[0].len();
+        let mut acc: Option<Tensor> = None;
+        for k in 0..4 {
+            let ids = Tensor::from_slice(&idx[k], n, &self.device)?;
+            let wk = Tensor::from_slice(&wts[k], (n, 1), &self.device)?.to_dtype(self.dtype)?;
+            let term = self.pos_embed.index_select(&ids, 0)?.broadcast_mul(&wk)?;
+            acc = Some(match acc {
+                None => term,
+                Some(a) => (a + term)?,
+            });
+        }
+        acc.ok_or_else(|| Error::Input("empty grid".into()))
+    }
+
+    /// cos/sin of the 2-D rotary embedding, `[N, head_dim / 2]` each (`rot_pos_emb`; the
+    /// duplicated half of `cat(freqs, freqs)` is implied by candle's fused `rope`).
+    fn rotary(&self, grids: &[[usize; 3]]) -> Result<(Tensor, Tensor), Error> {
+        let head_dim = self.cfg.hidden_size / self.cfg.num_heads;
+        let dim = head_dim / 2;
+        // inv_freq = 1 / 10000^(arange(0, dim, 2) / dim), in f32 as torch computes it.
+        let inv: Vec<f32> = (0..dim).step_by(2).map(|i| 1.0 / 10000f32.powf(i as f32 / dim as f32)).collect();
+        let m = self.cfg.spatial_merge_size;
+        let mut cos = Vec::new();
+        let mut sin = Vec::new();
+        for &[t, h, w] in grids {
+            for _ in 0..t {
+                for bh in 0..h / m {
+                    for bw in 0..w / m {
+                        for mh in 0..m {
+                            for mw in 0..m {
+                                let (r, c) = ((bh * m + mh) as f32, (bw * m + mw) as f32);
+                                let half: Vec<f32> =
+                                    inv.iter().map(|f| r * f).chain(inv.iter().map(|f| c * f)).collect();
+                                cos.extend(half.iter().map(|v| v.cos()));
+                                sin.extend(half.iter().map(|v| v.sin()));
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let n = cos.len() / dim;
+        let cos = Tensor::from_vec(cos, (n, dim), &self.device)?.to_dtype(self.dtype)?;
+        let sin = Tensor::from_vec(sin, (n, dim), &self.device)?.to_dtype(self.dtype)?;
+        Ok((cos, sin))
+    }
+
+    /// Runs the tower on `pixel_values` (`[patches, patch_dim]`) for the given grids.
+    #[tracing::instrument(level = "debug", skip_all, fields(patches = pixel_values.dim(0).unwrap_or(0)))]
+    pub fn forward(&self, pixel_values: &Tensor, grids: &[[usize; 3]]) -> Result<VisionOutput, Error> {
+        let cfg = &self.cfg;
+        let m = cfg.spatial_merge_size;
+        let expected: usize = grids.iter().map(|g| g[0] * g[1] * g[2]).sum();
+        let (n, pd) = pixel_values.dims2()?;
+        if grids.is_empty() || n != expected || pd != cfg.patch_dim() {
+            return Err(Error::Input(format!(
+                "pixel_values is [{n}, {pd}], grids {grids:?} need [{expected}, {}]",
+                cfg.patch_dim()
+            )));
+        }
+        if let Some(g) = grids.iter().find(|g| g[1] % m != 0 || g[2] % m != 0 || g[0] == 0) {
+            return Err(Error::Input(format!("grid {g:?} is not a multiple of the merge size {m}")));
+        }
+        let x = pixel_values.to_dtype(self.dtype)?;
+        let mut x = x.matmul(&self.patch_w_t)?.broadcast_add(&self.patch_b)?;
+        x = (x + self.pos_embeds(grids)?)?;
+        let (cos, sin) = self.rotary(grids)?;
+        // Attention is per frame (cu_seqlens: h*w tokens repeated t times).
+        let mut frames = Vec::new();
+        for &[t, h, w] in grids {
+            frames.extend(std::iter::repeat_n(h * w, t));
+        }
+        let heads = cfg.num_heads;
+        let hd = cfg.hidden_size / heads;
+        let scale = (hd as f64).powf(-0.5);
+        let mut deepstack = Vec::new();
+        for (i, blk) in self.blocks.iter().enumerate() {
+            let y = blk.norm1.forward(&x)?;
+            // [3, heads, N, hd]
+            let qkv = blk.qkv.forward(&y)?.reshape((n, 3, heads, hd))?.permute((1, 2, 0, 3))?;
+            let q = rope(&qkv.i(0)?.contiguous()?.unsqueeze(0)?, &cos, &sin)?.squeeze(0)?;
+            let k = rope(&qkv.i(1)?.contiguous()?.unsqueeze(0)?, &cos, &sin)?.squeeze(0)?;
+            let v = qkv.i(2)?.contiguous()?;
+            let mut outs = Vec::with_capacity(frames.len());
+            let mut off = 0;
+            for &len in &frames {
+                // [heads, len, hd]; a no-op copy for the single frame of an image.
+                let qf = q.narrow(1, off, len)?.contiguous()?;
+                let kf = k.narrow(1, off, len)?.contiguous()?;
+                let vf = v.narrow(1, off, len)?.contiguous()?;
+                let att = (qf.matmul(&kf.t()?)? * scale)?;
+                let att = candle_nn::ops::softmax_last_dim(&att)?;
+                outs.push(att.matmul(&vf)?);
+                off += len;
+            }
+            let o = Tensor::cat(&outs, 1)?.transpose(0, 1)?.reshape((n, cfg.hidden_size))?;
+            x = (x + blk.proj.forward(&o)?)?;
+            let y = blk.norm2.forward(&x)?;
+            let y = blk.fc2.forward(&self.act.apply(&blk.fc1.forward(&y)?)?)?;
+            x = (x + y)?;
+            if let Some(j) = cfg.deepstack_visual_indexes.iter().position(|&d| d == i) {
+                deepstack.push((j, self.deepstack[j].forward(&x, m * m)?));
+            }
+        }
+        deepstack.sort_by_key(|(j, _)| *j);
+        let embeds = self.merger.forward(&x, m * m)?;
+        Ok(VisionOutput { embeds, deepstack: deepstack.into_iter().map(|(_, t)| t).collect() })
+    }
+}
+
+/// `x * cos + rotate_half(x) * sin` (HF's `apply_rotary_pos_emb`) for contiguous `x`
+/// `[b, heads, seq, hd]` and `cos`/`sin` `[seq, hd / 2]`: candle's fused kernel.
+pub(crate) fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> candle_core::Result<Tensor> {
+    candle_nn::rotary_emb::rope(x, cos, sin)
+}
+
+/// torch's CPU `linspace` for f32: `start + i*step` for the first half, `end - (n-1-i)*step`
+/// for the rest, in f32 (so the interpolation cells match transformers exactly).
+fn linspace_f32(start: f32, end: f32, steps: usize) -> Vec<f32> {
+    if steps == 1 {
+        return vec![start];
+    }
+    let step = (end - start) / (steps - 1) as f32;
+    let half = steps / 2;
+    (0..steps)
+        .map(|i| if i < half { start + step * i as f32 } else { end - step * (steps - i - 1) as f32 })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn linspace_hits_both_ends_exactly() {
+        let v = linspace_f32(0.0, 47.0, 30);
+        assert_eq!(v[0], 0.0);
+        assert_eq!(v[29], 47.0);
+        assert!(v.windows(2).all(|w| w[1] > w[0]));
+        assert_eq!(linspace_f32(0.0, 7.0, 8), (0..8).map(|i| i as f32).collect::<Vec<_>>());
+    }
+}

@@ -1,0 +1,95 @@
+//! Generation on the tiny random checkpoint: the KV cache agrees with a full prefill,
+//! greedy stops on the stop token, seeded sampling repeats, prompts fit the model.
+
+use candle_core::{DType, Device, Tensor};
+use dualpath_qwen3vl::preprocess::{preprocess_rgb8, ImageProcessorConfig};
+use dualpath_qwen3vl::prompts::{EgoState, PromptKind, PromptTemplate};
+use dualpath_qwen3vl::tokenizer::Tokenizer;
+use dualpath_qwen3vl::{init_checkpoint, Checkpoint, GenerateOptions, Preset, TextModel, VisionModel};
+
+fn tiny() -> (Checkpoint, Tokenizer) {
+    let dir = std::env::temp_dir().join(format!(
+        "qwen3vl-gen-{}-{:?}",
+        std::process::id(),
+        std::thread::current().id()
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    init_checkpoint(Preset::Tiny, &dir, 3).unwrap();
+    let ck = Checkpoint::load(&dir, &Device::Cpu, DType::F32).unwrap();
+    let tok = ck.tokenizer().unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    (ck, tok)
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
+}
+
+#[test]
+fn cached_decode_equals_full_prefill_and_generation_behaves() {
+    let (ck, tok) = tiny();
+    let dev = Device::Cpu;
+    let rgb: Vec<u8> = (0..96 * 64 * 3).map(|i| (i * 7 % 256) as u8).collect();
+    let cfg = ImageProcessorConfig { min_pixels: 1024, ..Default::default() };
+    let p = preprocess_rgb8(&rgb, 96, 64, &cfg).unwrap();
+    let grids = [p.grid_thw];
+    let vision = VisionModel::load(&ck.weights, &ck.config.vision_config, &dev).unwrap();
+    let vis = vision.forward(&p.to_tensor(&dev).unwrap(), &grids).unwrap();
+    assert_eq!(vis.feature_maps().len(), 4);
+    let ego = EgoState { speed_mps: 3.0, accel_mps2: 0.0, yaw_rate_rps: 0.0 };
+    let prompt = PromptTemplate::builtin(PromptKind::Fast).render(&ego, "straight", p.num_patches() / 4);
+    let ids = tok.encode(&prompt).unwrap();
+
+    let mut text = TextModel::load(&ck.weights, &ck.config, &dev).unwrap();
+    // Prefill + 3 cached steps must equal one prefill over the extended sequence.
+    let mut logits = text.prefill_last(&ids, Some((&vis, &grids))).unwrap();
+    let mut seq = ids.clone();
+    for _ in 0..3 {
+        let next = logits.argmax(0).unwrap().to_scalar::<u32>().unwrap();
+        seq.push(next);
+        logits = text.decode_step(next).unwrap();
+    }
+    assert_eq!(text.cache_len(), seq.len());
+    let full = text.prefill(&seq, Some((&vis, &grids))).unwrap();
+    let last = full.get(seq.len() - 1).unwrap();
+    assert!(max_diff(&logits, &last) < 1e-4, "cached decode differs from full prefill");
+
+    // Greedy generation reproduces those tokens and stops on a stop token.
+    let greedy = GenerateOptions { max_new_tokens: 3, ..Default::default() };
+    let g = text.generate(&ids, Some((&vis, &grids)), &greedy).unwrap();
+    assert_eq!(g.tokens, seq[ids.len()..].to_vec());
+    assert!(!g.stopped && g.ttft <= g.total && g.prompt_tokens == ids.len());
+    let stop = GenerateOptions { max_new_tokens: 10, stop_tokens: vec![g.tokens[0]], ..Default::default() };
+    let s = text.generate(&ids, Some((&vis, &grids)), &stop).unwrap();
+    assert!(s.stopped);
+    assert_eq!(s.tokens, g.tokens[..1].to_vec());
+
+    // Seeded sampling: same seed, same tokens.
+    let hot =
+        GenerateOptions { max_new_tokens: 8, temperature: 1.5, top_p: 0.95, seed: 11, stop_tokens: vec![] };
+    let a = text.generate(&ids, Some((&vis, &grids)), &hot).unwrap();
+    let b = text.generate(&ids, Some((&vis, &grids)), &hot).unwrap();
+    assert_eq!(a.tokens, b.tokens);
+    assert_eq!(a.tokens.len(), 8);
+    assert!(a.decode_tokens_per_s() > 0.0);
+
+    // Mismatched image-token count is a clear error.
+    let short: Vec<u32> = ids.iter().copied().filter(|&t| t != ck.config.image_token_id).collect();
+    let err = text.prefill(&short, Some((&vis, &grids))).unwrap_err();
+    assert!(err.to_string().contains("image tokens"), "{err}");
+}
+
+#[test]
+fn text_only_prompt_uses_plain_positions() {
+    let (ck, tok) = tiny();
+    let mut text = TextModel::load(&ck.weights, &ck.config, &Device::Cpu).unwrap();
+    let ids = tok.encode("<|im_start|>user\nspeed 3 m/s<|im_end|>\n<|im_start|>assistant\n").unwrap();
+    let full = text.prefill(&ids, None).unwrap();
+    // Causality: the logits of a prefix do not depend on later tokens.
+    let prefix = text.prefill(&ids[..5], None).unwrap();
+    let scale: f32 = full.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+    let d = max_diff(&prefix, &full.narrow(0, 0, 5).unwrap());
+    assert!(d <= 1e-5 * scale, "prefix logits moved by {d} (scale {scale})");
+    let err = text.decode_step(u32::MAX).unwrap_err();
+    assert!(err.to_string().contains("vocabulary"), "{err}");
+}

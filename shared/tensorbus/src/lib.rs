@@ -1,0 +1,101 @@
+//! # dualpath-tensorbus: zero-copy tensor transport over iceoryx2
+//!
+//! The transport of the multi-process pipeline (issue 4, `shared/spec/pipeline.md`): it owns
+//! every iceoryx2 service of a pipeline instance and the `#[repr(C)]` messages on them.
+//!
+//! * [`Bus`]: one instance ([`InstanceId`]) as seen from one process (one [`StageId`]):
+//!   the iceoryx2 node, the shipped config (`configs/iceoryx2.toml`), the instance's file
+//!   prefix, dead-node cleanup ([`Bus::cleanup_dead_nodes`], [`purge_instance`]) and the
+//!   instance's files ([`instance_files`]).
+//! * [`Topic`]: the one list of services (`dualpath/<instance>/<topic>`) with the stage <->
+//!   topic map ([`Topic::producer`], [`Topic::consumers`]) and per-topic QoS.
+//! * [`TensorHeader`] (+ [`TensorDesc`] table): the fixed header of every tensor message, up
+//!   to [`MAX_TENSORS`] tensors per sample so the encoder's four feature maps travel in
+//!   one sample read by the Arbiter and both decoders.
+//! * [`TensorPublisher`] / [`TensorSampleMut`]: loan a sample sized for the tensors, write
+//!   them in place (`&mut [f32]` in shared memory), send; consumers are woken by an event.
+//! * [`TensorSubscriber`] / [`TensorSample`] / [`TensorView`]: wait on the event (never a
+//!   sleep or a spin), validate the header against the payload, then `&[f32]` in place, or a
+//!   [`RejectedMessage`] with the reason (logged).
+//! * Fixed messages ([`FrameTask`], [`PComplex`], [`DecoderAnswer`], [`Heartbeat`],
+//!   [`ControlMessage`]) on [`MessagePublisher`] / [`MessageSubscriber`].
+//! * [`Heartbeater`] / [`HealthMonitor`]: heartbeat deadlines, dead-notifier events and
+//!   dead-node cleanup after every death.
+//! * [`TransportStats`]: bytes sent, viewed in place and copied, per port.
+//!
+//! ## Not this crate's business
+//!
+//! It knows nothing of models, tokenizers, S-CoT, gates or decisions: tensor names are
+//! labels, answer text is opaque UTF-8, a frame task's line is opaque text. It starts no
+//! processes and handles no signals (nodes and wait sets are created with iceoryx2 signal
+//! handling disabled; stages own their SIGTERM handling). Callers are expected to be
+//! single-threaded per port (iceoryx2 `ipc::Service` ports are not `Sync`).
+//!
+//! ## Example
+//!
+//! ```no_run
+//! use std::time::Duration;
+//! use dualpath_tensorbus::*;
+//!
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let instance = InstanceId::new("run-1")?;
+//! // encoder process
+//! let bus = Bus::open(&instance, StageId::Encoder, BusOptions::default())?;
+//! let publisher = TensorPublisher::new(&bus, Topic::Features, 4 << 20)?;
+//! let specs = [TensorSpec::new("embeds", DType::F32, &[256, 1024])];
+//! let mut sample = publisher.loan(7, &specs)?;
+//! sample.tensor_mut::<f32>(0)?.fill(0.5); // the model writes here, in shared memory
+//! sample.send()?;
+//!
+//! // arbiter process
+//! let bus = Bus::open(&instance, StageId::Arbiter, BusOptions::default())?;
+//! let features = TensorSubscriber::new(&bus, Topic::Features)?;
+//! if let Some(frame) = features.receive_timeout(Duration::from_millis(100))? {
+//!     let embeds: &[f32] = frame.as_slice(0)?; // in place, no copy
+//!     assert_eq!(embeds.len(), 256 * 1024);
+//! }
+//! # Ok(())
+//! # }
+//! ```
+
+mod bus;
+mod clock;
+mod error;
+mod header;
+mod health;
+mod message;
+mod ports;
+mod stats;
+mod tensor;
+mod topic;
+
+pub use bus::{
+    base_config, cleanup_dead_nodes, instance_config, instance_files, instance_prefix, purge_instance,
+    service_name, Bus, BusOptions, CleanupReport, InstanceId, NodeInfo, CONFIG_ENV, EMBEDDED_ICEORYX2_CONFIG,
+    MAX_INSTANCE_LEN, SHM_DIR,
+};
+pub use clock::monotonic_ns;
+pub use error::{BusError, RecvError, RejectedMessage};
+pub use header::{
+    align_up, layout, validate, DType, Element, TensorDesc, TensorHeader, TensorSpec, FORMAT_VERSION,
+    HEADER_SIZE, MAX_RANK, MAX_TENSORS, NAME_LEN, TENSOR_ALIGN, TENSOR_MAGIC,
+};
+pub use health::{HealthEvent, HealthMonitor, Heartbeater};
+pub use message::{
+    AnswerRoute, AnswerStatus, BoundedText, ControlKind, ControlMessage, DecoderAnswer, FixedMessage,
+    FrameTask, Heartbeat, MessagePublisher, MessageSubscriber, PComplex, StageState, ANSWER_TEXT_CAP,
+    FRAME_LINE_CAP, MESSAGE_VERSION,
+};
+pub use ports::{
+    EventSummary, EVENT_PRODUCER_CREATED, EVENT_PRODUCER_DEAD, EVENT_PRODUCER_DROPPED, EVENT_SAMPLE,
+};
+pub use stats::{StatsSnapshot, TransportStats};
+pub use tensor::{
+    cast_slice_mut, RawTensorSample, TensorPublisher, TensorSample, TensorSampleMut, TensorSubscriber,
+    TensorView,
+};
+pub use topic::{PayloadKind, Qos, StageId, Topic};
+
+/// The iceoryx2 crate this transport is built on (for callers that build their own
+/// `WaitSet` around the listeners this crate hands out).
+pub use iceoryx2;

@@ -1,0 +1,732 @@
+//! Small fixed-size `#[repr(C)]` messages (frame tasks, P_complex, decoder answers,
+//! heartbeats, control) and the typed publisher / subscriber that carry them.
+
+use core::fmt::Debug;
+use std::cell::RefCell;
+use std::marker::PhantomData;
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+
+use crate::bus::Bus;
+use crate::error::{BusError, RecvError, RejectedMessage};
+use crate::ports::{self, EventService, EventSummary, FixedService, FrameTracker};
+use crate::topic::{PayloadKind, StageId, Topic};
+
+/// Format revision of the fixed messages.
+pub const MESSAGE_VERSION: u32 = 1;
+
+/// A fixed-size message type that can travel on a topic.
+pub trait FixedMessage: Copy + Debug + Default + ZeroCopySend + 'static {
+    /// The magic number of this message kind (first field).
+    const MAGIC: u32;
+    /// The message's magic field.
+    fn magic(&self) -> u32;
+    /// The message's version field.
+    fn version(&self) -> u32;
+    /// Frame id used for the per-producer monotonicity check; `None` for messages that are
+    /// not one-per-frame (heartbeats, control).
+    fn frame_id(&self) -> Option<u64>;
+    /// Kind-specific checks (codes, ranges, text) beyond magic, version and frame order.
+    fn validate_fields(&self) -> Result<(), RejectedMessage>;
+
+    /// All checks but frame order.
+    fn validate(&self) -> Result<(), RejectedMessage> {
+        if self.magic() != Self::MAGIC {
+            return Err(RejectedMessage::BadMagic { found: self.magic(), expected: Self::MAGIC });
+        }
+        if self.version() != MESSAGE_VERSION {
+            return Err(RejectedMessage::UnsupportedVersion {
+                found: self.version().min(u16::MAX as u32) as u16,
+                supported: MESSAGE_VERSION as u16,
+            });
+        }
+        self.validate_fields()
+    }
+}
+
+/// UTF-8 text of at most `N` bytes, stored inline.
+#[repr(C)]
+#[derive(Clone, Copy, PartialEq, Eq, ZeroCopySend)]
+pub struct BoundedText<const N: usize> {
+    len: u32,
+    bytes: [u8; N],
+}
+
+impl<const N: usize> Default for BoundedText<N> {
+    fn default() -> Self {
+        BoundedText { len: 0, bytes: [0; N] }
+    }
+}
+
+impl<const N: usize> Debug for BoundedText<N> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self.as_str() {
+            Ok(s) => write!(f, "{s:?}"),
+            Err(e) => write!(f, "<invalid text: {e}>"),
+        }
+    }
+}
+
+impl<const N: usize> BoundedText<N> {
+    /// Capacity in bytes.
+    pub const CAPACITY: usize = N;
+
+    /// Stores `s`; `None` if it is longer than `N` bytes.
+    pub fn new(s: &str) -> Option<Self> {
+        if s.len() > N {
+            return None;
+        }
+        let mut t = Self::default();
+        t.bytes[..s.len()].copy_from_slice(s.as_bytes());
+        t.len = s.len() as u32;
+        Some(t)
+    }
+
+    /// Stores `s` cut at the last character boundary that fits; returns whether it was cut.
+    pub fn truncating(s: &str) -> (Self, bool) {
+        let mut end = s.len().min(N);
+        while !s.is_char_boundary(end) {
+            end -= 1;
+        }
+        (Self::new(&s[..end]).unwrap_or_default(), end < s.len())
+    }
+
+    /// The text, validated (length within capacity, UTF-8).
+    pub fn as_str(&self) -> Result<&str, RejectedMessage> {
+        let len = self.len as usize;
+        if len > N {
+            return Err(RejectedMessage::TextTooLong { len: self.len, cap: N });
+        }
+        core::str::from_utf8(&self.bytes[..len])
+            .map_err(|e| RejectedMessage::TextNotUtf8 { valid_up_to: e.valid_up_to() })
+    }
+
+    /// Raw length field and bytes (fault injection, tests).
+    pub fn raw_parts_mut(&mut self) -> (&mut u32, &mut [u8; N]) {
+        (&mut self.len, &mut self.bytes)
+    }
+}
+
+macro_rules! magic {
+    ($s:literal) => {
+        u32::from_le_bytes(*$s)
+    };
+}
+
+/// Capacity of [`FrameTask::line`].
+pub const FRAME_LINE_CAP: usize = 2048;
+/// Capacity of [`DecoderAnswer::text`].
+pub const ANSWER_TEXT_CAP: usize = 4096;
+
+/// Supervisor -> preprocess: one input frame. The transport does not interpret the line: it
+/// is the frame's `scenes.jsonl` line (or whatever the stages agree on).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("dualpath.FrameTask.v1")]
+pub struct FrameTask {
+    /// `b"DPFT"`.
+    pub magic: u32,
+    /// [`MESSAGE_VERSION`].
+    pub version: u32,
+    /// Pipeline frame id (input order).
+    pub frame_id: u64,
+    /// CLOCK_MONOTONIC ns when the supervisor issued the frame.
+    pub issued_ns: u64,
+    /// CLOCK_MONOTONIC ns by which the decision is due (0: none).
+    pub deadline_ns: u64,
+    /// The frame description.
+    pub line: BoundedText<FRAME_LINE_CAP>,
+}
+
+impl FrameTask {
+    /// A task; `None` if the line does not fit.
+    pub fn new(frame_id: u64, issued_ns: u64, deadline_ns: u64, line: &str) -> Option<Self> {
+        Some(FrameTask {
+            magic: Self::MAGIC,
+            version: MESSAGE_VERSION,
+            frame_id,
+            issued_ns,
+            deadline_ns,
+            line: BoundedText::new(line)?,
+        })
+    }
+}
+
+impl FixedMessage for FrameTask {
+    const MAGIC: u32 = magic!(b"DPFT");
+    fn magic(&self) -> u32 {
+        self.magic
+    }
+    fn version(&self) -> u32 {
+        self.version
+    }
+    fn frame_id(&self) -> Option<u64> {
+        Some(self.frame_id)
+    }
+    fn validate_fields(&self) -> Result<(), RejectedMessage> {
+        self.line.as_str().map(|_| ())
+    }
+}
+
+/// Arbiter -> supervisor: the complexity score of one frame.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("dualpath.PComplex.v1")]
+pub struct PComplex {
+    /// `b"DPPC"`.
+    pub magic: u32,
+    /// [`MESSAGE_VERSION`].
+    pub version: u32,
+    /// Frame id.
+    pub frame_id: u64,
+    /// P_complex in [0, 1].
+    pub p_complex: f32,
+    /// Reserved, 0.
+    pub reserved: u32,
+    /// CLOCK_MONOTONIC ns: producer start.
+    pub start_ns: u64,
+    /// CLOCK_MONOTONIC ns: producer end.
+    pub end_ns: u64,
+}
+
+impl PComplex {
+    /// A score message.
+    pub fn new(frame_id: u64, p_complex: f32, start_ns: u64, end_ns: u64) -> Self {
+        PComplex {
+            magic: Self::MAGIC,
+            version: MESSAGE_VERSION,
+            frame_id,
+            p_complex,
+            reserved: 0,
+            start_ns,
+            end_ns,
+        }
+    }
+}
+
+impl FixedMessage for PComplex {
+    const MAGIC: u32 = magic!(b"DPPC");
+    fn magic(&self) -> u32 {
+        self.magic
+    }
+    fn version(&self) -> u32 {
+        self.version
+    }
+    fn frame_id(&self) -> Option<u64> {
+        Some(self.frame_id)
+    }
+    fn validate_fields(&self) -> Result<(), RejectedMessage> {
+        if !(0.0..=1.0).contains(&self.p_complex) {
+            return Err(RejectedMessage::OutOfRange {
+                field: "p_complex",
+                value: self.p_complex as f64,
+                range: "[0, 1]",
+            });
+        }
+        if self.end_ns < self.start_ns {
+            return Err(RejectedMessage::BadTimestamps { start_ns: self.start_ns, end_ns: self.end_ns });
+        }
+        Ok(())
+    }
+}
+
+/// Which decoder answered.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum AnswerRoute {
+    /// Fast decoder (one action line).
+    Fast = 1,
+    /// Slow decoder (six-line S-CoT).
+    Slow = 2,
+}
+
+/// Whether the decoder produced text.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum AnswerStatus {
+    /// Text produced (its content is the supervisor's to validate).
+    Ok = 0,
+    /// The decoder failed on this frame; `text` holds the error.
+    Failed = 1,
+    /// The decoder dropped the frame (cancelled); `text` is empty.
+    Cancelled = 2,
+}
+
+/// Fast / slow decoder -> supervisor: the answer text of one frame.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("dualpath.DecoderAnswer.v1")]
+pub struct DecoderAnswer {
+    /// `b"DPDA"`.
+    pub magic: u32,
+    /// [`MESSAGE_VERSION`].
+    pub version: u32,
+    /// Frame id.
+    pub frame_id: u64,
+    /// [`AnswerRoute`] code.
+    pub route: u32,
+    /// [`AnswerStatus`] code.
+    pub status: u32,
+    /// Tokens generated.
+    pub tokens: u32,
+    /// 1 if the text was cut to fit [`ANSWER_TEXT_CAP`].
+    pub truncated: u32,
+    /// CLOCK_MONOTONIC ns: producer start.
+    pub start_ns: u64,
+    /// CLOCK_MONOTONIC ns: producer end.
+    pub end_ns: u64,
+    /// The answer (UTF-8).
+    pub text: BoundedText<ANSWER_TEXT_CAP>,
+}
+
+impl DecoderAnswer {
+    /// An answer; text longer than [`ANSWER_TEXT_CAP`] is cut and marked `truncated`.
+    pub fn new(
+        frame_id: u64,
+        route: AnswerRoute,
+        status: AnswerStatus,
+        text: &str,
+        tokens: u32,
+        start_ns: u64,
+        end_ns: u64,
+    ) -> Self {
+        let (text, cut) = BoundedText::truncating(text);
+        DecoderAnswer {
+            magic: Self::MAGIC,
+            version: MESSAGE_VERSION,
+            frame_id,
+            route: route as u32,
+            status: status as u32,
+            tokens,
+            truncated: cut as u32,
+            start_ns,
+            end_ns,
+            text,
+        }
+    }
+
+    /// The route (validated messages always have one).
+    pub fn route(&self) -> Option<AnswerRoute> {
+        match self.route {
+            1 => Some(AnswerRoute::Fast),
+            2 => Some(AnswerRoute::Slow),
+            _ => None,
+        }
+    }
+
+    /// The status (validated messages always have one).
+    pub fn status(&self) -> Option<AnswerStatus> {
+        match self.status {
+            0 => Some(AnswerStatus::Ok),
+            1 => Some(AnswerStatus::Failed),
+            2 => Some(AnswerStatus::Cancelled),
+            _ => None,
+        }
+    }
+}
+
+impl FixedMessage for DecoderAnswer {
+    const MAGIC: u32 = magic!(b"DPDA");
+    fn magic(&self) -> u32 {
+        self.magic
+    }
+    fn version(&self) -> u32 {
+        self.version
+    }
+    fn frame_id(&self) -> Option<u64> {
+        Some(self.frame_id)
+    }
+    fn validate_fields(&self) -> Result<(), RejectedMessage> {
+        if self.route().is_none() {
+            return Err(RejectedMessage::UnknownCode { field: "route", code: self.route });
+        }
+        if self.status().is_none() {
+            return Err(RejectedMessage::UnknownCode { field: "status", code: self.status });
+        }
+        if self.end_ns < self.start_ns {
+            return Err(RejectedMessage::BadTimestamps { start_ns: self.start_ns, end_ns: self.end_ns });
+        }
+        self.text.as_str().map(|_| ())
+    }
+}
+
+/// A stage's state, as its heartbeats report it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum StageState {
+    /// Loading its config and model.
+    Starting = 1,
+    /// Ready for frames, none in progress.
+    Ready = 2,
+    /// Working on `frame_id`.
+    Busy = 3,
+    /// Finishing the current frame before exiting (SIGTERM received).
+    Stopping = 4,
+}
+
+impl StageState {
+    /// Decodes a wire code.
+    pub fn from_code(code: u32) -> Option<StageState> {
+        Some(match code {
+            1 => StageState::Starting,
+            2 => StageState::Ready,
+            3 => StageState::Busy,
+            4 => StageState::Stopping,
+            _ => return None,
+        })
+    }
+}
+
+/// Stage -> supervisor: alive signal with what the stage is doing.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("dualpath.Heartbeat.v1")]
+pub struct Heartbeat {
+    /// `b"DPHB"`.
+    pub magic: u32,
+    /// [`MESSAGE_VERSION`].
+    pub version: u32,
+    /// [`StageId`] code.
+    pub stage: u32,
+    /// OS process id of the stage.
+    pub pid: u32,
+    /// [`StageState`] code.
+    pub state: u32,
+    /// Reserved, 0.
+    pub reserved: u32,
+    /// Last frame started (with `Busy`) or finished; `u64::MAX` before the first frame.
+    pub frame_id: u64,
+    /// Per-process heartbeat counter.
+    pub sequence: u64,
+    /// CLOCK_MONOTONIC ns when sent.
+    pub timestamp_ns: u64,
+}
+
+impl Heartbeat {
+    /// The stage (validated heartbeats always have one).
+    pub fn stage(&self) -> Option<StageId> {
+        StageId::from_code(self.stage)
+    }
+
+    /// The state (validated heartbeats always have one).
+    pub fn state(&self) -> Option<StageState> {
+        StageState::from_code(self.state)
+    }
+}
+
+impl FixedMessage for Heartbeat {
+    const MAGIC: u32 = magic!(b"DPHB");
+    fn magic(&self) -> u32 {
+        self.magic
+    }
+    fn version(&self) -> u32 {
+        self.version
+    }
+    fn frame_id(&self) -> Option<u64> {
+        None
+    }
+    fn validate_fields(&self) -> Result<(), RejectedMessage> {
+        if self.stage().is_none() {
+            return Err(RejectedMessage::UnknownCode { field: "stage", code: self.stage });
+        }
+        if self.state().is_none() {
+            return Err(RejectedMessage::UnknownCode { field: "state", code: self.state });
+        }
+        Ok(())
+    }
+}
+
+/// What a control message asks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum ControlKind {
+    /// Finish the current frame, release resources, exit 0 (as SIGTERM).
+    Shutdown = 1,
+    /// Drop `frame_id` if it is queued or in progress (deadline passed).
+    CancelFrame = 2,
+    /// Route `frame_id` to the slow decoder (on [`Topic::Route`]).
+    RouteSlow = 3,
+}
+
+/// Supervisor -> stages.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("dualpath.ControlMessage.v1")]
+pub struct ControlMessage {
+    /// `b"DPCM"`.
+    pub magic: u32,
+    /// [`MESSAGE_VERSION`].
+    pub version: u32,
+    /// [`ControlKind`] code.
+    pub kind: u32,
+    /// Target [`StageId`] code, 0 for every stage.
+    pub target: u32,
+    /// The frame concerned (CancelFrame, RouteSlow).
+    pub frame_id: u64,
+    /// Kind-specific argument.
+    pub arg: u64,
+}
+
+impl ControlMessage {
+    /// A control message; `target: None` addresses every stage.
+    pub fn new(kind: ControlKind, target: Option<StageId>, frame_id: u64, arg: u64) -> Self {
+        ControlMessage {
+            magic: Self::MAGIC,
+            version: MESSAGE_VERSION,
+            kind: kind as u32,
+            target: target.map_or(0, StageId::code),
+            frame_id,
+            arg,
+        }
+    }
+
+    /// The kind (validated messages always have one).
+    pub fn kind(&self) -> Option<ControlKind> {
+        Some(match self.kind {
+            1 => ControlKind::Shutdown,
+            2 => ControlKind::CancelFrame,
+            3 => ControlKind::RouteSlow,
+            _ => return None,
+        })
+    }
+
+    /// Whether the message addresses `stage`.
+    pub fn is_for(&self, stage: StageId) -> bool {
+        self.target == 0 || self.target == stage.code()
+    }
+}
+
+impl FixedMessage for ControlMessage {
+    const MAGIC: u32 = magic!(b"DPCM");
+    fn magic(&self) -> u32 {
+        self.magic
+    }
+    fn version(&self) -> u32 {
+        self.version
+    }
+    fn frame_id(&self) -> Option<u64> {
+        None
+    }
+    fn validate_fields(&self) -> Result<(), RejectedMessage> {
+        if self.kind().is_none() {
+            return Err(RejectedMessage::UnknownCode { field: "kind", code: self.kind });
+        }
+        if self.target != 0 && StageId::from_code(self.target).is_none() {
+            return Err(RejectedMessage::UnknownCode { field: "target", code: self.target });
+        }
+        Ok(())
+    }
+}
+
+fn check_fixed_topic(topic: Topic) -> Result<(), BusError> {
+    if topic.payload_kind() != PayloadKind::Fixed {
+        return Err(BusError::Layout(format!("topic {topic} carries tensors, not fixed messages")));
+    }
+    Ok(())
+}
+
+/// Publishes fixed messages of type `T` on one topic (copying the few bytes into a loaned
+/// sample) and notifies the topic's listeners.
+#[derive(Debug)]
+pub struct MessagePublisher<T: FixedMessage> {
+    service_name: String,
+    publisher: Publisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    _service: FixedService<T>,
+    _event: EventService,
+}
+
+impl<T: FixedMessage> MessagePublisher<T> {
+    /// Opens (or creates) `topic` and creates publisher and notifier.
+    pub fn new(bus: &Bus, topic: Topic) -> Result<Self, BusError> {
+        check_fixed_topic(topic)?;
+        let service_name = bus.service_name(topic);
+        let service = ports::open_fixed_service::<T>(bus, topic)?;
+        let event = ports::open_event(bus, topic)?;
+        let publisher =
+            service.publisher_builder().max_loaned_samples(topic.qos().loaned).create().map_err(|e| {
+                BusError::Port {
+                    port: "publisher",
+                    service: service_name.clone(),
+                    source: BusError::boxed(e),
+                }
+            })?;
+        let notifier = ports::notifier(bus, topic, &event)?;
+        Ok(MessagePublisher { service_name, publisher, notifier, _service: service, _event: event })
+    }
+
+    /// The full service name.
+    pub fn service_name(&self) -> &str {
+        &self.service_name
+    }
+
+    /// Sends `msg` (not validated: fault injection may send bad messages on purpose) and
+    /// notifies. Returns the number of subscribers reached.
+    pub fn send(&self, msg: T) -> Result<usize, BusError> {
+        let n = self
+            .publisher
+            .send_copy(msg)
+            .map_err(|e| BusError::Send { service: self.service_name.clone(), source: BusError::boxed(e) })?;
+        ports::notify(&self.service_name, &self.notifier)?;
+        Ok(n)
+    }
+}
+
+/// Receives fixed messages of type `T` from one topic, validating each.
+#[derive(Debug)]
+pub struct MessageSubscriber<T: FixedMessage> {
+    service_name: String,
+    tracker: RefCell<FrameTracker>,
+    rejected: std::cell::Cell<u64>,
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+    _service: FixedService<T>,
+    _event: EventService,
+    _marker: PhantomData<T>,
+}
+
+impl<T: FixedMessage> MessageSubscriber<T> {
+    /// Opens (or creates) `topic` and creates subscriber and listener.
+    pub fn new(bus: &Bus, topic: Topic) -> Result<Self, BusError> {
+        check_fixed_topic(topic)?;
+        let service_name = bus.service_name(topic);
+        let service = ports::open_fixed_service::<T>(bus, topic)?;
+        let event = ports::open_event(bus, topic)?;
+        let subscriber =
+            service.subscriber_builder().buffer_size(topic.qos().buffer).create().map_err(|e| {
+                BusError::Port {
+                    port: "subscriber",
+                    service: service_name.clone(),
+                    source: BusError::boxed(e),
+                }
+            })?;
+        let listener = ports::listener(bus, topic, &event)?;
+        Ok(MessageSubscriber {
+            service_name,
+            tracker: RefCell::new(FrameTracker::default()),
+            rejected: std::cell::Cell::new(0),
+            subscriber,
+            listener,
+            _service: service,
+            _event: event,
+            _marker: PhantomData,
+        })
+    }
+
+    /// The full service name.
+    pub fn service_name(&self) -> &str {
+        &self.service_name
+    }
+
+    /// Messages rejected so far.
+    pub fn rejected(&self) -> u64 {
+        self.rejected.get()
+    }
+
+    /// The topic's event listener, to attach to a caller's `WaitSet`.
+    pub fn listener(&self) -> &Listener<ipc::Service> {
+        &self.listener
+    }
+
+    /// Consumes pending notifications without blocking.
+    pub fn drain_events(&self) -> Result<EventSummary, BusError> {
+        ports::drain(&self.service_name, &self.listener)
+    }
+
+    /// Takes the next queued message without waiting.
+    pub fn try_receive(&self) -> Result<Option<T>, RecvError> {
+        let sample = self.subscriber.receive().map_err(|e| BusError::Receive {
+            service: self.service_name.clone(),
+            source: BusError::boxed(e),
+        })?;
+        let Some(sample) = sample else {
+            return Ok(None);
+        };
+        let msg: T = *sample.payload();
+        let producer = ports::fold_id(sample.origin().value());
+        drop(sample);
+        let verdict = msg.validate().and_then(|()| match msg.frame_id() {
+            Some(f) => self.tracker.borrow().check(producer, f),
+            None => Ok(()),
+        });
+        match verdict {
+            Ok(()) => {
+                if let Some(f) = msg.frame_id() {
+                    self.tracker.borrow_mut().accept(producer, f);
+                }
+                Ok(Some(msg))
+            }
+            Err(reason) => {
+                self.rejected.set(self.rejected.get() + 1);
+                tracing::warn!(service = %self.service_name, %reason, "rejected message");
+                Err(RecvError::Rejected(reason))
+            }
+        }
+    }
+
+    /// Waits on the topic's event listener until a message arrives or `timeout` passes.
+    pub fn receive_timeout(&self, timeout: Duration) -> Result<Option<T>, RecvError> {
+        // A timeout too large to represent (e.g. Duration::MAX) waits without end.
+        let deadline = Instant::now().checked_add(timeout);
+        loop {
+            if let Some(m) = self.try_receive()? {
+                return Ok(Some(m));
+            }
+            let remaining = match deadline {
+                Some(d) => d.saturating_duration_since(Instant::now()),
+                None => ports::LONG_WAIT,
+            };
+            if remaining.is_zero() {
+                return Ok(None);
+            }
+            ports::wait(&self.service_name, &self.listener, remaining)?;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bounded_text_round_trips_and_truncates_on_char_boundary() {
+        let t = BoundedText::<8>::new("héllo").unwrap();
+        assert_eq!(t.as_str().unwrap(), "héllo");
+        assert!(BoundedText::<4>::new("hello").is_none());
+        let (t, cut) = BoundedText::<2>::truncating("hé");
+        assert!(cut);
+        assert_eq!(t.as_str().unwrap(), "h");
+    }
+
+    #[test]
+    fn corrupt_text_is_rejected() {
+        let mut t = BoundedText::<4>::new("ab").unwrap();
+        *t.raw_parts_mut().0 = 9;
+        assert_eq!(t.as_str(), Err(RejectedMessage::TextTooLong { len: 9, cap: 4 }));
+        let (len, bytes) = t.raw_parts_mut();
+        *len = 2;
+        bytes[0] = 0xff;
+        assert!(matches!(t.as_str(), Err(RejectedMessage::TextNotUtf8 { valid_up_to: 0 })));
+    }
+
+    #[test]
+    fn fixed_messages_validate() {
+        assert!(PComplex::new(1, 0.5, 1, 2).validate().is_ok());
+        assert!(matches!(
+            PComplex::new(1, f32::NAN, 1, 2).validate(),
+            Err(RejectedMessage::OutOfRange { .. })
+        ));
+        assert!(matches!(PComplex::default().validate(), Err(RejectedMessage::BadMagic { .. })));
+        let mut a = DecoderAnswer::new(3, AnswerRoute::Slow, AnswerStatus::Ok, "x", 1, 1, 2);
+        assert!(a.validate().is_ok());
+        a.route = 9;
+        assert!(matches!(a.validate(), Err(RejectedMessage::UnknownCode { field: "route", .. })));
+        let c = ControlMessage::new(ControlKind::CancelFrame, Some(StageId::SlowDecoder), 4, 0);
+        assert!(c.validate().is_ok() && c.is_for(StageId::SlowDecoder) && !c.is_for(StageId::Encoder));
+    }
+}

@@ -1,0 +1,224 @@
+//! Opening the iceoryx2 services of a topic with the same settings from every process, so
+//! any process may be the one that creates them (`open_or_create`).
+
+use core::fmt::Debug;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+
+use crate::bus::Bus;
+use crate::error::BusError;
+use crate::header::TensorHeader;
+use crate::topic::Topic;
+
+/// Event id a producer sends after each sample ("data ready").
+pub const EVENT_SAMPLE: EventId = EventId::new(0);
+/// Event id iceoryx2 emits when a notifier (producer) of the topic is created.
+pub const EVENT_PRODUCER_CREATED: EventId = EventId::new(1);
+/// Event id iceoryx2 emits when a notifier (producer) of the topic is dropped.
+pub const EVENT_PRODUCER_DROPPED: EventId = EventId::new(2);
+/// Event id iceoryx2 emits after it cleaned up a dead notifier's node (a producer died).
+pub const EVENT_PRODUCER_DEAD: EventId = EventId::new(3);
+
+/// One slice of an unbounded wait (the wait is repeated; only bounds a single kernel wait).
+pub(crate) const LONG_WAIT: core::time::Duration = core::time::Duration::from_secs(3600);
+
+/// What one drain of a topic's listener saw.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct EventSummary {
+    /// "Data ready" notifications.
+    pub samples: u64,
+    /// Producers created.
+    pub producers_created: u64,
+    /// Producers dropped (orderly).
+    pub producers_dropped: u64,
+    /// Producers found dead (after dead-node cleanup).
+    pub producers_dead: u64,
+}
+
+impl EventSummary {
+    pub(crate) fn count(&mut self, id: EventId, count: u64) {
+        match id.as_value() {
+            0 => self.samples += count,
+            1 => self.producers_created += count,
+            2 => self.producers_dropped += count,
+            3 => self.producers_dead += count,
+            _ => {}
+        }
+    }
+}
+
+pub(crate) type TensorService = publish_subscribe::PortFactory<ipc::Service, [u8], TensorHeader>;
+pub(crate) type FixedService<T> = publish_subscribe::PortFactory<ipc::Service, T, ()>;
+pub(crate) type EventService = event::PortFactory<ipc::Service>;
+
+pub(crate) fn open_event(bus: &Bus, topic: Topic) -> Result<EventService, BusError> {
+    let name = bus.iox_service_name(topic)?;
+    let mut builder = bus
+        .node()
+        .service_builder(&name)
+        .event()
+        .notifier_created_event(EVENT_PRODUCER_CREATED)
+        .notifier_dropped_event(EVENT_PRODUCER_DROPPED)
+        .notifier_dead_event(EVENT_PRODUCER_DEAD);
+    builder = match topic {
+        Topic::Heartbeat(_) => builder.deadline(bus.options().heartbeat_deadline),
+        _ => builder.disable_deadline(),
+    };
+    builder.open_or_create().map_err(|e| BusError::Service {
+        service: format!("{} (event)", bus.service_name(topic)),
+        source: BusError::boxed(e),
+    })
+}
+
+pub(crate) fn open_tensor_service(bus: &Bus, topic: Topic) -> Result<TensorService, BusError> {
+    let name = bus.iox_service_name(topic)?;
+    let q = topic.qos();
+    bus.node()
+        .service_builder(&name)
+        .publish_subscribe::<[u8]>()
+        .user_header::<TensorHeader>()
+        .max_subscribers(q.max_subscribers)
+        .max_publishers(q.max_publishers)
+        .subscriber_max_buffer_size(q.buffer)
+        .subscriber_max_borrowed_samples(q.borrowed)
+        .history_size(q.history)
+        .enable_safe_overflow(q.safe_overflow)
+        .open_or_create()
+        .map_err(|e| BusError::Service { service: bus.service_name(topic), source: BusError::boxed(e) })
+}
+
+pub(crate) fn open_fixed_service<T: Debug + ZeroCopySend + 'static>(
+    bus: &Bus,
+    topic: Topic,
+) -> Result<FixedService<T>, BusError> {
+    let name = bus.iox_service_name(topic)?;
+    let q = topic.qos();
+    bus.node()
+        .service_builder(&name)
+        .publish_subscribe::<T>()
+        .max_subscribers(q.max_subscribers)
+        .max_publishers(q.max_publishers)
+        .subscriber_max_buffer_size(q.buffer)
+        .subscriber_max_borrowed_samples(q.borrowed)
+        .history_size(q.history)
+        .enable_safe_overflow(q.safe_overflow)
+        .open_or_create()
+        .map_err(|e| BusError::Service { service: bus.service_name(topic), source: BusError::boxed(e) })
+}
+
+pub(crate) fn notifier(
+    bus: &Bus,
+    topic: Topic,
+    ev: &EventService,
+) -> Result<Notifier<ipc::Service>, BusError> {
+    ev.notifier_builder().default_event_id(EVENT_SAMPLE).create().map_err(|e| BusError::Port {
+        port: "notifier",
+        service: bus.service_name(topic),
+        source: BusError::boxed(e),
+    })
+}
+
+pub(crate) fn listener(
+    bus: &Bus,
+    topic: Topic,
+    ev: &EventService,
+) -> Result<Listener<ipc::Service>, BusError> {
+    ev.listener_builder().create().map_err(|e| BusError::Port {
+        port: "listener",
+        service: bus.service_name(topic),
+        source: BusError::boxed(e),
+    })
+}
+
+/// Sends the "data ready" event; a missed deadline is logged, not an error (the sample and
+/// the notification were delivered).
+pub(crate) fn notify(service: &str, notifier: &Notifier<ipc::Service>) -> Result<(), BusError> {
+    use iceoryx2::port::notifier::NotifierNotifyError;
+    match notifier.notify() {
+        Ok(_) => Ok(()),
+        Err(NotifierNotifyError::MissedDeadline) => {
+            tracing::warn!(service, "notification sent after the service deadline had passed");
+            Ok(())
+        }
+        Err(e) => Err(BusError::Send { service: service.to_owned(), source: BusError::boxed(e) }),
+    }
+}
+
+/// Drains pending notifications without blocking.
+pub(crate) fn drain(service: &str, listener: &Listener<ipc::Service>) -> Result<EventSummary, BusError> {
+    let mut summary = EventSummary::default();
+    listener
+        .try_wait(|a| summary.count(a.id, a.count))
+        .map_err(|e| BusError::Receive { service: service.to_owned(), source: BusError::boxed(e) })?;
+    log_lifecycle(service, &summary);
+    Ok(summary)
+}
+
+/// Blocks until a notification arrives or `timeout` passes; drains what arrived.
+pub(crate) fn wait(
+    service: &str,
+    listener: &Listener<ipc::Service>,
+    timeout: core::time::Duration,
+) -> Result<EventSummary, BusError> {
+    let mut summary = EventSummary::default();
+    listener
+        .timed_wait(|a| summary.count(a.id, a.count), timeout)
+        .map_err(|e| BusError::Receive { service: service.to_owned(), source: BusError::boxed(e) })?;
+    log_lifecycle(service, &summary);
+    Ok(summary)
+}
+
+fn log_lifecycle(service: &str, s: &EventSummary) {
+    if s.producers_dead > 0 {
+        tracing::warn!(service, dead = s.producers_dead, "a producer of this topic died");
+    }
+    if s.producers_created > 0 || s.producers_dropped > 0 {
+        tracing::debug!(
+            service,
+            created = s.producers_created,
+            dropped = s.producers_dropped,
+            "producer lifecycle"
+        );
+    }
+}
+
+/// Folds a 128-bit iceoryx2 port id into the 64-bit producer id of the headers.
+pub(crate) fn fold_id(v: u128) -> u64 {
+    (v as u64) ^ ((v >> 64) as u64)
+}
+
+/// Tracks the last accepted frame id per producer (bounded: the oldest producer is forgotten
+/// beyond 32, which only matters after 32 restarts of one stage in one run).
+#[derive(Debug, Default)]
+pub(crate) struct FrameTracker {
+    last: Vec<(u64, u64)>,
+}
+
+impl FrameTracker {
+    const CAP: usize = 32;
+
+    /// Accepts `frame_id` if it is greater than the last accepted one of `producer`.
+    pub(crate) fn check(&self, producer: u64, frame_id: u64) -> Result<(), crate::RejectedMessage> {
+        match self.last.iter().find(|(p, _)| *p == producer) {
+            Some(&(_, last)) if frame_id <= last => {
+                Err(crate::RejectedMessage::NonMonotonicFrame { producer, frame_id, last })
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// Records an accepted frame.
+    pub(crate) fn accept(&mut self, producer: u64, frame_id: u64) {
+        if let Some(e) = self.last.iter_mut().find(|(p, _)| *p == producer) {
+            e.1 = frame_id;
+            return;
+        }
+        if self.last.len() == Self::CAP {
+            self.last.remove(0);
+        }
+        self.last.push((producer, frame_id));
+    }
+}

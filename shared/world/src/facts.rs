@@ -1,0 +1,561 @@
+//! Scene facts in the S-CoT vocabulary: the discretisation rules (distance
+//! bins, motion classes, certainty, the critical-object selection) shared by
+//! the world's ground truth and the data engine's estimate, and the ground
+//! truth itself, computed from the 3-D world state and the expert's future.
+//!
+//! Sharing the rules means an audit mismatch is a perception or filtering
+//! error, never two different definitions of `near`.
+
+use serde::{Deserialize, Serialize};
+
+use dualpath_scot::{
+    Certainty, CriticalObject, CurrentLane, Distance, Environment, Lanes, Motion, ObjectClass, Region, Route,
+    SideLane, Signal, Visibility, Zone,
+};
+use dualpath_scot::{Lighting as ScotLighting, Weather as ScotWeather};
+
+use crate::road::LANE_WIDTH;
+use crate::scene::{LightState, Lighting, NavCommand, Scene, TrafficControl, Weather, EGO_WIDTH};
+use crate::sim::Pose;
+
+/// Thresholds of the discretisation (docs/world.md lists and justifies them).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FactThresholds {
+    /// `immediate` below max(this, `immediate_headway_s` x ego speed), m.
+    pub immediate_m: f64,
+    /// Time headway that also counts as `immediate`, s.
+    pub immediate_headway_s: f64,
+    /// `near` below this, m; `far` beyond.
+    pub near_m: f64,
+    /// Objects farther than this are not critical, m.
+    pub max_range_m: f64,
+    /// Side-lane objects are critical only within this range, m.
+    pub side_range_m: f64,
+    /// Peripheral VRUs and animals are critical only within this range, m.
+    pub periphery_range_m: f64,
+    /// Below this speed an object is `static`, m/s.
+    pub static_speed: f64,
+    /// Above this lateral speed towards the ego lane a vehicle is `cut_in`, m/s.
+    pub cut_in_lateral: f64,
+    /// `uncertain` when less than this share of the object is visible.
+    pub min_visible_fraction: f64,
+    /// Visibility `good` at or above this meteorological range, m.
+    pub good_visibility_m: f64,
+    /// Visibility `poor` below this range, m (`reduced` in between).
+    pub poor_visibility_m: f64,
+    /// Zones (construction) are reported within this range ahead, m.
+    pub control_range_m: f64,
+    /// Signals count within at least this range, m (see [`signal_range`]).
+    pub signal_min_m: f64,
+    /// ... or within this many seconds at the ego speed.
+    pub signal_headway_s: f64,
+    /// Half width of the ego corridor around the future path, m.
+    pub corridor_half_width_m: f64,
+}
+
+impl Default for FactThresholds {
+    fn default() -> Self {
+        FactThresholds {
+            immediate_m: 10.0,
+            immediate_headway_s: 1.0,
+            near_m: 30.0,
+            max_range_m: 60.0,
+            side_range_m: 30.0,
+            periphery_range_m: 20.0,
+            static_speed: 0.3,
+            cut_in_lateral: 0.4,
+            min_visible_fraction: 0.35,
+            good_visibility_m: 150.0,
+            poor_visibility_m: 50.0,
+            control_range_m: 60.0,
+            signal_min_m: 20.0,
+            signal_headway_s: 2.0,
+            corridor_half_width_m: EGO_WIDTH / 2.0 + 0.3,
+        }
+    }
+}
+
+/// One object as the facts see it, before selection.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ObjectFact {
+    /// Instance id (agent id).
+    pub instance: u16,
+    /// Class.
+    pub class: ObjectClass,
+    /// Region relative to the ego path.
+    pub region: Region,
+    /// Distance from the camera to the object's nearest face, m.
+    pub distance_m: f64,
+    /// Motion class.
+    pub motion: Motion,
+    /// Certainty.
+    pub certainty: Certainty,
+}
+
+/// Distance bin of a range at an ego speed.
+pub fn distance_bin(th: &FactThresholds, distance_m: f64, ego_speed: f64) -> Distance {
+    if distance_m < th.immediate_m.max(th.immediate_headway_s * ego_speed) {
+        Distance::Immediate
+    } else if distance_m < th.near_m {
+        Distance::Near
+    } else {
+        Distance::Far
+    }
+}
+
+/// Motion class of an object from its speed, heading relative to the ego
+/// direction (rad), lateral speed (left positive) and lateral offset from the
+/// ego (left positive).
+pub fn motion_class(
+    th: &FactThresholds,
+    speed: f64,
+    heading: f64,
+    lateral_speed: f64,
+    lateral_offset: f64,
+) -> Motion {
+    let toward_ego = lateral_speed * lateral_offset < 0.0;
+    if speed < th.static_speed && lateral_speed.abs() < th.static_speed {
+        Motion::Static
+    } else if heading.cos().abs() < 0.5 || (lateral_speed.abs() > 0.5 && speed < th.static_speed) {
+        Motion::Crossing
+    } else if heading.cos() < -0.5 {
+        Motion::Oncoming
+    } else if toward_ego && lateral_speed.abs() > th.cut_in_lateral && lateral_offset.abs() > 0.8 {
+        Motion::CutIn
+    } else {
+        Motion::Leading
+    }
+}
+
+/// Certainty of an object from its visible share, distance and the visibility class.
+pub fn certainty(
+    th: &FactThresholds,
+    visible_fraction: f64,
+    distance_m: f64,
+    visibility: Visibility,
+    night: bool,
+) -> Certainty {
+    let limit = match visibility {
+        Visibility::Poor => 20.0,
+        Visibility::Reduced => 45.0,
+        _ if night => 50.0,
+        _ => f64::INFINITY,
+    };
+    if visible_fraction < th.min_visible_fraction || distance_m > limit {
+        Certainty::Uncertain
+    } else {
+        Certainty::Certain
+    }
+}
+
+/// How far ahead a light or stop sign counts as the signal governing the ego
+/// lane: where the stop it may demand falls within the 4 s horizon
+/// (max(`signal_min_m`, `signal_headway_s` x speed)). Farther signals are not
+/// yet a constraint, and the validator's `right_of_way` rule (stop for
+/// red / stop sign) would otherwise contradict an expert that is still coasting
+/// towards a distant red.
+pub fn signal_range(th: &FactThresholds, ego_speed: f64) -> f64 {
+    th.signal_min_m.max(th.signal_headway_s * ego_speed)
+}
+
+/// Visibility class from a meteorological range.
+pub fn visibility_class(
+    th: &FactThresholds,
+    range_m: f64,
+    lighting: Lighting,
+    weather: Weather,
+) -> Visibility {
+    let night_wet = lighting == Lighting::Night && weather != Weather::Clear;
+    if range_m < th.poor_visibility_m {
+        Visibility::Poor
+    } else if range_m < th.good_visibility_m || night_wet {
+        Visibility::Reduced
+    } else {
+        Visibility::Good
+    }
+}
+
+/// Chooses the critical objects: every on-path object within range, side-lane
+/// objects that are near, peripheral VRUs and animals that are close; at most
+/// one cone (the nearest) since a row of cones is one fact; ordered by region
+/// (ego path, lanes, periphery) then distance; at most 8.
+pub fn select_critical(
+    th: &FactThresholds,
+    ego_speed: f64,
+    mut objects: Vec<ObjectFact>,
+) -> Vec<CriticalObject> {
+    objects.retain(|o| {
+        o.distance_m <= th.max_range_m
+            && match o.region {
+                Region::EgoPath => true,
+                Region::LeftLane | Region::RightLane => {
+                    o.distance_m <= th.side_range_m && o.class != ObjectClass::Cone
+                }
+                Region::Periphery => {
+                    (o.class.is_vulnerable()
+                        || o.class == ObjectClass::Animal
+                        || o.motion == Motion::Crossing)
+                        && o.distance_m <= th.periphery_range_m
+                }
+            }
+    });
+    let rank = |r: Region| match r {
+        Region::EgoPath => 0,
+        Region::LeftLane | Region::RightLane => 1,
+        Region::Periphery => 2,
+    };
+    objects.sort_by(|a, b| {
+        rank(a.region)
+            .cmp(&rank(b.region))
+            .then(a.distance_m.total_cmp(&b.distance_m))
+            .then(a.instance.cmp(&b.instance))
+    });
+    let mut out = Vec::new();
+    let mut cone_seen = false;
+    for o in objects {
+        if o.class == ObjectClass::Cone {
+            if cone_seen {
+                continue;
+            }
+            cone_seen = true;
+        }
+        out.push(CriticalObject {
+            class: o.class,
+            region: o.region,
+            distance: distance_bin(th, o.distance_m, ego_speed),
+            motion: o.motion,
+            certainty: o.certainty,
+        });
+        if out.len() == dualpath_scot::MAX_CRITICAL_OBJECTS {
+            break;
+        }
+    }
+    out
+}
+
+/// Whether an object in the ego lane makes it `blocked` rather than `occupied`:
+/// it stands still and is not a vehicle queueing at a light or stop sign
+/// (a stopped car with no signal ahead is parked or stalled).
+pub fn blocks_lane(class: ObjectClass, motion: Motion, signal: Signal) -> bool {
+    if motion != Motion::Static {
+        return false;
+    }
+    let queueing = matches!(signal, Signal::Red | Signal::Yellow | Signal::StopSign);
+    !(class.is_motor_vehicle() && queueing)
+}
+
+/// The route field and the side lanes as the route sees them.
+///
+/// Near an intersection (`intersection_ahead_m` < 50 m, not yet crossed) the
+/// route needs the command's side only when the turn is *due*: its near edge
+/// within max(10 m, 3 s x speed), so the turn starts inside the 4 s horizon
+/// (otherwise `missed_route_lane` would demand a turn the expert cannot make
+/// yet) and no red light or stop sign demands a stop first; elsewhere it needs
+/// the side when a lane is there (a lane change).
+pub fn route_of(
+    command: NavCommand,
+    has_left: bool,
+    has_right: bool,
+    intersection_ahead_m: Option<f64>,
+    ego_speed: f64,
+    signal: Signal,
+) -> Route {
+    let near_intersection = intersection_ahead_m.is_some_and(|d| d < 50.0);
+    // A red light or stop sign holds the turn back: it is not due while a stop is.
+    let stop_first = matches!(signal, Signal::Red | Signal::StopSign);
+    let turn_due = !stop_first && intersection_ahead_m.is_some_and(|d| d < 10f64.max(3.0 * ego_speed));
+    match command {
+        NavCommand::Left if (near_intersection && turn_due) || (!near_intersection && has_left) => {
+            Route::Left
+        }
+        NavCommand::Right if (near_intersection && turn_due) || (!near_intersection && has_right) => {
+            Route::Right
+        }
+        _ => Route::Keep,
+    }
+}
+
+/// A due turn makes the cross road the lane on that side: a side with no
+/// same-direction lane reads `available` instead of `none` when the route turns
+/// into it (`invalid_lane_commitment` forbids moving towards a `none` side).
+pub fn turn_side(
+    side: SideLane,
+    route: Route,
+    this_side: Route,
+    intersection_ahead_m: Option<f64>,
+) -> SideLane {
+    if side == SideLane::None && route == this_side && intersection_ahead_m.is_some_and(|d| d < 50.0) {
+        SideLane::Available
+    } else {
+        side
+    }
+}
+
+/// The S-CoT spelling of a world weather.
+pub fn scot_weather(w: Weather) -> ScotWeather {
+    match w {
+        Weather::Clear => ScotWeather::Clear,
+        Weather::Rain => ScotWeather::Rain,
+        Weather::Snow => ScotWeather::Snow,
+        Weather::Fog => ScotWeather::Fog,
+    }
+}
+
+/// The S-CoT spelling of a world lighting.
+pub fn scot_lighting(l: Lighting) -> ScotLighting {
+    match l {
+        Lighting::Day => ScotLighting::Day,
+        Lighting::Dusk => ScotLighting::Dusk,
+        Lighting::Night => ScotLighting::Night,
+    }
+}
+
+/// The world's ground truth for one frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Truth {
+    /// The environment line.
+    pub environment: Environment,
+    /// The lanes line.
+    pub lanes: Lanes,
+    /// Every candidate object with its true facts (before selection).
+    pub objects: Vec<ObjectFact>,
+    /// The selected critical objects.
+    pub critical_objects: Vec<CriticalObject>,
+}
+
+/// Lateral position of the expert path at arc length `s` (linear between poses;
+/// beyond the last pose the path continues along its final heading).
+pub fn path_y_at(poses: &[Pose], s: f64) -> f64 {
+    for w in poses.windows(2) {
+        if s <= w[1].s && w[1].s > w[0].s {
+            let t = ((s - w[0].s) / (w[1].s - w[0].s)).clamp(0.0, 1.0);
+            return w[0].y + t * (w[1].y - w[0].y);
+        }
+    }
+    let last = poses[poses.len() - 1];
+    if s <= poses[0].s {
+        return poses[0].y;
+    }
+    last.y + (s - last.s) * last.heading.tan().clamp(-3.0, 3.0)
+}
+
+/// Ground-truth facts of the scene's current frame given the expert's future.
+pub fn truth(
+    scene: &Scene,
+    poses: &[Pose],
+    th: &FactThresholds,
+    visible_fraction: &dyn Fn(u16) -> Option<f64>,
+) -> Truth {
+    let road = &scene.road;
+    let ego = &scene.ego;
+    let c = &scene.conditions;
+    let visibility = visibility_class(th, c.visibility_m, c.lighting, c.weather);
+    let ahead = |s: f64| s - ego.s;
+    let signal = match (scene.control, scene.stop_line_s) {
+        (Some(ctrl), Some(line)) if ahead(line) > -1.0 && ahead(line) < signal_range(th, ego.speed) => {
+            match ctrl {
+                TrafficControl::StopSign => Signal::StopSign,
+                TrafficControl::Light { .. } => match ctrl.light_at(scene.time) {
+                    Some(LightState::Green) | None => Signal::Green,
+                    Some(LightState::Yellow) => Signal::Yellow,
+                    Some(LightState::Red) => Signal::Red,
+                },
+            }
+        }
+        _ => Signal::None,
+    };
+    let zone = if scene
+        .construction
+        .is_some_and(|k| ahead(k.start_s) < th.control_range_m && ahead(k.end_s) > 0.0)
+    {
+        Zone::Construction
+    } else if road.intersection.is_some_and(|i| ahead(i.near_edge_s()) < 50.0 && ahead(i.far_edge_s()) > 0.0)
+    {
+        Zone::Intersection
+    } else if road.crosswalk_s.is_some_and(|s| ahead(s) < 40.0 && ahead(s) > -3.0) {
+        Zone::Crosswalk
+    } else {
+        Zone::None
+    };
+    let environment = Environment {
+        weather: scot_weather(c.weather),
+        lighting: scot_lighting(c.lighting),
+        visibility,
+        signal,
+        zone,
+    };
+
+    // Lanes.
+    let ego_lane = road.lane_at(ego.y);
+    let side = |offset: i64| -> SideLane {
+        let Some(lane) = ego_lane else { return SideLane::None };
+        let target = lane as i64 + offset;
+        if target < 0 || target >= road.lanes as i64 {
+            return SideLane::None;
+        }
+        let target = target as usize;
+        let closed = scene
+            .construction
+            .is_some_and(|k| k.lane == target && ahead(k.start_s) < 30.0 && ahead(k.end_s) > -5.0);
+        let mut state = SideLane::Available;
+        for a in &scene.agents {
+            if road.lane_at(a.y) != Some(target) || a.heading.cos() < 0.0 {
+                continue;
+            }
+            let rel = ahead(a.s);
+            if rel > -8.0 - a.length / 2.0 && rel < 12.0 + a.length / 2.0 {
+                return SideLane::Blocked;
+            }
+            // Close enough to matter for a lane change now: `conditional`.
+            if rel > -15.0 && rel < 20.0 + a.length / 2.0 {
+                state = SideLane::Conditional;
+            }
+        }
+        if closed {
+            SideLane::Blocked
+        } else {
+            state
+        }
+    };
+    let mut current = CurrentLane::Free;
+    if let Some(lane) = ego_lane {
+        let yc = road.lane_centre(lane);
+        for a in &scene.agents {
+            let rel = ahead(a.s) - a.length / 2.0;
+            if !(0.0..=40.0).contains(&rel) || (a.y - yc).abs() > LANE_WIDTH / 2.0 + a.width / 2.0 - 0.3 {
+                continue;
+            }
+            let motion = motion_class(th, a.speed, a.heading, a.lateral_speed, a.y - ego.y);
+            if blocks_lane(a.class, motion, signal) {
+                current = CurrentLane::Blocked;
+                break;
+            }
+            current = CurrentLane::Occupied;
+        }
+        if scene
+            .construction
+            .is_some_and(|k| k.lane == lane && ahead(k.start_s) < 40.0 && ahead(k.end_s) > 0.0)
+        {
+            current = CurrentLane::Blocked;
+        }
+    }
+    let has = |o: i64| ego_lane.is_some_and(|l| l as i64 + o >= 0 && ((l as i64 + o) as usize) < road.lanes);
+    let intersection_ahead_m =
+        road.intersection.filter(|i| ahead(i.far_edge_s()) > 0.0).map(|i| ahead(i.near_edge_s()));
+    let route = route_of(scene.command, has(1), has(-1), intersection_ahead_m, ego.speed, signal);
+    let lanes = Lanes {
+        left: turn_side(side(1), route, Route::Left, intersection_ahead_m),
+        current,
+        right: turn_side(side(-1), route, Route::Right, intersection_ahead_m),
+        route,
+    };
+
+    // Objects: region from the expert's future path.
+    let mut objects = Vec::new();
+    for a in &scene.agents {
+        let rel = ahead(a.s) - a.length / 2.0;
+        if rel <= 0.5 {
+            continue;
+        }
+        // Outside the 90 degree field of view: not a fact of the image.
+        let bearing = (a.y - ego.y).atan2(ahead(a.s)) - ego.heading;
+        if bearing.abs() > std::f64::consts::FRAC_PI_4 + 0.05 {
+            continue;
+        }
+        let Some(visible) = visible_fraction(a.id) else { continue };
+        let path_y = path_y_at(poses, a.s);
+        let half = a.width / 2.0 + th.corridor_half_width_m;
+        let region = if (a.y - path_y).abs() < half {
+            Region::EgoPath
+        } else {
+            match (road.lane_at(a.y), ego_lane) {
+                (Some(l), Some(e)) if l == e + 1 => Region::LeftLane,
+                (Some(l), Some(e)) if l + 1 == e => Region::RightLane,
+                (None, Some(e)) if road.in_oncoming(a.y) && e + 1 == road.lanes => Region::LeftLane,
+                _ => Region::Periphery,
+            }
+        };
+        let motion = motion_class(th, a.speed, a.heading, a.lateral_speed, a.y - ego.y);
+        let certainty = certainty(th, visible, rel, visibility, c.lighting == Lighting::Night);
+        objects.push(ObjectFact {
+            instance: a.id,
+            class: a.class,
+            region,
+            distance_m: rel,
+            motion,
+            certainty,
+        });
+    }
+    let critical_objects = select_critical(th, ego.speed, objects.clone());
+    Truth { environment, lanes, objects, critical_objects }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn distance_bins_scale_with_speed() {
+        let th = FactThresholds::default();
+        assert_eq!(distance_bin(&th, 9.0, 5.0), Distance::Immediate);
+        assert_eq!(distance_bin(&th, 15.0, 5.0), Distance::Near);
+        assert_eq!(distance_bin(&th, 15.0, 20.0), Distance::Immediate);
+        assert_eq!(distance_bin(&th, 45.0, 5.0), Distance::Far);
+    }
+
+    #[test]
+    fn motion_classes() {
+        let th = FactThresholds::default();
+        assert_eq!(motion_class(&th, 0.0, 0.0, 0.0, 3.0), Motion::Static);
+        assert_eq!(motion_class(&th, 8.0, 0.0, 0.0, 0.0), Motion::Leading);
+        assert_eq!(motion_class(&th, 8.0, std::f64::consts::PI, 0.0, 7.0), Motion::Oncoming);
+        assert_eq!(motion_class(&th, 0.0, 1.57, 1.4, -4.0), Motion::Crossing);
+        assert_eq!(motion_class(&th, 8.0, 0.1, -1.3, 3.2), Motion::CutIn);
+    }
+
+    #[test]
+    fn selection_orders_by_region_and_keeps_one_cone() {
+        let th = FactThresholds::default();
+        let f = |instance, class, region, d| ObjectFact {
+            instance,
+            class,
+            region,
+            distance_m: d,
+            motion: Motion::Static,
+            certainty: Certainty::Certain,
+        };
+        let out = select_critical(
+            &th,
+            5.0,
+            vec![
+                f(1, ObjectClass::Cone, Region::EgoPath, 20.0),
+                f(2, ObjectClass::Cone, Region::EgoPath, 26.0),
+                f(3, ObjectClass::Vehicle, Region::LeftLane, 12.0),
+                f(4, ObjectClass::Vehicle, Region::Periphery, 5.0),
+                f(5, ObjectClass::Pedestrian, Region::Periphery, 8.0),
+                f(6, ObjectClass::Barrier, Region::EgoPath, 15.0),
+            ],
+        );
+        let classes: Vec<_> = out.iter().map(|o| o.class).collect();
+        assert_eq!(
+            classes,
+            vec![ObjectClass::Barrier, ObjectClass::Cone, ObjectClass::Vehicle, ObjectClass::Pedestrian]
+        );
+    }
+
+    #[test]
+    fn truth_of_a_blocked_lane() {
+        let mut s = crate::sim::tests_support::empty_scene(1, 8.0);
+        s.agents.push(crate::sim::tests_support::obstacle(1, 20.0, 0.0));
+        let poses = vec![
+            Pose { t: 0.0, s: 0.0, y: 0.0, heading: 0.0, speed: 8.0 },
+            Pose { t: 4.0, s: 15.0, y: 0.0, heading: 0.0, speed: 0.0 },
+        ];
+        let t = truth(&s, &poses, &FactThresholds::default(), &|_| Some(1.0));
+        assert_eq!(t.lanes.current, CurrentLane::Blocked);
+        assert_eq!(t.lanes.left, SideLane::None);
+        assert_eq!(t.critical_objects.len(), 1);
+        assert_eq!(t.critical_objects[0].region, Region::EgoPath);
+        assert_eq!(t.critical_objects[0].distance, Distance::Near);
+    }
+}

@@ -24,6 +24,9 @@ pub enum ExpertKind {
 
 /// Arguments of `dualpath annotate`.
 #[derive(Debug, clap::Args)]
+#[command(
+    after_help = "Examples:\n  dualpath annotate --in data/ --expert template --out annotated/\n  dualpath annotate --in data/ --expert openai --endpoint http://localhost:8000/v1 --budget 5000 --out annotated/"
+)]
 pub struct Args {
     /// Dataset folder written by `dualpath datagen` (or converted perception outputs).
     #[arg(long = "in")]

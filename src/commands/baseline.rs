@@ -21,6 +21,10 @@ pub enum Baseline {
 
 /// Arguments of `dualpath baseline`.
 #[derive(Debug, clap::Args)]
+#[command(
+    after_help = "Example:\n  dualpath baseline idm-mobil --scenes examples/replay --out out/idm-mobil.jsonl\n  \
+    dualpath eval --labels examples/replay/labels.jsonl --predictions out/idm-mobil.jsonl"
+)]
 pub struct Args {
     /// Which baseline.
     #[arg(value_enum)]

@@ -15,6 +15,9 @@ use dualpath_world::{Camera, Preset};
 
 /// Arguments of `dualpath datagen`.
 #[derive(Debug, clap::Args)]
+#[command(
+    after_help = "Examples:\n  dualpath datagen --frames 300 --seed 5 --out data/\n  dualpath datagen --frames 2000 --seed 1 --preset night --width 1600 --height 900 --out night/"
+)]
 pub struct Args {
     /// Number of frames to generate.
     #[arg(long, default_value_t = 300)]

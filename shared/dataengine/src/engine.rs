@@ -14,7 +14,6 @@ use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use dualpath_scot::{f1_per, parse_scot, validate, MetaAction, PerceptionItems, Scot};
 use dualpath_world::dataset::WorldLine;
@@ -425,8 +424,12 @@ fn truth_scot(w: &WorldLine, ann: &Scot) -> Option<Scot> {
     .ok()
 }
 
-fn label_line(r: &JournalRecord) -> String {
-    json!({"id": r.id, "complex": r.complex, "action": r.action, "scot": r.scot}).to_string()
+/// The labels-file line of a record, written by `dualpath_scot::Label` (the one
+/// owner of the format). Fails only if a journal's S-CoT text no longer parses.
+fn label_line(r: &JournalRecord) -> Result<String, dualpath_scot::ParseError> {
+    let scot = r.scot.as_deref().map(dualpath_scot::parse_scot).transpose()?;
+    let label = dualpath_scot::Label { id: r.id.clone(), complex: r.complex, action: r.action, scot };
+    Ok(serde_json::to_string(&label).expect("a label serialises"))
 }
 
 fn link_or_copy(from: &Path, to: &Path) -> std::io::Result<()> {
@@ -587,7 +590,13 @@ pub fn run(
         if r.status == Status::Dropped {
             continue;
         }
-        let line = label_line(r);
+        let line = match label_line(r) {
+            Ok(line) => line,
+            Err(e) => {
+                tracing::warn!(id = %r.id, error = %e, "journal S-CoT does not parse; label left out");
+                continue;
+            }
+        };
         all_labels.push_str(&line);
         all_labels.push('\n');
         let seed = s.world.as_ref().map_or_else(|| fallback_seed(&s.scene.id), |w| w.seed);

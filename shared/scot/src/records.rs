@@ -27,6 +27,20 @@ pub struct Label {
     pub scot: Option<Scot>,
 }
 
+/// Writes the labels-file line of scot.md section 6: `scot` as its canonical
+/// six-line text, `null` when absent. [`RecordDecoder::label`] reads it back.
+impl Serialize for Label {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        use serde::ser::SerializeStruct;
+        let mut st = s.serialize_struct("Label", 4)?;
+        st.serialize_field("id", &self.id)?;
+        st.serialize_field("complex", &self.complex)?;
+        st.serialize_field("action", &self.action)?;
+        st.serialize_field("scot", &self.scot.as_ref().map(ToString::to_string))?;
+        st.end()
+    }
+}
+
 /// One model prediction (a `decisions.jsonl` line is a superset).
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Prediction {
@@ -262,6 +276,23 @@ mod tests {
             .contains("latency_ms"));
         // A bad line does not reserve its id.
         assert!(matches!(d.prediction(r#"{"id":"b","route":"slow","output":""}"#), LineOutcome::Record(_)));
+    }
+
+    #[test]
+    fn written_labels_read_back() {
+        let scot = crate::parse_scot(
+            "environment: weather=clear; lighting=day; visibility=good; signal=red; zone=none\n\
+             critical_objects: none\n\
+             lanes: left=none; current=free; right=none; route=keep\n\
+             intention: stop\n\
+             reasoning: Red light.\n\
+             action: lateral=straight; longitudinal=stop",
+        )
+        .unwrap();
+        let label = Label { id: "f1".into(), complex: true, action: scot.action, scot: Some(scot) };
+        let line = serde_json::to_string(&label).unwrap();
+        assert!(line.starts_with(r#"{"id":"f1","complex":true,"action":{"lateral":"straight","#), "{line}");
+        assert_eq!(RecordDecoder::new().label(&line), LineOutcome::Record(label));
     }
 
     #[test]

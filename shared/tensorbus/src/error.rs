@@ -144,6 +144,14 @@ pub enum BusError {
 }
 
 impl BusError {
+    /// The `map_err` of every port creation: which port of which service failed.
+    pub(crate) fn port<'a, E: std::error::Error + Send + Sync + 'static>(
+        port: &'static str,
+        service: &'a str,
+    ) -> impl FnOnce(E) -> BusError + 'a {
+        move |e| BusError::Port { port, service: service.to_owned(), source: BusError::boxed(e) }
+    }
+
     pub(crate) fn boxed<E: std::error::Error + Send + Sync + 'static>(
         e: E,
     ) -> Box<dyn std::error::Error + Send + Sync> {

@@ -40,11 +40,8 @@ impl Heartbeater {
         let service_name = bus.service_name(topic);
         let service = ports::open_fixed_service::<Heartbeat>(bus, topic)?;
         let event = ports::open_event(bus, topic)?;
-        let publisher = service.publisher_builder().create().map_err(|e| BusError::Port {
-            port: "publisher",
-            service: service_name.clone(),
-            source: BusError::boxed(e),
-        })?;
+        let publisher =
+            service.publisher_builder().create().map_err(BusError::port("publisher", &service_name))?;
         let notifier = ports::notifier(bus, topic, &event)?;
         Ok(Heartbeater {
             stage,
@@ -149,14 +146,11 @@ impl HealthMonitor {
             let service_name = bus.service_name(topic);
             let service = ports::open_fixed_service::<Heartbeat>(bus, topic)?;
             let event = ports::open_event(bus, topic)?;
-            let subscriber =
-                service.subscriber_builder().buffer_size(topic.qos().buffer).create().map_err(|e| {
-                    BusError::Port {
-                        port: "subscriber",
-                        service: service_name.clone(),
-                        source: BusError::boxed(e),
-                    }
-                })?;
+            let subscriber = service
+                .subscriber_builder()
+                .buffer_size(topic.qos().buffer)
+                .create()
+                .map_err(BusError::port("subscriber", &service_name))?;
             let listener = ports::listener(bus, topic, &event)?;
             let deadline = listener.deadline().unwrap_or(bus.options().heartbeat_deadline);
             watches.push(Watch {

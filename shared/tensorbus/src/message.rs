@@ -4,7 +4,7 @@
 use core::fmt::Debug;
 use std::cell::RefCell;
 use std::marker::PhantomData;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -548,14 +548,11 @@ impl<T: FixedMessage> MessagePublisher<T> {
         let service_name = bus.service_name(topic);
         let service = ports::open_fixed_service::<T>(bus, topic)?;
         let event = ports::open_event(bus, topic)?;
-        let publisher =
-            service.publisher_builder().max_loaned_samples(topic.qos().loaned).create().map_err(|e| {
-                BusError::Port {
-                    port: "publisher",
-                    service: service_name.clone(),
-                    source: BusError::boxed(e),
-                }
-            })?;
+        let publisher = service
+            .publisher_builder()
+            .max_loaned_samples(topic.qos().loaned)
+            .create()
+            .map_err(BusError::port("publisher", &service_name))?;
         let notifier = ports::notifier(bus, topic, &event)?;
         Ok(MessagePublisher { service_name, publisher, notifier, _service: service, _event: event })
     }
@@ -597,14 +594,11 @@ impl<T: FixedMessage> MessageSubscriber<T> {
         let service_name = bus.service_name(topic);
         let service = ports::open_fixed_service::<T>(bus, topic)?;
         let event = ports::open_event(bus, topic)?;
-        let subscriber =
-            service.subscriber_builder().buffer_size(topic.qos().buffer).create().map_err(|e| {
-                BusError::Port {
-                    port: "subscriber",
-                    service: service_name.clone(),
-                    source: BusError::boxed(e),
-                }
-            })?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(topic.qos().buffer)
+            .create()
+            .map_err(BusError::port("subscriber", &service_name))?;
         let listener = ports::listener(bus, topic, &event)?;
         Ok(MessageSubscriber {
             service_name,
@@ -671,21 +665,7 @@ impl<T: FixedMessage> MessageSubscriber<T> {
 
     /// Waits on the topic's event listener until a message arrives or `timeout` passes.
     pub fn receive_timeout(&self, timeout: Duration) -> Result<Option<T>, RecvError> {
-        // A timeout too large to represent (e.g. Duration::MAX) waits without end.
-        let deadline = Instant::now().checked_add(timeout);
-        loop {
-            if let Some(m) = self.try_receive()? {
-                return Ok(Some(m));
-            }
-            let remaining = match deadline {
-                Some(d) => d.saturating_duration_since(Instant::now()),
-                None => ports::LONG_WAIT,
-            };
-            if remaining.is_zero() {
-                return Ok(None);
-            }
-            ports::wait(&self.service_name, &self.listener, remaining)?;
-        }
+        ports::receive_until(&self.service_name, &self.listener, timeout, || self.try_receive())
     }
 }
 

@@ -114,11 +114,10 @@ pub(crate) fn notifier(
     topic: Topic,
     ev: &EventService,
 ) -> Result<Notifier<ipc::Service>, BusError> {
-    ev.notifier_builder().default_event_id(EVENT_SAMPLE).create().map_err(|e| BusError::Port {
-        port: "notifier",
-        service: bus.service_name(topic),
-        source: BusError::boxed(e),
-    })
+    ev.notifier_builder()
+        .default_event_id(EVENT_SAMPLE)
+        .create()
+        .map_err(BusError::port("notifier", &bus.service_name(topic)))
 }
 
 pub(crate) fn listener(
@@ -126,11 +125,7 @@ pub(crate) fn listener(
     topic: Topic,
     ev: &EventService,
 ) -> Result<Listener<ipc::Service>, BusError> {
-    ev.listener_builder().create().map_err(|e| BusError::Port {
-        port: "listener",
-        service: bus.service_name(topic),
-        source: BusError::boxed(e),
-    })
+    ev.listener_builder().create().map_err(BusError::port("listener", &bus.service_name(topic)))
 }
 
 /// Sends the "data ready" event; a missed deadline is logged, not an error (the sample and
@@ -155,6 +150,31 @@ pub(crate) fn drain(service: &str, listener: &Listener<ipc::Service>) -> Result<
         .map_err(|e| BusError::Receive { service: service.to_owned(), source: BusError::boxed(e) })?;
     log_lifecycle(service, &summary);
     Ok(summary)
+}
+
+/// The event-driven receive loop of every subscriber: try, and while nothing is there,
+/// sleep on the topic's listener until `timeout` has passed in all. A timeout too large
+/// to represent (e.g. `Duration::MAX`) waits without end.
+pub(crate) fn receive_until<R>(
+    service: &str,
+    listener: &Listener<ipc::Service>,
+    timeout: core::time::Duration,
+    mut try_receive: impl FnMut() -> Result<Option<R>, crate::RecvError>,
+) -> Result<Option<R>, crate::RecvError> {
+    let deadline = std::time::Instant::now().checked_add(timeout);
+    loop {
+        if let Some(r) = try_receive()? {
+            return Ok(Some(r));
+        }
+        let remaining = match deadline {
+            Some(d) => d.saturating_duration_since(std::time::Instant::now()),
+            None => LONG_WAIT,
+        };
+        if remaining.is_zero() {
+            return Ok(None);
+        }
+        wait(service, listener, remaining)?;
+    }
 }
 
 /// Blocks until a notification arrives or `timeout` passes; drains what arrived.

@@ -4,7 +4,7 @@
 
 use std::cell::{Cell, RefCell};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -60,11 +60,7 @@ impl TensorPublisher {
             .allocation_strategy(AllocationStrategy::PowerOfTwo)
             .max_loaned_samples(topic.qos().loaned)
             .create()
-            .map_err(|e| BusError::Port {
-                port: "publisher",
-                service: service_name.clone(),
-                source: BusError::boxed(e),
-            })?;
+            .map_err(BusError::port("publisher", &service_name))?;
         let notifier = ports::notifier(bus, topic, &event)?;
         Ok(TensorPublisher {
             producer_id: ports::fold_id(publisher.id().value()),
@@ -305,14 +301,11 @@ impl TensorSubscriber {
         let service_name = bus.service_name(topic);
         let service = ports::open_tensor_service(bus, topic)?;
         let event = ports::open_event(bus, topic)?;
-        let subscriber =
-            service.subscriber_builder().buffer_size(topic.qos().buffer).create().map_err(|e| {
-                BusError::Port {
-                    port: "subscriber",
-                    service: service_name.clone(),
-                    source: BusError::boxed(e),
-                }
-            })?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(topic.qos().buffer)
+            .create()
+            .map_err(BusError::port("subscriber", &service_name))?;
         let listener = ports::listener(bus, topic, &event)?;
         Ok(TensorSubscriber {
             service_name,
@@ -395,21 +388,7 @@ impl TensorSubscriber {
     /// arrives or `timeout` passes. `Ok(None)` on timeout; rejections as in
     /// [`Self::try_receive`].
     pub fn receive_timeout(&self, timeout: Duration) -> Result<Option<TensorSample>, RecvError> {
-        // A timeout too large to represent (e.g. Duration::MAX) waits without end.
-        let deadline = Instant::now().checked_add(timeout);
-        loop {
-            if let Some(s) = self.try_receive()? {
-                return Ok(Some(s));
-            }
-            let remaining = match deadline {
-                Some(d) => d.saturating_duration_since(Instant::now()),
-                None => ports::LONG_WAIT,
-            };
-            if remaining.is_zero() {
-                return Ok(None);
-            }
-            ports::wait(&self.service_name, &self.listener, remaining)?;
-        }
+        ports::receive_until(&self.service_name, &self.listener, timeout, || self.try_receive())
     }
 }
 

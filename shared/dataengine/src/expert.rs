@@ -250,20 +250,22 @@ impl Expert for TemplateExpert {
         feedback: Option<&Feedback>,
     ) -> Result<String, ExpertError> {
         let scot = self.scot(&req.facts, action);
-        let text = scot.to_string();
-        let five: Vec<&str> = text.lines().take(5).collect();
-        let mut out = five.join("\n");
-        if let Some(Feedback::Violations(_)) = feedback {
-            if let Some(revised) = dualpath_scot::closest_compliant_action(&scot, action) {
-                if revised != action {
-                    // The reasoning must speak of the revised action too.
-                    let scot = self.scot(&req.facts, revised);
-                    let text = scot.to_string();
-                    out = text.lines().take(5).collect::<Vec<_>>().join("\n");
-                    out.push('\n');
-                    out.push_str(&revised.to_string());
-                }
+        // On a re-ask for broken rules, revise to the closest compliant action; the
+        // rationale is then written for the revised action, which ends the answer.
+        let revised = match feedback {
+            Some(Feedback::Violations(_)) => {
+                dualpath_scot::closest_compliant_action(&scot, action).filter(|r| *r != action)
             }
+            _ => None,
+        };
+        let scot = match revised {
+            Some(r) => self.scot(&req.facts, r),
+            None => scot,
+        };
+        let mut out = scot.to_string().lines().take(5).collect::<Vec<_>>().join("\n");
+        if let Some(r) = revised {
+            out.push('\n');
+            out.push_str(&r.to_string());
         }
         Ok(out)
     }

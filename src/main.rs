@@ -39,6 +39,9 @@ enum Command {
     Annotate(commands::annotate::Args),
     /// Rule-based baselines that `dualpath eval` scores (`idm-mobil`).
     Baseline(commands::baseline::Args),
+    /// Run the planner on a replay folder: five stage processes under the supervisor (or
+    /// `--monolithic`), decisions.jsonl + summary.json (shared/spec/pipeline.md).
+    Run(commands::run::Args),
 }
 
 fn main() -> ExitCode {
@@ -55,6 +58,7 @@ fn main() -> ExitCode {
         Command::Datagen(args) => commands::datagen::run(args),
         Command::Annotate(args) => commands::annotate::run(args),
         Command::Baseline(args) => commands::baseline::run(args),
+        Command::Run(args) => commands::run::run(args),
     };
     match result {
         Ok(code) => code,

@@ -9,6 +9,7 @@ pub mod eval;
 pub mod forward;
 pub mod model;
 pub mod preprocess;
+pub mod run;
 pub mod validate;
 
 use std::fs::File;
@@ -21,7 +22,8 @@ use anyhow::Context;
 pub fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    tracing_subscriber::fmt().with_env_filter(filter).with_ansi(ansi).with_writer(std::io::stderr).init();
 }
 
 /// One physical line of a JSON-lines input: its text, or why it is not text.

@@ -282,6 +282,67 @@ fn count_class(counts: &mut [ClassCounts], reference: usize, predicted: Option<u
     }
 }
 
+fn pct(v: Option<f64>) -> String {
+    v.map_or_else(|| "-".to_owned(), |v| format!("{:.2}", v * 100.0))
+}
+
+impl EvalReport {
+    /// The paper's Table 1 columns (percentages), then routing and latency: the table
+    /// `dualpath eval` and `dualpath run` print.
+    pub fn render_table(&self) -> String {
+        let r = self;
+        let mut s = String::new();
+        let head =
+            ["Plan.Acc", "straight", "left", "right", "keep", "accel", "decel", "stop", "F1_per", "LCS"];
+        let row = [
+            pct(r.planning_accuracy),
+            pct(r.lateral_f1.straight),
+            pct(r.lateral_f1.left),
+            pct(r.lateral_f1.right),
+            pct(r.longitudinal_f1.keep),
+            pct(r.longitudinal_f1.accelerate),
+            pct(r.longitudinal_f1.decelerate),
+            pct(r.longitudinal_f1.stop),
+            pct(r.f1_per),
+            pct(r.lcs),
+        ];
+        s.push_str(&format!("{} samples (%; lateral F1 x3, longitudinal F1 x4)\n", r.samples));
+        for h in head {
+            s.push_str(&format!("{h:>9}"));
+        }
+        s.push('\n');
+        for v in &row {
+            s.push_str(&format!("{v:>9}"));
+        }
+        s.push('\n');
+        let g = &r.routing;
+        s.push_str(&format!(
+            "routing: F1 {}  FNR {}  precision {}  recall {}  slow {}   LCS_strict {}\n",
+            pct(g.f1),
+            pct(g.fnr),
+            pct(g.precision),
+            pct(g.recall),
+            pct(g.slow_share),
+            pct(r.lcs_strict)
+        ));
+        let lat = |name: &str, l: &Option<LatencyStats>| match l {
+            None => format!("latency {name:>4}: -\n"),
+            Some(l) => format!(
+                "latency {name:>4}: mean {:.1}  p50 {:.1}  p95 {:.1}  p99 {:.1}  max {:.1} ms\n",
+                l.mean, l.p50, l.p95, l.p99, l.max
+            ),
+        };
+        s.push_str(&lat("all", &r.latency_ms.all));
+        s.push_str(&lat("fast", &r.latency_ms.fast));
+        s.push_str(&lat("slow", &r.latency_ms.slow));
+        s.push_str(&format!(
+            "skipped lines {}  missing predictions {}  unknown ids {}\n",
+            r.skipped_lines, r.missing_predictions, r.unknown_ids
+        ));
+        s
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

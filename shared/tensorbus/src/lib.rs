@@ -83,11 +83,11 @@ pub use header::{
 pub use health::{HealthEvent, HealthMonitor, Heartbeater};
 pub use message::{
     AnswerRoute, AnswerStatus, BoundedText, ControlKind, ControlMessage, DecoderAnswer, FixedMessage,
-    FrameTask, Heartbeat, MessagePublisher, MessageSubscriber, PComplex, StageState, ANSWER_TEXT_CAP,
-    FRAME_LINE_CAP, MESSAGE_VERSION,
+    FrameTask, Heartbeat, MessagePublisher, MessageSubscriber, PComplex, ReportStatus, StageReport,
+    StageState, ANSWER_TEXT_CAP, FRAME_LINE_CAP, MESSAGE_VERSION, REPORT_TEXT_CAP,
 };
 pub use ports::{
-    EventSummary, EVENT_PRODUCER_CREATED, EVENT_PRODUCER_DEAD, EVENT_PRODUCER_DROPPED, EVENT_SAMPLE,
+    wait_any, EventSummary, EVENT_PRODUCER_CREATED, EVENT_PRODUCER_DEAD, EVENT_PRODUCER_DROPPED, EVENT_SAMPLE,
 };
 pub use stats::{StatsSnapshot, TransportStats};
 pub use tensor::{

@@ -355,6 +355,124 @@ impl FixedMessage for DecoderAnswer {
     }
 }
 
+/// What became of a frame in a stage, as its [`StageReport`] says.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum ReportStatus {
+    /// Output published.
+    Ok = 0,
+    /// The frame's input is unusable (image missing, unreadable or over the pixel limit);
+    /// `text` says why. Nothing was published for it.
+    BadInput = 1,
+    /// The stage failed on this frame (model error, non-finite values); `text` says why.
+    Failed = 2,
+    /// The frame was cancelled (deadline) before the stage finished it.
+    Cancelled = 3,
+}
+
+/// Longest [`StageReport::text`] in bytes.
+pub const REPORT_TEXT_CAP: usize = 512;
+
+/// Stage -> supervisor (on [`Topic::Report`]): one per frame a stage finished, beside the data
+/// path: the span for the profile, the IPC time of the input hop, bytes copied, and why a frame
+/// produced nothing.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("dualpath.StageReport.v1")]
+pub struct StageReport {
+    /// `b"DPSR"`.
+    pub magic: u32,
+    /// [`MESSAGE_VERSION`].
+    pub version: u32,
+    /// Frame id.
+    pub frame_id: u64,
+    /// [`StageId`] code of the reporting stage.
+    pub stage: u32,
+    /// [`ReportStatus`] code.
+    pub status: u32,
+    /// OS process id of the reporting stage (a restarted stage has a new one).
+    pub pid: u32,
+    /// Reserved, 0.
+    pub reserved: u32,
+    /// CLOCK_MONOTONIC ns: the stage started the frame (input received).
+    pub start_ns: u64,
+    /// CLOCK_MONOTONIC ns: output published (or the frame given up).
+    pub end_ns: u64,
+    /// Publish-to-receive time of the stage's main input, ns (0 when not measured).
+    pub input_hop_ns: u64,
+    /// Bytes the stage copied out of or into shared memory for this frame.
+    pub bytes_copied: u64,
+    /// Why, for `BadInput` / `Failed` (UTF-8).
+    pub text: BoundedText<REPORT_TEXT_CAP>,
+}
+
+impl StageReport {
+    /// A report; `text` longer than [`REPORT_TEXT_CAP`] is cut.
+    pub fn new(frame_id: u64, stage: StageId, status: ReportStatus, start_ns: u64, end_ns: u64) -> Self {
+        StageReport {
+            magic: Self::MAGIC,
+            version: MESSAGE_VERSION,
+            frame_id,
+            stage: stage.code(),
+            status: status as u32,
+            pid: std::process::id(),
+            reserved: 0,
+            start_ns,
+            end_ns,
+            input_hop_ns: 0,
+            bytes_copied: 0,
+            text: BoundedText::default(),
+        }
+    }
+
+    /// Sets the text (cut to [`REPORT_TEXT_CAP`] bytes on a character boundary).
+    pub fn with_text(mut self, text: &str) -> Self {
+        self.text = BoundedText::truncating(text).0;
+        self
+    }
+
+    /// The stage (validated reports always have one).
+    pub fn stage(&self) -> Option<StageId> {
+        StageId::from_code(self.stage)
+    }
+
+    /// The status (validated reports always have one).
+    pub fn status(&self) -> Option<ReportStatus> {
+        Some(match self.status {
+            0 => ReportStatus::Ok,
+            1 => ReportStatus::BadInput,
+            2 => ReportStatus::Failed,
+            3 => ReportStatus::Cancelled,
+            _ => return None,
+        })
+    }
+}
+
+impl FixedMessage for StageReport {
+    const MAGIC: u32 = magic!(b"DPSR");
+    fn magic(&self) -> u32 {
+        self.magic
+    }
+    fn version(&self) -> u32 {
+        self.version
+    }
+    fn frame_id(&self) -> Option<u64> {
+        Some(self.frame_id)
+    }
+    fn validate_fields(&self) -> Result<(), RejectedMessage> {
+        if self.stage().is_none() {
+            return Err(RejectedMessage::UnknownCode { field: "stage", code: self.stage });
+        }
+        if self.status().is_none() {
+            return Err(RejectedMessage::UnknownCode { field: "status", code: self.status });
+        }
+        if self.end_ns < self.start_ns {
+            return Err(RejectedMessage::BadTimestamps { start_ns: self.start_ns, end_ns: self.end_ns });
+        }
+        self.text.as_str().map(|_| ())
+    }
+}
+
 /// A stage's state, as its heartbeats report it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u32)]
@@ -451,6 +569,9 @@ pub enum ControlKind {
     CancelFrame = 2,
     /// Route `frame_id` to the slow decoder (on [`Topic::Route`]).
     RouteSlow = 3,
+    /// Route `frame_id` to the fast decoder (on [`Topic::Route`]; read by a fast decoder that
+    /// is not speculative).
+    RouteFast = 4,
 }
 
 /// Supervisor -> stages.
@@ -491,6 +612,7 @@ impl ControlMessage {
             1 => ControlKind::Shutdown,
             2 => ControlKind::CancelFrame,
             3 => ControlKind::RouteSlow,
+            4 => ControlKind::RouteFast,
             _ => return None,
         })
     }

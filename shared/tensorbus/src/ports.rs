@@ -2,6 +2,7 @@
 //! any process may be the one that creates them (`open_or_create`).
 
 use core::fmt::Debug;
+use core::time::Duration;
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -241,4 +242,36 @@ impl FrameTracker {
         }
         self.last.push((producer, frame_id));
     }
+}
+
+/// Sleeps (one iceoryx2 `WaitSet`; the thread blocks in the kernel) until any of `listeners`
+/// is notified or `timeout` passes. The caller then drains and receives from each port. A
+/// process that waits on several inputs (a decoder: frames, features, routes, control; the
+/// supervisor: every answer, report and heartbeat) uses this instead of polling.
+pub fn wait_any(listeners: &[&Listener<ipc::Service>], timeout: Duration) -> Result<(), BusError> {
+    if timeout.is_zero() {
+        return Ok(());
+    }
+    let timeout = timeout.min(LONG_WAIT);
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| BusError::WaitSet { what: "create", source: BusError::boxed(e) })?;
+    let _tick = waitset
+        .attach_interval(timeout)
+        .map_err(|e| BusError::WaitSet { what: "attach timeout interval", source: BusError::boxed(e) })?;
+    let mut guards = Vec::with_capacity(listeners.len());
+    for l in listeners {
+        guards.push(
+            waitset
+                .attach_notification(*l)
+                .map_err(|e| BusError::WaitSet { what: "attach listener", source: BusError::boxed(e) })?,
+        );
+    }
+    // A signal (SIGTERM) ends the wait early (`Interrupt` / `TerminationRequest` results): the
+    // caller checks its stop flag on every return.
+    waitset
+        .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, timeout)
+        .map(|_| ())
+        .map_err(|e| BusError::WaitSet { what: "wait", source: BusError::boxed(e) })
 }

@@ -111,6 +111,9 @@ pub enum Topic {
     SlowAnswer,
     /// Supervisor -> all stages: [`crate::ControlMessage`] (shutdown, cancel frame).
     Control,
+    /// Stage -> supervisor: one [`crate::StageReport`] per frame a stage finished (timing, IPC
+    /// hop, bytes copied, bad input); telemetry beside the data path, never on it.
+    Report(StageId),
     /// Stage -> supervisor: [`crate::Heartbeat`]s of one stage; the event service has the
     /// heartbeat deadline and the dead-notifier event. The supervisor's own heartbeat goes
     /// the other way (supervisor -> stages).
@@ -119,7 +122,7 @@ pub enum Topic {
 
 impl Topic {
     /// Every topic of an instance, heartbeats included.
-    pub const ALL: [Topic; 14] = [
+    pub const ALL: [Topic; 19] = [
         Topic::Frames,
         Topic::Pixels,
         Topic::Features,
@@ -134,6 +137,11 @@ impl Topic {
         Topic::Heartbeat(StageId::FastDecoder),
         Topic::Heartbeat(StageId::SlowDecoder),
         Topic::Heartbeat(StageId::Supervisor),
+        Topic::Report(StageId::Preprocess),
+        Topic::Report(StageId::Encoder),
+        Topic::Report(StageId::Arbiter),
+        Topic::Report(StageId::FastDecoder),
+        Topic::Report(StageId::SlowDecoder),
     ];
 
     /// The topic part of the service name.
@@ -148,6 +156,7 @@ impl Topic {
             Topic::SlowAnswer => "answer/slow".into(),
             Topic::Control => "control".into(),
             Topic::Heartbeat(stage) => format!("heartbeat/{}", stage.name()),
+            Topic::Report(stage) => format!("report/{}", stage.name()),
         }
     }
 
@@ -168,22 +177,26 @@ impl Topic {
             Topic::PComplex => StageId::Arbiter,
             Topic::FastAnswer => StageId::FastDecoder,
             Topic::SlowAnswer => StageId::SlowDecoder,
-            Topic::Heartbeat(stage) => stage,
+            Topic::Heartbeat(stage) | Topic::Report(stage) => stage,
         }
     }
 
     /// The stages that subscribe to this topic.
     pub fn consumers(self) -> &'static [StageId] {
         match self {
-            Topic::Frames => &[StageId::Preprocess],
+            // The decoders read the frame's ego state and command for their prompts.
+            Topic::Frames => &[StageId::Preprocess, StageId::FastDecoder, StageId::SlowDecoder],
             Topic::Pixels => &[StageId::Encoder],
             Topic::Features => &[StageId::Arbiter, StageId::FastDecoder, StageId::SlowDecoder],
-            Topic::Route => &[StageId::SlowDecoder],
+            // The fast decoder reads routes only when it is not speculative.
+            Topic::Route => &[StageId::FastDecoder, StageId::SlowDecoder],
             // Stages may watch the supervisor (and exit when it is gone).
             Topic::Heartbeat(StageId::Supervisor) => &StageId::WORKERS,
-            Topic::PComplex | Topic::FastAnswer | Topic::SlowAnswer | Topic::Heartbeat(_) => {
-                &[StageId::Supervisor]
-            }
+            Topic::PComplex
+            | Topic::FastAnswer
+            | Topic::SlowAnswer
+            | Topic::Heartbeat(_)
+            | Topic::Report(_) => &[StageId::Supervisor],
             Topic::Control => &StageId::WORKERS,
         }
     }

@@ -1,0 +1,301 @@
+//! The run configuration (`configs/default.toml`): models, preprocessing budget, gates,
+//! supervision policy and fault injection. Every key is documented in `docs/pipeline.md`;
+//! unknown keys are errors, so a typo never silently falls back to a default.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde::Deserialize;
+
+use crate::fault::FaultSpec;
+use crate::PipelineError;
+
+/// The whole run configuration.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineConfig {
+    /// Checkpoint folders.
+    pub models: ModelsConfig,
+    /// Image preprocessing (pixel budget).
+    #[serde(default)]
+    pub preprocess: PreprocessConfig,
+    /// Decoding limits and prompt templates.
+    #[serde(default)]
+    pub decoder: DecoderConfig,
+    /// Routing, validation and deadline gates.
+    #[serde(default)]
+    pub gates: GateConfig,
+    /// Process supervision.
+    #[serde(default)]
+    pub supervisor: SupervisorConfig,
+    /// Fault injection (off when empty).
+    #[serde(default)]
+    pub faults: Vec<FaultSpec>,
+    /// The folder relative paths are resolved against (the config file's folder).
+    #[serde(skip)]
+    pub base_dir: PathBuf,
+}
+
+/// `[models]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelsConfig {
+    /// Hugging Face Qwen3-VL folder (config.json, safetensors, tokenizer.json,
+    /// preprocessor_config.json) used by the encoder and both decoders.
+    pub planner: PathBuf,
+    /// Arbiter folder (config.json + model.safetensors).
+    pub arbiter: PathBuf,
+}
+
+/// `[preprocess]`: overrides of the planner's `preprocessor_config.json`.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PreprocessConfig {
+    /// Lower bound of resized pixels.
+    pub min_pixels: Option<usize>,
+    /// Upper bound of resized pixels (the pixel budget).
+    pub max_pixels: Option<usize>,
+    /// Largest `width * height` an image header may declare (larger: `bad_input`).
+    pub max_input_pixels: Option<u64>,
+}
+
+/// `[decoder]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DecoderConfig {
+    /// Token budget of the fast answer (one action line).
+    pub fast_max_new_tokens: usize,
+    /// Token budget of the slow answer (six-line S-CoT).
+    pub slow_max_new_tokens: usize,
+    /// Fast prompt template (built-in `configs/prompts/fast.txt` when absent).
+    pub fast_prompt: Option<PathBuf>,
+    /// Slow prompt template (built-in `configs/prompts/slow.txt` when absent).
+    pub slow_prompt: Option<PathBuf>,
+}
+
+impl Default for DecoderConfig {
+    fn default() -> Self {
+        DecoderConfig {
+            fast_max_new_tokens: 24,
+            slow_max_new_tokens: 256,
+            fast_prompt: None,
+            slow_prompt: None,
+        }
+    }
+}
+
+/// What the validation gate emits when a model answer cannot be used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FallbackPolicy {
+    /// The contract's chain: the fast answer if consistent with the scene facts the slow answer
+    /// stated, else the closest action that breaks no rule, else the minimal-risk action.
+    Chain,
+    /// Skip the fast answer: closest compliant action, else minimal risk.
+    ClosestCompliant,
+    /// Always the minimal-risk action `straight, decelerate`.
+    MinimalRisk,
+}
+
+/// `[gates]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GateConfig {
+    /// Routing threshold: P_complex >= tau goes slow.
+    pub tau: f64,
+    /// Per-frame budget from dispatch to decision, milliseconds.
+    pub deadline_ms: u64,
+    /// Run the fast decoder on every frame, so its answer is ready as a fallback.
+    pub speculative_fast: bool,
+    /// Fallback policy of the validation and deadline gates.
+    pub fallback: FallbackPolicy,
+    /// Frames dispatched and not yet decided, at most (1: one frame at a time).
+    pub frames_in_flight: usize,
+}
+
+impl Default for GateConfig {
+    fn default() -> Self {
+        GateConfig {
+            tau: 0.70,
+            deadline_ms: 5000,
+            speculative_fast: true,
+            fallback: FallbackPolicy::Chain,
+            frames_in_flight: 1,
+        }
+    }
+}
+
+impl GateConfig {
+    /// The deadline as a duration.
+    pub fn deadline(&self) -> Duration {
+        Duration::from_millis(self.deadline_ms)
+    }
+}
+
+/// `[supervisor]`: the restart and health policy (OTP's intensity/period, AUTOSAR PHM's alive
+/// supervision by heartbeats).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SupervisorConfig {
+    /// How often a stage heartbeats, milliseconds.
+    pub heartbeat_interval_ms: u64,
+    /// A stage silent this long is hung: killed and restarted. Must exceed the interval.
+    pub heartbeat_timeout_ms: u64,
+    /// Time a starting stage has to load its model and report ready.
+    pub startup_timeout_ms: u64,
+    /// Restarts allowed per stage within `restart_period_s` (OTP intensity); one more and the
+    /// stage stays down.
+    pub restart_intensity: u32,
+    /// The sliding window of the restart bound, seconds (OTP period).
+    pub restart_period_s: u64,
+    /// Delay before the first restart; doubled per restart in the window.
+    pub backoff_initial_ms: u64,
+    /// Upper bound of the backoff.
+    pub backoff_max_ms: u64,
+    /// Time a stage has to exit after SIGTERM before it is killed.
+    pub stop_grace_ms: u64,
+    /// Folder of the stage binaries (`dualpath-<stage>`); default: the running executable's.
+    pub bin_dir: Option<PathBuf>,
+    /// Write each stage's stderr to `<out>/logs/<stage>.<n>.log` (else inherit the terminal).
+    pub stage_logs: bool,
+}
+
+impl Default for SupervisorConfig {
+    fn default() -> Self {
+        SupervisorConfig {
+            heartbeat_interval_ms: 100,
+            heartbeat_timeout_ms: 1500,
+            startup_timeout_ms: 120_000,
+            restart_intensity: 3,
+            restart_period_s: 60,
+            backoff_initial_ms: 100,
+            backoff_max_ms: 2000,
+            stop_grace_ms: 3000,
+            bin_dir: None,
+            stage_logs: true,
+        }
+    }
+}
+
+impl PipelineConfig {
+    /// Reads and checks a config file; relative paths in it are taken from its folder.
+    pub fn from_file(path: &Path) -> Result<PipelineConfig, PipelineError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| PipelineError::Config(format!("cannot read {}: {e}", path.display())))?;
+        let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        Self::from_toml(&text, &base).map_err(|e| match e {
+            PipelineError::Config(m) => PipelineError::Config(format!("{}: {m}", path.display())),
+            other => other,
+        })
+    }
+
+    /// Parses config text; relative paths are taken from `base_dir`.
+    pub fn from_toml(text: &str, base_dir: &Path) -> Result<PipelineConfig, PipelineError> {
+        let mut cfg: PipelineConfig =
+            toml::from_str(text).map_err(|e| PipelineError::Config(e.to_string()))?;
+        cfg.base_dir = base_dir.to_path_buf();
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks value ranges; the message names the key.
+    pub fn validate(&self) -> Result<(), PipelineError> {
+        let bad = |m: String| Err(PipelineError::Config(m));
+        let g = &self.gates;
+        if !(g.tau.is_finite() && (0.0..=1.0).contains(&g.tau)) {
+            return bad(format!("gates.tau = {} is outside [0, 1]", g.tau));
+        }
+        if g.deadline_ms == 0 {
+            return bad("gates.deadline_ms must be positive".into());
+        }
+        if !(1..=8).contains(&g.frames_in_flight) {
+            return bad(format!("gates.frames_in_flight = {} is outside 1..=8", g.frames_in_flight));
+        }
+        let d = &self.decoder;
+        if d.fast_max_new_tokens == 0 || d.slow_max_new_tokens == 0 {
+            return bad("decoder.fast_max_new_tokens and decoder.slow_max_new_tokens must be positive".into());
+        }
+        let s = &self.supervisor;
+        if s.heartbeat_interval_ms == 0 {
+            return bad("supervisor.heartbeat_interval_ms must be positive".into());
+        }
+        if s.heartbeat_timeout_ms <= s.heartbeat_interval_ms {
+            return bad(format!(
+                "supervisor.heartbeat_timeout_ms ({}) must exceed supervisor.heartbeat_interval_ms ({})",
+                s.heartbeat_timeout_ms, s.heartbeat_interval_ms
+            ));
+        }
+        if s.restart_period_s == 0 {
+            return bad("supervisor.restart_period_s must be positive".into());
+        }
+        if s.backoff_max_ms < s.backoff_initial_ms {
+            return bad("supervisor.backoff_max_ms must be >= supervisor.backoff_initial_ms".into());
+        }
+        if let (Some(lo), Some(hi)) = (self.preprocess.min_pixels, self.preprocess.max_pixels) {
+            if lo > hi {
+                return bad(format!(
+                    "preprocess.min_pixels ({lo}) is larger than preprocess.max_pixels ({hi})"
+                ));
+            }
+        }
+        for (i, f) in self.faults.iter().enumerate() {
+            f.validate().map_err(|m| PipelineError::Config(format!("faults[{i}]: {m}")))?;
+        }
+        Ok(())
+    }
+
+    /// A path of the config, resolved against [`PipelineConfig::base_dir`].
+    pub fn resolve(&self, p: &Path) -> PathBuf {
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            self.base_dir.join(p)
+        }
+    }
+
+    /// The planner folder, resolved.
+    pub fn planner_dir(&self) -> PathBuf {
+        self.resolve(&self.models.planner)
+    }
+
+    /// The Arbiter folder, resolved.
+    pub fn arbiter_dir(&self) -> PathBuf {
+        self.resolve(&self.models.arbiter)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MIN: &str = "[models]\nplanner = \"p\"\narbiter = \"a\"\n";
+
+    #[test]
+    fn defaults_and_relative_paths() {
+        let c = PipelineConfig::from_toml(MIN, Path::new("/etc/dp")).unwrap();
+        assert_eq!(c.gates.tau, 0.70);
+        assert!(c.gates.speculative_fast);
+        assert_eq!(c.planner_dir(), PathBuf::from("/etc/dp/p"));
+        assert!(c.faults.is_empty());
+    }
+
+    #[test]
+    fn bad_values_name_their_key() {
+        let e = PipelineConfig::from_toml(&format!("{MIN}[gates]\ntau = 1.5\n"), Path::new(".")).unwrap_err();
+        assert!(e.to_string().contains("gates.tau"), "{e}");
+        let e = PipelineConfig::from_toml(&format!("{MIN}[gates]\ntua = 0.5\n"), Path::new(".")).unwrap_err();
+        assert!(e.to_string().contains("tua"), "{e}");
+        let e = PipelineConfig::from_toml(
+            &format!("{MIN}[supervisor]\nheartbeat_interval_ms = 500\nheartbeat_timeout_ms = 400\n"),
+            Path::new("."),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("heartbeat_timeout_ms"), "{e}");
+        let e = PipelineConfig::from_toml(
+            &format!("{MIN}[[faults]]\nstage = \"arbiter\"\nkind = \"garbage\"\nframe = 1\n"),
+            Path::new("."),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("faults[0]"), "{e}");
+    }
+}

@@ -1,0 +1,65 @@
+//! One `decisions.jsonl` line (`shared/spec/pipeline.md`, "Input and output"): a superset of
+//! `dualpath eval`'s prediction format. Keys are written in the contract's order; the extra
+//! keys (`action_source`, `rejected_output`, `detail`) come last.
+
+use dualpath_scot::{DecodePath, MetaAction};
+use serde::Serialize;
+
+use crate::gate::{ActionSource, Degraded, ValidationRecord};
+
+/// Milliseconds each stage spent on the frame (`null`: the stage did not run for it).
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct StagesMs {
+    /// Preprocess.
+    pub preprocess: Option<f64>,
+    /// Vision encoder.
+    pub encoder: Option<f64>,
+    /// Arbiter.
+    pub arbiter: Option<f64>,
+    /// Fast decoder.
+    pub fast: Option<f64>,
+    /// Slow decoder.
+    pub slow: Option<f64>,
+    /// Routing + validation gates in the supervisor.
+    pub gate: Option<f64>,
+}
+
+/// The decision for one frame.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Decision {
+    /// Scene id.
+    pub id: String,
+    /// The arbiter's route; `slow` when the arbiter gave none (bad input, arbiter down): an
+    /// unrouted frame is treated as complex.
+    pub route: DecodePath,
+    /// The arbiter's P_complex, when it gave one.
+    pub p_complex: Option<f64>,
+    /// The emitted text (a model answer as is, or the fallback action's line).
+    pub output: String,
+    /// The decided meta-action.
+    pub action: MetaAction,
+    /// The validator's verdict on the checked answer (`null`: nothing was validated, e.g. a
+    /// fast answer, which has no S-CoT).
+    pub validation: Option<ValidationRecord>,
+    /// `null`, or why the action is not a validated model answer.
+    pub degraded: Option<Degraded>,
+    /// Dispatch to decision, milliseconds.
+    pub latency_ms: f64,
+    /// Per-stage times.
+    pub stages_ms: StagesMs,
+    /// Where the action came from (the model, or which fallback).
+    pub action_source: ActionSource,
+    /// The model answer the gates rejected, when one was.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rejected_output: Option<String>,
+    /// Details of a degraded decision (bad-input reason, failing stage's message).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub detail: Option<String>,
+}
+
+impl Decision {
+    /// The JSON line (no trailing newline).
+    pub fn to_json_line(&self) -> String {
+        serde_json::to_string(self).expect("decision serializes")
+    }
+}

@@ -1,0 +1,79 @@
+//! # dualpath-pipeline: the runtime of the dual-process planner
+//!
+//! What `shared/spec/pipeline.md` promises, in the order a frame flows:
+//!
+//! 1. [`scene`]: `scenes.jsonl` lines -> frames (or `bad_input`, or skipped lines).
+//! 2. [`stage`]: the work of each stage (preprocess, encoder, arbiter, decoders), shared by
+//!    both modes.
+//! 3. [`gate`]: the routing gate (tau), the validation gate and the fallback chain.
+//! 4. [`ledger`]: every frame from admission to exactly one decision, in input order, with the
+//!    deadline and stage losses applied.
+//! 5. [`decision`] and [`report`]: `decisions.jsonl` (flushed per frame) and `summary.json`.
+//!
+//! The two runners: [`service`] (one OS process per stage over iceoryx2, started and watched by
+//! [`supervisor`]) and [`monolithic`] (the same stage code in one process: the benchmark
+//! baseline and a debugging aid). [`config`] is the run configuration, [`fault`] the fault
+//! injection.
+//!
+//! ## Not this crate's business
+//!
+//! The S-CoT format and rules (`dualpath-scot`), model maths (`dualpath-qwen3vl`,
+//! `dualpath-arbiter`), the transport's wire format (`dualpath-tensorbus`) and latency
+//! statistics (`dualpath-profile`). It never parses S-CoT text itself.
+
+pub mod config;
+pub mod decision;
+pub mod fault;
+pub mod gate;
+pub mod ledger;
+pub mod monolithic;
+pub mod report;
+pub mod scene;
+pub mod service;
+pub mod signal;
+pub mod stage;
+pub mod supervisor;
+
+pub use config::PipelineConfig;
+pub use decision::Decision;
+pub use report::{RunOptions, RunSummary};
+
+/// What can go wrong in a run (a frame's problems are decisions, not errors).
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    /// A config value or file is wrong.
+    #[error("config: {0}")]
+    Config(String),
+    /// The input folder or an output file cannot be used.
+    #[error("{0}")]
+    Input(String),
+    /// A model could not be loaded or run.
+    #[error("model: {0}")]
+    Model(String),
+    /// A stage's computation failed.
+    #[error("stage: {0}")]
+    Stage(String),
+    /// The transport failed.
+    #[error("transport: {0}")]
+    Bus(#[from] dualpath_tensorbus::BusError),
+    /// An OS call failed.
+    #[error("{what}: {error}")]
+    Os {
+        /// What was attempted.
+        what: String,
+        /// The OS error.
+        error: std::io::Error,
+    },
+}
+
+impl From<dualpath_qwen3vl::Error> for PipelineError {
+    fn from(e: dualpath_qwen3vl::Error) -> Self {
+        PipelineError::Model(e.to_string())
+    }
+}
+
+impl From<candle_core::Error> for PipelineError {
+    fn from(e: candle_core::Error) -> Self {
+        PipelineError::Model(e.to_string())
+    }
+}

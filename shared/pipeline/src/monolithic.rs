@@ -1,0 +1,283 @@
+//! `--monolithic`: every stage's code ([`crate::stage`]) in one process, one frame at a time,
+//! with the same ledger and gates as the supervisor. The baseline of the pipeline benchmark and
+//! a debugging aid. Tensors pass as framework tensors (no shared memory, no copies between
+//! stages). `crash` and `hang` faults need separate processes and are refused here.
+
+use std::time::Instant;
+
+use dualpath_profile::{Profiler, Span};
+use dualpath_qwen3vl::prompts::PromptKind;
+use dualpath_qwen3vl::VisionOutput;
+use dualpath_scot::DecodePath;
+use dualpath_tensorbus::{monotonic_ns, StageId};
+
+use crate::config::PipelineConfig;
+use crate::decision::Decision;
+use crate::fault::{FaultKind, FaultPlan, FaultSpec, GARBAGE_TEXT};
+use crate::gate::{RoutingGate, ValidationGate};
+use crate::ledger::{Answer, FrameLedger};
+use crate::report::{
+    eval_against_labels, DecisionTally, DecisionWriter, RunOptions, RunSummary, SkippedScene,
+};
+use crate::scene::{read_scenes, FrameInput, SceneLine};
+use crate::stage::arbiter::ArbiterStage;
+use crate::stage::decoder::{DecodeResult, Decoder};
+use crate::stage::encoder::Encoder;
+use crate::stage::preprocess::Preprocessor;
+use crate::PipelineError;
+
+/// All five stages, loaded in one process.
+#[derive(Debug)]
+pub struct MonolithicPlanner {
+    preprocess: Preprocessor,
+    encoder: Encoder,
+    arbiter: ArbiterStage,
+    fast: Decoder,
+    slow: Decoder,
+}
+
+impl MonolithicPlanner {
+    /// Loads every stage's model from the config.
+    pub fn load(config: &PipelineConfig) -> Result<MonolithicPlanner, PipelineError> {
+        let encoder = Encoder::load(config)?;
+        let arbiter = ArbiterStage::load(config)?;
+        if arbiter.feature_dim() != encoder.feature_dim() {
+            return Err(PipelineError::Config(format!(
+                "the Arbiter reads maps of width {} but the planner's vision tower writes {}",
+                arbiter.feature_dim(),
+                encoder.feature_dim()
+            )));
+        }
+        Ok(MonolithicPlanner {
+            preprocess: Preprocessor::load(config)?,
+            encoder,
+            arbiter,
+            fast: Decoder::load(config, PromptKind::Fast)?,
+            slow: Decoder::load(config, PromptKind::Slow)?,
+        })
+    }
+}
+
+struct Faults {
+    plans: Vec<FaultPlan>,
+}
+
+impl Faults {
+    fn take(&mut self, stage: StageId, frame_id: u64) -> Option<FaultSpec> {
+        let i = StageId::WORKERS.iter().position(|s| *s == stage)?;
+        self.plans[i].take(frame_id)
+    }
+}
+
+/// Checks that every fault can be injected in one process.
+pub fn check_faults(faults: &[FaultSpec]) -> Result<(), PipelineError> {
+    for f in faults {
+        if matches!(f.kind, FaultKind::Crash | FaultKind::Hang) {
+            return Err(PipelineError::Config(format!(
+                "fault {f}: `{}` needs separate stage processes; drop --monolithic",
+                f.kind.name()
+            )));
+        }
+    }
+    Ok(())
+}
+
+fn slow_fault(f: &Option<FaultSpec>) {
+    if let Some(FaultSpec { kind: FaultKind::Slow, ms: Some(ms), .. }) = f {
+        std::thread::sleep(std::time::Duration::from_millis(*ms));
+    }
+}
+
+/// Runs the replay in one process; `on_decision` sees each decision as it is written.
+pub fn run(
+    config: &PipelineConfig,
+    opts: &RunOptions,
+    on_decision: &mut dyn FnMut(&Decision, usize),
+) -> Result<RunSummary, PipelineError> {
+    let mut faults_all = config.faults.clone();
+    faults_all.extend(opts.faults.iter().cloned());
+    check_faults(&faults_all)?;
+    let scenes = read_scenes(&opts.scenes)?;
+    let planner = MonolithicPlanner::load(config)?;
+    let mut writer = DecisionWriter::create(&opts.out)?;
+    let mut profiler = Profiler::new(opts.trace);
+    let pid = std::process::id();
+    profiler.name_process(pid, "monolithic");
+    let mut ledger = FrameLedger::new(
+        RoutingGate { tau: config.gates.tau },
+        ValidationGate { policy: config.gates.fallback },
+        config.gates.speculative_fast,
+        config.gates.deadline().as_nanos() as u64,
+    );
+    let mut faults =
+        Faults { plans: StageId::WORKERS.iter().map(|s| FaultPlan::for_stage(*s, &faults_all)).collect() };
+    let mut tally = DecisionTally {
+        routing: crate::report::RoutingMix { tau: config.gates.tau, ..Default::default() },
+        ..Default::default()
+    };
+    let mut skipped = Vec::new();
+    let frames = scenes.iter().filter(|l| matches!(l, SceneLine::Frame(_))).count();
+    let started = Instant::now();
+    let mut p = planner;
+    for line in &scenes {
+        let frame = match line {
+            SceneLine::Skipped { line, error } => {
+                tracing::warn!(line, %error, "scenes line skipped");
+                skipped.push(SkippedScene { line: *line, error: error.clone() });
+                continue;
+            }
+            SceneLine::Frame(f) => f,
+        };
+        let fid = frame.frame_id;
+        let admitted = monotonic_ns();
+        ledger.admit(fid, &frame.id, admitted);
+        match &frame.input {
+            Err(reason) => ledger.bad_input(fid, reason),
+            Ok(input) => run_frame(&mut p, &mut ledger, &mut faults, &mut profiler, fid, input, config),
+        }
+        ledger.poll(monotonic_ns());
+        for d in ledger.drain_ready() {
+            profiler.record_frame(fid, &d.id, admitted, monotonic_ns());
+            writer.write(&d)?;
+            tally.add(&d);
+            on_decision(&d, frames);
+        }
+    }
+    let wall_s = started.elapsed().as_secs_f64();
+    if let Some(path) = opts.trace.then(|| opts.out.join("trace.json")) {
+        profiler
+            .write_chrome_trace(&path)
+            .map_err(|error| PipelineError::Os { what: format!("cannot write {}", path.display()), error })?;
+    }
+    let eval = eval_against_labels(&opts.scenes, &tally.predictions)?;
+    Ok(RunSummary {
+        mode: "monolithic".into(),
+        instance: None,
+        frames,
+        decisions: writer.written(),
+        skipped_lines: skipped,
+        routing: tally.routing,
+        degraded: tally.degraded,
+        action_source: tally.action_source,
+        validated: tally.validated,
+        validation_passed: tally.validation_passed,
+        restarts: Default::default(),
+        stages_down: Vec::new(),
+        faults: faults_all.iter().map(|f| f.to_string()).collect(),
+        late_messages: ledger.counts().late_messages,
+        transport: None,
+        wall_s,
+        throughput_fps: writer.written() as f64 / wall_s.max(1e-9),
+        profile: profiler.summary(),
+        eval,
+    })
+}
+
+fn span(profiler: &mut Profiler, ledger: &mut FrameLedger, stage: StageId, fid: u64, id: &str, start: u64) {
+    let end = monotonic_ns();
+    ledger.span(fid, stage, start, end);
+    profiler.record_span(Span {
+        stage: stage.name().to_string(),
+        frame_id: fid,
+        frame: id.to_string(),
+        start_ns: start,
+        end_ns: end,
+        pid: std::process::id(),
+    });
+}
+
+fn run_frame(
+    p: &mut MonolithicPlanner,
+    ledger: &mut FrameLedger,
+    faults: &mut Faults,
+    profiler: &mut Profiler,
+    fid: u64,
+    input: &FrameInput,
+    config: &PipelineConfig,
+) {
+    let id = input.id.as_str();
+    // 1. preprocess
+    let t = monotonic_ns();
+    slow_fault(&faults.take(StageId::Preprocess, fid));
+    let pre = match p.preprocess.run(input) {
+        Ok(pre) => pre,
+        Err(reason) => {
+            ledger.bad_input(fid, &reason);
+            return;
+        }
+    };
+    span(profiler, ledger, StageId::Preprocess, fid, id, t);
+    // 2. encoder
+    let t = monotonic_ns();
+    let fault = faults.take(StageId::Encoder, fid);
+    slow_fault(&fault);
+    let vision = pre
+        .to_tensor(p.encoder.device())
+        .map_err(PipelineError::from)
+        .and_then(|px| p.encoder.run(&px, pre.grid_thw));
+    let mut vision = match vision {
+        Ok(v) => v,
+        Err(e) => return ledger.stage_failed(fid, StageId::Encoder, &e.to_string()),
+    };
+    if matches!(fault, Some(FaultSpec { kind: FaultKind::Corrupt, .. })) {
+        // In one process there is no header to break: corrupt the features instead.
+        vision = nan_features(&vision).unwrap_or(vision);
+    }
+    span(profiler, ledger, StageId::Encoder, fid, id, t);
+    // 3. arbiter
+    let t = monotonic_ns();
+    slow_fault(&faults.take(StageId::Arbiter, fid));
+    let maps = vision.feature_maps().into_iter().cloned().collect::<Vec<_>>();
+    let route = match p.arbiter.score(&maps) {
+        Ok(pc) => ledger.p_complex(fid, pc as f64),
+        Err(e) => {
+            ledger.stage_failed(fid, StageId::Arbiter, &e.to_string());
+            None
+        }
+    };
+    span(profiler, ledger, StageId::Arbiter, fid, id, t);
+    let deadline = ledger.deadline_of(fid).unwrap_or(u64::MAX);
+    // 4. decoders: the fast one speculatively (or when routed fast), the slow one when routed slow.
+    let decoders = [
+        (
+            StageId::FastDecoder,
+            DecodePath::Fast,
+            config.gates.speculative_fast || route == Some(DecodePath::Fast),
+        ),
+        (StageId::SlowDecoder, DecodePath::Slow, route == Some(DecodePath::Slow)),
+    ];
+    for (stage, path, wanted) in decoders {
+        if !wanted {
+            continue;
+        }
+        let t = monotonic_ns();
+        let fault = faults.take(stage, fid);
+        slow_fault(&fault);
+        let decoder = if path == DecodePath::Fast { &mut p.fast } else { &mut p.slow };
+        let garbage = matches!(fault, Some(FaultSpec { kind: FaultKind::Garbage, .. }));
+        let result = if garbage {
+            // The junk replaces the answer; no time is spent decoding it.
+            Ok(DecodeResult { text: GARBAGE_TEXT.to_string(), tokens: 0, cancelled: false })
+        } else {
+            decoder.answer(input, &vision, pre.grid_thw, &mut || monotonic_ns() >= deadline)
+        };
+        span(profiler, ledger, stage, fid, id, t);
+        // A late answer is never used: the deadline is applied before it is recorded.
+        ledger.poll(monotonic_ns());
+        match result {
+            Ok(r) if r.cancelled => {}
+            Ok(r) => ledger.answer(fid, path, Answer { text: Ok(r.text) }),
+            Err(e) => ledger.answer(fid, path, Answer { text: Err(e.to_string()) }),
+        }
+    }
+}
+
+fn nan_features(v: &VisionOutput) -> Result<VisionOutput, PipelineError> {
+    let nan = |t: &candle_core::Tensor| -> Result<candle_core::Tensor, PipelineError> {
+        Ok(t.affine(0.0, f64::NAN)?)
+    };
+    Ok(VisionOutput {
+        embeds: nan(&v.embeds)?,
+        deepstack: v.deepstack.iter().map(nan).collect::<Result<_, _>>()?,
+    })
+}

@@ -1,0 +1,245 @@
+//! Replay input: `scenes.jsonl` (one frame a line, `shared/spec/pipeline.md` "Input and
+//! output") read into [`SceneLine`]s, and the frame line that travels to the stages.
+//!
+//! A line that is not JSON, has no string `id` or repeats an earlier `id` is reported with its
+//! line number and skipped (no decision). A frame whose ego state or command is unusable is
+//! kept and decided `bad_input`. The image itself is checked by the preprocess stage.
+
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+
+use dualpath_qwen3vl::prompts::EgoState;
+use serde::{Deserialize, Serialize};
+
+/// Physical bounds of the ego state; a value outside is `bad_input`.
+pub const SPEED_BOUNDS_MPS: (f64, f64) = (0.0, 70.0);
+/// Longitudinal acceleration bounds, m/s² (a car brakes at about -10 and does not exceed it).
+pub const ACCEL_BOUNDS_MPS2: (f64, f64) = (-20.0, 20.0);
+/// Yaw-rate bounds, rad/s.
+pub const YAW_RATE_BOUNDS_RPS: (f64, f64) = (-3.0, 3.0);
+
+/// The navigation command (NAVSIM's driving command).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Command {
+    /// Go straight.
+    Straight,
+    /// Turn or change left.
+    Left,
+    /// Turn or change right.
+    Right,
+    /// No command.
+    Unknown,
+}
+
+impl Command {
+    /// The spelling in scenes files and prompts.
+    pub fn name(self) -> &'static str {
+        match self {
+            Command::Straight => "straight",
+            Command::Left => "left",
+            Command::Right => "right",
+            Command::Unknown => "unknown",
+        }
+    }
+
+    fn parse(s: &str) -> Option<Command> {
+        Some(match s {
+            "straight" => Command::Straight,
+            "left" => Command::Left,
+            "right" => Command::Right,
+            "unknown" => Command::Unknown,
+            _ => return None,
+        })
+    }
+}
+
+/// A usable frame: what the stages read.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameInput {
+    /// Scene id.
+    pub id: String,
+    /// Image file (absolute, or as given when the scenes folder was relative).
+    pub image: PathBuf,
+    /// Ego state.
+    pub ego: EgoState,
+    /// Navigation command.
+    pub command: Command,
+}
+
+/// One frame of the replay: its pipeline frame id (0-based input order), scene id, line, and
+/// either the usable input or why it is `bad_input`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// Pipeline frame id: the 0-based position among the file's frames.
+    pub frame_id: u64,
+    /// Scene id.
+    pub id: String,
+    /// 1-based line in `scenes.jsonl`.
+    pub line: usize,
+    /// The input, or the `bad_input` reason.
+    pub input: Result<FrameInput, String>,
+}
+
+/// A line of `scenes.jsonl`.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SceneLine {
+    /// A frame (usable or `bad_input`).
+    Frame(Frame),
+    /// A line reported and skipped: no decision.
+    Skipped {
+        /// 1-based line number.
+        line: usize,
+        /// Why.
+        error: String,
+    },
+}
+
+/// Reads `<dir>/scenes.jsonl`. Only a missing or unreadable file is an error; bad lines are
+/// [`SceneLine::Skipped`] and bad frames carry their reason.
+pub fn read_scenes(dir: &Path) -> Result<Vec<SceneLine>, crate::PipelineError> {
+    let path = dir.join("scenes.jsonl");
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| crate::PipelineError::Input(format!("cannot read {}: {e}", path.display())))?;
+    Ok(parse_scenes(&text, dir))
+}
+
+/// Parses scenes text; image paths are resolved against `dir`.
+pub fn parse_scenes(text: &str, dir: &Path) -> Vec<SceneLine> {
+    let mut out = Vec::new();
+    let mut seen = HashSet::new();
+    let mut next_id = 0u64;
+    for (i, raw) in text.lines().enumerate() {
+        let line = i + 1;
+        if raw.trim().is_empty() {
+            continue;
+        }
+        let value: serde_json::Value = match serde_json::from_str(raw) {
+            Ok(v) => v,
+            Err(e) => {
+                out.push(SceneLine::Skipped { line, error: format!("invalid JSON: {e}") });
+                continue;
+            }
+        };
+        let Some(id) = value.get("id").and_then(|v| v.as_str()).filter(|s| !s.is_empty()) else {
+            out.push(SceneLine::Skipped { line, error: "no string `id`".into() });
+            continue;
+        };
+        if !seen.insert(id.to_string()) {
+            out.push(SceneLine::Skipped { line, error: format!("repeated id `{id}`") });
+            continue;
+        }
+        let input = frame_input(&value, id, dir);
+        out.push(SceneLine::Frame(Frame { frame_id: next_id, id: id.to_string(), line, input }));
+        next_id += 1;
+    }
+    out
+}
+
+fn frame_input(v: &serde_json::Value, id: &str, dir: &Path) -> Result<FrameInput, String> {
+    let image = v.get("image").and_then(|i| i.as_str()).ok_or("no string `image`")?;
+    if image.is_empty() {
+        return Err("empty `image`".into());
+    }
+    let ego = v.get("ego").ok_or("no `ego`")?;
+    let num = |key: &str, (lo, hi): (f64, f64)| -> Result<f64, String> {
+        let x = ego.get(key).ok_or_else(|| format!("no `ego.{key}`"))?;
+        let x = x.as_f64().ok_or_else(|| format!("`ego.{key}` is not a number"))?;
+        if !x.is_finite() || x < lo || x > hi {
+            return Err(format!("`ego.{key}` = {x} is outside [{lo}, {hi}]"));
+        }
+        Ok(x)
+    };
+    let ego = EgoState {
+        speed_mps: num("speed_mps", SPEED_BOUNDS_MPS)?,
+        accel_mps2: num("accel_mps2", ACCEL_BOUNDS_MPS2)?,
+        yaw_rate_rps: num("yaw_rate_rps", YAW_RATE_BOUNDS_RPS)?,
+    };
+    let command = v.get("command").and_then(|c| c.as_str()).ok_or("no string `command`")?;
+    let command = Command::parse(command)
+        .ok_or_else(|| format!("`command` = `{command}` is not one of straight, left, right, unknown"))?;
+    Ok(FrameInput { id: id.to_string(), image: dir.join(image), ego, command })
+}
+
+#[derive(Serialize, Deserialize)]
+struct TaskLine {
+    id: String,
+    image: PathBuf,
+    speed_mps: f64,
+    accel_mps2: f64,
+    yaw_rate_rps: f64,
+    command: Command,
+}
+
+impl FrameInput {
+    /// The frame as the one-line JSON the supervisor sends to the stages
+    /// ([`dualpath_tensorbus::FrameTask::line`]): validated values, resolved image path.
+    pub fn to_task_line(&self) -> String {
+        serde_json::to_string(&TaskLine {
+            id: self.id.clone(),
+            image: self.image.clone(),
+            speed_mps: self.ego.speed_mps,
+            accel_mps2: self.ego.accel_mps2,
+            yaw_rate_rps: self.ego.yaw_rate_rps,
+            command: self.command,
+        })
+        .expect("task line serializes")
+    }
+
+    /// Reads [`FrameInput::to_task_line`]'s output.
+    pub fn from_task_line(line: &str) -> Result<FrameInput, String> {
+        let t: TaskLine = serde_json::from_str(line).map_err(|e| format!("bad frame line: {e}"))?;
+        Ok(FrameInput {
+            id: t.id,
+            image: t.image,
+            ego: EgoState { speed_mps: t.speed_mps, accel_mps2: t.accel_mps2, yaw_rate_rps: t.yaw_rate_rps },
+            command: t.command,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lines_are_frames_bad_inputs_or_skipped() {
+        let text = r#"{"id":"a","image":"i/a.png","ego":{"speed_mps":8.2,"accel_mps2":-0.3,"yaw_rate_rps":0.01},"command":"left"}
+not json
+
+{"image":"x.png"}
+{"id":"b","image":"i/b.png","ego":{"speed_mps":80,"accel_mps2":0,"yaw_rate_rps":0},"command":"left"}
+{"id":"c","image":"i/c.png","ego":{"speed_mps":1,"accel_mps2":0,"yaw_rate_rps":0},"command":"north"}
+{"id":"a","image":"i/a.png"}
+{"id":"d","image":"i/d.png","ego":{"speed_mps":1,"accel_mps2":0},"command":"right"}
+"#;
+        let lines = parse_scenes(text, Path::new("/r"));
+        let frames: Vec<_> = lines
+            .iter()
+            .filter_map(|l| match l {
+                SceneLine::Frame(f) => Some(f),
+                _ => None,
+            })
+            .collect();
+        let skipped: Vec<_> = lines
+            .iter()
+            .filter_map(|l| match l {
+                SceneLine::Skipped { line, error } => Some((*line, error.as_str())),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(frames.iter().map(|f| f.frame_id).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
+        let a = frames[0].input.as_ref().unwrap();
+        assert_eq!(a.image, PathBuf::from("/r/i/a.png"));
+        assert_eq!(a.command, Command::Left);
+        assert!(frames[1].input.as_ref().unwrap_err().contains("ego.speed_mps"));
+        assert!(frames[2].input.as_ref().unwrap_err().contains("north"));
+        assert!(frames[3].input.as_ref().unwrap_err().contains("ego.yaw_rate_rps"));
+        assert_eq!(skipped.len(), 3);
+        assert_eq!(skipped[0].0, 2);
+        assert!(skipped[1].1.contains("id"));
+        assert_eq!(skipped[2], (7, "repeated id `a`"));
+        let back = FrameInput::from_task_line(&a.to_task_line()).unwrap();
+        assert_eq!(&back, a);
+    }
+}

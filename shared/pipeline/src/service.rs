@@ -1,0 +1,691 @@
+//! The stage processes: what `dualpath-preprocess`, `dualpath-encoder`, `dualpath-arbiter`,
+//! `dualpath-fast-decoder` and `dualpath-slow-decoder` run ([`run_stage`]).
+//!
+//! Every stage: loads its part of the config and its model, joins the instance's bus, beats
+//! `Starting` then `Ready`, and serves frames until told to stop (SIGTERM, a `Shutdown`
+//! control message, or its parent's death): it finishes the frame in hand, drops its ports and
+//! node, and exits 0. It waits on its inputs' iceoryx2 events (never a sleep loop), beats at
+//! least every `supervisor.heartbeat_interval_ms` (between decode tokens too), and sends one
+//! [`StageReport`] per frame beside its output. Tensors are read in place from the shared
+//! memory sample and written into a loaned sample; the copies candle needs (into and out of
+//! its own storage) are counted and reported.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use candle_core::{Device, Tensor};
+use dualpath_qwen3vl::prompts::PromptKind;
+use dualpath_qwen3vl::VisionOutput;
+use dualpath_tensorbus::{
+    monotonic_ns, wait_any, AnswerRoute, AnswerStatus, Bus, BusOptions, ControlKind, ControlMessage, DType,
+    DecoderAnswer, FrameTask, Heartbeater, InstanceId, MessagePublisher, MessageSubscriber, PComplex,
+    RecvError, ReportStatus, StageId, StageReport, StageState, TensorHeader, TensorPublisher, TensorSample,
+    TensorSpec, TensorSubscriber, Topic,
+};
+
+/// An iceoryx2 event listener of this transport.
+type Listener = dualpath_tensorbus::iceoryx2::port::listener::Listener<
+    dualpath_tensorbus::iceoryx2::prelude::ipc::Service,
+>;
+
+use crate::config::PipelineConfig;
+use crate::fault::{FaultKind, FaultPlan, FaultSpec, GARBAGE_TEXT};
+use crate::scene::FrameInput;
+use crate::signal;
+use crate::stage::arbiter::ArbiterStage;
+use crate::stage::decoder::Decoder;
+use crate::stage::encoder::{Encoder, FEATURE_NAMES};
+use crate::stage::preprocess::Preprocessor;
+use crate::stage::{copy_tensor_into, tensor_from_slice};
+use crate::PipelineError;
+
+/// A stage process's command line: `--config FILE --instance ID [--fault SPEC]...`.
+#[derive(Debug, Clone)]
+pub struct StageArgs {
+    /// The run config.
+    pub config: PathBuf,
+    /// The pipeline instance to join.
+    pub instance: String,
+    /// Faults (in addition to the config's).
+    pub faults: Vec<FaultSpec>,
+}
+
+impl StageArgs {
+    /// Parses the arguments after the program name.
+    pub fn parse(args: impl IntoIterator<Item = String>) -> Result<StageArgs, String> {
+        let mut config = None;
+        let mut instance = None;
+        let mut faults = Vec::new();
+        let mut it = args.into_iter();
+        while let Some(a) = it.next() {
+            let mut value = |name: &str| it.next().ok_or_else(|| format!("{name} needs a value"));
+            match a.as_str() {
+                "--config" => config = Some(PathBuf::from(value("--config")?)),
+                "--instance" => instance = Some(value("--instance")?),
+                "--fault" => faults.push(value("--fault")?.parse::<FaultSpec>()?),
+                other => return Err(format!("unexpected argument `{other}`")),
+            }
+        }
+        Ok(StageArgs {
+            config: config.ok_or("--config FILE is required")?,
+            instance: instance.ok_or("--instance ID is required")?,
+            faults,
+        })
+    }
+
+    /// The usage line of a stage binary.
+    pub fn usage(stage: StageId) -> String {
+        format!(
+            "usage: dualpath-{} --config FILE --instance ID [--fault STAGE:KIND@FRAME[:MS]]...\n\
+             A stage process of the dualpath pipeline, normally started by the supervisor (`dualpath run`).",
+            stage.name()
+        )
+    }
+}
+
+/// Bus options of every process of a run (they must agree: iceoryx2 refuses an event service
+/// opened with another deadline).
+pub fn bus_options(config: &PipelineConfig) -> BusOptions {
+    BusOptions {
+        heartbeat_deadline: Duration::from_millis(config.supervisor.heartbeat_timeout_ms),
+        ..BusOptions::default()
+    }
+}
+
+/// The parts every stage process has: bus, heartbeats, control, reports, faults.
+struct Runtime {
+    stage: StageId,
+    heartbeat: Heartbeater,
+    control: MessageSubscriber<ControlMessage>,
+    reports: MessagePublisher<StageReport>,
+    faults: FaultPlan,
+    interval: Duration,
+    last_beat: Instant,
+    cancelled: BTreeSet<u64>,
+    stopping: bool,
+    parent: i32,
+    // Declared last: ports are dropped before their node.
+    bus: Bus,
+}
+
+impl Runtime {
+    fn new(stage: StageId, config: &PipelineConfig, args: &StageArgs) -> Result<Runtime, PipelineError> {
+        let instance = InstanceId::new(&args.instance)?;
+        let bus = Bus::open(&instance, stage, bus_options(config))?;
+        let heartbeat = Heartbeater::new(&bus)?;
+        let control = MessageSubscriber::new(&bus, Topic::Control)?;
+        let reports = MessagePublisher::new(&bus, Topic::Report(stage))?;
+        let mut specs = config.faults.clone();
+        specs.extend(args.faults.iter().cloned());
+        let rt = Runtime {
+            stage,
+            heartbeat,
+            control,
+            reports,
+            faults: FaultPlan::for_stage(stage, &specs),
+            interval: Duration::from_millis(config.supervisor.heartbeat_interval_ms),
+            last_beat: Instant::now(),
+            cancelled: BTreeSet::new(),
+            stopping: false,
+            // SAFETY: getppid has no preconditions.
+            parent: unsafe { libc::getppid() },
+            bus,
+        };
+        rt.heartbeat.beat(StageState::Starting, None)?;
+        Ok(rt)
+    }
+
+    /// Beats if the interval has passed.
+    fn beat_if_due(&mut self, state: StageState, frame: Option<u64>) {
+        if self.last_beat.elapsed() >= self.interval {
+            self.beat(state, frame);
+        }
+    }
+
+    fn beat(&mut self, state: StageState, frame: Option<u64>) {
+        if let Err(e) = self.heartbeat.beat(state, frame) {
+            tracing::warn!(error = %e, "heartbeat failed");
+        }
+        self.last_beat = Instant::now();
+    }
+
+    /// Reads control messages; returns the frames cancelled by this call.
+    fn poll_control(&mut self) -> Vec<u64> {
+        let mut newly = Vec::new();
+        let _ = self.control.drain_events();
+        loop {
+            match self.control.try_receive() {
+                Ok(Some(m)) if m.is_for(self.stage) => match m.kind() {
+                    Some(ControlKind::Shutdown) => self.stopping = true,
+                    Some(ControlKind::CancelFrame) => {
+                        self.cancelled.insert(m.frame_id);
+                        newly.push(m.frame_id);
+                    }
+                    _ => {}
+                },
+                Ok(Some(_)) => {}
+                Ok(None) => break,
+                Err(RecvError::Rejected(_)) => {}
+                Err(RecvError::Bus(e)) => {
+                    tracing::warn!(error = %e, "control receive failed");
+                    break;
+                }
+            }
+        }
+        // Keep the set small: frames are cancelled in rough order.
+        while self.cancelled.len() > 64 {
+            self.cancelled.pop_first();
+        }
+        newly
+    }
+
+    fn should_stop(&mut self) -> bool {
+        // SAFETY: getppid has no preconditions.
+        let orphaned = unsafe { libc::getppid() } != self.parent;
+        if orphaned && !self.stopping {
+            tracing::warn!("supervisor is gone; stopping");
+        }
+        self.stopping |= signal::stop_requested() || orphaned;
+        self.stopping
+    }
+
+    /// Takes the fault for `frame_id`; `crash` and `hang` act here and never return.
+    fn fault(&mut self, frame_id: u64) -> Option<FaultSpec> {
+        let f = self.faults.take(frame_id)?;
+        match f.kind {
+            FaultKind::Crash => {
+                tracing::error!(frame_id, "fault injection: crash (abort)");
+                std::process::abort();
+            }
+            FaultKind::Hang => {
+                tracing::error!(frame_id, "fault injection: hang (no work, no heartbeats)");
+                loop {
+                    std::thread::park();
+                }
+            }
+            FaultKind::Slow => {
+                let until = Instant::now() + Duration::from_millis(f.ms.unwrap_or(0));
+                while Instant::now() < until {
+                    self.beat_if_due(StageState::Busy, Some(frame_id));
+                    std::thread::sleep((until - Instant::now()).min(self.interval));
+                }
+            }
+            FaultKind::Corrupt | FaultKind::Garbage => {}
+        }
+        Some(f)
+    }
+
+    fn report(&self, r: StageReport) {
+        if let Err(e) = self.reports.send(r) {
+            tracing::warn!(error = %e, "report failed");
+        }
+    }
+
+    fn wait(&self, listeners: &[&Listener]) {
+        let mut all: Vec<_> = listeners.to_vec();
+        all.push(self.control.listener());
+        let left = self.interval.saturating_sub(self.last_beat.elapsed()).max(Duration::from_millis(1));
+        if let Err(e) = wait_any(&all, left) {
+            tracing::warn!(error = %e, "wait failed");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+}
+
+/// Runs `stage` until it is told to stop. Errors before `Ready` (config, model, bus) are
+/// returned (the binary prints them and exits 1); per-frame problems are reports.
+pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> {
+    signal::install_stop_handlers()?;
+    // Die with the supervisor rather than linger as an orphan holding shared memory.
+    // SAFETY: prctl(PR_SET_PDEATHSIG) only sets a flag of this process.
+    unsafe {
+        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+    }
+    let config = PipelineConfig::from_file(&args.config)?;
+    let _span = tracing::info_span!("stage", stage = %stage, pid = std::process::id()).entered();
+    match stage {
+        StageId::Preprocess => preprocess_loop(&config, args),
+        StageId::Encoder => encoder_loop(&config, args),
+        StageId::Arbiter => arbiter_loop(&config, args),
+        StageId::FastDecoder => decoder_loop(&config, args, PromptKind::Fast),
+        StageId::SlowDecoder => decoder_loop(&config, args, PromptKind::Slow),
+        StageId::Supervisor => Err(PipelineError::Config("the supervisor is not a stage".into())),
+    }
+}
+
+fn is_corrupt(f: &Option<FaultSpec>) -> bool {
+    matches!(f, Some(FaultSpec { kind: FaultKind::Corrupt, .. }))
+}
+
+/// Sends a tensor message whose header claims more bytes than its payload holds (`corrupt`).
+fn send_corrupt(publisher: &TensorPublisher, frame_id: u64, stage: StageId) -> Result<(), PipelineError> {
+    let mut s = publisher.loan_raw(256)?;
+    *s.header_mut() = TensorHeader {
+        magic: dualpath_tensorbus::TENSOR_MAGIC,
+        version: dualpath_tensorbus::FORMAT_VERSION,
+        header_size: dualpath_tensorbus::HEADER_SIZE,
+        frame_id,
+        producer_id: publisher.producer_id(),
+        stage: stage.code(),
+        tensor_count: 1,
+        payload_len: 1 << 20,
+        ..TensorHeader::default()
+    };
+    s.send()?;
+    tracing::warn!(frame_id, "fault injection: sent a corrupt header");
+    Ok(())
+}
+
+fn preprocess_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), PipelineError> {
+    let pre = Preprocessor::load(config)?;
+    let mut rt = Runtime::new(StageId::Preprocess, config, args)?;
+    let frames = MessageSubscriber::<FrameTask>::new(&rt.bus, Topic::Frames)?;
+    let pixels = TensorPublisher::new(&rt.bus, Topic::Pixels, 4 << 20)?;
+    rt.beat(StageState::Ready, None);
+    while !rt.should_stop() {
+        rt.poll_control();
+        let _ = frames.drain_events();
+        while let Some(task) = next_message(&frames) {
+            let start = monotonic_ns();
+            let fid = task.frame_id;
+            rt.beat(StageState::Busy, Some(fid));
+            let fault = rt.fault(fid);
+            let _span = tracing::info_span!("preprocess", frame_id = fid).entered();
+            let input = task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line);
+            let result = input.and_then(|i| pre.run(&i));
+            let mut report = match result {
+                Err(reason) => StageReport::new(fid, rt.stage, ReportStatus::BadInput, start, monotonic_ns())
+                    .with_text(&reason),
+                Ok(_) if is_corrupt(&fault) => {
+                    send_corrupt(&pixels, fid, rt.stage)?;
+                    StageReport::new(fid, rt.stage, ReportStatus::Ok, start, monotonic_ns())
+                }
+                Ok(px) => {
+                    let n = px.num_patches();
+                    let specs = [
+                        TensorSpec::new("pixel_values", DType::F32, &[n, px.patch_dim]),
+                        TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]),
+                    ];
+                    let mut s = pixels.loan(fid, &specs)?;
+                    s.set_start_ns(start);
+                    // The processor writes its own buffer; one copy into shared memory.
+                    s.tensor_mut::<f32>(0)?.copy_from_slice(&px.pixel_values);
+                    let g = px.grid_thw;
+                    s.tensor_mut::<i64>(1)?.copy_from_slice(&[g[0] as i64, g[1] as i64, g[2] as i64]);
+                    s.send()?;
+                    let mut r = StageReport::new(fid, rt.stage, ReportStatus::Ok, start, monotonic_ns());
+                    r.bytes_copied = (px.pixel_values.len() * 4) as u64;
+                    r
+                }
+            };
+            report.input_hop_ns = start.saturating_sub(task.issued_ns);
+            rt.report(report);
+            rt.beat(StageState::Ready, Some(fid));
+            if rt.should_stop() {
+                break;
+            }
+        }
+        rt.beat_if_due(StageState::Ready, None);
+        rt.wait(&[frames.listener()]);
+    }
+    rt.beat(StageState::Stopping, None);
+    Ok(())
+}
+
+fn next_message<T: dualpath_tensorbus::FixedMessage>(sub: &MessageSubscriber<T>) -> Option<T> {
+    loop {
+        match sub.try_receive() {
+            Ok(m) => return m,
+            Err(RecvError::Rejected(_)) => continue, // logged by the subscriber
+            Err(RecvError::Bus(e)) => {
+                tracing::warn!(error = %e, "receive failed");
+                return None;
+            }
+        }
+    }
+}
+
+fn next_tensor(sub: &TensorSubscriber) -> Option<TensorSample> {
+    loop {
+        match sub.try_receive() {
+            Ok(m) => return m,
+            Err(RecvError::Rejected(_)) => continue,
+            Err(RecvError::Bus(e)) => {
+                tracing::warn!(error = %e, "receive failed");
+                return None;
+            }
+        }
+    }
+}
+
+fn grid_of(sample: &TensorSample, index: usize) -> Result<[usize; 3], PipelineError> {
+    let g = sample.as_slice::<i64>(index)?;
+    if g.len() != 3 || g.iter().any(|&v| v <= 0) {
+        return Err(PipelineError::Stage(format!("bad image_grid_thw {g:?}")));
+    }
+    Ok([g[0] as usize, g[1] as usize, g[2] as usize])
+}
+
+fn encoder_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), PipelineError> {
+    let enc = Encoder::load(config)?;
+    let mut rt = Runtime::new(StageId::Encoder, config, args)?;
+    let pixels = TensorSubscriber::new(&rt.bus, Topic::Pixels)?;
+    let features = TensorPublisher::new(&rt.bus, Topic::Features, 1 << 20)?;
+    rt.beat(StageState::Ready, None);
+    while !rt.should_stop() {
+        rt.poll_control();
+        let _ = pixels.drain_events();
+        while let Some(sample) = next_tensor(&pixels) {
+            let start = monotonic_ns();
+            let fid = sample.frame_id();
+            rt.beat(StageState::Busy, Some(fid));
+            let fault = rt.fault(fid);
+            let _span = tracing::info_span!("encoder", frame_id = fid).entered();
+            let hop = sample.hop_ns();
+            let result = (|| -> Result<u64, PipelineError> {
+                let view = sample.tensor(0)?;
+                let shape = view.shape();
+                if shape.len() != 2 {
+                    return Err(PipelineError::Stage(format!("pixel_values has shape {shape:?}")));
+                }
+                let grid = grid_of(&sample, 1)?;
+                // One copy out of shared memory into candle's storage.
+                let px = tensor_from_slice(view.as_slice::<f32>()?, shape[0], shape[1], enc.device())?;
+                let mut copied = (shape[0] * shape[1] * 4) as u64;
+                let out = enc.run(&px, grid)?;
+                drop(sample);
+                if is_corrupt(&fault) {
+                    send_corrupt(&features, fid, StageId::Encoder)?;
+                    return Ok(copied);
+                }
+                let (n, d) = out.embeds.dims2()?;
+                let mut specs: Vec<TensorSpec> =
+                    FEATURE_NAMES.iter().map(|name| TensorSpec::new(name, DType::F32, &[n, d])).collect();
+                specs.push(TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]));
+                let mut s = features.loan(fid, &specs)?;
+                s.set_start_ns(start);
+                for (i, t) in out.feature_maps().into_iter().enumerate() {
+                    // One copy out of candle's storage into the loaned sample.
+                    copied += copy_tensor_into(t, s.tensor_mut::<f32>(i)?)? as u64;
+                }
+                s.tensor_mut::<i64>(4)?.copy_from_slice(&[grid[0] as i64, grid[1] as i64, grid[2] as i64]);
+                s.send()?;
+                Ok(copied)
+            })();
+            let mut report = match result {
+                Ok(copied) => {
+                    let mut r = StageReport::new(fid, rt.stage, ReportStatus::Ok, start, monotonic_ns());
+                    r.bytes_copied = copied;
+                    r
+                }
+                Err(e) => StageReport::new(fid, rt.stage, ReportStatus::Failed, start, monotonic_ns())
+                    .with_text(&e.to_string()),
+            };
+            report.input_hop_ns = hop;
+            rt.report(report);
+            rt.beat(StageState::Ready, Some(fid));
+            if rt.should_stop() {
+                break;
+            }
+        }
+        rt.beat_if_due(StageState::Ready, None);
+        rt.wait(&[pixels.listener()]);
+    }
+    rt.beat(StageState::Stopping, None);
+    Ok(())
+}
+
+/// The four maps and the grid of a features sample, copied into candle tensors.
+fn features_of(
+    sample: &TensorSample,
+    device: &Device,
+) -> Result<(VisionOutput, [usize; 3], u64), PipelineError> {
+    let mut maps = Vec::with_capacity(4);
+    let mut copied = 0u64;
+    for i in 0..4 {
+        let v = sample.tensor(i)?;
+        let shape = v.shape();
+        if shape.len() != 2 {
+            return Err(PipelineError::Stage(format!("feature map {i} has shape {shape:?}")));
+        }
+        let data = v.as_slice::<f32>()?;
+        copied += std::mem::size_of_val(data) as u64;
+        maps.push(tensor_from_slice(data, shape[0], shape[1], device)?);
+    }
+    let grid = grid_of(sample, 4)?;
+    let embeds = maps.remove(0);
+    Ok((VisionOutput { embeds, deepstack: maps }, grid, copied))
+}
+
+fn arbiter_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), PipelineError> {
+    let arb = ArbiterStage::load(config)?;
+    let mut rt = Runtime::new(StageId::Arbiter, config, args)?;
+    let features = TensorSubscriber::new(&rt.bus, Topic::Features)?;
+    let scores = MessagePublisher::<PComplex>::new(&rt.bus, Topic::PComplex)?;
+    rt.beat(StageState::Ready, None);
+    while !rt.should_stop() {
+        rt.poll_control();
+        let _ = features.drain_events();
+        while let Some(sample) = next_tensor(&features) {
+            let start = monotonic_ns();
+            let fid = sample.frame_id();
+            rt.beat(StageState::Busy, Some(fid));
+            let fault = rt.fault(fid);
+            let _span = tracing::info_span!("arbiter", frame_id = fid).entered();
+            let hop = sample.hop_ns();
+            let result = features_of(&sample, &Device::Cpu).and_then(|(v, _, copied)| {
+                drop(sample);
+                let maps: Vec<Tensor> = v.feature_maps().into_iter().cloned().collect();
+                Ok((arb.score(&maps)?, copied))
+            });
+            let mut report = match result {
+                Ok((p, copied)) => {
+                    let mut msg = PComplex::new(fid, p, start, monotonic_ns());
+                    if is_corrupt(&fault) {
+                        msg.version = 99;
+                        tracing::warn!(frame_id = fid, "fault injection: corrupt P_complex message");
+                    }
+                    scores.send(msg)?;
+                    let mut r = StageReport::new(fid, rt.stage, ReportStatus::Ok, start, monotonic_ns());
+                    r.bytes_copied = copied;
+                    r
+                }
+                Err(e) => StageReport::new(fid, rt.stage, ReportStatus::Failed, start, monotonic_ns())
+                    .with_text(&e.to_string()),
+            };
+            report.input_hop_ns = hop;
+            rt.report(report);
+            rt.beat(StageState::Ready, Some(fid));
+            if rt.should_stop() {
+                break;
+            }
+        }
+        rt.beat_if_due(StageState::Ready, None);
+        rt.wait(&[features.listener()]);
+    }
+    rt.beat(StageState::Stopping, None);
+    Ok(())
+}
+
+/// What a decoder holds for a frame until it can answer.
+#[derive(Default)]
+struct Pending {
+    input: Option<FrameInput>,
+    features: Option<(VisionOutput, [usize; 3], u64, u64, u64)>, // + bytes copied, hop ns, received ns
+    route: Option<AnswerRoute>,
+}
+
+/// Frames a decoder keeps waiting for their missing parts, at most.
+const MAX_PENDING: usize = 8;
+
+fn decoder_loop(config: &PipelineConfig, args: &StageArgs, kind: PromptKind) -> Result<(), PipelineError> {
+    let (stage, topic, my_route) = match kind {
+        PromptKind::Fast => (StageId::FastDecoder, Topic::FastAnswer, AnswerRoute::Fast),
+        PromptKind::Slow => (StageId::SlowDecoder, Topic::SlowAnswer, AnswerRoute::Slow),
+    };
+    // The fast decoder runs on every frame when speculative; otherwise it waits for its route.
+    let needs_route = !(kind == PromptKind::Fast && config.gates.speculative_fast);
+    let mut dec = Decoder::load(config, kind)?;
+    let mut rt = Runtime::new(stage, config, args)?;
+    let frames = MessageSubscriber::<FrameTask>::new(&rt.bus, Topic::Frames)?;
+    let features = TensorSubscriber::new(&rt.bus, Topic::Features)?;
+    let routes = MessageSubscriber::<ControlMessage>::new(&rt.bus, Topic::Route)?;
+    let answers = MessagePublisher::<DecoderAnswer>::new(&rt.bus, topic)?;
+    let mut pending: BTreeMap<u64, Pending> = BTreeMap::new();
+    rt.beat(StageState::Ready, None);
+    while !rt.should_stop() {
+        for fid in rt.poll_control() {
+            pending.remove(&fid);
+        }
+        let _ = frames.drain_events();
+        while let Some(task) = next_message(&frames) {
+            match task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line) {
+                Ok(input) => pending.entry(task.frame_id).or_default().input = Some(input),
+                Err(e) => tracing::warn!(frame_id = task.frame_id, error = %e, "unusable frame task"),
+            }
+        }
+        let _ = routes.drain_events();
+        while let Some(m) = next_message(&routes) {
+            let route = match m.kind() {
+                Some(ControlKind::RouteSlow) => AnswerRoute::Slow,
+                Some(ControlKind::RouteFast) => AnswerRoute::Fast,
+                _ => continue,
+            };
+            if route == my_route {
+                pending.entry(m.frame_id).or_default().route = Some(route);
+            } else {
+                // Not ours: nothing to do for this frame.
+                pending.remove(&m.frame_id);
+                rt.cancelled.insert(m.frame_id);
+            }
+        }
+        let _ = features.drain_events();
+        while let Some(sample) = next_tensor(&features) {
+            let fid = sample.frame_id();
+            if rt.cancelled.contains(&fid) {
+                continue;
+            }
+            let hop = sample.hop_ns();
+            let received = sample.received_ns();
+            match features_of(&sample, &Device::Cpu) {
+                Ok((v, grid, copied)) => {
+                    pending.entry(fid).or_default().features = Some((v, grid, copied, hop, received))
+                }
+                Err(e) => {
+                    let now = monotonic_ns();
+                    rt.report(
+                        StageReport::new(fid, stage, ReportStatus::Failed, now, now)
+                            .with_text(&e.to_string()),
+                    )
+                }
+            }
+        }
+        while pending.len() > MAX_PENDING {
+            pending.pop_first();
+        }
+        let ready: Vec<u64> = pending
+            .iter()
+            .filter(|(fid, p)| {
+                p.input.is_some()
+                    && p.features.is_some()
+                    && (!needs_route || p.route.is_some())
+                    && !rt.cancelled.contains(fid)
+            })
+            .map(|(fid, _)| *fid)
+            .collect();
+        for fid in ready {
+            let p = pending.remove(&fid).expect("ready entry");
+            let (input, (vision, grid, copied, hop, received)) =
+                (p.input.expect("input"), p.features.expect("features"));
+            let start = received;
+            rt.beat(StageState::Busy, Some(fid));
+            let fault = rt.fault(fid);
+            let _span = tracing::info_span!("decode", kind = ?kind, frame_id = fid).entered();
+            let garbage = matches!(fault, Some(FaultSpec { kind: FaultKind::Garbage, .. }));
+            let result = if garbage {
+                // The junk replaces the answer; no time is spent decoding it.
+                tracing::warn!(frame_id = fid, "fault injection: garbage answer");
+                Ok(crate::stage::decoder::DecodeResult {
+                    text: GARBAGE_TEXT.to_string(),
+                    tokens: 0,
+                    cancelled: false,
+                })
+            } else {
+                let rt_ref = &mut rt;
+                dec.answer(&input, &vision, grid, &mut || {
+                    rt_ref.beat_if_due(StageState::Busy, Some(fid));
+                    rt_ref.poll_control();
+                    // SIGTERM does not cancel: the frame in hand is finished.
+                    rt_ref.cancelled.contains(&fid)
+                })
+            };
+            let end = monotonic_ns();
+            let (status, text, tokens) = match result {
+                Ok(r) if r.cancelled => (AnswerStatus::Cancelled, String::new(), r.tokens),
+                Ok(r) => (AnswerStatus::Ok, r.text, r.tokens),
+                Err(e) => (AnswerStatus::Failed, e.to_string(), 0),
+            };
+            let mut msg = DecoderAnswer::new(fid, my_route, status, &text, tokens as u32, start, end);
+            if is_corrupt(&fault) {
+                msg.version = 99;
+                tracing::warn!(frame_id = fid, "fault injection: corrupt answer message");
+            }
+            answers.send(msg)?;
+            let rs = match status {
+                AnswerStatus::Ok => ReportStatus::Ok,
+                AnswerStatus::Failed => ReportStatus::Failed,
+                AnswerStatus::Cancelled => ReportStatus::Cancelled,
+            };
+            let mut r = StageReport::new(fid, stage, rs, start, end);
+            r.bytes_copied = copied;
+            r.input_hop_ns = hop;
+            rt.report(r);
+            rt.beat(StageState::Ready, Some(fid));
+            if rt.should_stop() {
+                break;
+            }
+        }
+        rt.beat_if_due(StageState::Ready, None);
+        rt.wait(&[frames.listener(), features.listener(), routes.listener()]);
+    }
+    rt.beat(StageState::Stopping, None);
+    Ok(())
+}
+
+/// The `main` of a stage binary: logs to stderr (`RUST_LOG`, default `info`), parses
+/// [`StageArgs`], runs [`run_stage`]; exit 0 on a requested stop, 1 on an error before or while
+/// serving (printed), 2 on bad arguments.
+pub fn stage_main(stage: StageId) -> std::process::ExitCode {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(ansi)
+        .with_writer(std::io::stderr)
+        .try_init();
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.iter().any(|a| a == "--help" || a == "-h") {
+        println!("{}", StageArgs::usage(stage));
+        return std::process::ExitCode::SUCCESS;
+    }
+    let args = match StageArgs::parse(args) {
+        Ok(a) => a,
+        Err(e) => {
+            eprintln!("dualpath-{}: {e}\n{}", stage.name(), StageArgs::usage(stage));
+            return std::process::ExitCode::from(2);
+        }
+    };
+    match run_stage(stage, &args) {
+        Ok(()) => {
+            tracing::info!("stopped");
+            std::process::ExitCode::SUCCESS
+        }
+        Err(e) => {
+            tracing::error!(error = %e, "stage failed");
+            eprintln!("dualpath-{}: error: {e}", stage.name());
+            std::process::ExitCode::from(1)
+        }
+    }
+}

@@ -1,0 +1,48 @@
+//! Stage 3: the M feature maps -> P_complex, by the Arbiter (`dualpath_arbiter`), before any
+//! text is decoded.
+
+use candle_core::{Device, Tensor};
+use dualpath_arbiter::{Arbiter, FeatureMaps};
+
+use crate::config::PipelineConfig;
+use crate::PipelineError;
+
+/// The arbiter stage.
+#[derive(Debug)]
+pub struct ArbiterStage {
+    net: Arbiter,
+}
+
+impl ArbiterStage {
+    /// Loads the Arbiter folder of the config.
+    pub fn load(config: &PipelineConfig) -> Result<ArbiterStage, PipelineError> {
+        let dir = config.arbiter_dir();
+        let net = Arbiter::load(&dir, &Device::Cpu).map_err(|e| {
+            PipelineError::Model(format!("cannot load the Arbiter from {}: {e}", dir.display()))
+        })?;
+        Ok(ArbiterStage { net })
+    }
+
+    /// Width of the maps it reads.
+    pub fn feature_dim(&self) -> usize {
+        self.net.config().feature_dim
+    }
+
+    /// P_complex of one frame's maps (embeddings, then the DeepStack levels). Non-finite maps
+    /// or a non-finite score are errors: a NaN must never be routed.
+    pub fn score(&self, maps: &[Tensor]) -> Result<f32, PipelineError> {
+        for (i, m) in maps.iter().enumerate() {
+            let s = m.sum_all()?.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()?;
+            if !s.is_finite() {
+                return Err(PipelineError::Stage(format!("feature map {i} has non-finite values")));
+            }
+        }
+        let frame = FeatureMaps::new(maps.to_vec())
+            .map_err(|e| PipelineError::Model(format!("Arbiter input: {e}")))?;
+        let p = self.net.score(&frame).map_err(|e| PipelineError::Model(format!("Arbiter: {e}")))?;
+        if !(0.0..=1.0).contains(&p) {
+            return Err(PipelineError::Stage(format!("Arbiter returned P_complex {p}, outside [0, 1]")));
+        }
+        Ok(p)
+    }
+}

@@ -1,0 +1,51 @@
+//! Stage 2: pixel patches -> the M = 4 feature maps (final visual embeddings + the three
+//! DeepStack levels), each `[N, d_model]`, by the planner's Qwen3-VL vision tower.
+
+use candle_core::{Device, Tensor};
+use dualpath_qwen3vl::{Checkpoint, VisionModel, VisionOutput};
+
+use crate::config::PipelineConfig;
+use crate::PipelineError;
+
+/// Names of the four maps in a features message, in order (the Arbiter's `feature_names`).
+pub const FEATURE_NAMES: [&str; 4] = ["embeds", "deepstack_0", "deepstack_1", "deepstack_2"];
+
+/// The encoder stage.
+#[derive(Debug)]
+pub struct Encoder {
+    vision: VisionModel,
+    device: Device,
+}
+
+impl Encoder {
+    /// Loads the planner's vision tower (f32 on CPU).
+    pub fn load(config: &PipelineConfig) -> Result<Encoder, PipelineError> {
+        let device = Device::Cpu;
+        let dir = config.planner_dir();
+        let ck = Checkpoint::load(&dir, &device, candle_core::DType::F32)?;
+        let vision = VisionModel::load(&ck.weights, &ck.config.vision_config, &device)?;
+        Ok(Encoder { vision, device })
+    }
+
+    /// Width of each feature map.
+    pub fn feature_dim(&self) -> usize {
+        self.vision.config().out_hidden_size
+    }
+
+    /// Encodes `[N, patch_dim]` pixel patches of one image with grid `(t, h, w)`.
+    pub fn run(&self, pixels: &Tensor, grid: [usize; 3]) -> Result<VisionOutput, PipelineError> {
+        let out = self.vision.forward(pixels, &[grid])?;
+        if out.deepstack.len() != 3 {
+            return Err(PipelineError::Stage(format!(
+                "vision tower returned {} DeepStack levels, the pipeline carries 3",
+                out.deepstack.len()
+            )));
+        }
+        Ok(out)
+    }
+
+    /// The device tensors live on.
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+}

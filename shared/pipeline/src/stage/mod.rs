@@ -1,0 +1,57 @@
+//! The work of each stage, in pipeline order, independent of how frames arrive: the stage
+//! processes (`crate::service`) and the monolithic runner (`crate::monolithic`) call the same
+//! code, so both modes compute the same thing.
+//!
+//! 1. [`preprocess`]: image file -> pixel patches + grid (Qwen3-VL's processor).
+//! 2. [`encoder`]: pixel patches -> the M = 4 feature maps (Qwen3-VL vision tower).
+//! 3. [`arbiter`]: feature maps -> P_complex.
+//! 4. [`decoder`]: feature maps + prompt -> answer text (fast: one action line; slow: S-CoT).
+
+pub mod arbiter;
+pub mod decoder;
+pub mod encoder;
+pub mod preprocess;
+
+use candle_core::{Device, Tensor};
+
+use crate::PipelineError;
+
+/// Copies a tensor's f32 values into `dst` (one copy: the tensor's own storage to `dst`),
+/// returning the bytes copied. `dst` must hold exactly the tensor's element count.
+pub fn copy_tensor_into(t: &Tensor, dst: &mut [f32]) -> Result<usize, PipelineError> {
+    let t = t.to_dtype(candle_core::DType::F32)?.contiguous()?;
+    if t.elem_count() != dst.len() {
+        return Err(PipelineError::Stage(format!(
+            "tensor of {} values into a buffer of {}",
+            t.elem_count(),
+            dst.len()
+        )));
+    }
+    let (storage, layout) = t.storage_and_layout();
+    match &*storage {
+        candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)) => {
+            let start = layout.start_offset();
+            dst.copy_from_slice(&v[start..start + dst.len()]);
+        }
+        _ => {
+            drop(storage);
+            let v = t.flatten_all()?.to_vec1::<f32>()?;
+            dst.copy_from_slice(&v);
+        }
+    }
+    Ok(std::mem::size_of_val(dst))
+}
+
+/// A `[rows, cols]` tensor from values in shared memory (one copy into the framework's
+/// storage, which candle needs).
+pub fn tensor_from_slice(
+    v: &[f32],
+    rows: usize,
+    cols: usize,
+    device: &Device,
+) -> Result<Tensor, PipelineError> {
+    if v.len() != rows * cols {
+        return Err(PipelineError::Stage(format!("{} values for a [{rows}, {cols}] tensor", v.len())));
+    }
+    Ok(Tensor::from_slice(v, (rows, cols), device)?)
+}

@@ -1,0 +1,683 @@
+//! The supervisor: starts the five stage processes, watches them, restarts them, applies the
+//! gates and writes exactly one decision per frame, in input order.
+//!
+//! Supervision follows OTP's one_for_one strategy with AUTOSAR PHM's alive supervision:
+//!
+//! * A stage is **dead** when `waitpid` reaps it (crash, abort, exit) and **hung** when its
+//!   heartbeats stop for `heartbeat_timeout_ms` after it was ready; a hung stage is
+//!   SIGKILLed and reaped. Either way the frames it held lose it (the ledger decides them
+//!   `stage_down:<stage>`), dead iceoryx2 nodes are cleaned, and a restart is scheduled after
+//!   a backoff (`backoff_initial_ms`, doubling, at most `backoff_max_ms`).
+//! * At most `restart_intensity` restarts per stage within `restart_period_s`; past the bound
+//!   the stage stays down and every frame that needs it is decided `stage_down:<stage>`.
+//! * While a stage is starting or restarting no new frame is dispatched (frames in flight
+//!   are decided as the ledger says); the run never stops because a stage failed.
+//!
+//! Waiting is on the iceoryx2 events of every answer, report and heartbeat topic, bounded by
+//! the next frame deadline, the next heartbeat deadline, the next restart and a 25 ms child
+//! reaping tick.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use dualpath_profile::{Profiler, Span};
+use dualpath_scot::DecodePath;
+use dualpath_tensorbus::{
+    monotonic_ns, purge_instance, wait_any, AnswerRoute, AnswerStatus, Bus, ControlKind, ControlMessage,
+    DecoderAnswer, FrameTask, HealthEvent, HealthMonitor, InstanceId, MessagePublisher, MessageSubscriber,
+    PComplex, RecvError, ReportStatus, StageId, StageReport, StageState, Topic,
+};
+
+use crate::config::PipelineConfig;
+use crate::decision::Decision;
+use crate::fault::FaultSpec;
+use crate::gate::{RoutingGate, ValidationGate};
+use crate::ledger::{Answer, FrameLedger};
+use crate::report::{
+    eval_against_labels, DecisionTally, DecisionWriter, RoutingMix, RunOptions, RunSummary, SkippedScene,
+    TransportSummary,
+};
+use crate::scene::{read_scenes, Frame, SceneLine};
+use crate::service::bus_options;
+use crate::signal;
+use crate::PipelineError;
+
+/// How often children are reaped when nothing else wakes the supervisor.
+const REAP_TICK: Duration = Duration::from_millis(25);
+
+/// The binary of a stage: `dualpath-<stage>`.
+pub fn stage_binary(bin_dir: &Path, stage: StageId) -> PathBuf {
+    bin_dir.join(format!("dualpath-{}", stage.name()))
+}
+
+/// The folder of the stage binaries: `supervisor.bin_dir`, else the running executable's.
+pub fn bin_dir(config: &PipelineConfig) -> Result<PathBuf, PipelineError> {
+    if let Some(d) = &config.supervisor.bin_dir {
+        return Ok(config.resolve(d));
+    }
+    let exe = std::env::current_exe()
+        .map_err(|error| PipelineError::Os { what: "cannot locate the running executable".into(), error })?;
+    Ok(exe.parent().map(Path::to_path_buf).unwrap_or_default())
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Health {
+    /// Spawned, loading; not yet ready.
+    Starting { since: Instant },
+    /// Ready (heartbeating).
+    Up,
+    /// Dead or killed; to be restarted at `at`.
+    Restarting { at: Instant },
+    /// Past the restart bound.
+    Down,
+}
+
+struct StageProc {
+    stage: StageId,
+    child: Option<Child>,
+    health: Health,
+    /// Restart times within the window.
+    restarts: VecDeque<Instant>,
+    total_restarts: u32,
+    incarnation: u32,
+}
+
+/// The supervisor of one run.
+struct Supervisor<'a> {
+    config: &'a PipelineConfig,
+    config_path: PathBuf,
+    instance: InstanceId,
+    bin_dir: PathBuf,
+    logs: Option<PathBuf>,
+    faults: Vec<FaultSpec>,
+    procs: Vec<StageProc>,
+    profiler: Profiler,
+    copied: BTreeMap<StageId, (u64, u64)>,
+    rejected: u64,
+}
+
+/// The ports the supervisor owns (dropped before its bus).
+struct Ports {
+    frames: MessagePublisher<FrameTask>,
+    routes: MessagePublisher<ControlMessage>,
+    control: MessagePublisher<ControlMessage>,
+    p_complex: MessageSubscriber<PComplex>,
+    fast: MessageSubscriber<DecoderAnswer>,
+    slow: MessageSubscriber<DecoderAnswer>,
+    reports: Vec<MessageSubscriber<StageReport>>,
+    health: HealthMonitor,
+}
+
+impl Ports {
+    fn open(bus: &Bus) -> Result<Ports, PipelineError> {
+        Ok(Ports {
+            frames: MessagePublisher::new(bus, Topic::Frames)?,
+            routes: MessagePublisher::new(bus, Topic::Route)?,
+            control: MessagePublisher::new(bus, Topic::Control)?,
+            p_complex: MessageSubscriber::new(bus, Topic::PComplex)?,
+            fast: MessageSubscriber::new(bus, Topic::FastAnswer)?,
+            slow: MessageSubscriber::new(bus, Topic::SlowAnswer)?,
+            reports: StageId::WORKERS
+                .iter()
+                .map(|s| MessageSubscriber::new(bus, Topic::Report(*s)))
+                .collect::<Result<_, _>>()?,
+            health: HealthMonitor::new(bus, &StageId::WORKERS)?,
+        })
+    }
+}
+
+/// Runs the replay through the stage processes. `config_path` is handed to the stages;
+/// `on_decision` sees each decision as it is written, with the frame total.
+pub fn run(
+    config: &PipelineConfig,
+    config_path: &Path,
+    opts: &RunOptions,
+    on_decision: &mut dyn FnMut(&Decision, usize),
+) -> Result<RunSummary, PipelineError> {
+    signal::install_stop_handlers()?;
+    let scenes = read_scenes(&opts.scenes)?;
+    let bin_dir = bin_dir(config)?;
+    for stage in StageId::WORKERS {
+        let bin = stage_binary(&bin_dir, stage);
+        if !bin.is_file() {
+            return Err(PipelineError::Input(format!(
+                "stage binary {} is missing: build the stages with `cargo build --release` (or set supervisor.bin_dir)",
+                bin.display()
+            )));
+        }
+    }
+    let mut writer = DecisionWriter::create(&opts.out)?;
+    let logs = config.supervisor.stage_logs.then(|| opts.out.join("logs"));
+    if let Some(l) = &logs {
+        std::fs::create_dir_all(l)
+            .map_err(|error| PipelineError::Os { what: format!("cannot create {}", l.display()), error })?;
+    }
+    let instance = InstanceId::unique("run");
+    let options = bus_options(config);
+    let mut faults = config.faults.clone();
+    faults.extend(opts.faults.iter().cloned());
+    let mut sup = Supervisor {
+        config,
+        config_path: std::path::absolute(config_path).unwrap_or_else(|_| config_path.to_path_buf()),
+        instance: instance.clone(),
+        bin_dir,
+        logs,
+        faults,
+        procs: StageId::WORKERS
+            .iter()
+            .map(|&stage| StageProc {
+                stage,
+                child: None,
+                health: Health::Down,
+                restarts: VecDeque::new(),
+                total_restarts: 0,
+                incarnation: 0,
+            })
+            .collect(),
+        profiler: Profiler::new(opts.trace),
+        copied: BTreeMap::new(),
+        rejected: 0,
+    };
+    sup.profiler.name_process(std::process::id(), "supervisor");
+    let result = {
+        let bus = Bus::open(&instance, StageId::Supervisor, options.clone())?;
+        let mut ports = Ports::open(&bus)?;
+        let outcome = sup.serve(&mut ports, &scenes, &mut writer, on_decision);
+        sup.shutdown(&bus, &ports);
+        // Ports before their node.
+        drop(ports);
+        outcome
+    };
+    // Every node of the instance is gone: remove whatever file is left.
+    if let Err(e) = purge_instance(&instance, &options) {
+        tracing::warn!(error = %e, "could not purge the instance's files");
+    }
+    let (tally, skipped, wall_s, late) = result?;
+    if let Some(path) = opts.trace.then(|| opts.out.join("trace.json")) {
+        sup.profiler
+            .write_chrome_trace(&path)
+            .map_err(|error| PipelineError::Os { what: format!("cannot write {}", path.display()), error })?;
+    }
+    let eval = eval_against_labels(&opts.scenes, &tally.predictions)?;
+    let frames = scenes.iter().filter(|l| matches!(l, SceneLine::Frame(_))).count();
+    let decisions = writer.written();
+    Ok(RunSummary {
+        mode: "pipeline".into(),
+        instance: Some(instance.to_string()),
+        frames,
+        decisions,
+        skipped_lines: skipped,
+        routing: tally.routing,
+        degraded: tally.degraded,
+        action_source: tally.action_source,
+        validated: tally.validated,
+        validation_passed: tally.validation_passed,
+        restarts: sup.procs.iter().map(|p| (p.stage.name().to_string(), p.total_restarts)).collect(),
+        stages_down: sup
+            .procs
+            .iter()
+            .filter(|p| p.health == Health::Down)
+            .map(|p| p.stage.name().to_string())
+            .collect(),
+        faults: sup.faults.iter().map(|f| f.to_string()).collect(),
+        late_messages: late,
+        transport: Some(TransportSummary {
+            bytes_copied_per_frame: sup
+                .copied
+                .iter()
+                .map(|(s, (bytes, n))| (s.name().to_string(), *bytes as f64 / (*n).max(1) as f64))
+                .collect(),
+            rejected_messages: sup.rejected,
+        }),
+        wall_s,
+        throughput_fps: decisions as f64 / wall_s.max(1e-9),
+        profile: sup.profiler.summary(),
+        eval,
+    })
+}
+
+type Served = (DecisionTally, Vec<SkippedScene>, f64, u64);
+
+fn hop_name(stage: StageId) -> &'static str {
+    match stage {
+        StageId::Preprocess => "supervisor->preprocess",
+        StageId::Encoder => "preprocess->encoder",
+        StageId::Arbiter => "encoder->arbiter",
+        StageId::FastDecoder => "encoder->fast-decoder",
+        StageId::SlowDecoder => "encoder->slow-decoder",
+        StageId::Supervisor => "supervisor",
+    }
+}
+
+fn ms(d: Duration) -> u64 {
+    d.as_millis() as u64
+}
+
+impl Supervisor<'_> {
+    fn proc_mut(&mut self, stage: StageId) -> &mut StageProc {
+        self.procs.iter_mut().find(|p| p.stage == stage).expect("worker stage")
+    }
+
+    fn spawn(&mut self, stage: StageId) -> Result<(), PipelineError> {
+        let bin = stage_binary(&self.bin_dir, stage);
+        let incarnation = self.proc_mut(stage).incarnation;
+        let mut cmd = Command::new(&bin);
+        cmd.arg("--config").arg(&self.config_path).arg("--instance").arg(self.instance.as_str());
+        for f in self.faults.iter().filter(|f| f.stage == stage) {
+            cmd.arg("--fault").arg(f.to_string());
+        }
+        cmd.stdin(Stdio::null()).stdout(Stdio::null());
+        // Own process group: a terminal's Ctrl-C reaches the supervisor alone, which then stops
+        // the stages in order.
+        std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
+        if let Some(dir) = &self.logs {
+            let path = dir.join(format!("{}.{incarnation}.log", stage.name()));
+            let file = File::create(&path).map_err(|error| PipelineError::Os {
+                what: format!("cannot create {}", path.display()),
+                error,
+            })?;
+            cmd.stderr(file);
+        }
+        let child = cmd
+            .spawn()
+            .map_err(|error| PipelineError::Os { what: format!("cannot start {}", bin.display()), error })?;
+        let pid = child.id();
+        tracing::info!(stage = %stage, pid, incarnation, "stage started");
+        self.profiler.name_process(pid, &format!("{} #{incarnation}", stage.name()));
+        let p = self.proc_mut(stage);
+        p.child = Some(child);
+        p.health = Health::Starting { since: Instant::now() };
+        p.incarnation += 1;
+        Ok(())
+    }
+
+    /// Where to find a stage's log, for error messages.
+    fn log_hint(&self, stage: StageId, incarnation: u32) -> String {
+        match &self.logs {
+            Some(d) => {
+                let path = d.join(format!("{}.{incarnation}.log", stage.name()));
+                let tail = std::fs::read_to_string(&path)
+                    .ok()
+                    .and_then(|t| t.lines().rev().find(|l| !l.trim().is_empty()).map(str::to_string))
+                    .unwrap_or_default();
+                format!("; see {} ({tail})", path.display())
+            }
+            None => String::new(),
+        }
+    }
+
+    /// Starts every stage and waits until all are ready. A stage that exits or does not get
+    /// ready in `startup_timeout_ms` fails the run (a config or model problem).
+    fn start_all(&mut self, ports: &mut Ports) -> Result<(), PipelineError> {
+        for stage in StageId::WORKERS {
+            self.spawn(stage)?;
+            ports.health.reset(stage);
+        }
+        let timeout = Duration::from_millis(self.config.supervisor.startup_timeout_ms);
+        let started = Instant::now();
+        loop {
+            for ev in ports.health.poll()? {
+                if let HealthEvent::Beat(hb) = ev {
+                    self.on_beat(hb.stage(), hb.state());
+                }
+            }
+            for i in 0..self.procs.len() {
+                let stage = self.procs[i].stage;
+                let inc = self.procs[i].incarnation.saturating_sub(1);
+                if let Some(child) = self.procs[i].child.as_mut() {
+                    if let Ok(Some(status)) = child.try_wait() {
+                        let hint = self.log_hint(stage, inc);
+                        return Err(PipelineError::Stage(format!(
+                            "stage {stage} exited during startup ({status}){hint}"
+                        )));
+                    }
+                }
+            }
+            if self.procs.iter().all(|p| p.health == Health::Up) {
+                return Ok(());
+            }
+            if signal::stop_requested() {
+                return Err(PipelineError::Stage("stopped by a signal during startup".into()));
+            }
+            if started.elapsed() > timeout {
+                let slow: Vec<_> =
+                    self.procs.iter().filter(|p| p.health != Health::Up).map(|p| p.stage.name()).collect();
+                return Err(PipelineError::Stage(format!(
+                    "stages not ready after {} ms: {}",
+                    ms(timeout),
+                    slow.join(", ")
+                )));
+            }
+            let listeners: Vec<_> = ports.health.listeners().map(|(_, l)| l).collect();
+            wait_any(&listeners, REAP_TICK)?;
+        }
+    }
+
+    fn on_beat(&mut self, stage: Option<StageId>, state: Option<StageState>) {
+        let (Some(stage), Some(state)) = (stage, state) else { return };
+        if stage == StageId::Supervisor {
+            return;
+        }
+        let p = self.proc_mut(stage);
+        if matches!(p.health, Health::Starting { .. })
+            && matches!(state, StageState::Ready | StageState::Busy)
+        {
+            p.health = Health::Up;
+            tracing::info!(stage = %stage, "stage ready");
+        }
+    }
+
+    /// A stage died or was killed: the ledger loses it, its node is cleaned, and a restart is
+    /// scheduled (or it stays down past the bound).
+    fn on_death(&mut self, stage: StageId, why: &str, ledger: &mut FrameLedger, ports: &mut Ports) {
+        ledger.stage_lost(stage, why);
+        let pid = self.proc_mut(stage).child.as_ref().map(|c| c.id()).unwrap_or(0);
+        self.profiler.instant(
+            &format!("{why} {stage}"),
+            pid,
+            monotonic_ns(),
+            serde_json::json!({ "stage": stage.name() }),
+        );
+        if let Err(e) = ports.health.cleanup_dead_nodes() {
+            tracing::warn!(error = %e, "dead-node cleanup failed");
+        }
+        let s = &self.config.supervisor;
+        let period = Duration::from_secs(s.restart_period_s);
+        let now = Instant::now();
+        let p = self.proc_mut(stage);
+        p.child = None;
+        while p.restarts.front().is_some_and(|t| now.duration_since(*t) > period) {
+            p.restarts.pop_front();
+        }
+        if p.restarts.len() as u32 >= s.restart_intensity {
+            p.health = Health::Down;
+            tracing::error!(stage = %stage, restarts = p.restarts.len(), period_s = s.restart_period_s, "restart bound reached; stage stays down");
+            ledger.set_down(stage, true);
+            return;
+        }
+        let backoff =
+            s.backoff_initial_ms.saturating_mul(1 << p.restarts.len().min(16)).min(s.backoff_max_ms);
+        p.restarts.push_back(now);
+        p.total_restarts += 1;
+        p.health = Health::Restarting { at: now + Duration::from_millis(backoff) };
+        tracing::warn!(stage = %stage, why, backoff_ms = backoff, "stage lost; restart scheduled");
+    }
+
+    fn kill(&mut self, stage: StageId) {
+        if let Some(child) = self.proc_mut(stage).child.as_mut() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+
+    /// Reaps exited children and restarts those whose backoff has passed.
+    fn supervise(&mut self, ledger: &mut FrameLedger, ports: &mut Ports) -> Result<(), PipelineError> {
+        for i in 0..self.procs.len() {
+            let stage = self.procs[i].stage;
+            let exited = match self.procs[i].child.as_mut() {
+                Some(c) => c.try_wait().ok().flatten(),
+                None => None,
+            };
+            if let Some(status) = exited {
+                tracing::error!(stage = %stage, %status, "stage exited");
+                self.on_death(stage, &format!("exited ({status})"), ledger, ports);
+            }
+            let timeout = Duration::from_millis(self.config.supervisor.startup_timeout_ms);
+            match self.procs[i].health {
+                Health::Restarting { at } if Instant::now() >= at => {
+                    // Reaped and cleaned: the new node can take the old one's place.
+                    ports.health.reset(stage);
+                    self.spawn(stage)?;
+                    ledger.set_down(stage, false);
+                }
+                Health::Starting { since } if since.elapsed() > timeout => {
+                    tracing::error!(stage = %stage, "stage not ready in time; killing it");
+                    self.kill(stage);
+                    self.on_death(stage, "not ready in time, killed", ledger, ports);
+                }
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+
+    fn all_up_or_down(&self) -> bool {
+        self.procs.iter().all(|p| matches!(p.health, Health::Up | Health::Down))
+    }
+
+    fn next_wake(&self, ledger: &FrameLedger, ports: &Ports) -> Duration {
+        let mut t = REAP_TICK;
+        if let Some(d) = ledger.next_deadline() {
+            t = t.min(Duration::from_nanos(d.saturating_sub(monotonic_ns())));
+        }
+        if let Some(h) = ports.health.time_to_next_deadline() {
+            t = t.min(h + Duration::from_millis(1));
+        }
+        t.max(Duration::from_micros(200))
+    }
+
+    fn serve(
+        &mut self,
+        ports: &mut Ports,
+        scenes: &[SceneLine],
+        writer: &mut DecisionWriter,
+        on_decision: &mut dyn FnMut(&Decision, usize),
+    ) -> Result<Served, PipelineError> {
+        self.start_all(ports)?;
+        let g = &self.config.gates;
+        let mut ledger = FrameLedger::new(
+            RoutingGate { tau: g.tau },
+            ValidationGate { policy: g.fallback },
+            g.speculative_fast,
+            g.deadline().as_nanos() as u64,
+        );
+        let mut tally =
+            DecisionTally { routing: RoutingMix { tau: g.tau, ..Default::default() }, ..Default::default() };
+        let mut skipped = Vec::new();
+        let mut queue: VecDeque<&Frame> = VecDeque::new();
+        for l in scenes {
+            match l {
+                SceneLine::Frame(f) => queue.push_back(f),
+                SceneLine::Skipped { line, error } => {
+                    tracing::warn!(line, %error, "scenes line skipped");
+                    skipped.push(SkippedScene { line: *line, error: error.clone() });
+                }
+            }
+        }
+        let total = queue.len();
+        let mut admitted: BTreeMap<u64, u64> = BTreeMap::new();
+        let started = Instant::now();
+        loop {
+            if signal::stop_requested() {
+                tracing::warn!(signal = signal::stop_signal(), "stop requested; ending the run");
+                break;
+            }
+            // Dispatch while there is room and no stage is (re)starting.
+            while ledger.open_frames() < g.frames_in_flight && self.all_up_or_down() {
+                let Some(frame) = queue.pop_front() else { break };
+                let now = monotonic_ns();
+                ledger.admit(frame.frame_id, &frame.id, now);
+                admitted.insert(frame.frame_id, now);
+                match &frame.input {
+                    Err(reason) => ledger.bad_input(frame.frame_id, reason),
+                    Ok(input) => {
+                        let deadline = ledger.deadline_of(frame.frame_id).unwrap_or(u64::MAX);
+                        match FrameTask::new(frame.frame_id, now, deadline, &input.to_task_line()) {
+                            Some(task) => {
+                                ports.frames.send(task)?;
+                            }
+                            None => ledger.bad_input(
+                                frame.frame_id,
+                                "frame line longer than the transport's 2048 bytes",
+                            ),
+                        }
+                    }
+                }
+            }
+            {
+                let mut listeners =
+                    vec![ports.p_complex.listener(), ports.fast.listener(), ports.slow.listener()];
+                listeners.extend(ports.reports.iter().map(|r| r.listener()));
+                listeners.extend(ports.health.listeners().map(|(_, l)| l));
+                wait_any(&listeners, self.next_wake(&ledger, ports))?;
+            }
+            self.drain(&mut ledger, ports);
+            self.supervise(&mut ledger, ports)?;
+            for fid in ledger.poll(monotonic_ns()) {
+                // Nobody should spend more time on it; a late answer is dropped anyway.
+                let _ = ports.control.send(ControlMessage::new(ControlKind::CancelFrame, None, fid, 0));
+            }
+            for d in ledger.drain_ready() {
+                writer.write(&d)?;
+                tally.add(&d);
+                on_decision(&d, total);
+            }
+            for (fid, at) in std::mem::take(&mut admitted) {
+                if ledger.deadline_of(fid).is_some() {
+                    admitted.insert(fid, at);
+                } else {
+                    self.profiler.record_frame(fid, "", at, monotonic_ns());
+                }
+            }
+            if queue.is_empty() && ledger.pending() == 0 {
+                break;
+            }
+        }
+        Ok((tally, skipped, started.elapsed().as_secs_f64(), ledger.counts().late_messages))
+    }
+
+    fn drain(&mut self, ledger: &mut FrameLedger, ports: &mut Ports) {
+        // Deadlines first: an answer arriving after its frame's deadline is late.
+        ledger.poll(monotonic_ns());
+        let _ = ports.p_complex.drain_events();
+        while let Some(m) = self.next(&ports.p_complex) {
+            self.profiler.record_hop("arbiter->supervisor", monotonic_ns().saturating_sub(m.end_ns));
+            if let Some(route) = ledger.p_complex(m.frame_id, m.p_complex as f64) {
+                let kind = match route {
+                    DecodePath::Slow => ControlKind::RouteSlow,
+                    DecodePath::Fast => ControlKind::RouteFast,
+                };
+                if let Err(e) = ports.routes.send(ControlMessage::new(kind, None, m.frame_id, 0)) {
+                    tracing::warn!(error = %e, "route send failed");
+                }
+            }
+        }
+        for (sub, path) in [(&ports.fast, DecodePath::Fast), (&ports.slow, DecodePath::Slow)] {
+            let _ = sub.drain_events();
+            while let Some(a) = self.next(sub) {
+                let hop = if a.route() == Some(AnswerRoute::Fast) {
+                    "fast-decoder->supervisor"
+                } else {
+                    "slow-decoder->supervisor"
+                };
+                self.profiler.record_hop(hop, monotonic_ns().saturating_sub(a.end_ns));
+                let text = match a.status() {
+                    Some(AnswerStatus::Ok) => Ok(a.text.as_str().unwrap_or_default().to_string()),
+                    Some(AnswerStatus::Failed) => Err(a.text.as_str().unwrap_or_default().to_string()),
+                    _ => continue,
+                };
+                ledger.answer(a.frame_id, path, Answer { text });
+            }
+        }
+        for i in 0..ports.reports.len() {
+            let _ = ports.reports[i].drain_events();
+            while let Some(r) = self.next(&ports.reports[i]) {
+                let Some(stage) = r.stage() else { continue };
+                ledger.span(r.frame_id, stage, r.start_ns, r.end_ns);
+                self.profiler.record_span(Span {
+                    stage: stage.name().to_string(),
+                    frame_id: r.frame_id,
+                    frame: String::new(),
+                    start_ns: r.start_ns,
+                    end_ns: r.end_ns,
+                    pid: r.pid,
+                });
+                if r.input_hop_ns > 0 {
+                    self.profiler.record_hop(hop_name(stage), r.input_hop_ns);
+                }
+                let c = self.copied.entry(stage).or_default();
+                c.0 += r.bytes_copied;
+                c.1 += 1;
+                let text = r.text.as_str().unwrap_or_default();
+                match r.status() {
+                    Some(ReportStatus::BadInput) => ledger.bad_input(r.frame_id, text),
+                    Some(ReportStatus::Failed) if matches!(stage, StageId::Encoder | StageId::Arbiter) => {
+                        ledger.stage_failed(r.frame_id, stage, text)
+                    }
+                    _ => {}
+                }
+            }
+        }
+        match ports.health.poll() {
+            Ok(events) => {
+                for ev in events {
+                    match ev {
+                        HealthEvent::Beat(hb) => self.on_beat(hb.stage(), hb.state()),
+                        HealthEvent::MissedDeadline { stage, silent_for } => {
+                            if self.proc_mut(stage).health == Health::Up
+                                && self.proc_mut(stage).child.is_some()
+                            {
+                                tracing::error!(stage = %stage, silent_ms = ms(silent_for), "stage hung (missed heartbeats); killing it");
+                                self.kill(stage);
+                                self.on_death(stage, "hung (missed heartbeats), killed", ledger, ports);
+                            }
+                        }
+                        other => tracing::debug!(event = ?other, "health event"),
+                    }
+                }
+            }
+            Err(e) => tracing::warn!(error = %e, "health poll failed"),
+        }
+    }
+
+    fn next<T: dualpath_tensorbus::FixedMessage>(&mut self, sub: &MessageSubscriber<T>) -> Option<T> {
+        loop {
+            match sub.try_receive() {
+                Ok(m) => return m,
+                Err(RecvError::Rejected(_)) => self.rejected += 1,
+                Err(RecvError::Bus(e)) => {
+                    tracing::warn!(error = %e, "receive failed");
+                    return None;
+                }
+            }
+        }
+    }
+
+    /// Asks every stage to stop (control message + SIGTERM), waits `stop_grace_ms`, kills what
+    /// is left, reaps everything and cleans dead nodes.
+    fn shutdown(&mut self, bus: &Bus, ports: &Ports) {
+        let _ = ports.control.send(ControlMessage::new(ControlKind::Shutdown, None, 0, 0));
+        for p in &self.procs {
+            if let Some(c) = &p.child {
+                // SAFETY: kill(2) on our own child's pid.
+                unsafe {
+                    libc::kill(c.id() as libc::pid_t, libc::SIGTERM);
+                }
+            }
+        }
+        let grace = Instant::now() + Duration::from_millis(self.config.supervisor.stop_grace_ms);
+        for p in &mut self.procs {
+            let Some(mut c) = p.child.take() else { continue };
+            loop {
+                match c.try_wait() {
+                    Ok(Some(status)) => {
+                        tracing::info!(stage = %p.stage, %status, "stage stopped");
+                        break;
+                    }
+                    Ok(None) if Instant::now() < grace => std::thread::sleep(Duration::from_millis(10)),
+                    _ => {
+                        tracing::warn!(stage = %p.stage, "stage did not stop in time; killing it");
+                        let _ = c.kill();
+                        let _ = c.wait();
+                        break;
+                    }
+                }
+            }
+        }
+        let report = bus.cleanup_dead_nodes();
+        tracing::debug!(?report, "dead nodes cleaned at shutdown");
+    }
+}

@@ -1,0 +1,97 @@
+//! `dualpath run --config configs/default.toml --scenes DIR --out DIR [--trace] [--monolithic]
+//! [--fault STAGE:KIND@FRAME[:MS]]...`: the main job. The supervisor starts the five stage
+//! processes (or, with `--monolithic`, runs their code in this process), replays the scenes
+//! folder and writes `decisions.jsonl` (flushed per frame), `summary.json` and, with
+//! `--trace`, `trace.json` (Chrome trace; open it in Perfetto). The end-of-run table goes to
+//! stderr. The same module is the `dualpath-supervisor` binary.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use dualpath_pipeline::fault::FaultSpec;
+use dualpath_pipeline::{monolithic, supervisor, PipelineConfig, RunOptions};
+
+/// Arguments of `dualpath run`.
+#[derive(Debug, clap::Args)]
+#[command(
+    after_help = "Examples:\n  dualpath run --config configs/default.toml --scenes examples/replay --out out/run\n  dualpath run --scenes examples/replay --out out/mono --monolithic\n  dualpath run --scenes examples/replay --out out/faults --fault encoder:crash@3 --fault slow-decoder:hang@7"
+)]
+pub struct Args {
+    /// Run configuration (TOML; relative paths in it are taken from its folder).
+    #[arg(long, default_value = "configs/default.toml")]
+    pub config: PathBuf,
+    /// Replay folder with `scenes.jsonl` (and optionally `labels.jsonl` for the metrics).
+    #[arg(long)]
+    pub scenes: PathBuf,
+    /// Output folder (created; `decisions.jsonl` and `summary.json` are replaced).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also write a Chrome trace, `<out>/trace.json`.
+    #[arg(long)]
+    pub trace: bool,
+    /// Run every stage in this process (same code and gates): the benchmark baseline.
+    #[arg(long)]
+    pub monolithic: bool,
+    /// Inject a fault, `STAGE:KIND@FRAME[:MS]` (crash, hang, slow:MS, corrupt, garbage), in
+    /// addition to the config's `[[faults]]`; repeatable.
+    #[arg(long = "fault", value_parser = parse_fault)]
+    pub faults: Vec<FaultSpec>,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+fn parse_fault(s: &str) -> Result<FaultSpec, String> {
+    s.parse()
+}
+
+/// Runs the command.
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let config = PipelineConfig::from_file(&args.config)?;
+    for (i, f) in args.faults.iter().enumerate() {
+        f.validate().map_err(|e| anyhow::anyhow!("--fault #{}: {e}", i + 1))?;
+    }
+    let opts = RunOptions {
+        scenes: args.scenes.clone(),
+        out: args.out.clone(),
+        trace: args.trace,
+        faults: args.faults.clone(),
+        progress: !args.quiet,
+    };
+    let bar = if opts.progress {
+        let b = indicatif::ProgressBar::new(0);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} frames {per_sec} {msg}")
+                .expect("progress template"),
+        );
+        b.set_prefix(if args.monolithic { "monolithic" } else { "pipeline" });
+        b
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let mut degraded = 0usize;
+    let mut on_decision = |d: &dualpath_pipeline::Decision, total: usize| {
+        bar.set_length(total as u64);
+        bar.inc(1);
+        if d.degraded.is_some() {
+            degraded += 1;
+            bar.set_message(format!("{degraded} degraded"));
+        }
+    };
+    let summary = if args.monolithic {
+        monolithic::run(&config, &opts, &mut on_decision)
+    } else {
+        supervisor::run(&config, &args.config, &opts, &mut on_decision)
+    }
+    .with_context(|| format!("run on {}", args.scenes.display()))?;
+    bar.finish_and_clear();
+    summary.write(&args.out)?;
+    eprint!("{}", summary.render());
+    eprintln!(
+        "wrote {} and summary.json{}",
+        args.out.join("decisions.jsonl").display(),
+        if args.trace { " and trace.json" } else { "" }
+    );
+    Ok(ExitCode::SUCCESS)
+}

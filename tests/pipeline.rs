@@ -1,0 +1,386 @@
+//! The multi-process pipeline end to end (`shared/spec/pipeline.md`): `dualpath run` over the
+//! shipped tiny checkpoints and shipped scenes, with the five stage binaries of this package.
+//!
+//! * one decision per frame, in input order, ids matching; routing by tau; nothing marked as a
+//!   passing model answer whose text fails the validator; bad input and skipped lines;
+//! * for each stage a crash and a hang mid-stream: still one decision per frame, the affected
+//!   frames `stage_down:<stage>`, the stage restarted twice and later frames answered;
+//! * a corrupt header is rejected without a crash; garbage and slow faults;
+//! * the monolithic mode decides exactly what the pipeline decides;
+//! * no shared-memory file of the instance is left behind.
+//!
+//! Runs are sequential (one lock): each starts five processes, and the hang tests depend on
+//! heartbeat timing that parallel runs on a 2-core machine would disturb.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::Mutex;
+
+use dualpath_scot::{check_output, parse_output, Output};
+use serde_json::Value;
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn bin_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_dualpath-encoder")).parent().unwrap().to_path_buf()
+}
+
+/// The checkpoints under test: the shipped `models/` (`DUALPATH_TEST_MODELS` names another
+/// folder with `tiny-planner/` and `tiny-arbiter/`, to run this suite on other checkpoints).
+fn models() -> PathBuf {
+    std::env::var_os("DUALPATH_TEST_MODELS").map(PathBuf::from).unwrap_or_else(|| repo().join("models"))
+}
+
+/// A config over the models under test with test timings; `gates` is TOML for `[gates]`.
+fn write_config(dir: &Path, gates: &str) -> PathBuf {
+    let m = models();
+    let text = format!(
+        r#"[models]
+planner = "{planner}"
+arbiter = "{arbiter}"
+
+[preprocess]
+min_pixels = 16384
+max_pixels = 65536
+
+[gates]
+{gates}
+
+[supervisor]
+heartbeat_interval_ms = 50
+heartbeat_timeout_ms = 700
+backoff_initial_ms = 50
+backoff_max_ms = 200
+restart_intensity = 5
+bin_dir = "{bins}"
+"#,
+        planner = m.join("tiny-planner").display(),
+        arbiter = m.join("tiny-arbiter").display(),
+        bins = bin_dir().display(),
+        gates = if gates.contains("deadline_ms") {
+            gates.to_string()
+        } else {
+            format!("{gates}\ndeadline_ms = 4000")
+        },
+    );
+    let path = dir.join("run.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// A scenes folder with the first `n` shipped frames (images linked), plus `extra` lines.
+fn scenes(dir: &Path, n: usize, extra: &[&str]) -> PathBuf {
+    let src = repo().join("examples/replay");
+    let out = dir.join("scenes");
+    std::fs::create_dir_all(&out).unwrap();
+    let text = std::fs::read_to_string(src.join("scenes.jsonl")).unwrap();
+    let mut lines: Vec<String> = text.lines().take(n).map(String::from).collect();
+    lines.extend(extra.iter().map(|s| s.to_string()));
+    std::fs::write(out.join("scenes.jsonl"), lines.join("\n") + "\n").unwrap();
+    let labels = std::fs::read_to_string(src.join("labels.jsonl")).unwrap();
+    let labels: Vec<&str> = labels.lines().take(n).collect();
+    std::fs::write(out.join("labels.jsonl"), labels.join("\n") + "\n").unwrap();
+    std::os::unix::fs::symlink(src.join("images"), out.join("images")).unwrap();
+    out
+}
+
+struct Run {
+    decisions: Vec<Value>,
+    summary: Value,
+    out: PathBuf,
+}
+
+fn run(dir: &Path, config: &Path, scenes: &Path, args: &[&str]) -> Run {
+    let out = dir.join(format!("out{}", args.join("_").replace(['/', ':', '@'], "-")));
+    let status = Command::new(env!("CARGO_BIN_EXE_dualpath"))
+        .arg("run")
+        .arg("--config")
+        .arg(config)
+        .arg("--scenes")
+        .arg(scenes)
+        .arg("--out")
+        .arg(&out)
+        .arg("--quiet")
+        .args(args)
+        .status()
+        .unwrap();
+    assert!(status.success(), "dualpath run {args:?} failed: {status}");
+    let decisions = std::fs::read_to_string(out.join("decisions.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let summary = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let r = Run { decisions, summary, out };
+    assert_no_leftovers(&r);
+    r
+}
+
+fn assert_no_leftovers(r: &Run) {
+    let Some(instance) = r.summary["instance"].as_str() else { return };
+    let id = dualpath_tensorbus::InstanceId::new(instance).unwrap();
+    let files = dualpath_tensorbus::instance_files(&id, &dualpath_tensorbus::BusOptions::default()).unwrap();
+    assert!(files.is_empty(), "instance {instance} left files: {files:?}");
+}
+
+fn ids(r: &Run) -> Vec<String> {
+    r.decisions.iter().map(|d| d["id"].as_str().unwrap().to_string()).collect()
+}
+
+fn shipped_ids(n: usize) -> Vec<String> {
+    let text = std::fs::read_to_string(repo().join("examples/replay/scenes.jsonl")).unwrap();
+    text.lines()
+        .take(n)
+        .map(|l| serde_json::from_str::<Value>(l).unwrap()["id"].as_str().unwrap().to_string())
+        .collect()
+}
+
+fn degraded(r: &Run, i: usize) -> Option<String> {
+    r.decisions[i]["degraded"].as_str().map(String::from)
+}
+
+/// Every invariant a decision must keep, whatever happened.
+fn check_decision(d: &Value, tau: f64) {
+    let route = d["route"].as_str().unwrap();
+    if let Some(p) = d["p_complex"].as_f64() {
+        assert_eq!(route, if p >= tau { "slow" } else { "fast" }, "{d}");
+    }
+    let out = d["output"].as_str().unwrap();
+    let parsed = parse_output(out).unwrap_or_else(|e| panic!("emitted output does not parse ({e}): {d}"));
+    let action: dualpath_scot::MetaAction = serde_json::from_value(d["action"].clone()).unwrap();
+    assert_eq!(parsed.action(), action, "{d}");
+    if d["degraded"].is_null() {
+        assert_eq!(d["action_source"], "model", "{d}");
+        match parsed {
+            Output::Slow(_) => {
+                let checked = check_output(out).unwrap();
+                assert!(checked.passes(), "a failing S-CoT was emitted as validated: {d}");
+                assert_eq!(d["validation"]["pass"], true, "{d}");
+            }
+            Output::Fast(_) => assert_eq!(route, "fast", "{d}"),
+        }
+    } else {
+        assert_ne!(d["action_source"], "model", "{d}");
+    }
+}
+
+#[test]
+fn end_to_end_one_decision_per_frame_in_order() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write_config(tmp.path(), "tau = 0.70");
+    let extra = [
+        r#"{"id":"bad-speed","image":"images/f000000.png","ego":{"speed_mps":99,"accel_mps2":0,"yaw_rate_rps":0},"command":"left"}"#,
+        "this is not json",
+        r#"{"id":"no-image","image":"images/missing.png","ego":{"speed_mps":5,"accel_mps2":0,"yaw_rate_rps":0},"command":"straight"}"#,
+        r#"{"image":"images/f000000.png"}"#,
+        r#"{"id":"bad-command","image":"images/f000001.png","ego":{"speed_mps":5,"accel_mps2":0,"yaw_rate_rps":0},"command":"north"}"#,
+    ];
+    let sc = scenes(tmp.path(), 16, &extra);
+    let r = run(tmp.path(), &cfg, &sc, &["--trace"]);
+    let mut want = shipped_ids(16);
+    want.extend(["bad-speed", "no-image", "bad-command"].map(String::from));
+    assert_eq!(ids(&r), want);
+    for d in &r.decisions {
+        check_decision(d, 0.70);
+    }
+    for i in 16..19 {
+        assert_eq!(degraded(&r, i).as_deref(), Some("bad_input"), "{}", r.decisions[i]);
+        assert_eq!(r.decisions[i]["action"]["longitudinal"], "decelerate");
+    }
+    assert!(r.decisions[17]["detail"].as_str().unwrap().contains("missing.png"));
+    let s = &r.summary;
+    assert_eq!(s["frames"], 19);
+    assert_eq!(s["decisions"], 19);
+    assert_eq!(s["skipped_lines"].as_array().unwrap().len(), 2);
+    assert_eq!(s["mode"], "pipeline");
+    assert!(s["eval"]["samples"].as_u64().unwrap() >= 16, "labels are present: metrics computed");
+    for stage in ["preprocess", "encoder", "arbiter", "fast-decoder"] {
+        assert!(s["profile"]["stages"][stage]["count"].as_u64().unwrap() >= 16, "{stage}");
+    }
+    assert!(s["profile"]["hops"]["encoder->arbiter"]["count"].as_u64().unwrap() >= 16);
+    assert!(s["transport"]["bytes_copied_per_frame"]["encoder"].as_f64().unwrap() > 0.0);
+    let trace: Value =
+        serde_json::from_str(&std::fs::read_to_string(r.out.join("trace.json")).unwrap()).unwrap();
+    assert!(trace["traceEvents"].as_array().unwrap().len() > 16 * 4);
+    for d in r.decisions.iter().take(16) {
+        assert!(d["stages_ms"]["encoder"].as_f64().unwrap() > 0.0, "{d}");
+    }
+}
+
+/// A crash at frame 2 and a hang at frame 6 of one stage (the restarted process has the same
+/// fault list, so its frame 6 hangs).
+fn crash_and_hang(stage: &str, tau: &str) {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write_config(tmp.path(), tau);
+    let sc = scenes(tmp.path(), 10, &[]);
+    let crash = format!("{stage}:crash@2");
+    let hang = format!("{stage}:hang@6");
+    let r = run(tmp.path(), &cfg, &sc, &["--fault", &crash, "--fault", &hang]);
+    assert_eq!(ids(&r), shipped_ids(10), "one decision per frame, in order");
+    let tau: f64 = tau.trim_start_matches("tau = ").parse().unwrap();
+    for d in &r.decisions {
+        check_decision(d, tau);
+    }
+    let down = format!("stage_down:{stage}");
+    assert_eq!(degraded(&r, 2).as_deref(), Some(down.as_str()), "{}", r.decisions[2]);
+    assert_eq!(degraded(&r, 6).as_deref(), Some(down.as_str()), "{}", r.decisions[6]);
+    assert!(r.decisions[2]["detail"].as_str().unwrap().contains("exited"), "{}", r.decisions[2]);
+    assert!(r.decisions[6]["detail"].as_str().unwrap().contains("hung"), "{}", r.decisions[6]);
+    for i in [0, 1, 3, 4, 5, 7, 8, 9] {
+        let d = degraded(&r, i).unwrap_or_default();
+        assert!(!d.starts_with("stage_down"), "frame {i} was answered normally: {}", r.decisions[i]);
+    }
+    assert_eq!(r.summary["restarts"][stage], 2, "{}", r.summary);
+    assert!(r.summary["stages_down"].as_array().unwrap().is_empty());
+}
+
+#[test]
+fn preprocess_crash_and_hang() {
+    crash_and_hang("preprocess", "tau = 0.70");
+}
+
+#[test]
+fn encoder_crash_and_hang() {
+    crash_and_hang("encoder", "tau = 0.70");
+}
+
+#[test]
+fn arbiter_crash_and_hang() {
+    crash_and_hang("arbiter", "tau = 0.70");
+}
+
+#[test]
+fn fast_decoder_crash_and_hang() {
+    // Every frame routed fast: the fast decoder's answers are the ones emitted.
+    crash_and_hang("fast-decoder", "tau = 1.0");
+}
+
+#[test]
+fn slow_decoder_crash_and_hang() {
+    // Every frame routed slow.
+    crash_and_hang("slow-decoder", "tau = 0.0");
+}
+
+#[test]
+fn corrupt_header_is_rejected_garbage_is_format_and_slow_is_deadline() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write_config(tmp.path(), "tau = 0.0\ndeadline_ms = 1500");
+    let sc = scenes(tmp.path(), 6, &[]);
+    let r = run(
+        tmp.path(),
+        &cfg,
+        &sc,
+        &[
+            "--fault",
+            "encoder:corrupt@1",
+            "--fault",
+            "slow-decoder:garbage@3",
+            "--fault",
+            "slow-decoder:slow@4:2500",
+        ],
+    );
+    assert_eq!(ids(&r), shipped_ids(6));
+    for d in &r.decisions {
+        check_decision(d, 0.0);
+    }
+    // The corrupt features never reach a model: the frame runs out of time; nobody crashed.
+    assert_eq!(degraded(&r, 1).as_deref(), Some("deadline"), "{}", r.decisions[1]);
+    assert_eq!(r.summary["restarts"]["encoder"], 0);
+    assert_eq!(r.summary["restarts"]["arbiter"], 0);
+    let log = std::fs::read_to_string(r.out.join("logs/arbiter.0.log")).unwrap();
+    assert!(log.contains("rejected tensor message"), "the arbiter logs the rejection");
+    // Junk text from the slow decoder: never emitted, `format`.
+    assert_eq!(degraded(&r, 3).as_deref(), Some("format"), "{}", r.decisions[3]);
+    assert_eq!(r.decisions[3]["rejected_output"], dualpath_pipeline::fault::GARBAGE_TEXT);
+    // 2.5 s on a 1.5 s budget: the deadline's fallback, never the late answer.
+    assert_eq!(degraded(&r, 4).as_deref(), Some("deadline"), "{}", r.decisions[4]);
+    assert!(r.decisions[4]["latency_ms"].as_f64().unwrap() < 2400.0);
+    assert!(degraded(&r, 5).is_none_or(|d| !d.starts_with("stage_down") && d != "deadline"));
+}
+
+#[test]
+fn monolithic_decides_what_the_pipeline_decides() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write_config(tmp.path(), "tau = 0.70");
+    let sc = scenes(tmp.path(), 12, &[]);
+    let p = run(tmp.path(), &cfg, &sc, &[]);
+    let m = run(tmp.path(), &cfg, &sc, &["--monolithic"]);
+    assert_eq!(m.summary["mode"], "monolithic");
+    assert_eq!(ids(&p), ids(&m));
+    for (a, b) in p.decisions.iter().zip(&m.decisions) {
+        for key in ["route", "output", "action", "degraded", "validation", "action_source"] {
+            assert_eq!(a[key], b[key], "{key}: pipeline {a} vs monolithic {b}");
+        }
+        let (pa, pb) = (a["p_complex"].as_f64().unwrap(), b["p_complex"].as_f64().unwrap());
+        assert!((pa - pb).abs() < 1e-5, "p_complex {pa} vs {pb}");
+    }
+}
+
+#[test]
+fn a_missing_model_fails_the_run_with_a_message_naming_it() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write_config(tmp.path(), "tau = 0.70");
+    let text = std::fs::read_to_string(&cfg).unwrap().replace("tiny-arbiter", "no-such-arbiter");
+    std::fs::write(&cfg, text).unwrap();
+    let sc = scenes(tmp.path(), 2, &[]);
+    let out = Command::new(env!("CARGO_BIN_EXE_dualpath"))
+        .args(["run", "--quiet", "--config"])
+        .arg(&cfg)
+        .arg("--scenes")
+        .arg(&sc)
+        .arg("--out")
+        .arg(tmp.path().join("o"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("arbiter") && err.contains("no-such-arbiter"), "{err}");
+}
+
+#[test]
+fn sigterm_mid_run_keeps_what_was_decided_and_cleans_up() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write_config(tmp.path(), "tau = 0.70");
+    let sc = scenes(tmp.path(), 300, &[]);
+    let out = tmp.path().join("o");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_dualpath"))
+        .args(["run", "--quiet", "--config"])
+        .arg(&cfg)
+        .arg("--scenes")
+        .arg(&sc)
+        .arg("--out")
+        .arg(&out)
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let decisions = out.join("decisions.jsonl");
+    let started = std::time::Instant::now();
+    while std::fs::read_to_string(&decisions).map(|t| t.lines().count()).unwrap_or(0) < 3 {
+        assert!(started.elapsed().as_secs() < 120, "no decisions after 120 s");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    // SAFETY: kill(2) on our own child.
+    unsafe {
+        libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
+    }
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{status}");
+    let text = std::fs::read_to_string(&decisions).unwrap();
+    let got: Vec<String> =
+        text.lines().map(|l| serde_json::from_str::<Value>(l).unwrap()["id"].as_str().unwrap().to_string()).collect();
+    assert!(got.len() >= 3 && got.len() < 300, "{} decisions", got.len());
+    assert_eq!(got, shipped_ids(got.len()), "a prefix of the input, in order");
+    let summary: Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["decisions"].as_u64().unwrap() as usize, got.len());
+    assert_no_leftovers(&Run { decisions: Vec::new(), summary, out });
+}

@@ -376,11 +376,14 @@ fn sigterm_mid_run_keeps_what_was_decided_and_cleans_up() {
     let status = child.wait().unwrap();
     assert!(status.success(), "{status}");
     let text = std::fs::read_to_string(&decisions).unwrap();
-    let got: Vec<String> =
-        text.lines().map(|l| serde_json::from_str::<Value>(l).unwrap()["id"].as_str().unwrap().to_string()).collect();
+    let got: Vec<String> = text
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).unwrap()["id"].as_str().unwrap().to_string())
+        .collect();
     assert!(got.len() >= 3 && got.len() < 300, "{} decisions", got.len());
     assert_eq!(got, shipped_ids(got.len()), "a prefix of the input, in order");
-    let summary: Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let summary: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["decisions"].as_u64().unwrap() as usize, got.len());
     assert_no_leftovers(&Run { decisions: Vec::new(), summary, out });
 }

@@ -17,7 +17,7 @@ use crate::fault::{FaultKind, FaultPlan, FaultSpec, GARBAGE_TEXT};
 use crate::gate::{RoutingGate, ValidationGate};
 use crate::ledger::{Answer, FrameLedger};
 use crate::report::{
-    eval_against_labels, DecisionTally, DecisionWriter, RunOptions, RunSummary, SkippedScene,
+    eval_against_labels, DecisionTally, DecisionWriter, RunOptions, RunSummary, RunTotals, SkippedScene,
 };
 use crate::scene::{read_scenes, FrameInput, SceneLine};
 use crate::stage::arbiter::ArbiterStage;
@@ -150,27 +150,18 @@ pub fn run(
             .map_err(|error| PipelineError::Os { what: format!("cannot write {}", path.display()), error })?;
     }
     let eval = eval_against_labels(&opts.scenes, &tally.predictions)?;
-    Ok(RunSummary {
-        mode: "monolithic".into(),
-        instance: None,
+    Ok(RunSummary::new(RunTotals {
+        mode: "monolithic",
         frames,
         decisions: writer.written(),
-        skipped_lines: skipped,
-        routing: tally.routing,
-        degraded: tally.degraded,
-        action_source: tally.action_source,
-        validated: tally.validated,
-        validation_passed: tally.validation_passed,
-        restarts: Default::default(),
-        stages_down: Vec::new(),
-        faults: faults_all.iter().map(|f| f.to_string()).collect(),
+        skipped,
+        tally,
+        faults: faults_all,
         late_messages: ledger.counts().late_messages,
-        transport: None,
         wall_s,
-        throughput_fps: writer.written() as f64 / wall_s.max(1e-9),
         profile: profiler.summary(),
         eval,
-    })
+    }))
 }
 
 fn span(profiler: &mut Profiler, ledger: &mut FrameLedger, stage: StageId, fid: u64, id: &str, start: u64) {

@@ -218,7 +218,57 @@ pub fn eval_against_labels(
     Ok(Some(evaluate(&labels, predictions, skipped)))
 }
 
+/// What both runners know at the end of a run.
+#[derive(Debug)]
+pub struct RunTotals {
+    /// `pipeline` or `monolithic`.
+    pub mode: &'static str,
+    /// Frames in the scenes file.
+    pub frames: usize,
+    /// Decisions written.
+    pub decisions: usize,
+    /// Skipped scenes lines.
+    pub skipped: Vec<SkippedScene>,
+    /// The tally of the written decisions.
+    pub tally: DecisionTally,
+    /// Faults injected.
+    pub faults: Vec<FaultSpec>,
+    /// Late messages dropped.
+    pub late_messages: u64,
+    /// Wall time, seconds.
+    pub wall_s: f64,
+    /// Latency profile.
+    pub profile: ProfileSummary,
+    /// Metrics against labels.
+    pub eval: Option<EvalReport>,
+}
+
 impl RunSummary {
+    /// The summary of `totals`; the pipeline-only parts (instance, restarts, transport) empty.
+    pub fn new(t: RunTotals) -> RunSummary {
+        RunSummary {
+            mode: t.mode.to_string(),
+            instance: None,
+            frames: t.frames,
+            decisions: t.decisions,
+            skipped_lines: t.skipped,
+            routing: t.tally.routing,
+            degraded: t.tally.degraded,
+            action_source: t.tally.action_source,
+            validated: t.tally.validated,
+            validation_passed: t.tally.validation_passed,
+            restarts: BTreeMap::new(),
+            stages_down: Vec::new(),
+            faults: t.faults.iter().map(|f| f.to_string()).collect(),
+            late_messages: t.late_messages,
+            transport: None,
+            wall_s: t.wall_s,
+            throughput_fps: t.decisions as f64 / t.wall_s.max(1e-9),
+            profile: t.profile,
+            eval: t.eval,
+        }
+    }
+
     /// Writes `<out>/summary.json`.
     pub fn write(&self, out: &Path) -> Result<(), PipelineError> {
         let path = out.join("summary.json");

@@ -277,49 +277,78 @@ fn send_corrupt(publisher: &TensorPublisher, frame_id: u64, stage: StageId) -> R
     Ok(())
 }
 
-fn preprocess_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), PipelineError> {
-    let pre = Preprocessor::load(config)?;
-    let mut rt = Runtime::new(StageId::Preprocess, config, args)?;
-    let frames = MessageSubscriber::<FrameTask>::new(&rt.bus, Topic::Frames)?;
-    let pixels = TensorPublisher::new(&rt.bus, Topic::Pixels, 4 << 20)?;
+/// The input port of a single-input stage (preprocess: frame tasks; encoder, arbiter: tensors).
+trait StageInput {
+    type Item;
+    /// The next valid item (rejected ones are logged by the port and skipped).
+    fn next(&self) -> Option<Self::Item>;
+    fn frame_id(item: &Self::Item) -> u64;
+    /// Publish-to-receive time of the item.
+    fn hop_ns(item: &Self::Item) -> u64;
+    fn drain(&self);
+    fn listener(&self) -> &Listener;
+}
+
+impl StageInput for MessageSubscriber<FrameTask> {
+    type Item = FrameTask;
+    fn next(&self) -> Option<FrameTask> {
+        next_message(self)
+    }
+    fn frame_id(t: &FrameTask) -> u64 {
+        t.frame_id
+    }
+    fn hop_ns(t: &FrameTask) -> u64 {
+        monotonic_ns().saturating_sub(t.issued_ns)
+    }
+    fn drain(&self) {
+        let _ = self.drain_events();
+    }
+    fn listener(&self) -> &Listener {
+        MessageSubscriber::listener(self)
+    }
+}
+
+impl StageInput for TensorSubscriber {
+    type Item = TensorSample;
+    fn next(&self) -> Option<TensorSample> {
+        next_tensor(self)
+    }
+    fn frame_id(s: &TensorSample) -> u64 {
+        s.frame_id()
+    }
+    fn hop_ns(s: &TensorSample) -> u64 {
+        s.hop_ns()
+    }
+    fn drain(&self) {
+        let _ = self.drain_events();
+    }
+    fn listener(&self) -> &Listener {
+        TensorSubscriber::listener(self)
+    }
+}
+
+/// The loop of a single-input stage: sleep on the input's event, and for each item beat
+/// `Busy`, inject its fault, run `work` (which publishes the output and returns the frame's
+/// report), send the report with the input hop, beat `Ready`. `Err` from `work` is a transport
+/// failure: the stage exits and the supervisor restarts it.
+fn serve<I: StageInput>(
+    rt: &mut Runtime,
+    input: &I,
+    mut work: impl FnMut(&mut Runtime, I::Item, u64, &Option<FaultSpec>) -> Result<StageReport, PipelineError>,
+) -> Result<(), PipelineError> {
     rt.beat(StageState::Ready, None);
     while !rt.should_stop() {
         rt.poll_control();
-        let _ = frames.drain_events();
-        while let Some(task) = next_message(&frames) {
+        input.drain();
+        while let Some(item) = input.next() {
             let start = monotonic_ns();
-            let fid = task.frame_id;
+            let fid = I::frame_id(&item);
+            let hop = I::hop_ns(&item);
             rt.beat(StageState::Busy, Some(fid));
             let fault = rt.fault(fid);
-            let _span = tracing::info_span!("preprocess", frame_id = fid).entered();
-            let input = task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line);
-            let result = input.and_then(|i| pre.run(&i));
-            let mut report = match result {
-                Err(reason) => StageReport::new(fid, rt.stage, ReportStatus::BadInput, start, monotonic_ns())
-                    .with_text(&reason),
-                Ok(_) if is_corrupt(&fault) => {
-                    send_corrupt(&pixels, fid, rt.stage)?;
-                    StageReport::new(fid, rt.stage, ReportStatus::Ok, start, monotonic_ns())
-                }
-                Ok(px) => {
-                    let n = px.num_patches();
-                    let specs = [
-                        TensorSpec::new("pixel_values", DType::F32, &[n, px.patch_dim]),
-                        TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]),
-                    ];
-                    let mut s = pixels.loan(fid, &specs)?;
-                    s.set_start_ns(start);
-                    // The processor writes its own buffer; one copy into shared memory.
-                    s.tensor_mut::<f32>(0)?.copy_from_slice(&px.pixel_values);
-                    let g = px.grid_thw;
-                    s.tensor_mut::<i64>(1)?.copy_from_slice(&[g[0] as i64, g[1] as i64, g[2] as i64]);
-                    s.send()?;
-                    let mut r = StageReport::new(fid, rt.stage, ReportStatus::Ok, start, monotonic_ns());
-                    r.bytes_copied = (px.pixel_values.len() * 4) as u64;
-                    r
-                }
-            };
-            report.input_hop_ns = start.saturating_sub(task.issued_ns);
+            let _span = tracing::info_span!("frame", stage = %rt.stage, frame_id = fid).entered();
+            let mut report = work(rt, item, start, &fault)?;
+            report.input_hop_ns = hop;
             rt.report(report);
             rt.beat(StageState::Ready, Some(fid));
             if rt.should_stop() {
@@ -327,10 +356,57 @@ fn preprocess_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), Pipe
             }
         }
         rt.beat_if_due(StageState::Ready, None);
-        rt.wait(&[frames.listener()]);
+        rt.wait(&[input.listener()]);
     }
     rt.beat(StageState::Stopping, None);
     Ok(())
+}
+
+/// The report of a frame whose work returned `result` (the bytes copied, or why it failed).
+fn report_of(rt: &Runtime, fid: u64, start: u64, result: Result<u64, PipelineError>) -> StageReport {
+    match result {
+        Ok(copied) => {
+            let mut r = StageReport::new(fid, rt.stage, ReportStatus::Ok, start, monotonic_ns());
+            r.bytes_copied = copied;
+            r
+        }
+        Err(e) => StageReport::new(fid, rt.stage, ReportStatus::Failed, start, monotonic_ns())
+            .with_text(&e.to_string()),
+    }
+}
+
+fn preprocess_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), PipelineError> {
+    let pre = Preprocessor::load(config)?;
+    let mut rt = Runtime::new(StageId::Preprocess, config, args)?;
+    let frames = MessageSubscriber::<FrameTask>::new(&rt.bus, Topic::Frames)?;
+    let pixels = TensorPublisher::new(&rt.bus, Topic::Pixels, 4 << 20)?;
+    serve(&mut rt, &frames, |rt, task, start, fault| {
+        let fid = task.frame_id;
+        let input = task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line);
+        let px = match input.and_then(|i| pre.run(&i)) {
+            Ok(px) => px,
+            Err(reason) => {
+                return Ok(StageReport::new(fid, rt.stage, ReportStatus::BadInput, start, monotonic_ns())
+                    .with_text(&reason))
+            }
+        };
+        if is_corrupt(fault) {
+            send_corrupt(&pixels, fid, rt.stage)?;
+            return Ok(report_of(rt, fid, start, Ok(0)));
+        }
+        let specs = [
+            TensorSpec::new("pixel_values", DType::F32, &[px.num_patches(), px.patch_dim]),
+            TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]),
+        ];
+        let mut s = pixels.loan(fid, &specs)?;
+        s.set_start_ns(start);
+        // The processor writes its own buffer; one copy into shared memory.
+        s.tensor_mut::<f32>(0)?.copy_from_slice(&px.pixel_values);
+        let g = px.grid_thw;
+        s.tensor_mut::<i64>(1)?.copy_from_slice(&[g[0] as i64, g[1] as i64, g[2] as i64]);
+        s.send()?;
+        Ok(report_of(rt, fid, start, Ok((px.pixel_values.len() * 4) as u64)))
+    })
 }
 
 fn next_message<T: dualpath_tensorbus::FixedMessage>(sub: &MessageSubscriber<T>) -> Option<T> {
@@ -372,68 +448,43 @@ fn encoder_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), Pipelin
     let mut rt = Runtime::new(StageId::Encoder, config, args)?;
     let pixels = TensorSubscriber::new(&rt.bus, Topic::Pixels)?;
     let features = TensorPublisher::new(&rt.bus, Topic::Features, 1 << 20)?;
-    rt.beat(StageState::Ready, None);
-    while !rt.should_stop() {
-        rt.poll_control();
-        let _ = pixels.drain_events();
-        while let Some(sample) = next_tensor(&pixels) {
-            let start = monotonic_ns();
-            let fid = sample.frame_id();
-            rt.beat(StageState::Busy, Some(fid));
-            let fault = rt.fault(fid);
-            let _span = tracing::info_span!("encoder", frame_id = fid).entered();
-            let hop = sample.hop_ns();
-            let result = (|| -> Result<u64, PipelineError> {
-                let view = sample.tensor(0)?;
-                let shape = view.shape();
-                if shape.len() != 2 {
-                    return Err(PipelineError::Stage(format!("pixel_values has shape {shape:?}")));
-                }
-                let grid = grid_of(&sample, 1)?;
-                // One copy out of shared memory into candle's storage.
-                let px = tensor_from_slice(view.as_slice::<f32>()?, shape[0], shape[1], enc.device())?;
-                let mut copied = (shape[0] * shape[1] * 4) as u64;
-                let out = enc.run(&px, grid)?;
-                drop(sample);
-                if is_corrupt(&fault) {
-                    send_corrupt(&features, fid, StageId::Encoder)?;
-                    return Ok(copied);
-                }
-                let (n, d) = out.embeds.dims2()?;
-                let mut specs: Vec<TensorSpec> =
-                    FEATURE_NAMES.iter().map(|name| TensorSpec::new(name, DType::F32, &[n, d])).collect();
-                specs.push(TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]));
-                let mut s = features.loan(fid, &specs)?;
-                s.set_start_ns(start);
-                for (i, t) in out.feature_maps().into_iter().enumerate() {
-                    // One copy out of candle's storage into the loaned sample.
-                    copied += copy_tensor_into(t, s.tensor_mut::<f32>(i)?)? as u64;
-                }
-                s.tensor_mut::<i64>(4)?.copy_from_slice(&[grid[0] as i64, grid[1] as i64, grid[2] as i64]);
-                s.send()?;
-                Ok(copied)
-            })();
-            let mut report = match result {
-                Ok(copied) => {
-                    let mut r = StageReport::new(fid, rt.stage, ReportStatus::Ok, start, monotonic_ns());
-                    r.bytes_copied = copied;
-                    r
-                }
-                Err(e) => StageReport::new(fid, rt.stage, ReportStatus::Failed, start, monotonic_ns())
-                    .with_text(&e.to_string()),
-            };
-            report.input_hop_ns = hop;
-            rt.report(report);
-            rt.beat(StageState::Ready, Some(fid));
-            if rt.should_stop() {
-                break;
+    serve(&mut rt, &pixels, |rt, sample, start, fault| {
+        let fid = sample.frame_id();
+        let computed = (|| -> Result<_, PipelineError> {
+            let view = sample.tensor(0)?;
+            let shape = view.shape();
+            if shape.len() != 2 {
+                return Err(PipelineError::Stage(format!("pixel_values has shape {shape:?}")));
             }
+            let grid = grid_of(&sample, 1)?;
+            // One copy out of shared memory into candle's storage.
+            let px = tensor_from_slice(view.as_slice::<f32>()?, shape[0], shape[1], enc.device())?;
+            Ok((enc.run(&px, grid)?, grid, (shape[0] * shape[1] * 4) as u64))
+        })();
+        // Release the input sample before publishing.
+        drop(sample);
+        let (out, grid, mut copied) = match computed {
+            Ok(c) => c,
+            Err(e) => return Ok(report_of(rt, fid, start, Err(e))),
+        };
+        if is_corrupt(fault) {
+            send_corrupt(&features, fid, StageId::Encoder)?;
+            return Ok(report_of(rt, fid, start, Ok(copied)));
         }
-        rt.beat_if_due(StageState::Ready, None);
-        rt.wait(&[pixels.listener()]);
-    }
-    rt.beat(StageState::Stopping, None);
-    Ok(())
+        let (n, d) = out.embeds.dims2()?;
+        let mut specs: Vec<TensorSpec> =
+            FEATURE_NAMES.iter().map(|name| TensorSpec::new(name, DType::F32, &[n, d])).collect();
+        specs.push(TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]));
+        let mut s = features.loan(fid, &specs)?;
+        s.set_start_ns(start);
+        for (i, t) in out.feature_maps().into_iter().enumerate() {
+            // One copy out of candle's storage into the loaned sample.
+            copied += copy_tensor_into(t, s.tensor_mut::<f32>(i)?)? as u64;
+        }
+        s.tensor_mut::<i64>(4)?.copy_from_slice(&[grid[0] as i64, grid[1] as i64, grid[2] as i64]);
+        s.send()?;
+        Ok(report_of(rt, fid, start, Ok(copied)))
+    })
 }
 
 /// The four maps and the grid of a features sample, copied into candle tensors.
@@ -463,49 +514,25 @@ fn arbiter_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), Pipelin
     let mut rt = Runtime::new(StageId::Arbiter, config, args)?;
     let features = TensorSubscriber::new(&rt.bus, Topic::Features)?;
     let scores = MessagePublisher::<PComplex>::new(&rt.bus, Topic::PComplex)?;
-    rt.beat(StageState::Ready, None);
-    while !rt.should_stop() {
-        rt.poll_control();
-        let _ = features.drain_events();
-        while let Some(sample) = next_tensor(&features) {
-            let start = monotonic_ns();
-            let fid = sample.frame_id();
-            rt.beat(StageState::Busy, Some(fid));
-            let fault = rt.fault(fid);
-            let _span = tracing::info_span!("arbiter", frame_id = fid).entered();
-            let hop = sample.hop_ns();
-            let result = features_of(&sample, &Device::Cpu).and_then(|(v, _, copied)| {
-                drop(sample);
-                let maps: Vec<Tensor> = v.feature_maps().into_iter().cloned().collect();
-                Ok((arb.score(&maps)?, copied))
-            });
-            let mut report = match result {
-                Ok((p, copied)) => {
-                    let mut msg = PComplex::new(fid, p, start, monotonic_ns());
-                    if is_corrupt(&fault) {
-                        msg.version = 99;
-                        tracing::warn!(frame_id = fid, "fault injection: corrupt P_complex message");
-                    }
-                    scores.send(msg)?;
-                    let mut r = StageReport::new(fid, rt.stage, ReportStatus::Ok, start, monotonic_ns());
-                    r.bytes_copied = copied;
-                    r
-                }
-                Err(e) => StageReport::new(fid, rt.stage, ReportStatus::Failed, start, monotonic_ns())
-                    .with_text(&e.to_string()),
-            };
-            report.input_hop_ns = hop;
-            rt.report(report);
-            rt.beat(StageState::Ready, Some(fid));
-            if rt.should_stop() {
-                break;
-            }
+    serve(&mut rt, &features, |rt, sample, start, fault| {
+        let fid = sample.frame_id();
+        let scored = features_of(&sample, &Device::Cpu).and_then(|(v, _, copied)| {
+            drop(sample);
+            let maps: Vec<Tensor> = v.feature_maps().into_iter().cloned().collect();
+            Ok((arb.score(&maps)?, copied))
+        });
+        let (p, copied) = match scored {
+            Ok(s) => s,
+            Err(e) => return Ok(report_of(rt, fid, start, Err(e))),
+        };
+        let mut msg = PComplex::new(fid, p, start, monotonic_ns());
+        if is_corrupt(fault) {
+            msg.version = 99;
+            tracing::warn!(frame_id = fid, "fault injection: corrupt P_complex message");
         }
-        rt.beat_if_due(StageState::Ready, None);
-        rt.wait(&[features.listener()]);
-    }
-    rt.beat(StageState::Stopping, None);
-    Ok(())
+        scores.send(msg)?;
+        Ok(report_of(rt, fid, start, Ok(copied)))
+    })
 }
 
 /// What a decoder holds for a frame until it can answer.

@@ -37,8 +37,8 @@ use crate::fault::FaultSpec;
 use crate::gate::{RoutingGate, ValidationGate};
 use crate::ledger::{Answer, FrameLedger};
 use crate::report::{
-    eval_against_labels, DecisionTally, DecisionWriter, RoutingMix, RunOptions, RunSummary, SkippedScene,
-    TransportSummary,
+    eval_against_labels, DecisionTally, DecisionWriter, RoutingMix, RunOptions, RunSummary, RunTotals,
+    SkippedScene, TransportSummary,
 };
 use crate::scene::{read_scenes, Frame, SceneLine};
 use crate::service::bus_options;
@@ -203,18 +203,9 @@ pub fn run(
     }
     let eval = eval_against_labels(&opts.scenes, &tally.predictions)?;
     let frames = scenes.iter().filter(|l| matches!(l, SceneLine::Frame(_))).count();
-    let decisions = writer.written();
+    let faults = std::mem::take(&mut sup.faults);
     Ok(RunSummary {
-        mode: "pipeline".into(),
         instance: Some(instance.to_string()),
-        frames,
-        decisions,
-        skipped_lines: skipped,
-        routing: tally.routing,
-        degraded: tally.degraded,
-        action_source: tally.action_source,
-        validated: tally.validated,
-        validation_passed: tally.validation_passed,
         restarts: sup.procs.iter().map(|p| (p.stage.name().to_string(), p.total_restarts)).collect(),
         stages_down: sup
             .procs
@@ -222,8 +213,6 @@ pub fn run(
             .filter(|p| p.health == Health::Down)
             .map(|p| p.stage.name().to_string())
             .collect(),
-        faults: sup.faults.iter().map(|f| f.to_string()).collect(),
-        late_messages: late,
         transport: Some(TransportSummary {
             bytes_copied_per_frame: sup
                 .copied
@@ -232,10 +221,18 @@ pub fn run(
                 .collect(),
             rejected_messages: sup.rejected,
         }),
-        wall_s,
-        throughput_fps: decisions as f64 / wall_s.max(1e-9),
-        profile: sup.profiler.summary(),
-        eval,
+        ..RunSummary::new(RunTotals {
+            mode: "pipeline",
+            frames,
+            decisions: writer.written(),
+            skipped,
+            tally,
+            faults,
+            late_messages: late,
+            wall_s,
+            profile: sup.profiler.summary(),
+            eval,
+        })
     })
 }
 
@@ -488,7 +485,7 @@ impl Supervisor<'_> {
             }
         }
         let total = queue.len();
-        let mut admitted: BTreeMap<u64, u64> = BTreeMap::new();
+        let mut admitted: BTreeMap<u64, (u64, &str)> = BTreeMap::new();
         let started = Instant::now();
         loop {
             if signal::stop_requested() {
@@ -500,9 +497,13 @@ impl Supervisor<'_> {
                 let Some(frame) = queue.pop_front() else { break };
                 let now = monotonic_ns();
                 ledger.admit(frame.frame_id, &frame.id, now);
-                admitted.insert(frame.frame_id, now);
+                admitted.insert(frame.frame_id, (now, frame.id.as_str()));
                 match &frame.input {
-                    Err(reason) => ledger.bad_input(frame.frame_id, reason),
+                    Err(reason) => {
+                        // Decided at once; it does not hold a dispatch slot.
+                        ledger.bad_input(frame.frame_id, reason);
+                        ledger.poll(now);
+                    }
                     Ok(input) => {
                         let deadline = ledger.deadline_of(frame.frame_id).unwrap_or(u64::MAX);
                         match FrameTask::new(frame.frame_id, now, deadline, &input.to_task_line()) {
@@ -535,11 +536,11 @@ impl Supervisor<'_> {
                 tally.add(&d);
                 on_decision(&d, total);
             }
-            for (fid, at) in std::mem::take(&mut admitted) {
+            for (fid, (at, id)) in std::mem::take(&mut admitted) {
                 if ledger.deadline_of(fid).is_some() {
-                    admitted.insert(fid, at);
+                    admitted.insert(fid, (at, id));
                 } else {
-                    self.profiler.record_frame(fid, "", at, monotonic_ns());
+                    self.profiler.record_frame(fid, id, at, monotonic_ns());
                 }
             }
             if queue.is_empty() && ledger.pending() == 0 {

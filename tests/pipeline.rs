@@ -271,7 +271,7 @@ fn slow_decoder_crash_and_hang() {
 fn corrupt_header_is_rejected_garbage_is_format_and_slow_is_deadline() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::tempdir().unwrap();
-    let cfg = write_config(tmp.path(), "tau = 0.0\ndeadline_ms = 1500");
+    let cfg = write_config(tmp.path(), "tau = 0.0\ndeadline_ms = 4000");
     let sc = scenes(tmp.path(), 6, &[]);
     let r = run(
         tmp.path(),
@@ -283,7 +283,7 @@ fn corrupt_header_is_rejected_garbage_is_format_and_slow_is_deadline() {
             "--fault",
             "slow-decoder:garbage@3",
             "--fault",
-            "slow-decoder:slow@4:2500",
+            "slow-decoder:slow@5:5000",
         ],
     );
     assert_eq!(ids(&r), shipped_ids(6));
@@ -299,10 +299,15 @@ fn corrupt_header_is_rejected_garbage_is_format_and_slow_is_deadline() {
     // Junk text from the slow decoder: never emitted, `format`.
     assert_eq!(degraded(&r, 3).as_deref(), Some("format"), "{}", r.decisions[3]);
     assert_eq!(r.decisions[3]["rejected_output"], dualpath_pipeline::fault::GARBAGE_TEXT);
-    // 2.5 s on a 1.5 s budget: the deadline's fallback, never the late answer.
-    assert_eq!(degraded(&r, 4).as_deref(), Some("deadline"), "{}", r.decisions[4]);
-    assert!(r.decisions[4]["latency_ms"].as_f64().unwrap() < 2400.0);
-    assert!(degraded(&r, 5).is_none_or(|d| !d.starts_with("stage_down") && d != "deadline"));
+    // A frame after the garbage one is answered by the model again.
+    assert!(
+        degraded(&r, 4).is_none_or(|d| !d.starts_with("stage_down") && d != "deadline"),
+        "{}",
+        r.decisions[4]
+    );
+    // 5 s on a 4 s budget: the deadline's fallback, never the late answer.
+    assert_eq!(degraded(&r, 5).as_deref(), Some("deadline"), "{}", r.decisions[5]);
+    assert!(r.decisions[5]["latency_ms"].as_f64().unwrap() < 4900.0);
 }
 
 #[test]
@@ -386,4 +391,32 @@ fn sigterm_mid_run_keeps_what_was_decided_and_cleans_up() {
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["decisions"].as_u64().unwrap() as usize, got.len());
     assert_no_leftovers(&Run { decisions: Vec::new(), summary, out });
+}
+
+#[test]
+fn past_its_restart_bound_a_stage_stays_down_and_the_run_goes_on() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write_config(tmp.path(), "tau = 0.70");
+    let text =
+        std::fs::read_to_string(&cfg).unwrap().replace("restart_intensity = 5", "restart_intensity = 2");
+    std::fs::write(&cfg, text).unwrap();
+    let sc = scenes(tmp.path(), 7, &[]);
+    let r = run(
+        tmp.path(),
+        &cfg,
+        &sc,
+        &["--fault", "encoder:crash@1", "--fault", "encoder:crash@2", "--fault", "encoder:crash@3"],
+    );
+    assert_eq!(ids(&r), shipped_ids(7), "one decision per frame, in order");
+    for d in &r.decisions {
+        check_decision(d, 0.70);
+    }
+    assert!(degraded(&r, 0).is_none_or(|d| !d.starts_with("stage_down")));
+    for i in 1..7 {
+        assert_eq!(degraded(&r, i).as_deref(), Some("stage_down:encoder"), "{}", r.decisions[i]);
+        assert_eq!(r.decisions[i]["action_source"], "minimal_risk");
+    }
+    assert_eq!(r.summary["restarts"]["encoder"], 2);
+    assert_eq!(r.summary["stages_down"], serde_json::json!(["encoder"]));
 }

@@ -579,6 +579,11 @@ fn decoder_loop(config: &PipelineConfig, args: &StageArgs, kind: PromptKind) -> 
                 Some(ControlKind::RouteFast) => AnswerRoute::Fast,
                 _ => continue,
             };
+            if !needs_route {
+                // Speculative: every frame is answered, whatever its route (the fast answer is
+                // the slow frame's fallback).
+                continue;
+            }
             if route == my_route {
                 pending.entry(m.frame_id).or_default().route = Some(route);
             } else {

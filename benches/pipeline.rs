@@ -3,7 +3,8 @@
 //!
 //! Run: `cargo bench --bench pipeline`. `DP_BENCH_FRAMES=<n>` (default 60) picks how many of
 //! the shipped frames (`examples/replay`) to replay; `DP_BENCH_CONFIG` another config
-//! (default `configs/default.toml`). Each series writes its outputs under
+//! (default `configs/default.toml`); `DP_BENCH_THREADS=<n>` sets `[compute] threads` (candle's
+//! threads per process, stage processes included) for every series. Each series writes its outputs under
 //! `target/bench-pipeline/<series>/` and is read back from its `summary.json`.
 //!
 //! Series, one frame in flight unless named:
@@ -44,30 +45,42 @@ fn scenes(dir: &Path, n: usize) -> PathBuf {
     out
 }
 
-/// The base config with `gates` lines replacing the `[gates]` keys they name.
-fn config(dir: &Path, base: &Path, gates: &str, name: &str) -> PathBuf {
+/// The base config with `overrides` (`(section, "key = value")`) replacing or adding keys.
+fn config(dir: &Path, base: &Path, overrides: &[(&str, String)], name: &str) -> PathBuf {
     let text = std::fs::read_to_string(base).unwrap();
-    let keys: Vec<&str> = gates.lines().filter_map(|l| l.split('=').next()).map(str::trim).collect();
+    let key_of = |l: &str| l.split('=').next().unwrap_or("").trim().to_string();
     let mut out = String::new();
-    let mut in_gates = false;
+    let mut section = String::new();
+    let mut pending: Vec<(&str, String)> = overrides.to_vec();
+    let flush = |section: &str, pending: &mut Vec<(&str, String)>, out: &mut String| {
+        pending.retain(|(s, line)| {
+            if *s == section {
+                out.push_str(line);
+                out.push('\n');
+                false
+            } else {
+                true
+            }
+        });
+    };
     for line in text.lines() {
         let t = line.trim();
         if t.starts_with('[') {
-            in_gates = t == "[gates]";
+            flush(&section, &mut pending, &mut out);
+            section = t.trim_matches(|c| c == '[' || c == ']').to_string();
             out.push_str(line);
             out.push('\n');
-            if in_gates {
-                out.push_str(gates);
-                out.push('\n');
-            }
             continue;
         }
-        let key = t.split('=').next().unwrap_or("").trim();
-        if in_gates && keys.contains(&key) {
+        if overrides.iter().any(|(s, l)| *s == section && key_of(l) == key_of(t)) && t.contains('=') {
             continue;
         }
         out.push_str(line);
         out.push('\n');
+    }
+    flush(&section, &mut pending, &mut out);
+    for (s, line) in pending {
+        out.push_str(&format!("[{s}]\n{line}\n"));
     }
     // Relative model paths stay valid: the config is written next to the original.
     let base_dir = std::fs::canonicalize(base.parent().unwrap()).unwrap();
@@ -127,14 +140,22 @@ fn main() {
             gates: "speculative_fast = true\nframes_in_flight = 2",
         },
     ];
-    println!("pipeline bench: {frames} frames of examples/replay, config {}", base.display());
+    println!(
+        "pipeline bench: {frames} frames of examples/replay, config {}, compute.threads {}",
+        base.display(),
+        std::env::var("DP_BENCH_THREADS").unwrap_or_else(|_| "(the config's)".into())
+    );
     println!(
         "{:<20} {:>10} {:>10} {:>10} {:>12} {:>9}",
         "series", "mean ms", "p50 ms", "p99 ms", "frames/s", "degraded"
     );
     let mut results = Vec::new();
     for s in &series {
-        let cfg = config(&dir, &base, s.gates, s.name);
+        let mut overrides: Vec<(&str, String)> = s.gates.lines().map(|l| ("gates", l.to_string())).collect();
+        if let Ok(n) = std::env::var("DP_BENCH_THREADS") {
+            overrides.push(("compute", format!("threads = {n}")));
+        }
+        let cfg = config(&dir, &base, &overrides, s.name);
         let out = dir.join(s.name);
         let summary = run(s, &cfg, &sc, &out);
         let e2e = &summary["profile"]["end_to_end"];

@@ -96,7 +96,7 @@ struct Run {
 
 fn run(dir: &Path, config: &Path, scenes: &Path, args: &[&str]) -> Run {
     let out = dir.join(format!("out{}", args.join("_").replace(['/', ':', '@'], "-")));
-    let status = Command::new(env!("CARGO_BIN_EXE_dualpath"))
+    let done = Command::new(env!("CARGO_BIN_EXE_dualpath"))
         .arg("run")
         .arg("--config")
         .arg(config)
@@ -106,9 +106,14 @@ fn run(dir: &Path, config: &Path, scenes: &Path, args: &[&str]) -> Run {
         .arg(&out)
         .arg("--quiet")
         .args(args)
-        .status()
+        .output()
         .unwrap();
-    assert!(status.success(), "dualpath run {args:?} failed: {status}");
+    assert!(
+        done.status.success(),
+        "dualpath run {args:?} failed: {}\n{}",
+        done.status,
+        String::from_utf8_lossy(&done.stderr)
+    );
     let decisions = std::fs::read_to_string(out.join("decisions.jsonl"))
         .unwrap()
         .lines()

@@ -25,6 +25,9 @@ pub struct PipelineConfig {
     /// Routing, validation and deadline gates.
     #[serde(default)]
     pub gates: GateConfig,
+    /// CPU threads of the models.
+    #[serde(default)]
+    pub compute: ComputeConfig,
     /// Process supervision.
     #[serde(default)]
     pub supervisor: SupervisorConfig,
@@ -130,6 +133,21 @@ impl GateConfig {
     pub fn deadline(&self) -> Duration {
         Duration::from_millis(self.deadline_ms)
     }
+}
+
+/// `[compute]`.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ComputeConfig {
+    /// candle CPU threads per process (`RAYON_NUM_THREADS` of every stage process, and of the
+    /// monolithic process); 0 leaves the library default (every core). Small models run faster
+    /// on one thread per process (docs/PERFORMANCE.md).
+    pub threads: usize,
+}
+
+impl ComputeConfig {
+    /// The environment variable that carries [`ComputeConfig::threads`] to candle and rayon.
+    pub const ENV: &'static str = "RAYON_NUM_THREADS";
 }
 
 /// `[supervisor]`: the restart and health policy (OTP's intensity/period, AUTOSAR PHM's alive

@@ -97,6 +97,10 @@ pub fn run(
     let mut faults_all = config.faults.clone();
     faults_all.extend(opts.faults.iter().cloned());
     check_faults(&faults_all)?;
+    if config.compute.threads > 0 {
+        // Before any model work: rayon's pool and candle's matmuls read it on first use.
+        std::env::set_var(crate::config::ComputeConfig::ENV, config.compute.threads.to_string());
+    }
     let scenes = read_scenes(&opts.scenes)?;
     let planner = MonolithicPlanner::load(config)?;
     let mut writer = DecisionWriter::create(&opts.out)?;

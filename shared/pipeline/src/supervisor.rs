@@ -266,6 +266,9 @@ impl Supervisor<'_> {
         for f in self.faults.iter().filter(|f| f.stage == stage) {
             cmd.arg("--fault").arg(f.to_string());
         }
+        if self.config.compute.threads > 0 {
+            cmd.env(crate::config::ComputeConfig::ENV, self.config.compute.threads.to_string());
+        }
         cmd.stdin(Stdio::null()).stdout(Stdio::null());
         // Own process group: a terminal's Ctrl-C reaches the supervisor alone, which then stops
         // the stages in order.

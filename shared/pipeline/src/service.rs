@@ -721,3 +721,27 @@ pub fn stage_main(stage: StageId) -> std::process::ExitCode {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(v: &[&str]) -> Result<StageArgs, String> {
+        StageArgs::parse(v.iter().map(|s| s.to_string()))
+    }
+
+    #[test]
+    fn stage_arguments_parse_and_name_what_is_wrong() {
+        let a = args(&["--config", "c.toml", "--instance", "run-1", "--fault", "encoder:crash@3"]).unwrap();
+        assert_eq!(a.config, PathBuf::from("c.toml"));
+        assert_eq!(a.instance, "run-1");
+        assert_eq!(a.faults.len(), 1);
+        assert!(args(&["--instance", "x"]).unwrap_err().contains("--config"));
+        assert!(args(&["--config", "c"]).unwrap_err().contains("--instance"));
+        assert!(args(&["--config"]).unwrap_err().contains("needs a value"));
+        assert!(args(&["--config", "c", "--instance", "x", "--bogus"]).unwrap_err().contains("--bogus"));
+        assert!(args(&["--config", "c", "--instance", "x", "--fault", "encoder:melt@1"])
+            .unwrap_err()
+            .contains("unknown fault kind"));
+    }
+}

@@ -204,9 +204,11 @@ fn end_to_end_one_decision_per_frame_in_order() {
     assert_eq!(s["skipped_lines"].as_array().unwrap().len(), 2);
     assert_eq!(s["mode"], "pipeline");
     assert!(s["eval"]["samples"].as_u64().unwrap() >= 16, "labels are present: metrics computed");
-    for stage in ["preprocess", "encoder", "arbiter", "fast-decoder"] {
+    for stage in ["preprocess", "encoder", "arbiter"] {
         assert!(s["profile"]["stages"][stage]["count"].as_u64().unwrap() >= 16, "{stage}");
     }
+    // The speculative fast decoder may be cancelled on a frame whose slow answer came first.
+    assert!(s["profile"]["stages"]["fast-decoder"]["count"].as_u64().unwrap() > 0);
     assert!(s["profile"]["hops"]["encoder->arbiter"]["count"].as_u64().unwrap() >= 16);
     assert!(s["transport"]["bytes_copied_per_frame"]["encoder"].as_f64().unwrap() > 0.0);
     let trace: Value =

@@ -15,11 +15,20 @@ fn map_f32_cpu(x: &Tensor, f: fn(f32) -> f32) -> candle_core::Result<Option<Tens
     let threads = candle_core::utils::get_num_threads().max(1);
     // Below ~64k elements a thread costs more than it saves.
     let chunk = v.len().div_ceil(threads).max(65536);
-    std::thread::scope(|s| {
-        for part in v.chunks_mut(chunk) {
-            s.spawn(move || part.iter_mut().for_each(|e| *e = f(*e)));
-        }
-    });
+    if v.len() <= chunk {
+        // One chunk: no thread at all (a decode step's activations are a few hundred values,
+        // and spawning per call cost more than the whole op).
+        v.iter_mut().for_each(|e| *e = f(*e));
+    } else {
+        std::thread::scope(|s| {
+            let mut parts = v.chunks_mut(chunk);
+            let first = parts.next().expect("non-empty");
+            for part in parts {
+                s.spawn(move || part.iter_mut().for_each(|e| *e = f(*e)));
+            }
+            first.iter_mut().for_each(|e| *e = f(*e));
+        });
+    }
     Ok(Some(Tensor::from_vec(v, x.shape(), x.device())?))
 }
 

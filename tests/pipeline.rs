@@ -88,6 +88,13 @@ fn scenes(dir: &Path, n: usize, extra: &[&str]) -> PathBuf {
     out
 }
 
+/// `dualpath run --quiet --config .. --scenes .. --out ..`, to be completed and started.
+fn dualpath_run(config: &Path, scenes: &Path, out: &Path) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_dualpath"));
+    cmd.args(["run", "--quiet", "--config"]).arg(config).arg("--scenes").arg(scenes).arg("--out").arg(out);
+    cmd
+}
+
 struct Run {
     decisions: Vec<Value>,
     summary: Value,
@@ -96,18 +103,7 @@ struct Run {
 
 fn run(dir: &Path, config: &Path, scenes: &Path, args: &[&str]) -> Run {
     let out = dir.join(format!("out{}", args.join("_").replace(['/', ':', '@'], "-")));
-    let done = Command::new(env!("CARGO_BIN_EXE_dualpath"))
-        .arg("run")
-        .arg("--config")
-        .arg(config)
-        .arg("--scenes")
-        .arg(scenes)
-        .arg("--out")
-        .arg(&out)
-        .arg("--quiet")
-        .args(args)
-        .output()
-        .unwrap();
+    let done = dualpath_run(config, scenes, &out).args(args).output().unwrap();
     assert!(
         done.status.success(),
         "dualpath run {args:?} failed: {}\n{}",
@@ -344,15 +340,7 @@ fn a_missing_model_fails_the_run_with_a_message_naming_it() {
     let text = std::fs::read_to_string(&cfg).unwrap().replace("tiny-arbiter", "no-such-arbiter");
     std::fs::write(&cfg, text).unwrap();
     let sc = scenes(tmp.path(), 2, &[]);
-    let out = Command::new(env!("CARGO_BIN_EXE_dualpath"))
-        .args(["run", "--quiet", "--config"])
-        .arg(&cfg)
-        .arg("--scenes")
-        .arg(&sc)
-        .arg("--out")
-        .arg(tmp.path().join("o"))
-        .output()
-        .unwrap();
+    let out = dualpath_run(&cfg, &sc, &tmp.path().join("o")).output().unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("arbiter") && err.contains("no-such-arbiter"), "{err}");
@@ -365,16 +353,7 @@ fn sigterm_mid_run_keeps_what_was_decided_and_cleans_up() {
     let cfg = write_config(tmp.path(), "tau = 0.70");
     let sc = scenes(tmp.path(), 300, &[]);
     let out = tmp.path().join("o");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_dualpath"))
-        .args(["run", "--quiet", "--config"])
-        .arg(&cfg)
-        .arg("--scenes")
-        .arg(&sc)
-        .arg("--out")
-        .arg(&out)
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = dualpath_run(&cfg, &sc, &out).stderr(std::process::Stdio::null()).spawn().unwrap();
     let decisions = out.join("decisions.jsonl");
     let started = std::time::Instant::now();
     while std::fs::read_to_string(&decisions).map(|t| t.lines().count()).unwrap_or(0) < 3 {

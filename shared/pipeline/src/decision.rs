@@ -55,6 +55,15 @@ pub struct Decision {
     /// Details of a degraded decision (bad-input reason, failing stage's message).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub detail: Option<String>,
+    /// Pipeline frame id (not written: the line's position says it).
+    #[serde(skip)]
+    pub frame_id: u64,
+    /// CLOCK_MONOTONIC ns of the dispatch (not written; `latency_ms` is decided - dispatched).
+    #[serde(skip)]
+    pub admitted_ns: u64,
+    /// CLOCK_MONOTONIC ns of the decision (not written).
+    #[serde(skip)]
+    pub decided_ns: u64,
 }
 
 impl Decision {

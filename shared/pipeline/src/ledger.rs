@@ -107,6 +107,16 @@ impl FrameLedger {
         }
     }
 
+    /// The ledger of a run's `[gates]`.
+    pub fn from_config(g: &crate::config::GateConfig) -> Self {
+        FrameLedger::new(
+            RoutingGate { tau: g.tau },
+            ValidationGate { policy: g.fallback },
+            g.speculative_fast,
+            g.deadline().as_nanos() as u64,
+        )
+    }
+
     /// Admits frame `frame_id` (frames are admitted in id order, 0, 1, 2, ...).
     pub fn admit(&mut self, frame_id: u64, id: &str, now_ns: u64) {
         self.entries.insert(
@@ -247,7 +257,7 @@ impl FrameLedger {
                 let gate_ms = dualpath_tensorbus::monotonic_ns().saturating_sub(t0) as f64 / 1e6;
                 let e = self.entries.get_mut(&id).expect("open entry");
                 let detail = detail.or_else(|| e.note.clone());
-                e.decision = Some(build(e, route, outcome, detail, now_ns, gate_ms));
+                e.decision = Some(build(id, e, route, outcome, detail, now_ns, gate_ms));
                 decided.push(id);
             }
         }
@@ -373,6 +383,7 @@ fn stages_ms(e: &Entry, gate: Option<f64>) -> StagesMs {
 }
 
 fn build(
+    frame_id: u64,
     e: &Entry,
     route: DecodePath,
     o: GateOutcome,
@@ -393,6 +404,9 @@ fn build(
         action_source: o.source,
         rejected_output: o.rejected_output,
         detail,
+        frame_id,
+        admitted_ns: e.admitted_ns,
+        decided_ns: now_ns,
     }
 }
 

@@ -14,12 +14,11 @@ use dualpath_tensorbus::{monotonic_ns, StageId};
 use crate::config::PipelineConfig;
 use crate::decision::Decision;
 use crate::fault::{FaultKind, FaultPlan, FaultSpec, GARBAGE_TEXT};
-use crate::gate::{RoutingGate, ValidationGate};
 use crate::ledger::{Answer, FrameLedger};
 use crate::report::{
-    eval_against_labels, DecisionTally, DecisionWriter, RunOptions, RunSummary, RunTotals, SkippedScene,
+    eval_against_labels, split_scenes, write_trace, DecisionSink, RunOptions, RunSummary, RunTotals,
 };
-use crate::scene::{read_scenes, FrameInput, SceneLine};
+use crate::scene::{read_scenes, FrameInput};
 use crate::stage::arbiter::ArbiterStage;
 use crate::stage::decoder::{DecodeResult, Decoder};
 use crate::stage::encoder::Encoder;
@@ -102,62 +101,35 @@ pub fn run(
         std::env::set_var(crate::config::ComputeConfig::ENV, config.compute.threads.to_string());
     }
     let scenes = read_scenes(&opts.scenes)?;
-    let planner = MonolithicPlanner::load(config)?;
-    let mut writer = DecisionWriter::create(&opts.out)?;
+    let (frames, skipped) = split_scenes(&scenes);
+    let mut planner = MonolithicPlanner::load(config)?;
+    let mut sink = DecisionSink::create(&opts.out, config.gates.tau)?;
     let mut profiler = Profiler::new(opts.trace);
-    let pid = std::process::id();
-    profiler.name_process(pid, "monolithic");
-    let mut ledger = FrameLedger::new(
-        RoutingGate { tau: config.gates.tau },
-        ValidationGate { policy: config.gates.fallback },
-        config.gates.speculative_fast,
-        config.gates.deadline().as_nanos() as u64,
-    );
+    profiler.name_process(std::process::id(), "monolithic");
+    let mut ledger = FrameLedger::from_config(&config.gates);
     let mut faults =
         Faults { plans: StageId::WORKERS.iter().map(|s| FaultPlan::for_stage(*s, &faults_all)).collect() };
-    let mut tally = DecisionTally {
-        routing: crate::report::RoutingMix { tau: config.gates.tau, ..Default::default() },
-        ..Default::default()
-    };
-    let mut skipped = Vec::new();
-    let frames = scenes.iter().filter(|l| matches!(l, SceneLine::Frame(_))).count();
+    let total = frames.len();
     let started = Instant::now();
-    let mut p = planner;
-    for line in &scenes {
-        let frame = match line {
-            SceneLine::Skipped { line, error } => {
-                tracing::warn!(line, %error, "scenes line skipped");
-                skipped.push(SkippedScene { line: *line, error: error.clone() });
-                continue;
-            }
-            SceneLine::Frame(f) => f,
-        };
+    for frame in frames {
         let fid = frame.frame_id;
-        let admitted = monotonic_ns();
-        ledger.admit(fid, &frame.id, admitted);
+        ledger.admit(fid, &frame.id, monotonic_ns());
         match &frame.input {
             Err(reason) => ledger.bad_input(fid, reason),
-            Ok(input) => run_frame(&mut p, &mut ledger, &mut faults, &mut profiler, fid, input, config),
+            Ok(input) => run_frame(&mut planner, &mut ledger, &mut faults, &mut profiler, fid, input, config),
         }
         ledger.poll(monotonic_ns());
-        for d in ledger.drain_ready() {
-            profiler.record_frame(fid, &d.id, admitted, monotonic_ns());
-            writer.write(&d)?;
-            tally.add(&d);
-            on_decision(&d, frames);
-        }
+        sink.emit(&mut ledger, &mut profiler, on_decision, total)?;
     }
     let wall_s = started.elapsed().as_secs_f64();
-    if let Some(path) = opts.trace.then(|| opts.out.join("trace.json")) {
-        profiler
-            .write_chrome_trace(&path)
-            .map_err(|error| PipelineError::Os { what: format!("cannot write {}", path.display()), error })?;
-    }
+    write_trace(&profiler, opts)?;
+    let decisions = sink.written();
+    let tally = sink.tally;
     let eval = eval_against_labels(&opts.scenes, &tally.predictions)?;
     Ok(RunSummary::new(RunTotals {
         mode: "monolithic",
-        frames,
-        decisions: writer.written(),
+        frames: total,
+        decisions,
         skipped,
         tally,
         faults: faults_all,

@@ -8,12 +8,14 @@ use std::fs::File;
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
 
-use dualpath_profile::ProfileSummary;
+use dualpath_profile::{ProfileSummary, Profiler};
 use dualpath_scot::{evaluate, DecodePath, EvalReport, LineOutcome, Prediction, RecordDecoder};
 use serde::Serialize;
 
 use crate::decision::Decision;
 use crate::fault::FaultSpec;
+use crate::ledger::FrameLedger;
+use crate::scene::{Frame, SceneLine};
 use crate::PipelineError;
 
 /// What `dualpath run` was asked to do.
@@ -67,6 +69,72 @@ impl DecisionWriter {
     pub fn written(&self) -> usize {
         self.written
     }
+}
+
+/// Where decisions go as they leave the ledger, in both runners: `decisions.jsonl`, the tally
+/// and the profile's end-to-end series.
+#[derive(Debug)]
+pub struct DecisionSink {
+    writer: DecisionWriter,
+    /// The tally of what was written.
+    pub tally: DecisionTally,
+}
+
+impl DecisionSink {
+    /// Creates `<out>/decisions.jsonl`; `tau` is recorded in the routing mix.
+    pub fn create(out: &Path, tau: f64) -> Result<DecisionSink, PipelineError> {
+        Ok(DecisionSink { writer: DecisionWriter::create(out)?, tally: DecisionTally::new(tau) })
+    }
+
+    /// Writes every decision the ledger has ready, in input order; `on_decision` sees each
+    /// with the frame total.
+    pub fn emit(
+        &mut self,
+        ledger: &mut FrameLedger,
+        profiler: &mut Profiler,
+        on_decision: &mut dyn FnMut(&Decision, usize),
+        total: usize,
+    ) -> Result<(), PipelineError> {
+        for d in ledger.drain_ready() {
+            profiler.record_frame(d.frame_id, &d.id, d.admitted_ns, d.decided_ns);
+            self.writer.write(&d)?;
+            self.tally.add(&d);
+            on_decision(&d, total);
+        }
+        Ok(())
+    }
+
+    /// Decisions written.
+    pub fn written(&self) -> usize {
+        self.writer.written()
+    }
+}
+
+/// The frames of a scenes file, in order, and its skipped lines (each logged).
+pub fn split_scenes(scenes: &[SceneLine]) -> (Vec<&Frame>, Vec<SkippedScene>) {
+    let mut frames = Vec::new();
+    let mut skipped = Vec::new();
+    for l in scenes {
+        match l {
+            SceneLine::Frame(f) => frames.push(f),
+            SceneLine::Skipped { line, error } => {
+                tracing::warn!(line, %error, "scenes line skipped");
+                skipped.push(SkippedScene { line: *line, error: error.clone() });
+            }
+        }
+    }
+    (frames, skipped)
+}
+
+/// Writes `<out>/trace.json` when the run was asked for a trace.
+pub fn write_trace(profiler: &Profiler, opts: &RunOptions) -> Result<(), PipelineError> {
+    if !opts.trace {
+        return Ok(());
+    }
+    let path = opts.out.join("trace.json");
+    profiler
+        .write_chrome_trace(&path)
+        .map_err(|error| PipelineError::Os { what: format!("cannot write {}", path.display()), error })
 }
 
 /// Routing mix.
@@ -161,6 +229,11 @@ pub struct DecisionTally {
 }
 
 impl DecisionTally {
+    /// An empty tally of a run with threshold `tau`.
+    pub fn new(tau: f64) -> DecisionTally {
+        DecisionTally { routing: RoutingMix { tau, ..RoutingMix::default() }, ..DecisionTally::default() }
+    }
+
     /// Counts one decision.
     pub fn add(&mut self, d: &Decision) {
         match (d.p_complex, d.route) {

@@ -409,11 +409,16 @@ fn preprocess_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), Pipe
     })
 }
 
-fn next_message<T: dualpath_tensorbus::FixedMessage>(sub: &MessageSubscriber<T>) -> Option<T> {
+/// The next valid message of a port (`recv` is its `try_receive`): rejected messages (logged
+/// by the port) are counted by `on_rejected` and skipped; a transport error ends the batch.
+pub(crate) fn next_valid<T>(
+    mut recv: impl FnMut() -> Result<Option<T>, RecvError>,
+    mut on_rejected: impl FnMut(),
+) -> Option<T> {
     loop {
-        match sub.try_receive() {
+        match recv() {
             Ok(m) => return m,
-            Err(RecvError::Rejected(_)) => continue, // logged by the subscriber
+            Err(RecvError::Rejected(_)) => on_rejected(),
             Err(RecvError::Bus(e)) => {
                 tracing::warn!(error = %e, "receive failed");
                 return None;
@@ -422,17 +427,12 @@ fn next_message<T: dualpath_tensorbus::FixedMessage>(sub: &MessageSubscriber<T>)
     }
 }
 
+fn next_message<T: dualpath_tensorbus::FixedMessage>(sub: &MessageSubscriber<T>) -> Option<T> {
+    next_valid(|| sub.try_receive(), || {})
+}
+
 fn next_tensor(sub: &TensorSubscriber) -> Option<TensorSample> {
-    loop {
-        match sub.try_receive() {
-            Ok(m) => return m,
-            Err(RecvError::Rejected(_)) => continue,
-            Err(RecvError::Bus(e)) => {
-                tracing::warn!(error = %e, "receive failed");
-                return None;
-            }
-        }
-    }
+    next_valid(|| sub.try_receive(), || {})
 }
 
 fn grid_of(sample: &TensorSample, index: usize) -> Result<[usize; 3], PipelineError> {

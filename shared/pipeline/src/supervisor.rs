@@ -28,19 +28,18 @@ use dualpath_scot::DecodePath;
 use dualpath_tensorbus::{
     monotonic_ns, purge_instance, wait_any, AnswerRoute, AnswerStatus, Bus, ControlKind, ControlMessage,
     DecoderAnswer, FrameTask, HealthEvent, HealthMonitor, InstanceId, MessagePublisher, MessageSubscriber,
-    PComplex, RecvError, ReportStatus, StageId, StageReport, StageState, Topic,
+    PComplex, ReportStatus, StageId, StageReport, StageState, Topic,
 };
 
 use crate::config::PipelineConfig;
 use crate::decision::Decision;
 use crate::fault::FaultSpec;
-use crate::gate::{RoutingGate, ValidationGate};
 use crate::ledger::{Answer, FrameLedger};
 use crate::report::{
-    eval_against_labels, DecisionTally, DecisionWriter, RoutingMix, RunOptions, RunSummary, RunTotals,
-    SkippedScene, TransportSummary,
+    eval_against_labels, split_scenes, write_trace, DecisionSink, RunOptions, RunSummary, RunTotals,
+    TransportSummary,
 };
-use crate::scene::{read_scenes, Frame, SceneLine};
+use crate::scene::{read_scenes, Frame};
 use crate::service::bus_options;
 use crate::signal;
 use crate::PipelineError;
@@ -149,7 +148,8 @@ pub fn run(
             )));
         }
     }
-    let mut writer = DecisionWriter::create(&opts.out)?;
+    let (frames, skipped) = split_scenes(&scenes);
+    let mut sink = DecisionSink::create(&opts.out, config.gates.tau)?;
     let logs = config.supervisor.stage_logs.then(|| opts.out.join("logs"));
     if let Some(l) = &logs {
         std::fs::create_dir_all(l)
@@ -185,7 +185,7 @@ pub fn run(
     let result = {
         let bus = Bus::open(&instance, StageId::Supervisor, options.clone())?;
         let mut ports = Ports::open(&bus)?;
-        let outcome = sup.serve(&mut ports, &scenes, &mut writer, on_decision);
+        let outcome = sup.serve(&mut ports, &frames, &mut sink, on_decision);
         sup.shutdown(&bus, &ports);
         // Ports before their node.
         drop(ports);
@@ -195,14 +195,12 @@ pub fn run(
     if let Err(e) = purge_instance(&instance, &options) {
         tracing::warn!(error = %e, "could not purge the instance's files");
     }
-    let (tally, skipped, wall_s, late) = result?;
-    if let Some(path) = opts.trace.then(|| opts.out.join("trace.json")) {
-        sup.profiler
-            .write_chrome_trace(&path)
-            .map_err(|error| PipelineError::Os { what: format!("cannot write {}", path.display()), error })?;
-    }
+    let (wall_s, late) = result?;
+    write_trace(&sup.profiler, opts)?;
+    let decisions = sink.written();
+    let tally = sink.tally;
     let eval = eval_against_labels(&opts.scenes, &tally.predictions)?;
-    let frames = scenes.iter().filter(|l| matches!(l, SceneLine::Frame(_))).count();
+    let frames = frames.len();
     let faults = std::mem::take(&mut sup.faults);
     Ok(RunSummary {
         instance: Some(instance.to_string()),
@@ -224,7 +222,7 @@ pub fn run(
         ..RunSummary::new(RunTotals {
             mode: "pipeline",
             frames,
-            decisions: writer.written(),
+            decisions,
             skipped,
             tally,
             faults,
@@ -236,7 +234,8 @@ pub fn run(
     })
 }
 
-type Served = (DecisionTally, Vec<SkippedScene>, f64, u64);
+/// Wall time of the frames (s) and late messages dropped.
+type Served = (f64, u64);
 
 fn hop_name(stage: StageId) -> &'static str {
     match stage {
@@ -462,33 +461,15 @@ impl Supervisor<'_> {
     fn serve(
         &mut self,
         ports: &mut Ports,
-        scenes: &[SceneLine],
-        writer: &mut DecisionWriter,
+        frames: &[&Frame],
+        sink: &mut DecisionSink,
         on_decision: &mut dyn FnMut(&Decision, usize),
     ) -> Result<Served, PipelineError> {
         self.start_all(ports)?;
         let g = &self.config.gates;
-        let mut ledger = FrameLedger::new(
-            RoutingGate { tau: g.tau },
-            ValidationGate { policy: g.fallback },
-            g.speculative_fast,
-            g.deadline().as_nanos() as u64,
-        );
-        let mut tally =
-            DecisionTally { routing: RoutingMix { tau: g.tau, ..Default::default() }, ..Default::default() };
-        let mut skipped = Vec::new();
-        let mut queue: VecDeque<&Frame> = VecDeque::new();
-        for l in scenes {
-            match l {
-                SceneLine::Frame(f) => queue.push_back(f),
-                SceneLine::Skipped { line, error } => {
-                    tracing::warn!(line, %error, "scenes line skipped");
-                    skipped.push(SkippedScene { line: *line, error: error.clone() });
-                }
-            }
-        }
+        let mut ledger = FrameLedger::from_config(g);
+        let mut queue: VecDeque<&Frame> = frames.iter().copied().collect();
         let total = queue.len();
-        let mut admitted: BTreeMap<u64, (u64, &str)> = BTreeMap::new();
         let started = Instant::now();
         loop {
             if signal::stop_requested() {
@@ -500,12 +481,11 @@ impl Supervisor<'_> {
                 let Some(frame) = queue.pop_front() else { break };
                 let now = monotonic_ns();
                 ledger.admit(frame.frame_id, &frame.id, now);
-                admitted.insert(frame.frame_id, (now, frame.id.as_str()));
                 match &frame.input {
                     Err(reason) => {
                         // Decided at once; it does not hold a dispatch slot.
                         ledger.bad_input(frame.frame_id, reason);
-                        ledger.poll(now);
+                        Self::decide(&mut ledger, ports);
                     }
                     Ok(input) => {
                         let deadline = ledger.deadline_of(frame.frame_id).unwrap_or(u64::MAX);
@@ -530,32 +510,18 @@ impl Supervisor<'_> {
             }
             self.drain(&mut ledger, ports);
             self.supervise(&mut ledger, ports)?;
-            for fid in ledger.poll(monotonic_ns()) {
-                // Nobody should spend more time on it; a late answer is dropped anyway.
-                let _ = ports.control.send(ControlMessage::new(ControlKind::CancelFrame, None, fid, 0));
-            }
-            for d in ledger.drain_ready() {
-                writer.write(&d)?;
-                tally.add(&d);
-                on_decision(&d, total);
-            }
-            for (fid, (at, id)) in std::mem::take(&mut admitted) {
-                if ledger.deadline_of(fid).is_some() {
-                    admitted.insert(fid, (at, id));
-                } else {
-                    self.profiler.record_frame(fid, id, at, monotonic_ns());
-                }
-            }
+            Self::decide(&mut ledger, ports);
+            sink.emit(&mut ledger, &mut self.profiler, on_decision, total)?;
             if queue.is_empty() && ledger.pending() == 0 {
                 break;
             }
         }
-        Ok((tally, skipped, started.elapsed().as_secs_f64(), ledger.counts().late_messages))
+        Ok((started.elapsed().as_secs_f64(), ledger.counts().late_messages))
     }
 
     fn drain(&mut self, ledger: &mut FrameLedger, ports: &mut Ports) {
         // Deadlines first: an answer arriving after its frame's deadline is late.
-        ledger.poll(monotonic_ns());
+        Self::decide(ledger, ports);
         let _ = ports.p_complex.drain_events();
         while let Some(m) = self.next(&ports.p_complex) {
             self.profiler.record_hop("arbiter->supervisor", monotonic_ns().saturating_sub(m.end_ns));
@@ -638,15 +604,14 @@ impl Supervisor<'_> {
     }
 
     fn next<T: dualpath_tensorbus::FixedMessage>(&mut self, sub: &MessageSubscriber<T>) -> Option<T> {
-        loop {
-            match sub.try_receive() {
-                Ok(m) => return m,
-                Err(RecvError::Rejected(_)) => self.rejected += 1,
-                Err(RecvError::Bus(e)) => {
-                    tracing::warn!(error = %e, "receive failed");
-                    return None;
-                }
-            }
+        crate::service::next_valid(|| sub.try_receive(), || self.rejected += 1)
+    }
+
+    /// Applies the gates to every open frame and cancels the remaining work of those decided
+    /// (nobody should spend more time on them; a late answer is dropped anyway).
+    fn decide(ledger: &mut FrameLedger, ports: &Ports) {
+        for fid in ledger.poll(monotonic_ns()) {
+            let _ = ports.control.send(ControlMessage::new(ControlKind::CancelFrame, None, fid, 0));
         }
     }
 

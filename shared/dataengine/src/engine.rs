@@ -27,7 +27,7 @@ use dualpath_scot::{parse_scot, scene_violations, validate, MetaAction};
 use crate::audit::{Audit, Auditor};
 use crate::expert::{assemble, check_action_answer, AnnotationRequest, Expert, ExpertError, Problem, Reask};
 use crate::facts::{engine_facts, EngineConfig, EngineFacts, Risk};
-use crate::input::{read_mask, Dataset, InputError, Sample};
+use crate::input::{read_depth, read_mask, Dataset, InputError, Sample};
 
 /// Errors that stop the run (a bad item never does).
 #[derive(Debug, thiserror::Error)]
@@ -284,8 +284,20 @@ pub fn reference_of(sample: &Sample) -> MetaAction {
 /// Facts of one sample (reads its mask).
 pub fn sample_facts(dir: &Path, cfg: &EngineConfig, s: &Sample) -> Result<EngineFacts, InputError> {
     let p = &s.priors;
+    // The frame's id on every placement the filter logs.
+    let _span = tracing::debug_span!("frame", id = %p.id).entered();
     let mask = read_mask(&dir.join(&p.mask), p.camera.width, p.camera.height)?;
-    Ok(engine_facts(cfg, p, &mask, s.scene.ego.speed_mps, &s.scene.command, reference_of(s)))
+    let depth =
+        p.depth.as_ref().map(|d| read_depth(&dir.join(d), p.camera.width, p.camera.height)).transpose()?;
+    Ok(engine_facts(
+        cfg,
+        p,
+        &mask,
+        depth.as_deref(),
+        s.scene.ego.speed_mps,
+        &s.scene.command,
+        reference_of(s),
+    ))
 }
 
 /// The journal, indexed by id: each record's byte range in the file, read

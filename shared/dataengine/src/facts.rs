@@ -14,12 +14,15 @@ use dualpath_scot::{
 use dualpath_world::dataset::Priors;
 use dualpath_world::facts::{
     certainty, motion_class, path_y_at, route_of, select_critical, side_occupancy, signal_fact, turn_reach,
-    turn_side, visibility_class, FactThresholds, ObjectFact, CURRENT_LANE_RANGE_M, SIDE_CLOSURE_M,
+    turn_side, visibility_class, zone_reach, FactThresholds, ObjectFact, CROSSWALK_ZONE_M,
+    CURRENT_LANE_RANGE_M, INTERSECTION_ZONE_M, SIDE_CLOSURE_M,
 };
 use dualpath_world::road::LANE_WIDTH;
 use dualpath_world::scene::{Lighting as WorldLighting, NavCommand, Weather as WorldWeather};
 
-use crate::road_frame::{ground_contacts, lane_at, lane_offsets, path_in, place, RoadFrame};
+use crate::road_frame::{
+    ground_contacts, lane_at, lane_offsets, path_in, place, place_on_surface, surface_points, RoadFrame,
+};
 
 /// Settings of the filter and of the complexity labeller.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -85,12 +88,13 @@ fn parse_command(s: &str) -> NavCommand {
 }
 
 /// Derives the facts of a frame from its perception priors (detections, the
-/// instance mask, map, tags, the logged future trajectory), the ego speed and
-/// the command.
+/// instance mask, the depth map when there is one, map, tags, the logged future
+/// trajectory), the ego speed and the command.
 pub fn engine_facts(
     cfg: &EngineConfig,
     priors: &Priors,
     mask: &[u16],
+    depth: Option<&[f32]>,
     ego_speed: f64,
     command: &str,
     reference: MetaAction,
@@ -151,6 +155,9 @@ pub fn engine_facts(
     let ego_lane = map.ego_lane.map(|e| e as i32);
 
     // Objects, placed on the road.
+    // With a depth map every mask pixel is a point of the object's surface;
+    // without one the mask's ground contact and the median depth place it.
+    let surfaces = depth.map(|z| surface_points(mask, z, cam));
     let contacts = ground_contacts(mask, cam.width);
     let cam_half_fov = (cam.width as f64 / 2.0 / cam.fx).atan();
     let mut objects = Vec::new();
@@ -158,7 +165,11 @@ pub fn engine_facts(
     let mut works = 0usize;
     for d in &priors.detections {
         let Ok(class) = d.label.parse::<ObjectClass>() else { continue };
-        let at = place(cam, &frame, d, class, contacts.get(&d.instance));
+        let on_surface = surfaces
+            .as_ref()
+            .and_then(|m| m.get(&d.instance))
+            .and_then(|pts| place_on_surface(cam.width, &frame, d, class, pts));
+        let at = on_surface.unwrap_or_else(|| place(cam, &frame, d, class, contacts.get(&d.instance)));
         // The world's facts know nothing behind the ego or outside the camera's
         // field of view (its centre beyond the image edge).
         if at.face_s <= 0.5 || at.bearing.abs() > cam_half_fov + 0.05 {
@@ -211,11 +222,14 @@ pub fn engine_facts(
 
     let zone = if works > 0 {
         Zone::Construction
-    } else if map.intersection_ahead_m.is_some_and(|d| d < 50.0)
+    } else if map.intersection_ahead_m.is_some_and(|d| d < zone_reach(th, INTERSECTION_ZONE_M, ego_speed))
         && map.intersection_end_m.is_some_and(|d| d > 0.0)
     {
         Zone::Intersection
-    } else if map.crosswalk_ahead_m.is_some_and(|d| d < 40.0 && d > -3.0) {
+    } else if map
+        .crosswalk_ahead_m
+        .is_some_and(|d| d < zone_reach(th, CROSSWALK_ZONE_M, ego_speed) && d > -3.0)
+    {
         Zone::Crosswalk
     } else {
         Zone::None

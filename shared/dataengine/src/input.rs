@@ -335,3 +335,25 @@ pub fn read_mask(path: &Path, width: u32, height: u32) -> Result<Vec<u16>, Input
         other => Ok(other.to_luma8().into_raw().into_iter().map(u16::from).collect()),
     }
 }
+
+/// Reads a depth map (16-bit grey PNG, depth along the optical axis in
+/// centimetres, 65535 = sky) of the expected size, in metres (infinite for sky).
+pub fn read_depth(path: &Path, width: u32, height: u32) -> Result<Vec<f32>, InputError> {
+    let bad = |message: String| InputError::BadImage { path: path.to_path_buf(), message };
+    let img = image::open(path).map_err(|e| bad(e.to_string()))?;
+    if (img.width(), img.height()) != (width, height) {
+        return Err(bad(format!(
+            "depth map is {}x{}, priors say {width}x{height}",
+            img.width(),
+            img.height()
+        )));
+    }
+    let image::DynamicImage::ImageLuma16(buf) = img else {
+        return Err(bad("depth map is not a 16-bit grey image (centimetres)".into()));
+    };
+    Ok(buf
+        .into_raw()
+        .into_iter()
+        .map(|cm| if cm == u16::MAX { f32::INFINITY } else { f32::from(cm) / 100.0 })
+        .collect())
+}

@@ -265,6 +265,133 @@ pub fn place(
     }
 }
 
+/// One pixel of an instance's visible surface on the ground.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SurfacePoint {
+    /// Ego-frame position `[x forward, y left]`, m.
+    pub at: [f64; 2],
+    /// Whether the surface may go on beyond this pixel unseen: its left or right
+    /// neighbour is the image border or a nearer instance.
+    pub limited: bool,
+}
+
+/// How much nearer a neighbouring instance must be to hide part of this one, m.
+const OCCLUDER_MARGIN_M: f32 = 0.3;
+
+/// The visible surface of every instance as ground points in the ego frame,
+/// from the instance mask and the depth map (depth along the optical axis, m):
+/// each pixel's centre back-projected at its depth, and whether the surface is
+/// cut off beside it (image border, nearer instance). Pixels without a finite
+/// depth are skipped.
+pub fn surface_points(mask: &[u16], depth: &[f32], cam: &Camera) -> HashMap<u16, Vec<SurfacePoint>> {
+    let mut out: HashMap<u16, Vec<SurfacePoint>> = HashMap::new();
+    let width = cam.width.max(1) as usize;
+    let hidden_beside = |i: usize, j: Option<usize>| match j {
+        None => true,
+        Some(j) => mask[j] != 0 && mask[j] != mask[i] && depth[j] < depth[i] - OCCLUDER_MARGIN_M,
+    };
+    for (i, (&id, &z)) in mask.iter().zip(depth).enumerate() {
+        if id == 0 || !z.is_finite() || z <= 0.0 {
+            continue;
+        }
+        let col = i % width;
+        let left = (col > 0).then(|| i - 1);
+        let right = (col + 1 < width && i + 1 < mask.len()).then_some(i + 1);
+        let limited = hidden_beside(i, left) || hidden_beside(i, right);
+        let (u, x) = (col as f64 + 0.5, f64::from(z));
+        out.entry(id).or_default().push(SurfacePoint { at: [x, -(u - cam.cx) * x / cam.fx], limited });
+    }
+    out
+}
+
+/// Half the extent along the road of a footprint turned by `heading` from the
+/// road's direction, m (the world's own rule: [`dualpath_world::facts::half_extent_along`]).
+fn half_along(length: f64, width: f64, heading: f64) -> f64 {
+    dualpath_world::facts::half_extent_along(length, width, heading)
+}
+
+/// Points within this of an axis extreme belong to the face that makes it, m.
+const FACE_TOLERANCE_M: f64 = 0.15;
+
+/// The centre of a footprint of `extent` on one of its axes from the surface
+/// points' coordinates `(value, limited)` on that axis: the extreme nearer the
+/// camera (at 0) is a face of the footprint unless every point of it is cut off
+/// (then the far extreme is, when it is not cut off too).
+fn axis_centre(coords: &[(f64, bool)], extent: f64, near_cut: bool) -> f64 {
+    let (mut lo, mut hi, mut sum) = (f64::INFINITY, f64::NEG_INFINITY, 0.0);
+    for &(v, _) in coords {
+        lo = lo.min(v);
+        hi = hi.max(v);
+        sum += v;
+    }
+    let open =
+        |edge: f64| coords.iter().any(|&(v, limited)| (v - edge).abs() <= FACE_TOLERANCE_M && !limited);
+    let from_lo = lo + extent / 2.0;
+    let from_hi = hi - extent / 2.0;
+    let near_is_lo = sum / coords.len() as f64 >= 0.0;
+    let (near, far, near_edge, far_edge) =
+        if near_is_lo { (from_lo, from_hi, lo, hi) } else { (from_hi, from_lo, hi, lo) };
+    if near_cut || (!open(near_edge) && open(far_edge)) {
+        far
+    } else {
+        near
+    }
+}
+
+/// Places a detection on the road from its visible surface points
+/// ([`surface_points`]): the class footprint, turned by the track's heading,
+/// is laid against the surface's faces.
+///
+/// In the footprint's own axes (along its heading, across it) the camera sees
+/// the faces turned towards it, so on each axis the visible extreme nearer the
+/// camera is a face of the footprint (the near face, the near side) and the
+/// centre lies half the class length (width) beyond it. Where that extreme is
+/// cut off (by the image border or a nearer object) the far extreme is used
+/// instead, when it is seen whole. `None` without points.
+pub fn place_on_surface(
+    cam_width: u32,
+    frame: &RoadFrame,
+    d: &Detection,
+    class: ObjectClass,
+    points: &[SurfacePoint],
+) -> Option<Placed> {
+    if points.is_empty() {
+        return None;
+    }
+    let (length, width) = class_footprint(class);
+    let heading = d.track.map_or(0.0, |t| t.heading_rad);
+    let (c, s) = (heading.cos(), heading.sin());
+    let along: Vec<(f64, bool)> = points.iter().map(|p| (p.at[0] * c + p.at[1] * s, p.limited)).collect();
+    let across: Vec<(f64, bool)> = points.iter().map(|p| (-p.at[0] * s + p.at[1] * c, p.limited)).collect();
+    // An object cut by the image's side border lies partly beside the camera:
+    // its nearer end is out of view, so on the axis closer to the optical axis
+    // the far end is the face that is seen.
+    let at_border = d.bbox[0] == 0 || d.bbox[2] >= cam_width;
+    let along_is_forward = c.abs() >= s.abs();
+    let (a_centre, b_centre) = (
+        axis_centre(&along, length, at_border && along_is_forward),
+        axis_centre(&across, width, at_border && !along_is_forward),
+    );
+    let centre = [a_centre * c - b_centre * s, a_centre * s + b_centre * c];
+    let origin = frame.ego().s;
+    let at = frame.project(centre);
+    let face_s = at.s - half_along(length, width, heading - at.direction);
+    tracing::trace!(
+        instance = d.instance,
+        x = centre[0],
+        y = centre[1],
+        points = points.len(),
+        "surface-placed"
+    );
+    Some(Placed {
+        face_s: face_s - origin,
+        centre_s: at.s - origin,
+        offset: at.offset,
+        bearing: centre[1].atan2(centre[0]),
+        footprint: (length, width),
+    })
+}
+
 /// The lanes of the map as offsets of their centres from the ego lane's centre
 /// line: `(index, offset, width)`, index -1 for the oncoming lane.
 pub fn lane_offsets(frame: &RoadFrame, map: &MapPrior) -> Vec<(i32, f64, f64)> {

@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::facts::{truth, FactThresholds, Truth, SIDE_CONDITIONAL_BEHIND_M};
+use crate::facts::{control_in_reach, ego_lane, truth, FactThresholds, Truth, SIDE_CONDITIONAL_BEHIND_M};
 use crate::render::{render, Camera, Frame, Pose as CameraPose, STOP_SIGN_ID, TRAFFIC_LIGHT_ID};
 use crate::road::LANE_WIDTH;
 use crate::scene::{generate, LightState, NavCommand, Preset, Scene};
@@ -364,7 +364,7 @@ fn map_prior(scene: &Scene, pose: &CameraPose) -> MapPrior {
     let ahead = |s: f64| s - ego.s;
     MapPrior {
         lanes,
-        ego_lane: road.lane_at(ego.y),
+        ego_lane: ego_lane(road, ego),
         intersection_ahead_m: road.intersection.map(|i| ahead(i.near_edge_s())).filter(|d| *d > -30.0),
         intersection_end_m: road.intersection.map(|i| ahead(i.far_edge_s())).filter(|d| *d > -30.0),
         crosswalk_ahead_m: road.crosswalk_s.map(ahead).filter(|d| *d > -3.0),
@@ -384,7 +384,7 @@ const CAMERA_HALF_FOV: f64 = std::f64::consts::FRAC_PI_4 + 0.05;
 fn clear_blind_zones(scene: &mut Scene) {
     let road = &scene.road;
     let ego = scene.ego;
-    let Some(ego_lane) = road.lane_at(ego.y) else { return };
+    let Some(ego_lane) = ego_lane(road, &ego) else { return };
     scene.agents.retain(|a| {
         let adjacent = road.lane_at(a.y).is_some_and(|l| l + 1 == ego_lane || l == ego_lane + 1);
         if !adjacent || a.heading.cos() < 0.0 {
@@ -413,7 +413,9 @@ fn plan_frame(
     cfg: &GenConfig,
     visible: &dyn Fn(u16) -> Option<f64>,
 ) -> (Rollout, Truth) {
-    state.limits = PlanLimits::default();
+    // A control beyond the horizon's reach is not yet a fact: the plan does not brake for it.
+    state.limits =
+        PlanLimits { control_out_of_reach: !control_in_reach(scene, &cfg.facts), ..PlanLimits::default() };
     let route_side = match scene.command {
         NavCommand::Left => Some(1),
         NavCommand::Right => Some(-1),

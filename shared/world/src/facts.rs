@@ -15,8 +15,8 @@ use dualpath_scot::{
 };
 use dualpath_scot::{Lighting as ScotLighting, Weather as ScotWeather};
 
-use crate::road::LANE_WIDTH;
-use crate::scene::{LightState, Lighting, NavCommand, Scene, TrafficControl, Weather, EGO_WIDTH};
+use crate::road::{Road, LANE_WIDTH};
+use crate::scene::{Ego, LightState, Lighting, NavCommand, Scene, TrafficControl, Weather, EGO_WIDTH};
 use crate::sim::{Pose, Rollout};
 
 /// Thresholds of the discretisation (docs/world.md lists and justifies them).
@@ -158,6 +158,40 @@ pub fn certainty(
 /// x speed)).
 pub fn signal_range(th: &FactThresholds, ego_speed: f64) -> f64 {
     th.signal_min_m.max(th.signal_headway_s * ego_speed)
+}
+
+/// The intersection zone counts from at least this far before its near edge, m.
+pub const INTERSECTION_ZONE_M: f64 = 50.0;
+/// A crosswalk zone counts from at least this far before it, m.
+pub const CROSSWALK_ZONE_M: f64 = 40.0;
+
+/// How far ahead a zone is entered within the horizon (scot.md section 2a: the
+/// special area the ego is in or enters within the horizon): the horizon's
+/// reach at the ego speed (`near_headway_s` x speed), at least `min_m`.
+pub fn zone_reach(th: &FactThresholds, min_m: f64, ego_speed: f64) -> f64 {
+    min_m.max(th.near_headway_s * ego_speed)
+}
+
+/// Whether the ego is within the horizon's reach of the zone its next stop line
+/// guards (the intersection's near edge, else a crosswalk past the line), or of
+/// the stop line itself where it guards no zone ([`signal_range`]).
+///
+/// Only then is the control a fact of the frame that a braking plan can be
+/// stated with (scot.md 2a: `red` and `stop_sign` are stated only while the
+/// plan halts; a braking approach before that is explained by the zone). The
+/// expert brakes for a control only from here on, so its plan never
+/// decelerates for a light or sign the facts cannot yet state
+/// ([`crate::sim::PlanLimits::control_out_of_reach`]).
+pub fn control_in_reach(scene: &Scene, th: &FactThresholds) -> bool {
+    let Some(line) = scene.stop_line_s else { return false };
+    let (ego_s, v) = (scene.ego.s, scene.ego.speed);
+    if let Some(i) = scene.road.intersection {
+        return i.near_edge_s() - ego_s < zone_reach(th, INTERSECTION_ZONE_M, v);
+    }
+    match scene.road.crosswalk_s.filter(|c| *c >= line) {
+        Some(c) => c - ego_s < zone_reach(th, CROSSWALK_ZONE_M, v),
+        None => line - ego_s < signal_range(th, v),
+    }
 }
 
 /// The `signal` fact (scot.md section 2a) from the control at the ego lane's
@@ -373,6 +407,21 @@ pub fn turn_side(
     }
 }
 
+/// Half the extent along the road of a footprint (`length` x `width`) turned by
+/// `heading` from the road's direction, m: how far its nearest face lies before
+/// its centre (a crossing car shows its side, half its width before the centre).
+pub fn half_extent_along(length: f64, width: f64, heading: f64) -> f64 {
+    (length * heading.cos().abs() + width * heading.sin().abs()) / 2.0
+}
+
+/// The ego's lane for the facts: the one its centre lies in; exactly on a lane
+/// boundary (half-way through a lane change) the one it is leaving, so the lane
+/// it moves into is the side it enters (scot.md 2a `left` / `right`).
+pub fn ego_lane(road: &Road, ego: &Ego) -> Option<usize> {
+    let leaving = road.lane_at(ego.y - 1e-6 * ego.heading.signum());
+    road.lane_at(ego.y).map(|l| leaving.unwrap_or(l))
+}
+
 /// The S-CoT spelling of a world weather.
 pub fn scot_weather(w: Weather) -> ScotWeather {
     match w {
@@ -476,10 +525,14 @@ pub fn truth(
         .is_some_and(|k| ahead(k.start_s) < th.control_range_m && ahead(k.end_s) > 0.0)
     {
         Zone::Construction
-    } else if road.intersection.is_some_and(|i| ahead(i.near_edge_s()) < 50.0 && ahead(i.far_edge_s()) > 0.0)
-    {
+    } else if road.intersection.is_some_and(|i| {
+        ahead(i.near_edge_s()) < zone_reach(th, INTERSECTION_ZONE_M, ego.speed) && ahead(i.far_edge_s()) > 0.0
+    }) {
         Zone::Intersection
-    } else if road.crosswalk_s.is_some_and(|s| ahead(s) < 40.0 && ahead(s) > -3.0) {
+    } else if road
+        .crosswalk_s
+        .is_some_and(|s| ahead(s) < zone_reach(th, CROSSWALK_ZONE_M, ego.speed) && ahead(s) > -3.0)
+    {
         Zone::Crosswalk
     } else {
         Zone::None
@@ -493,7 +546,7 @@ pub fn truth(
     };
 
     // Lanes.
-    let ego_lane = road.lane_at(ego.y);
+    let ego_lane = ego_lane(road, ego);
     let side = |offset: i64| -> SideLane {
         let Some(lane) = ego_lane else { return SideLane::None };
         let target = lane as i64 + offset;
@@ -525,7 +578,7 @@ pub fn truth(
     if let Some(lane) = ego_lane {
         let yc = road.lane_centre(lane);
         for a in &scene.agents {
-            let rel = ahead(a.s) - a.length / 2.0;
+            let rel = ahead(a.s) - half_extent_along(a.length, a.width, a.heading);
             if !(0.0..=CURRENT_LANE_RANGE_M).contains(&rel)
                 || (a.y - yc).abs() > LANE_WIDTH / 2.0 + a.width / 2.0 - 0.3
             {
@@ -567,7 +620,7 @@ pub fn truth(
     // Objects: region from the expert's future path.
     let mut objects = Vec::new();
     for a in &scene.agents {
-        let rel = ahead(a.s) - a.length / 2.0;
+        let rel = ahead(a.s) - half_extent_along(a.length, a.width, a.heading);
         if rel <= 0.5 {
             continue;
         }

@@ -470,7 +470,7 @@ pub fn generate(seed: u64, preset: Preset) -> Scene {
     };
     let speed_limit =
         if preset == Preset::DenseUrban { 11.1 } else { pick(rng, &[(11.1, 0.4), (13.9, 0.4), (19.4, 0.2)]) };
-    let road =
+    let mut road =
         Road { lanes, ego_start_lane, oncoming_lane, curvature, intersection, crosswalk_s, speed_limit };
 
     // Traffic control.
@@ -489,8 +489,12 @@ pub fn generate(seed: u64, preset: Preset) -> Scene {
             (Some(control), Some(i.stop_line_s))
         }
         None if preset == Preset::TrafficSign => {
-            // A lone stop sign at a crosswalk-free stop line (e.g. a level crossing).
-            (Some(TrafficControl::StopSign), Some(rng.random_range(15.0..50.0)))
+            // A lone stop sign guards a pedestrian crossing just past its stop
+            // line: the crossing is the zone the ego brakes for (scot.md 2a has
+            // no other fact a braking approach to it could be stated with).
+            let line = rng.random_range(15.0..50.0);
+            road.crosswalk_s = Some(line + 1.0);
+            (Some(TrafficControl::StopSign), Some(line))
         }
         None => (None, None),
     };

@@ -128,6 +128,10 @@ pub struct PlanLimits {
     /// A lane change to this side (+1 left, -1 right) is taken when it is safe,
     /// whatever MOBIL's incentive says.
     pub change_to: Option<i8>,
+    /// The next stop line is beyond the horizon's reach where the plan starts
+    /// ([`crate::facts::control_in_reach`]): the plan does not brake for it yet.
+    #[serde(default)]
+    pub control_out_of_reach: bool,
 }
 
 /// Acceleration cap that keeps a plan out of `accelerate` (0.8 m/s over 4 s: `keep`).
@@ -302,7 +306,7 @@ fn ego_leader(scene: &Scene, y: f64, state: &ExpertState) -> Option<(f64, f64)> 
                     _ => false,
                 },
             };
-            if stop {
+            if stop && !state.limits.control_out_of_reach {
                 consider(gap.max(0.05), 0.0);
             }
         }

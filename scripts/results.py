@@ -1,0 +1,224 @@
+#!/usr/bin/env python3
+"""Regenerates docs/RESULTS-tables.md, the tables docs/RESULTS.md discusses, from the
+commands that measure them.
+
+    python scripts/results.py --work /work/train-data --dualpath target/release/dualpath \
+        [--python /work/venvs/train/bin/python] [--ceiling-python /work/venvs/ceiling/bin/python]
+
+--work is the training folder of docs/training.md:
+
+    WORK/data                   datagen output (world.jsonl, priors.jsonl)
+    WORK/ann/{train,val,test}   annotate splits, WORK/ann/labels.jsonl
+    WORK/previous-planner       the planner shipped before this recipe (a copy)
+    WORK/init-planner           the random init
+    WORK/sft/model              the SFT planner
+    WORK/grpo/model             the SFT+GRPO planner
+    WORK/arbiter                scripts/train_arbiter.sh's WORK (w_r ablation, tau sweep)
+
+Each measurement is written under WORK/results/ and reused when it is already there (delete
+a file to measure it again). The shipped models (configs/default.toml) give Table 2 and the
+long-tail table. Nothing here trains; a row whose inputs are missing is reported as missing.
+"""
+import argparse
+import json
+import pathlib
+import subprocess
+import sys
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+LONGTAIL = ["night", "low_visibility", "construction", "intersection", "dense_urban", "traffic_sign"]
+
+
+def run(cmd, out=None, **kw):
+    print("+", " ".join(str(c) for c in cmd), file=sys.stderr, flush=True)
+    if out is None:
+        subprocess.run([str(c) for c in cmd], check=True, **kw)
+    else:
+        with open(out, "w") as f:
+            subprocess.run([str(c) for c in cmd], check=True, stdout=f, **kw)
+
+
+def pct(x):
+    return "–" if x is None else f"{100 * x:.2f}"
+
+
+class Results:
+    def __init__(self, args):
+        self.a = args
+        self.work = pathlib.Path(args.work)
+        self.res = self.work / "results"
+        self.res.mkdir(parents=True, exist_ok=True)
+        self.labels = self.work / "ann/labels.jsonl"
+        self.test = self.work / "ann/test"
+        # Scored against the test split's own labels: the whole set's would count every
+        # frame of the other splits as a missing prediction.
+        self.test_labels = self.test / "labels.jsonl"
+        self.d = str(pathlib.Path(args.dualpath).resolve())
+
+    def eval_json(self, predictions, name, labels=None):
+        out = self.res / f"{name}.eval.json"
+        if not out.is_file():
+            run([self.d, "eval", "--labels", labels or self.test_labels, "--predictions", predictions, "--quiet"], out)
+        return json.loads(out.read_text())
+
+    # ------------------------------------------------------------ Table 1
+
+    def planner_outputs(self, name, planner):
+        """Greedy fast and slow answers of one planner on every test frame."""
+        out = self.res / f"planner-{name}"
+        if not (out / "predictions_all_slow.jsonl").is_file():
+            if not (pathlib.Path(planner) / "model.safetensors").is_file():
+                return None
+            run([self.a.python, ROOT / "scripts/train_planner.py", "eval", "--frames", self.test,
+                 "--labels", self.labels, "--planner", planner, "--arbiter", ROOT / "models/tiny-arbiter",
+                 "--dualpath", self.d, "--out", out])
+        return {
+            "slow": self.eval_json(out / "predictions_all_slow.jsonl", f"{name}-slow"),
+            "fast": self.eval_json(out / "predictions_all_fast.jsonl", f"{name}-fast"),
+        }
+
+    def baselines(self):
+        rows = {}
+        for name, extra in (("idm-privileged", []), ("idm-perception", ["--perception", "--priors", self.work / "data"])):
+            pred = self.res / f"{name}.jsonl"
+            if not pred.is_file():
+                run([self.d, "baseline", "idm-mobil", "--scenes", self.test, "--out", pred, *extra])
+            rows[name] = self.eval_json(pred, name)
+        ceil = self.res / "facts-ceiling.json"
+        if not ceil.is_file() and self.a.ceiling_python:
+            run([self.a.ceiling_python, ROOT / "scripts/facts_ceiling.py", self.work / "ann", "--cv", "0", "--json", ceil],
+                self.res / "facts-ceiling.md", env={"OMP_NUM_THREADS": "1", "PATH": "/usr/bin:/bin"})
+        rows["facts"] = json.loads(ceil.read_text()) if ceil.is_file() else None
+        return rows
+
+    def table1(self):
+        base = self.baselines()
+        planners = [("shipped before this recipe (plain SFT, old labels)", "previous", self.work / "previous-planner"),
+                    ("random init", "init", self.work / "init-planner"),
+                    ("SFT", "sft", self.work / "sft/model"),
+                    ("SFT + GRPO", "grpo", self.work / "grpo/model")]
+        lines = [
+            "| planner | Plan Acc | straight | left | right | keep | accel | decel | stop | F1_per | LCS | fast-path Plan Acc |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+
+        def row(label, e, fast=None):
+            lat, lon = e["lateral_f1"], e["longitudinal_f1"]
+            cells = [pct(e["planning_accuracy"])] + [pct(lat[k]) for k in ("straight", "left", "right")]
+            cells += [pct(lon[k]) for k in ("keep", "accelerate", "decelerate", "stop")]
+            cells += [pct(e.get("f1_per")) if fast is not None else "–", pct(e.get("lcs")) if fast is not None else "–"]
+            cells += [pct(fast["planning_accuracy"]) if fast else "–"]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+
+        facts = base["facts"]
+        if facts:
+            acc = facts_test_accuracy(facts)
+            lines.append(f"| facts ceiling (trees on the truth facts) | {pct(acc)} | | | | | | | | – | – | – |")
+        row("IDM+MOBIL, privileged (exact object list)", base["idm-privileged"])
+        row("IDM+MOBIL, perception-level (priors)", base["idm-perception"])
+        for label, name, path in planners:
+            o = self.planner_outputs(name, path)
+            if o is None:
+                lines.append(f"| {label} | missing: no {path} | | | | | | | | | | |")
+            else:
+                row(f"{label} (slow path, every frame)", o["slow"], o["fast"])
+        return "\n".join(lines)
+
+    # ------------------------------------------------------------ Table 2 and long tail
+
+    def run_summary(self, name, scenes, tau):
+        out = self.res / f"run-{name}"
+        if not (out / "summary.json").is_file():
+            cfg = (ROOT / "configs/default.toml").read_text()
+            cfg = cfg.replace('"../models/', f'"{ROOT}/models/')
+            lines = [f"tau = {tau}" if l.startswith("tau = ") and tau is not None else l for l in cfg.splitlines()]
+            out.mkdir(parents=True, exist_ok=True)
+            (out / "config.toml").write_text("\n".join(lines) + "\n")
+            run([self.d, "run", "--config", out / "config.toml", "--scenes", scenes, "--out", out, "--monolithic", "--quiet"])
+        return json.loads((out / "summary.json").read_text())
+
+    def table2(self):
+        rows = [("always-fast", "fast", 1.0), ("always-slow", "slow", 0.0), ("routed (shipped tau)", "routed", None)]
+        s = {name: self.run_summary(name, self.test, tau) for _, name, tau in rows}
+        slow_mean = s["slow"]["eval"]["latency_ms"]["all"]["mean"]
+        lines = ["| mode | mean latency (ms) | x always-slow | routing F1 | FNR | slow share | Plan Acc | LCS |",
+                 "|---|---|---|---|---|---|---|---|"]
+        for label, name, _ in rows:
+            e = s[name]["eval"]
+            m = e["latency_ms"]["all"]["mean"]
+            r = e["routing"]
+            lines.append(f"| {label} | {m:.1f} | {m / slow_mean:.3f} | {pct(r['f1'])} | {pct(r['fnr'])} | "
+                         f"{pct(r['slow_share'])} | {pct(e['planning_accuracy'])} | {pct(e['lcs'])} |")
+        tau = s["routed"]["routing"]["tau"]
+        return "\n".join(lines), tau
+
+    def longtail(self):
+        lines = ["| subset | frames | Plan Acc | LCS | routing F1 | FNR | slow share |", "|---|---|---|---|---|---|---|"]
+        for p in LONGTAIL:
+            folder = ROOT / "examples/longtail" / p
+            if not folder.is_dir():
+                lines.append(f"| {p} | missing | | | | | |")
+                continue
+            e = self.run_summary(f"longtail-{p}", folder, None)["eval"]
+            r = e["routing"]
+            lines.append(f"| {p} | {e['samples']} | {pct(e['planning_accuracy'])} | {pct(e['lcs'])} | {pct(r['f1'])} | "
+                         f"{pct(r['fnr'])} | {pct(r['slow_share'])} |")
+        return "\n".join(lines)
+
+    # ------------------------------------------------------------ Arbiter ablations
+
+    def arbiter(self):
+        w = self.work / "arbiter"
+        out = []
+        rows = []
+        for wr in (1, 0):
+            f = w / f"cal-test-wr{wr}/sweep.json"
+            if not f.is_file():
+                rows.append(f"| {wr} | missing ({f}) | | | |")
+                continue
+            c = json.loads(f.read_text())["chosen"]
+            rows.append(f"| {wr} | {c['tau']:.2f} | {pct(c.get('f1'))} | {pct(c.get('fnr'))} | {pct(c.get('slow_share'))} |")
+        out.append("| w_r | tau (chosen on val) | routing F1 (test) | FNR (test) | slow share |\n|---|---|---|---|---|\n" + "\n".join(rows))
+        sweep = w / "cal-val-wr1/sweep.md"
+        out.append(sweep.read_text() if sweep.is_file() else f"missing: {sweep}")
+        return out
+
+
+def facts_test_accuracy(report):
+    """The facts row's test accuracy from facts_ceiling.py's JSON report."""
+    return report["rows"]["facts"]["accuracy"]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", required=True)
+    ap.add_argument("--dualpath", required=True)
+    ap.add_argument("--python", default=sys.executable, help="a Python with torch/transformers (train_planner.py eval)")
+    ap.add_argument("--ceiling-python", default=None, help="a Python with scikit-learn (facts_ceiling.py)")
+    ap.add_argument("--out", default=str(ROOT / "docs/RESULTS-tables.md"))
+    ap.add_argument("--skip", nargs="*", default=[], choices=["table1", "table2", "longtail", "arbiter"])
+    args = ap.parse_args()
+    r = Results(args)
+    load = open("/proc/loadavg").read().split()[:3]
+    parts = {}
+    if "table1" not in args.skip:
+        parts["table1"] = r.table1()
+    if "table2" not in args.skip:
+        parts["table2"], parts["tau"] = r.table2()
+    if "longtail" not in args.skip:
+        parts["longtail"] = r.longtail()
+    if "arbiter" not in args.skip:
+        parts["arbiter"] = r.arbiter()
+    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    generated = pathlib.Path(args.out)
+    text = [f"<!-- generated by scripts/results.py at {stamp}, load average {' '.join(load)} -->"]
+    for k, v in parts.items():
+        text.append(f"## {k}\n")
+        text.append("\n\n".join(v) if isinstance(v, list) else str(v))
+    generated.write_text("\n\n".join(text) + "\n")
+    print(f"tables -> {generated}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()

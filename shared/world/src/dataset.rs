@@ -12,7 +12,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::facts::{control_in_reach, ego_lane, truth, FactThresholds, Truth, SIDE_CONDITIONAL_BEHIND_M};
+use crate::facts::{
+    ego_lane, stop_zone_beyond_reach, truth, FactThresholds, Truth, SIDE_CONDITIONAL_BEHIND_M,
+};
 use crate::render::{render, Camera, Frame, Pose as CameraPose, STOP_SIGN_ID, TRAFFIC_LIGHT_ID};
 use crate::road::LANE_WIDTH;
 use crate::scene::{generate, LightState, NavCommand, Preset, Scene};
@@ -413,9 +415,11 @@ fn plan_frame(
     cfg: &GenConfig,
     visible: &dyn Fn(u16) -> Option<f64>,
 ) -> (Rollout, Truth) {
-    // A control beyond the horizon's reach is not yet a fact: the plan does not brake for it.
-    state.limits =
-        PlanLimits { control_out_of_reach: !control_in_reach(scene, &cfg.facts), ..PlanLimits::default() };
+    // A stop zone beyond the horizon's reach is not yet a fact: the plan does not prepare for it.
+    state.limits = PlanLimits {
+        stop_zone_beyond_reach: stop_zone_beyond_reach(scene, &cfg.facts),
+        ..PlanLimits::default()
+    };
     let route_side = match scene.command {
         NavCommand::Left => Some(1),
         NavCommand::Right => Some(-1),

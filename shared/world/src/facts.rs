@@ -172,25 +172,26 @@ pub fn zone_reach(th: &FactThresholds, min_m: f64, ego_speed: f64) -> f64 {
     min_m.max(th.near_headway_s * ego_speed)
 }
 
-/// Whether the ego is within the horizon's reach of the zone its next stop line
-/// guards (the intersection's near edge, else a crosswalk past the line), or of
-/// the stop line itself where it guards no zone ([`signal_range`]).
+/// Whether the zone the next stop line guards (the intersection's near edge,
+/// else a crosswalk past the line, else the stop line itself) lies beyond the
+/// horizon's reach ([`zone_reach`], [`signal_range`] for a bare stop line);
+/// `false` without a stop line ahead.
 ///
-/// Only then is the control a fact of the frame that a braking plan can be
-/// stated with (scot.md 2a: `red` and `stop_sign` are stated only while the
-/// plan halts; a braking approach before that is explained by the zone). The
-/// expert brakes for a control only from here on, so its plan never
-/// decelerates for a light or sign the facts cannot yet state
-/// ([`crate::sim::PlanLimits::control_out_of_reach`]).
-pub fn control_in_reach(scene: &Scene, th: &FactThresholds) -> bool {
+/// Until it is within reach neither the control nor the zone is a fact of the
+/// frame (scot.md 2a: `red` and `stop_sign` are stated only while the plan
+/// halts, and a braking approach before that is explained by the zone it
+/// enters), so the expert's plan neither brakes for the control nor slows for
+/// the turn yet ([`crate::sim::PlanLimits::stop_zone_beyond_reach`]): a plan that
+/// did would decelerate with no fact to state why.
+pub fn stop_zone_beyond_reach(scene: &Scene, th: &FactThresholds) -> bool {
     let Some(line) = scene.stop_line_s else { return false };
     let (ego_s, v) = (scene.ego.s, scene.ego.speed);
     if let Some(i) = scene.road.intersection {
-        return i.near_edge_s() - ego_s < zone_reach(th, INTERSECTION_ZONE_M, v);
+        return i.near_edge_s() - ego_s >= zone_reach(th, INTERSECTION_ZONE_M, v);
     }
     match scene.road.crosswalk_s.filter(|c| *c >= line) {
-        Some(c) => c - ego_s < zone_reach(th, CROSSWALK_ZONE_M, v),
-        None => line - ego_s < signal_range(th, v),
+        Some(c) => c - ego_s >= zone_reach(th, CROSSWALK_ZONE_M, v),
+        None => line - ego_s >= signal_range(th, v),
     }
 }
 

@@ -108,6 +108,9 @@ const POOR_SIGHT_MAX_ACCEL: f64 = 0.2;
 /// Smallest gap to the new leader that a lane change accepts, m (the facts
 /// call a side lane with an object within 12 m `blocked`).
 const MOBIL_MIN_LEAD_GAP: f64 = 12.0;
+/// A crosser that leaves the ego's corridor this long before the ego arrives
+/// there is not braked for, s.
+const CROSSER_CLEAR_S: f64 = 1.0;
 /// How long the ego must stand still at a stop sign, s.
 const STOP_SIGN_DWELL: f64 = 1.0;
 
@@ -128,10 +131,11 @@ pub struct PlanLimits {
     /// A lane change to this side (+1 left, -1 right) is taken when it is safe,
     /// whatever MOBIL's incentive says.
     pub change_to: Option<i8>,
-    /// The next stop line is beyond the horizon's reach where the plan starts
-    /// ([`crate::facts::control_in_reach`]): the plan does not brake for it yet.
+    /// The zone of the next stop line is beyond the horizon's reach where the
+    /// plan starts ([`crate::facts::stop_zone_beyond_reach`]): the plan neither
+    /// brakes for its control nor slows for a turn there yet.
     #[serde(default)]
-    pub control_out_of_reach: bool,
+    pub stop_zone_beyond_reach: bool,
 }
 
 /// Acceleration cap that keeps a plan out of `accelerate` (0.8 m/s over 4 s: `keep`).
@@ -276,6 +280,18 @@ fn ego_leader(scene: &Scene, y: f64, state: &ExpertState) -> Option<(f64, f64)> 
             continue;
         }
         let along = a.speed * a.heading.cos();
+        let t_arrive = gap.max(0.0) / ego.speed.max(1.0);
+        // A crosser that will have left the corridor before the ego gets there
+        // is no obstacle (cross traffic passing far ahead is not braked for).
+        if matches!(a.behaviour, Behaviour::Crossing { .. }) && a.lateral_speed.abs() > 0.2 {
+            let half_across = (a.length * a.heading.sin().abs() + a.width * a.heading.cos().abs()) / 2.0
+                + EGO_WIDTH / 2.0
+                + 0.3;
+            let t_exit = (half_across - (a.y - y) * a.lateral_speed.signum()) / a.lateral_speed.abs();
+            if t_exit < t_arrive - CROSSER_CLEAR_S {
+                continue;
+            }
+        }
         if (a.y - y).abs() < corridor_half(a) {
             consider(gap, along.max(0.0));
             continue;
@@ -283,7 +299,6 @@ fn ego_leader(scene: &Scene, y: f64, state: &ExpertState) -> Option<(f64, f64)> 
         // Crossing or cutting in: constant lateral velocity, does it reach the
         // corridor before the ego has passed it?
         if a.lateral_speed.abs() > 0.2 {
-            let t_arrive = gap.max(0.0) / ego.speed.max(1.0);
             let toward = (y - a.y).signum() == a.lateral_speed.signum();
             let t_enter = ((a.y - y).abs() - corridor_half(a)) / a.lateral_speed.abs();
             if toward && t_enter < (t_arrive + 1.5).min(4.0) {
@@ -306,7 +321,7 @@ fn ego_leader(scene: &Scene, y: f64, state: &ExpertState) -> Option<(f64, f64)> 
                     _ => false,
                 },
             };
-            if stop && !state.limits.control_out_of_reach {
+            if stop && !state.limits.stop_zone_beyond_reach {
                 consider(gap.max(0.05), 0.0);
             }
         }
@@ -334,7 +349,7 @@ fn neighbours(scene: &Scene, y: f64) -> (Option<&Agent>, Option<&Agent>) {
     (lead, follow)
 }
 
-fn desired_speed(scene: &Scene) -> f64 {
+fn desired_speed(scene: &Scene, state: &ExpertState) -> f64 {
     let mut v = scene.road.speed_limit;
     // Keep about 3 s of sight distance in fog, rain or snow (never below 5 m/s).
     let sight = scene.conditions.visibility_m;
@@ -343,7 +358,7 @@ fn desired_speed(scene: &Scene) -> f64 {
     }
     if let Some(i) = scene.road.intersection {
         let turning = matches!(scene.command, NavCommand::Left | NavCommand::Right);
-        if turning && scene.ego.s > i.stop_line_s - 30.0 {
+        if turning && scene.ego.s > i.stop_line_s - 30.0 && !state.limits.stop_zone_beyond_reach {
             v = v.min(TURN_SPEED);
         }
     }
@@ -364,7 +379,7 @@ fn mobil_decision(scene: &Scene, cfg: &ExpertConfig, state: &ExpertState) -> Opt
     }
     let lane = road.lane_at(ego.y)?;
     let idm = &cfg.idm;
-    let v0 = desired_speed(scene);
+    let v0 = desired_speed(scene, state);
     let a_old = idm.accel(ego.speed, v0, ego_leader(scene, ego.y, state));
     let route_side = match scene.command {
         NavCommand::Left => 1i64,
@@ -508,7 +523,7 @@ pub fn step(scene: &mut Scene, state: &mut ExpertState, cfg: &ExpertConfig, dt: 
         // During a lane change the target lane's leader matters too.
         state.lane_change_to.and_then(|ty| ego_leader(scene, ty, state))
     });
-    let v0 = desired_speed(scene);
+    let v0 = desired_speed(scene, state);
     let mut acc = cfg.idm.accel(scene.ego.speed, v0, leader);
     // Below 50 m of sight (the facts' `poor` visibility) the expert does not speed up.
     if scene.conditions.visibility_m < POOR_SIGHT_M {

@@ -357,3 +357,36 @@ pub fn read_depth(path: &Path, width: u32, height: u32) -> Result<Vec<f32>, Inpu
         .map(|cm| if cm == u16::MAX { f32::INFINITY } else { f32::from(cm) / 100.0 })
         .collect())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn temp_png(name: &str) -> PathBuf {
+        std::env::temp_dir().join(format!("dualpath-input-{}-{name}.png", std::process::id()))
+    }
+
+    #[test]
+    fn a_depth_map_reads_in_metres_with_sky_infinite() {
+        let path = temp_png("depth");
+        let img =
+            image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(3, 1, vec![1250, 65535, 1]).unwrap();
+        img.save(&path).unwrap();
+        let d = read_depth(&path, 3, 1).unwrap();
+        assert_eq!(d[0], 12.5);
+        assert!(d[1].is_infinite());
+        assert_eq!(d[2], 0.01);
+        let e = read_depth(&path, 4, 1).unwrap_err().to_string();
+        assert!(e.contains("depth map is 3x1, priors say 4x1"), "{e}");
+        std::fs::remove_file(&path).ok();
+    }
+
+    #[test]
+    fn an_8_bit_depth_map_is_refused() {
+        let path = temp_png("depth8");
+        image::GrayImage::from_raw(2, 1, vec![3, 4]).unwrap().save(&path).unwrap();
+        let e = read_depth(&path, 2, 1).unwrap_err().to_string();
+        assert!(e.contains("not a 16-bit grey image"), "{e}");
+        std::fs::remove_file(&path).ok();
+    }
+}

@@ -408,6 +408,8 @@ pub fn lane_at(lanes: &[(i32, f64, f64)], offset: f64) -> Option<i32> {
 
 #[cfg(test)]
 mod tests {
+    use std::f64::consts::{FRAC_PI_2, PI};
+
     use super::*;
 
     #[test]
@@ -448,6 +450,94 @@ mod tests {
         assert_eq!(c[&7], GroundContact { row: 2, u0: 0, u1: 2 });
         assert_eq!(c[&9], GroundContact { row: 0, u0: 2, u1: 3 });
         assert!(!c.contains_key(&0));
+    }
+
+    fn car(heading: f64, bbox: [u32; 4]) -> Detection {
+        Detection {
+            instance: 5,
+            label: "vehicle".into(),
+            score: 1.0,
+            bbox,
+            pixels: 100,
+            depth_m: 20.0,
+            visible_fraction: 1.0,
+            state: None,
+            track: Some(dualpath_world::dataset::Track {
+                speed_mps: 5.0,
+                heading_rad: heading,
+                lateral_speed_mps: 0.0,
+            }),
+        }
+    }
+
+    fn seen(at: [f64; 2]) -> SurfacePoint {
+        SurfacePoint { at, limited: false }
+    }
+
+    #[test]
+    fn surface_points_back_project_and_mark_where_the_surface_is_cut() {
+        // 4 x 1 image, 90 degree view: instance 5 at 10 m in columns 1-2, a nearer
+        // instance 7 (4 m) in column 3, the image's right border beyond it.
+        let cam = Camera { width: 4, height: 1, fx: 2.0, fy: 2.0, cx: 2.0, cy: 0.5, mount_height: 1.5 };
+        let pts = surface_points(&[0, 5, 5, 7], &[f32::INFINITY, 10.0, 10.0, 4.0], &cam);
+        let five = &pts[&5];
+        assert_eq!(five.len(), 2);
+        assert!((five[0].at[0] - 10.0).abs() < 1e-9 && (five[0].at[1] - 2.5).abs() < 1e-9);
+        assert!((five[1].at[1] + 2.5).abs() < 1e-9);
+        // Column 1 borders the sky, column 2 the nearer instance that hides what lies beyond.
+        assert!(!five[0].limited && five[1].limited);
+        // Instance 7 touches the border.
+        assert!(pts[&7][0].limited);
+        assert!(!pts.contains_key(&0));
+    }
+
+    #[test]
+    fn a_car_is_placed_against_its_faces_nearest_the_camera() {
+        let frame = RoadFrame::new(&[[0.0, 0.0], [100.0, 0.0]]).unwrap();
+        let (length, width) = class_footprint(ObjectClass::Vehicle);
+        // A car ahead on the right, seen from behind: its rear face at 20 m and the
+        // first 60 % of its left side; its centre is 3.5 m right of the lane centre.
+        let (rear, left) = (20.0, -3.5 + width / 2.0);
+        let mut pts: Vec<SurfacePoint> =
+            (0..=10).map(|k| seen([rear, left - width * k as f64 / 10.0])).collect();
+        pts.extend((1..=6).map(|k| seen([rear + 0.1 * length * k as f64, left])));
+        let at = place_on_surface(640, &frame, &car(0.0, [400, 150, 440, 180]), ObjectClass::Vehicle, &pts)
+            .unwrap();
+        assert!((at.face_s - rear).abs() < 1e-6, "{at:?}");
+        assert!((at.centre_s - (rear + length / 2.0)).abs() < 1e-6, "{at:?}");
+        assert!((at.offset + 3.5).abs() < 1e-6, "{at:?}");
+        // A crossing car shows its side: its near face is half its width before its centre.
+        let side: Vec<SurfacePoint> =
+            (0..=10).map(|k| seen([rear, -length / 2.0 + length * k as f64 / 10.0])).collect();
+        let at =
+            place_on_surface(640, &frame, &car(FRAC_PI_2, [250, 150, 390, 180]), ObjectClass::Vehicle, &side)
+                .unwrap();
+        assert!(
+            (at.face_s - rear).abs() < 1e-6 && (at.centre_s - (rear + width / 2.0)).abs() < 1e-6,
+            "{at:?}"
+        );
+        assert!(at.offset.abs() < 1e-6, "{at:?}");
+    }
+
+    #[test]
+    fn an_object_cut_by_the_image_border_is_placed_by_its_far_end() {
+        let frame = RoadFrame::new(&[[0.0, 0.0], [100.0, 0.0]]).unwrap();
+        let (length, width) = class_footprint(ObjectClass::Vehicle);
+        // An oncoming car passing on the left, its centre 1 m ahead: only the part of
+        // its right side beyond the 45 degree edge of the view is seen, up to its rear.
+        let (centre, inner) = (1.0, 3.5 - width / 2.0);
+        let far_end = centre + length / 2.0;
+        let pts: Vec<SurfacePoint> = (0..=10)
+            .map(|k| {
+                let x = inner + (far_end - inner) * k as f64 / 10.0;
+                SurfacePoint { at: [x, inner], limited: k == 0 }
+            })
+            .collect();
+        let at =
+            place_on_surface(640, &frame, &car(PI, [0, 100, 60, 320]), ObjectClass::Vehicle, &pts).unwrap();
+        assert!((at.centre_s - centre).abs() < 1e-6, "{at:?}");
+        // Its near face is behind the camera: the filter leaves it out as the truth does.
+        assert!(at.face_s < 0.5, "{at:?}");
     }
 
     #[test]

@@ -715,6 +715,57 @@ mod tests {
     }
 
     #[test]
+    fn a_turned_footprint_shows_its_side() {
+        assert!((half_extent_along(4.5, 1.8, 0.0) - 2.25).abs() < 1e-9);
+        assert!((half_extent_along(4.5, 1.8, std::f64::consts::PI) - 2.25).abs() < 1e-9);
+        assert!((half_extent_along(4.5, 1.8, std::f64::consts::FRAC_PI_2) - 0.9).abs() < 1e-9);
+    }
+
+    #[test]
+    fn zones_count_from_the_horizons_reach() {
+        let th = FactThresholds::default();
+        assert_eq!(zone_reach(&th, INTERSECTION_ZONE_M, 8.0), 50.0);
+        assert!((zone_reach(&th, INTERSECTION_ZONE_M, 19.4) - 77.6).abs() < 1e-9);
+        assert!((zone_reach(&th, CROSSWALK_ZONE_M, 12.0) - 48.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_stop_zone_is_beyond_reach_until_the_horizon_covers_it() {
+        let th = FactThresholds::default();
+        let mut s = crate::sim::tests_support::empty_scene(1, 10.0);
+        assert!(!stop_zone_beyond_reach(&s, &th), "no stop line, nothing to wait for");
+        // An intersection whose near edge is 62 m ahead: beyond 50 m at 10 m/s, within 4 s at 19 m/s.
+        s.road.intersection = Some(crate::road::Intersection { stop_line_s: 60.0, width: 7.0 });
+        s.stop_line_s = Some(60.0);
+        s.control = Some(TrafficControl::StopSign);
+        assert!(stop_zone_beyond_reach(&s, &th));
+        s.ego.speed = 19.0;
+        assert!(!stop_zone_beyond_reach(&s, &th));
+        // A lone stop sign guards the crossing just past its line.
+        s.road.intersection = None;
+        s.ego.speed = 8.0;
+        s.stop_line_s = Some(45.0);
+        s.road.crosswalk_s = Some(46.0);
+        assert!(stop_zone_beyond_reach(&s, &th));
+        s.ego.s = 10.0;
+        assert!(!stop_zone_beyond_reach(&s, &th));
+    }
+
+    #[test]
+    fn half_way_through_a_lane_change_the_ego_is_in_the_lane_it_leaves() {
+        let mut s = crate::sim::tests_support::empty_scene(2, 10.0);
+        let boundary = (s.road.lane_centre(0) + s.road.lane_centre(1)) / 2.0;
+        s.ego.y = boundary;
+        s.ego.heading = 0.1;
+        assert_eq!(ego_lane(&s.road, &s.ego), Some(0));
+        s.ego.heading = -0.1;
+        assert_eq!(ego_lane(&s.road, &s.ego), Some(1));
+        s.ego.y = s.road.lane_centre(1) - 0.5;
+        s.ego.heading = 0.1;
+        assert_eq!(ego_lane(&s.road, &s.ego), Some(1));
+    }
+
+    #[test]
     fn truth_of_a_blocked_lane() {
         let mut s = crate::sim::tests_support::empty_scene(1, 8.0);
         s.agents.push(crate::sim::tests_support::obstacle(1, 20.0, 0.0));

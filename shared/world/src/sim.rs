@@ -758,6 +758,44 @@ mod tests {
     }
 
     #[test]
+    fn a_stop_zone_beyond_reach_is_not_braked_for_yet() {
+        let mut s = empty_scene(1, 10.0);
+        s.road.intersection = Some(crate::road::Intersection { stop_line_s: 70.0, width: 7.0 });
+        s.control = Some(TrafficControl::Light { state: LightState::Red, changes_at: 100.0 });
+        s.stop_line_s = Some(70.0);
+        // IDM alone starts braking for the red 70 m ahead ...
+        assert!(matches!(act(&s).longitudinal, Longitudinal::Decelerate | Longitudinal::Stop));
+        // ... a plan that starts before the zone is within reach does not yet.
+        let state = ExpertState {
+            limits: PlanLimits { stop_zone_beyond_reach: true, ..PlanLimits::default() },
+            ..ExpertState::default()
+        };
+        let a = rollout(&s, &state, &ExpertConfig::default(), &ActionThresholds::default()).0.action;
+        assert!(matches!(a.longitudinal, Longitudinal::Keep | Longitudinal::Accelerate), "{a}");
+    }
+
+    #[test]
+    fn cross_traffic_gone_before_the_ego_arrives_is_not_braked_for() {
+        let mut s = empty_scene(1, 10.0);
+        let mut car = obstacle(1, 35.0, -12.0);
+        car.class = ObjectClass::Vehicle;
+        (car.length, car.width, car.height) = (4.5, 1.85, 1.5);
+        car.heading = std::f64::consts::FRAC_PI_2;
+        car.behaviour = Behaviour::Crossing { start_at: 0.0, lateral_speed: 10.0 };
+        car.lateral_speed = 10.0;
+        s.agents.push(car);
+        // It clears the corridor in about 1.6 s; the ego needs over 3 s to get there.
+        let a = act(&s);
+        assert!(matches!(a.longitudinal, Longitudinal::Keep | Longitudinal::Accelerate), "{a}");
+        // A slow crosser still in the corridor when the ego arrives is yielded to.
+        s.agents[0].behaviour = Behaviour::Crossing { start_at: 0.0, lateral_speed: 1.5 };
+        s.agents[0].lateral_speed = 1.5;
+        s.agents[0].y = -4.0;
+        let a = act(&s);
+        assert!(matches!(a.longitudinal, Longitudinal::Decelerate | Longitudinal::Stop), "{a}");
+    }
+
+    #[test]
     fn route_command_changes_lane() {
         let mut s = empty_scene(2, 10.0);
         s.command = NavCommand::Left;

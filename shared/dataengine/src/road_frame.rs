@@ -86,12 +86,48 @@ impl RoadFrame {
             let (fx, fy) = (a[0] + t * dx, a[1] + t * dy);
             let dist = (p[0] - fx).hypot(p[1] - fy);
             let offset = ((p[1] - a[1]) * dx - (p[0] - a[0]) * dy) / len;
-            let point = RoadPoint { s: self.arc[i] + t * len, offset, direction: dy.atan2(dx) };
+            let point = RoadPoint { s: self.arc[i] + t * len, offset, direction: self.tangent(i, t) };
             if best.is_none_or(|(d, _)| dist < d - 1e-9) {
                 best = Some((dist, point));
             }
         }
         best.expect("a frame has a segment").1
+    }
+
+    /// The line's direction at fraction `t` of segment `i`. A chord of a sampled
+    /// curve has the tangent's direction at its middle, not at its ends (on a
+    /// 5 m sampling of a 130 m radius curve the first chord is 0.02 rad off at
+    /// the ego, 1 m of lateral drift over 60 m), so the direction is interpolated
+    /// linearly between the chords' middles (exact on a circular arc).
+    fn direction_of(&self, i: usize) -> f64 {
+        let (a, b) = (self.points[i], self.points[i + 1]);
+        (b[1] - a[1]).atan2(b[0] - a[0])
+    }
+
+    fn tangent(&self, i: usize, t: f64) -> f64 {
+        let segments = self.points.len() - 1;
+        let here = self.direction_of(i);
+        // The neighbouring chord on the side of `t`, and how far its middle is, in segments.
+        let (other, gap) = if t < 0.5 {
+            if i == 0 {
+                if segments == 1 {
+                    return here;
+                }
+                (self.direction_of(1), 1.0)
+            } else {
+                (self.direction_of(i - 1), -1.0)
+            }
+        } else if i + 1 < segments {
+            (self.direction_of(i + 1), 1.0)
+        } else if segments == 1 {
+            return here;
+        } else {
+            (self.direction_of(i - 1), -1.0)
+        };
+        let turn = (other - here).sin().atan2((other - here).cos());
+        // The turn per segment is `turn / gap`; `t - 0.5` segments from this chord's
+        // middle (held within half a segment beyond the line's ends).
+        here + turn / gap * (t.clamp(-0.5, 1.5) - 0.5)
     }
 }
 
@@ -268,8 +304,11 @@ pub fn place(
 /// One pixel of an instance's visible surface on the ground.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SurfacePoint {
-    /// Ego-frame position `[x forward, y left]`, m.
+    /// Ego-frame position of the pixel's centre `[x forward, y left]`, m.
     pub at: [f64; 2],
+    /// Half the pixel's width on the ground at that depth, m (its surface
+    /// reaches this much to either side of `at` across the view).
+    pub half_px: f64,
     /// Whether the surface may go on beyond this pixel unseen: its left or right
     /// neighbour is the image border or a nearer instance.
     pub limited: bool,
@@ -299,7 +338,11 @@ pub fn surface_points(mask: &[u16], depth: &[f32], cam: &Camera) -> HashMap<u16,
         let right = (col + 1 < width && i + 1 < mask.len()).then_some(i + 1);
         let limited = hidden_beside(i, left) || hidden_beside(i, right);
         let (u, x) = (col as f64 + 0.5, f64::from(z));
-        out.entry(id).or_default().push(SurfacePoint { at: [x, -(u - cam.cx) * x / cam.fx], limited });
+        out.entry(id).or_default().push(SurfacePoint {
+            at: [x, -(u - cam.cx) * x / cam.fx],
+            half_px: 0.5 * x / cam.fx,
+            limited,
+        });
     }
     out
 }
@@ -313,19 +356,41 @@ fn half_along(length: f64, width: f64, heading: f64) -> f64 {
 /// Points within this of an axis extreme belong to the face that makes it, m.
 const FACE_TOLERANCE_M: f64 = 0.15;
 
+/// A surface point's coordinate on one axis: the value at the pixel's centre,
+/// how far the pixel reaches either side of it on that axis, and whether the
+/// surface is cut off beside it.
+#[derive(Debug, Clone, Copy)]
+struct AxisCoord {
+    value: f64,
+    reach: f64,
+    limited: bool,
+}
+
+/// The extremes of the pixels' extents on one axis.
+fn extremes(coords: &[AxisCoord]) -> (f64, f64) {
+    coords.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), c| {
+        (lo.min(c.value - c.reach), hi.max(c.value + c.reach))
+    })
+}
+
+/// Whether the face at `edge` is seen somewhere not cut off (`limited = false`),
+/// or cut off somewhere (`limited = true`).
+fn face_has(coords: &[AxisCoord], edge: f64, limited: bool) -> bool {
+    coords.iter().any(|c| {
+        c.limited == limited
+            && ((c.value - c.reach - edge).abs() <= FACE_TOLERANCE_M
+                || (c.value + c.reach - edge).abs() <= FACE_TOLERANCE_M)
+    })
+}
+
 /// The centre of a footprint of `extent` on one of its axes from the surface
-/// points' coordinates `(value, limited)` on that axis: the extreme nearer the
-/// camera (at 0) is a face of the footprint unless every point of it is cut off
-/// (then the far extreme is, when it is not cut off too).
-fn axis_centre(coords: &[(f64, bool)], extent: f64, near_cut: bool) -> f64 {
-    let (mut lo, mut hi, mut sum) = (f64::INFINITY, f64::NEG_INFINITY, 0.0);
-    for &(v, _) in coords {
-        lo = lo.min(v);
-        hi = hi.max(v);
-        sum += v;
-    }
-    let open =
-        |edge: f64| coords.iter().any(|&(v, limited)| (v - edge).abs() <= FACE_TOLERANCE_M && !limited);
+/// points' coordinates on that axis: the extreme nearer the camera (at 0) is a
+/// face of the footprint unless every point of it is cut off (then the far
+/// extreme is, when it is not cut off too), or `near_cut` says it is out of view.
+fn axis_centre(coords: &[AxisCoord], extent: f64, near_cut: bool) -> f64 {
+    let (lo, hi) = extremes(coords);
+    let sum: f64 = coords.iter().map(|c| c.value).sum();
+    let open = |edge: f64| face_has(coords, edge, false);
     let from_lo = lo + extent / 2.0;
     let from_hi = hi - extent / 2.0;
     let near_is_lo = sum / coords.len() as f64 >= 0.0;
@@ -336,6 +401,13 @@ fn axis_centre(coords: &[(f64, bool)], extent: f64, near_cut: bool) -> f64 {
     } else {
         near
     }
+}
+
+/// The extent of the surface on one axis when neither of its extremes is cut off.
+fn seen_extent(coords: &[AxisCoord]) -> Option<f64> {
+    let (lo, hi) = extremes(coords);
+    let whole = |edge: f64| face_has(coords, edge, false) && !face_has(coords, edge, true);
+    (whole(lo) && whole(hi)).then_some(hi - lo)
 }
 
 /// Places a detection on the road from its visible surface points
@@ -361,13 +433,44 @@ pub fn place_on_surface(
     let (length, width) = class_footprint(class);
     let heading = d.track.map_or(0.0, |t| t.heading_rad);
     let (c, s) = (heading.cos(), heading.sin());
-    let along: Vec<(f64, bool)> = points.iter().map(|p| (p.at[0] * c + p.at[1] * s, p.limited)).collect();
-    let across: Vec<(f64, bool)> = points.iter().map(|p| (-p.at[0] * s + p.at[1] * c, p.limited)).collect();
+    // A pixel spans `half_px` either side across the view (the ego frame's y).
+    let along: Vec<AxisCoord> = points
+        .iter()
+        .map(|p| AxisCoord {
+            value: p.at[0] * c + p.at[1] * s,
+            reach: p.half_px * s.abs(),
+            limited: p.limited,
+        })
+        .collect();
+    let across: Vec<AxisCoord> = points
+        .iter()
+        .map(|p| AxisCoord {
+            value: -p.at[0] * s + p.at[1] * c,
+            reach: p.half_px * c.abs(),
+            limited: p.limited,
+        })
+        .collect();
     // An object cut by the image's side border lies partly beside the camera:
     // its nearer end is out of view, so on the axis closer to the optical axis
     // the far end is the face that is seen.
     let at_border = d.bbox[0] == 0 || d.bbox[2] >= cam_width;
     let along_is_forward = c.abs() >= s.abs();
+    // An extent is measured where the surface shows it whole (both ends seen,
+    // neither cut off) on an axis that lies across the line of sight, so the
+    // image's columns sample it: a class prior is off by a few decimetres, which
+    // decides an object at the corridor's edge. Along the line of sight a face
+    // is foreshortened to a few columns and its far end falls between them.
+    let n = points.len() as f64;
+    let (mx, my) = points.iter().fold((0.0, 0.0), |(x, y), p| (x + p.at[0] / n, y + p.at[1] / n));
+    let sight = my.atan2(mx);
+    let across_sight = |axis: f64| (axis - sight).sin().abs() > (axis - sight).cos().abs();
+    let measured = |coords: &[AxisCoord], axis: f64, prior: f64| {
+        seen_extent(coords)
+            .filter(|e| (0.7 * prior..=1.3 * prior).contains(e) && !at_border && across_sight(axis))
+            .unwrap_or(prior)
+    };
+    let length = measured(&along, heading, length);
+    let width = measured(&across, heading + std::f64::consts::FRAC_PI_2, width);
     let (a_centre, b_centre) = (
         axis_centre(&along, length, at_border && along_is_forward),
         axis_centre(&across, width, at_border && !along_is_forward),
@@ -440,6 +543,9 @@ mod tests {
         // Chords of a 5 m sampling cut the arc a little short.
         assert!((r.s - 40.0).abs() < 0.2, "{}", r.s);
         assert!((r.offset - 2.0).abs() < 0.05, "{}", r.offset);
+        // The direction is the tangent's, not the chord's: 0 at the start, s / R along.
+        assert!(f.project([0.0, 0.0]).direction.abs() < 1e-3, "{}", f.project([0.0, 0.0]).direction);
+        assert!((r.direction - th).abs() < 5e-3, "{}", r.direction);
     }
 
     #[test]
@@ -471,7 +577,7 @@ mod tests {
     }
 
     fn seen(at: [f64; 2]) -> SurfacePoint {
-        SurfacePoint { at, limited: false }
+        SurfacePoint { at, half_px: 0.0, limited: false }
     }
 
     #[test]
@@ -520,6 +626,27 @@ mod tests {
     }
 
     #[test]
+    fn a_width_seen_whole_is_measured() {
+        let frame = RoadFrame::new(&[[0.0, 0.0], [100.0, 0.0]]).unwrap();
+        let (_, prior) = class_footprint(ObjectClass::Vehicle);
+        // A car 20 cm narrower than the class prior, straight ahead, its rear face
+        // seen whole: its centre is in the middle of that face, not a prior's half
+        // width from its right edge.
+        let width = prior - 0.2;
+        let rear: Vec<SurfacePoint> =
+            (0..=10).map(|k| seen([20.0, 1.0 - width / 2.0 + width * k as f64 / 10.0])).collect();
+        let at = place_on_surface(640, &frame, &car(0.0, [300, 150, 340, 180]), ObjectClass::Vehicle, &rear)
+            .unwrap();
+        assert!((at.offset - 1.0).abs() < 1e-6 && (at.footprint.1 - width).abs() < 1e-6, "{at:?}");
+        // Cut off on one side, the prior stands in.
+        let mut cut = rear.clone();
+        cut[0].limited = true;
+        let at = place_on_surface(640, &frame, &car(0.0, [300, 150, 340, 180]), ObjectClass::Vehicle, &cut)
+            .unwrap();
+        assert_eq!(at.footprint.1, prior);
+    }
+
+    #[test]
     fn an_object_cut_by_the_image_border_is_placed_by_its_far_end() {
         let frame = RoadFrame::new(&[[0.0, 0.0], [100.0, 0.0]]).unwrap();
         let (length, width) = class_footprint(ObjectClass::Vehicle);
@@ -530,7 +657,7 @@ mod tests {
         let pts: Vec<SurfacePoint> = (0..=10)
             .map(|k| {
                 let x = inner + (far_end - inner) * k as f64 / 10.0;
-                SurfacePoint { at: [x, inner], limited: k == 0 }
+                SurfacePoint { at: [x, inner], half_px: 0.0, limited: k == 0 }
             })
             .collect();
         let at =

@@ -80,7 +80,7 @@ LONGITUDINAL = ["keep", "accelerate", "decelerate", "stop"]
 # keep them in step. The sweeps check that they reproduce the truth and are
 # left out, saying so, where they do not.
 IMMEDIATE_M, IMMEDIATE_HEADWAY_S, NEAR_M, NEAR_HEADWAY_S = 8.0, 1.5, 30.0, 4.0
-MAX_RANGE_M, SIDE_RANGE_M, PERIPHERY_RANGE_M = 120.0, 30.0, 20.0
+MAX_RANGE_M, SIDE_RANGE_M, PERIPHERY_RANGE_M = 80.0, 30.0, 20.0
 SIGNAL_MIN_M, SIGNAL_HEADWAY_S = 20.0, 4.0
 FIDELITY_MIN = 0.98
 EGO_WIDTH = 1.9

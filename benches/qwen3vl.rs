@@ -16,9 +16,10 @@ use std::time::Instant;
 
 use dualpath_qwen3vl::candle_core::{DType, Device, Tensor};
 use dualpath_qwen3vl::preprocess::{preprocess_rgb8, ImageProcessorConfig};
-use dualpath_qwen3vl::prompts::{EgoState, PromptKind, PromptTemplate};
+use dualpath_qwen3vl::prompts::{EgoState, PromptTemplate};
 use dualpath_qwen3vl::tokenizer::Tokenizer;
 use dualpath_qwen3vl::{init_checkpoint, Checkpoint, Preset, TextModel, VisionModel};
+use dualpath_scot::DecodePath;
 
 const ITERS: usize = 5;
 const DECODE_TOKENS: usize = 16;
@@ -114,7 +115,7 @@ fn main() {
         let p = preprocess_rgb8(&rgb, w, h, &ImageProcessorConfig::default()).unwrap();
         let tok = Tokenizer::from_file(&dir.join("tokenizer.json")).unwrap();
         let ego = EgoState { speed_mps: 8.2, accel_mps2: -0.3, yaw_rate_rps: 0.01 };
-        let prompt = PromptTemplate::builtin(PromptKind::Fast).render(&ego, "left", p.num_patches() / 4);
+        let prompt = PromptTemplate::builtin(DecodePath::Fast).render(&ego, "left", p.num_patches() / 4);
         let ids = tok.encode(&prompt).unwrap();
         let pixels = p.to_tensor(&Device::Cpu).unwrap();
         let inputs = dir.join("bench_inputs.safetensors");

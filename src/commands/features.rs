@@ -14,10 +14,9 @@ use anyhow::{bail, Context};
 use dualpath_arbiter::dataset::{write_shard, FeatureIndex, ShardFrame, SkippedFrame};
 use dualpath_pipeline::scene::{read_scenes, Frame, SceneLine};
 use dualpath_pipeline::stage::decoder::Decoder;
-use dualpath_pipeline::stage::encoder::{Encoder, FEATURE_NAMES};
+use dualpath_pipeline::stage::encoder::Encoder;
 use dualpath_pipeline::stage::preprocess::Preprocessor;
 use dualpath_pipeline::PipelineConfig;
-use dualpath_qwen3vl::prompts::PromptKind;
 
 /// Arguments of `dualpath features`.
 #[derive(Debug, clap::Args)]
@@ -96,8 +95,8 @@ fn dump(
     let load = Instant::now();
     let pre = Preprocessor::load(&cfg)?;
     let encoder = Encoder::load(&cfg)?;
-    let mut fast = Decoder::load(&cfg, PromptKind::Fast)?;
-    let names: Vec<String> = FEATURE_NAMES.iter().map(|s| s.to_string()).collect();
+    let mut fast = Decoder::load(&cfg, dualpath_scot::DecodePath::Fast)?;
+    let names: Vec<String> = dualpath_qwen3vl::FEATURE_MAP_NAMES.iter().map(|s| s.to_string()).collect();
     let fresh = FeatureIndex::new(&model, &scenes, names, encoder.feature_dim(), shard_size, frames.len());
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let mut index = match FeatureIndex::load(&out)? {

@@ -6,12 +6,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ArbiterError, Result};
 
-/// Names of the M feature maps in encoder output files, in level order: the final visual
-/// embeddings first, then the DeepStack levels in `deepstack_visual_indexes` order.
-pub const QWEN3VL_FEATURE_NAMES: [&str; 4] = ["embeds", "deepstack_0", "deepstack_1", "deepstack_2"];
-
+/// The default `feature_names`: Qwen3-VL's maps ([`dualpath_qwen3vl::FEATURE_MAP_NAMES`]).
 fn default_feature_names() -> Vec<String> {
-    QWEN3VL_FEATURE_NAMES.iter().map(|s| s.to_string()).collect()
+    dualpath_qwen3vl::FEATURE_MAP_NAMES.iter().map(|s| s.to_string()).collect()
 }
 
 /// Shapes and constants of one Arbiter network (the folder's `config.json`).

@@ -45,7 +45,7 @@ pub mod weights;
 
 /// The tensor library the API is written in (re-exported so callers need no extra dependency).
 pub use candle_core;
-pub use config::{ArbiterConfig, QWEN3VL_FEATURE_NAMES};
+pub use config::ArbiterConfig;
 pub use error::{ArbiterError, Result};
 pub use features::FeatureMaps;
 pub use model::{Arbiter, CONFIG_FILE, WEIGHTS_FILE};

@@ -20,8 +20,8 @@ pub const PATCH_DIM: usize = 3 * 2 * 16 * 16;
 pub const MERGE_UNIT: usize = 4;
 /// Input names of the contract.
 pub const INPUTS: [&str; 2] = ["pixel_values", "image_grid_thw"];
-/// Output names of the contract, in feature-map order.
-pub const OUTPUTS: [&str; 4] = ["embeds", "deepstack_0", "deepstack_1", "deepstack_2"];
+/// Output names of the contract, in feature-map order (Qwen3-VL's feature-map names).
+pub const OUTPUTS: [&str; 4] = dualpath_qwen3vl::FEATURE_MAP_NAMES;
 
 /// An onnxruntime session over a vision tower that honours the contract.
 #[derive(Debug)]

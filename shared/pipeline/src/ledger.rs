@@ -284,18 +284,13 @@ impl FrameLedger {
         !e.lost.contains(&stage) && !self.down.contains(&stage)
     }
 
-    /// The first stage on the way to `target`'s output that cannot deliver, if any.
+    /// The first stage on the way to `target`'s output (its [`StageId::upstream`] chain of
+    /// the topology table) that cannot deliver, if any.
     fn blocked(&self, e: &Entry, target: StageId) -> Option<StageId> {
         if e.has_output(target) {
             return None;
         }
-        let chain: &[StageId] = match target {
-            StageId::Arbiter => &[StageId::Preprocess, StageId::Encoder, StageId::Arbiter],
-            StageId::FastDecoder => &[StageId::Preprocess, StageId::Encoder, StageId::FastDecoder],
-            StageId::SlowDecoder => &[StageId::Preprocess, StageId::Encoder, StageId::SlowDecoder],
-            other => return (!self.can(e, other)).then_some(other),
-        };
-        chain.iter().copied().find(|&s| !e.has_output(s) && !self.can(e, s))
+        target.upstream().into_iter().find(|&s| !e.has_output(s) && !self.can(e, s))
     }
 
     fn fast_text(e: &Entry) -> Option<&str> {
@@ -338,9 +333,10 @@ impl FrameLedger {
             }
             return None;
         };
-        let (primary, stage) = match route {
-            DecodePath::Fast => (&e.fast, StageId::FastDecoder),
-            DecodePath::Slow => (&e.slow, StageId::SlowDecoder),
+        let stage = StageId::decoder(route);
+        let primary = match route {
+            DecodePath::Fast => &e.fast,
+            DecodePath::Slow => &e.slow,
         };
         let fast_fallback = if route == DecodePath::Slow { Self::fast_text(e) } else { None };
         if let Some(ans) = primary {

@@ -6,7 +6,6 @@
 use std::time::Instant;
 
 use dualpath_profile::{Profiler, Span};
-use dualpath_qwen3vl::prompts::PromptKind;
 use dualpath_qwen3vl::VisionOutput;
 use dualpath_scot::DecodePath;
 use dualpath_tensorbus::{monotonic_ns, StageId};
@@ -51,8 +50,8 @@ impl MonolithicPlanner {
             preprocess: Preprocessor::load(config)?,
             encoder,
             arbiter,
-            fast: Decoder::load(config, PromptKind::Fast)?,
-            slow: Decoder::load(config, PromptKind::Slow)?,
+            fast: Decoder::load(config, DecodePath::Fast)?,
+            slow: Decoder::load(config, DecodePath::Slow)?,
         })
     }
 }

@@ -15,13 +15,13 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
-use dualpath_qwen3vl::prompts::PromptKind;
 use dualpath_qwen3vl::VisionOutput;
+use dualpath_scot::DecodePath;
 use dualpath_tensorbus::{
-    monotonic_ns, wait_any, AnswerRoute, AnswerStatus, Bus, BusOptions, ControlKind, ControlMessage, DType,
-    DecoderAnswer, FrameTask, Heartbeater, InstanceId, MessagePublisher, MessageSubscriber, PComplex,
-    RecvError, ReportStatus, StageId, StageReport, StageState, TensorHeader, TensorPublisher, TensorSample,
-    TensorSpec, TensorSubscriber, Topic,
+    monotonic_ns, wait_any, Bus, BusOptions, ControlKind, ControlMessage, DType, DecoderAnswer, FrameTask,
+    Heartbeater, InstanceId, MessagePublisher, MessageSubscriber, PComplex, RecvError, ReportStatus, StageId,
+    StageReport, StageState, TensorHeader, TensorPublisher, TensorSample, TensorSpec, TensorSubscriber,
+    Topic,
 };
 
 /// An iceoryx2 event listener of this transport.
@@ -35,7 +35,7 @@ use crate::scene::FrameInput;
 use crate::signal;
 use crate::stage::arbiter::ArbiterStage;
 use crate::stage::decoder::Decoder;
-use crate::stage::encoder::{Encoder, FEATURE_NAMES};
+use crate::stage::encoder::Encoder;
 use crate::stage::preprocess::Preprocessor;
 use crate::stage::{copy_tensor_into, tensor_from_slice};
 use crate::PipelineError;
@@ -248,8 +248,8 @@ pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> 
         StageId::Preprocess => preprocess_loop(&config, args),
         StageId::Encoder => encoder_loop(&config, args),
         StageId::Arbiter => arbiter_loop(&config, args),
-        StageId::FastDecoder => decoder_loop(&config, args, PromptKind::Fast),
-        StageId::SlowDecoder => decoder_loop(&config, args, PromptKind::Slow),
+        StageId::FastDecoder => decoder_loop(&config, args, DecodePath::Fast),
+        StageId::SlowDecoder => decoder_loop(&config, args, DecodePath::Slow),
         StageId::Supervisor => Err(PipelineError::Config("the supervisor is not a stage".into())),
     }
 }
@@ -378,8 +378,9 @@ fn report_of(rt: &Runtime, fid: u64, start: u64, result: Result<u64, PipelineErr
 fn preprocess_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), PipelineError> {
     let pre = Preprocessor::load(config)?;
     let mut rt = Runtime::new(StageId::Preprocess, config, args)?;
-    let frames = MessageSubscriber::<FrameTask>::new(&rt.bus, Topic::Frames)?;
-    let pixels = TensorPublisher::new(&rt.bus, Topic::Pixels, 4 << 20)?;
+    let w = StageId::Preprocess.wiring();
+    let frames = MessageSubscriber::<FrameTask>::new(&rt.bus, w.inputs[0])?;
+    let pixels = TensorPublisher::new(&rt.bus, w.outputs[0], 4 << 20)?;
     serve(&mut rt, &frames, |rt, task, start, fault| {
         let fid = task.frame_id;
         let input = task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line);
@@ -446,8 +447,9 @@ fn grid_of(sample: &TensorSample, index: usize) -> Result<[usize; 3], PipelineEr
 fn encoder_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), PipelineError> {
     let enc = Encoder::load(config)?;
     let mut rt = Runtime::new(StageId::Encoder, config, args)?;
-    let pixels = TensorSubscriber::new(&rt.bus, Topic::Pixels)?;
-    let features = TensorPublisher::new(&rt.bus, Topic::Features, 1 << 20)?;
+    let w = StageId::Encoder.wiring();
+    let pixels = TensorSubscriber::new(&rt.bus, w.inputs[0])?;
+    let features = TensorPublisher::new(&rt.bus, w.outputs[0], 1 << 20)?;
     serve(&mut rt, &pixels, |rt, sample, start, fault| {
         let fid = sample.frame_id();
         let computed = (|| -> Result<_, PipelineError> {
@@ -472,8 +474,10 @@ fn encoder_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), Pipelin
             return Ok(report_of(rt, fid, start, Ok(copied)));
         }
         let (n, d) = out.embeds.dims2()?;
-        let mut specs: Vec<TensorSpec> =
-            FEATURE_NAMES.iter().map(|name| TensorSpec::new(name, DType::F32, &[n, d])).collect();
+        let mut specs: Vec<TensorSpec> = dualpath_qwen3vl::FEATURE_MAP_NAMES
+            .iter()
+            .map(|name| TensorSpec::new(name, DType::F32, &[n, d]))
+            .collect();
         specs.push(TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]));
         let mut s = features.loan(fid, &specs)?;
         s.set_start_ns(start);
@@ -512,8 +516,9 @@ fn features_of(
 fn arbiter_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), PipelineError> {
     let arb = ArbiterStage::load(config)?;
     let mut rt = Runtime::new(StageId::Arbiter, config, args)?;
-    let features = TensorSubscriber::new(&rt.bus, Topic::Features)?;
-    let scores = MessagePublisher::<PComplex>::new(&rt.bus, Topic::PComplex)?;
+    let w = StageId::Arbiter.wiring();
+    let features = TensorSubscriber::new(&rt.bus, w.inputs[0])?;
+    let scores = MessagePublisher::<PComplex>::new(&rt.bus, w.outputs[0])?;
     serve(&mut rt, &features, |rt, sample, start, fault| {
         let fid = sample.frame_id();
         let scored = features_of(&sample, &Device::Cpu).and_then(|(v, _, copied)| {
@@ -540,25 +545,26 @@ fn arbiter_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), Pipelin
 struct Pending {
     input: Option<FrameInput>,
     features: Option<(VisionOutput, [usize; 3], u64, u64, u64)>, // + bytes copied, hop ns, received ns
-    route: Option<AnswerRoute>,
+    route: Option<DecodePath>,
 }
 
 /// Frames a decoder keeps waiting for their missing parts, at most.
 const MAX_PENDING: usize = 8;
 
-fn decoder_loop(config: &PipelineConfig, args: &StageArgs, kind: PromptKind) -> Result<(), PipelineError> {
-    let (stage, topic, my_route) = match kind {
-        PromptKind::Fast => (StageId::FastDecoder, Topic::FastAnswer, AnswerRoute::Fast),
-        PromptKind::Slow => (StageId::SlowDecoder, Topic::SlowAnswer, AnswerRoute::Slow),
-    };
+fn decoder_loop(config: &PipelineConfig, args: &StageArgs, kind: DecodePath) -> Result<(), PipelineError> {
+    let (stage, my_route) = (StageId::decoder(kind), kind);
+    let w = stage.wiring();
     // The fast decoder runs on every frame when speculative; otherwise it waits for its route.
-    let needs_route = !(kind == PromptKind::Fast && config.gates.speculative_fast);
+    let needs_route = !(kind == DecodePath::Fast && config.gates.speculative_fast);
     let mut dec = Decoder::load(config, kind)?;
     let mut rt = Runtime::new(stage, config, args)?;
-    let frames = MessageSubscriber::<FrameTask>::new(&rt.bus, Topic::Frames)?;
-    let features = TensorSubscriber::new(&rt.bus, Topic::Features)?;
-    let routes = MessageSubscriber::<ControlMessage>::new(&rt.bus, Topic::Route)?;
-    let answers = MessagePublisher::<DecoderAnswer>::new(&rt.bus, topic)?;
+    let [features, frames, routes] = w.inputs else {
+        return Err(PipelineError::Config(format!("{stage} joins features, frames and routes")));
+    };
+    let features = TensorSubscriber::new(&rt.bus, *features)?;
+    let frames = MessageSubscriber::<FrameTask>::new(&rt.bus, *frames)?;
+    let routes = MessageSubscriber::<ControlMessage>::new(&rt.bus, *routes)?;
+    let answers = MessagePublisher::<DecoderAnswer>::new(&rt.bus, w.outputs[0])?;
     let mut pending: BTreeMap<u64, Pending> = BTreeMap::new();
     rt.beat(StageState::Ready, None);
     while !rt.should_stop() {
@@ -574,11 +580,7 @@ fn decoder_loop(config: &PipelineConfig, args: &StageArgs, kind: PromptKind) -> 
         }
         let _ = routes.drain_events();
         while let Some(m) = next_message(&routes) {
-            let route = match m.kind() {
-                Some(ControlKind::RouteSlow) => AnswerRoute::Slow,
-                Some(ControlKind::RouteFast) => AnswerRoute::Fast,
-                _ => continue,
-            };
+            let Some(route) = m.route() else { continue };
             if !needs_route {
                 // Speculative: every frame is answered, whatever its route (the fast answer is
                 // the slow frame's fallback).
@@ -654,9 +656,9 @@ fn decoder_loop(config: &PipelineConfig, args: &StageArgs, kind: PromptKind) -> 
             };
             let end = monotonic_ns();
             let (status, text, tokens) = match result {
-                Ok(r) if r.cancelled => (AnswerStatus::Cancelled, String::new(), r.tokens),
-                Ok(r) => (AnswerStatus::Ok, r.text, r.tokens),
-                Err(e) => (AnswerStatus::Failed, e.to_string(), 0),
+                Ok(r) if r.cancelled => (ReportStatus::Cancelled, String::new(), r.tokens),
+                Ok(r) => (ReportStatus::Ok, r.text, r.tokens),
+                Err(e) => (ReportStatus::Failed, e.to_string(), 0),
             };
             let mut msg = DecoderAnswer::new(fid, my_route, status, &text, tokens as u32, start, end);
             if is_corrupt(&fault) {
@@ -664,12 +666,7 @@ fn decoder_loop(config: &PipelineConfig, args: &StageArgs, kind: PromptKind) -> 
                 tracing::warn!(frame_id = fid, "fault injection: corrupt answer message");
             }
             answers.send(msg)?;
-            let rs = match status {
-                AnswerStatus::Ok => ReportStatus::Ok,
-                AnswerStatus::Failed => ReportStatus::Failed,
-                AnswerStatus::Cancelled => ReportStatus::Cancelled,
-            };
-            let mut r = StageReport::new(fid, stage, rs, start, end);
+            let mut r = StageReport::new(fid, stage, status, start, end);
             r.bytes_copied = copied;
             r.input_hop_ns = hop;
             rt.report(r);

@@ -26,9 +26,9 @@ use std::time::{Duration, Instant};
 use dualpath_profile::{Profiler, Span};
 use dualpath_scot::DecodePath;
 use dualpath_tensorbus::{
-    monotonic_ns, purge_instance, wait_any, AnswerRoute, AnswerStatus, Bus, ControlKind, ControlMessage,
-    DecoderAnswer, FrameTask, HealthEvent, HealthMonitor, InstanceId, MessagePublisher, MessageSubscriber,
-    PComplex, ReportStatus, StageId, StageReport, StageState, Topic,
+    monotonic_ns, purge_instance, wait_any, Bus, ControlKind, ControlMessage, DecoderAnswer, FrameTask,
+    HealthEvent, HealthMonitor, InstanceId, MessagePublisher, MessageSubscriber, PComplex, ReportStatus,
+    StageId, StageReport, StageState, Topic,
 };
 
 use crate::config::PipelineConfig;
@@ -117,8 +117,8 @@ impl Ports {
             routes: MessagePublisher::new(bus, Topic::Route)?,
             control: MessagePublisher::new(bus, Topic::Control)?,
             p_complex: MessageSubscriber::new(bus, Topic::PComplex)?,
-            fast: MessageSubscriber::new(bus, Topic::FastAnswer)?,
-            slow: MessageSubscriber::new(bus, Topic::SlowAnswer)?,
+            fast: MessageSubscriber::new(bus, answer_topic(DecodePath::Fast))?,
+            slow: MessageSubscriber::new(bus, answer_topic(DecodePath::Slow))?,
             reports: StageId::WORKERS
                 .iter()
                 .map(|s| MessageSubscriber::new(bus, Topic::Report(*s)))
@@ -126,6 +126,11 @@ impl Ports {
             health: HealthMonitor::new(bus, &StageId::WORKERS)?,
         })
     }
+}
+
+/// The topic a decoder answers on.
+fn answer_topic(path: DecodePath) -> Topic {
+    StageId::decoder(path).wiring().outputs[0]
 }
 
 /// Runs the replay through the stage processes. `config_path` is handed to the stages;
@@ -236,17 +241,6 @@ pub fn run(
 
 /// Wall time of the frames (s) and late messages dropped.
 type Served = (f64, u64);
-
-fn hop_name(stage: StageId) -> &'static str {
-    match stage {
-        StageId::Preprocess => "supervisor->preprocess",
-        StageId::Encoder => "preprocess->encoder",
-        StageId::Arbiter => "encoder->arbiter",
-        StageId::FastDecoder => "encoder->fast-decoder",
-        StageId::SlowDecoder => "encoder->slow-decoder",
-        StageId::Supervisor => "supervisor",
-    }
-}
 
 fn ms(d: Duration) -> u64 {
     d.as_millis() as u64
@@ -524,13 +518,12 @@ impl Supervisor<'_> {
         Self::decide(ledger, ports);
         let _ = ports.p_complex.drain_events();
         while let Some(m) = self.next(&ports.p_complex) {
-            self.profiler.record_hop("arbiter->supervisor", monotonic_ns().saturating_sub(m.end_ns));
+            self.profiler.record_hop(
+                &Topic::PComplex.hop_to(StageId::Supervisor),
+                monotonic_ns().saturating_sub(m.end_ns),
+            );
             if let Some(route) = ledger.p_complex(m.frame_id, m.p_complex as f64) {
-                let kind = match route {
-                    DecodePath::Slow => ControlKind::RouteSlow,
-                    DecodePath::Fast => ControlKind::RouteFast,
-                };
-                if let Err(e) = ports.routes.send(ControlMessage::new(kind, None, m.frame_id, 0)) {
+                if let Err(e) = ports.routes.send(ControlMessage::route_to(route, m.frame_id)) {
                     tracing::warn!(error = %e, "route send failed");
                 }
             }
@@ -538,15 +531,12 @@ impl Supervisor<'_> {
         for (sub, path) in [(&ports.fast, DecodePath::Fast), (&ports.slow, DecodePath::Slow)] {
             let _ = sub.drain_events();
             while let Some(a) = self.next(sub) {
-                let hop = if a.route() == Some(AnswerRoute::Fast) {
-                    "fast-decoder->supervisor"
-                } else {
-                    "slow-decoder->supervisor"
-                };
-                self.profiler.record_hop(hop, monotonic_ns().saturating_sub(a.end_ns));
+                let from = StageId::decoder(a.route().unwrap_or(path));
+                let hop = from.wiring().outputs[0].hop_to(StageId::Supervisor);
+                self.profiler.record_hop(&hop, monotonic_ns().saturating_sub(a.end_ns));
                 let text = match a.status() {
-                    Some(AnswerStatus::Ok) => Ok(a.text.as_str().unwrap_or_default().to_string()),
-                    Some(AnswerStatus::Failed) => Err(a.text.as_str().unwrap_or_default().to_string()),
+                    Some(ReportStatus::Ok) => Ok(a.text.as_str().unwrap_or_default().to_string()),
+                    Some(ReportStatus::Failed) => Err(a.text.as_str().unwrap_or_default().to_string()),
                     _ => continue,
                 };
                 ledger.answer(a.frame_id, path, Answer { text });
@@ -565,8 +555,8 @@ impl Supervisor<'_> {
                     end_ns: r.end_ns,
                     pid: r.pid,
                 });
-                if r.input_hop_ns > 0 {
-                    self.profiler.record_hop(hop_name(stage), r.input_hop_ns);
+                if let Some(hop) = stage.input_hop().filter(|_| r.input_hop_ns > 0) {
+                    self.profiler.record_hop(&hop, r.input_hop_ns);
                 }
                 let c = self.copied.entry(stage).or_default();
                 c.0 += r.bytes_copied;

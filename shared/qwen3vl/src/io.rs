@@ -59,11 +59,16 @@ pub fn load_pixels(path: &Path, device: &Device) -> Result<(Tensor, Vec<[usize; 
     Ok((pv, grids))
 }
 
-/// Writes an encoder output: `embeds` and `deepstack_0..` (f32 `[N, out_hidden]`).
+/// Writes an encoder output: its maps under [`crate::FEATURE_MAP_NAMES`] (f32 `[N, out_hidden]`).
 pub fn save_features(path: &Path, out: &VisionOutput) -> Result<(), Error> {
-    let names: Vec<String> = (0..out.deepstack.len()).map(|i| format!("deepstack_{i}")).collect();
-    let mut list = vec![("embeds", out.embeds.to_dtype(DType::F32)?)];
-    for (n, t) in names.iter().zip(&out.deepstack) {
+    // A tower with more DeepStack levels than Qwen3-VL's three names the extra ones alike.
+    let names: Vec<String> = (0..=out.deepstack.len())
+        .map(|i| {
+            crate::FEATURE_MAP_NAMES.get(i).map_or_else(|| format!("deepstack_{}", i - 1), |n| n.to_string())
+        })
+        .collect();
+    let mut list = Vec::with_capacity(names.len());
+    for (n, t) in names.iter().zip(out.feature_maps()) {
         list.push((n.as_str(), t.to_dtype(DType::F32)?));
     }
     save(path, &list)

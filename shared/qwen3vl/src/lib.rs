@@ -30,7 +30,7 @@ pub use checkpoint::{init_checkpoint, Checkpoint};
 pub use config::{Preset, Qwen3VLConfig};
 pub use preprocess::{ImageProcessorConfig, Preprocessed};
 pub use text::{GenerateOptions, Generation, TextModel};
-pub use vision::{VisionModel, VisionOutput};
+pub use vision::{VisionModel, VisionOutput, FEATURE_MAP_NAMES};
 
 /// Everything that can fail in this crate; each variant names the file, tensor or field.
 #[derive(Debug, thiserror::Error)]

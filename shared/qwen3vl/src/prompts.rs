@@ -9,6 +9,8 @@
 
 use std::path::Path;
 
+use dualpath_scot::DecodePath;
+
 use crate::Error;
 
 /// Built-in fast template (`configs/prompts/fast.txt`).
@@ -19,15 +21,6 @@ pub const SLOW_TEMPLATE: &str = include_str!("../../../configs/prompts/slow.txt"
 /// A Jinja chat template for `tokenizer_config.json`, the Qwen chat layout with images
 /// as `<|vision_start|><|image_pad|><|vision_end|>` (the processor expands the pad).
 pub const CHAT_TEMPLATE: &str = "{% for message in messages %}<|im_start|>{{ message['role'] }}\n{% if message['content'] is string %}{{ message['content'] }}{% else %}{% for part in message['content'] %}{% if part['type'] == 'image' %}<|vision_start|><|image_pad|><|vision_end|>{% elif part['type'] == 'text' %}{{ part['text'] }}{% endif %}{% endfor %}{% endif %}<|im_end|>\n{% endfor %}{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}";
-
-/// Which decoder a prompt is for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum PromptKind {
-    /// One action line.
-    Fast,
-    /// The six-line S-CoT.
-    Slow,
-}
 
 /// Ego state as the scenes file gives it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -49,12 +42,12 @@ pub struct PromptTemplate {
 const PLACEHOLDERS: [&str; 5] = ["{image}", "{speed_mps}", "{accel_mps2}", "{yaw_rate_rps}", "{command}"];
 
 impl PromptTemplate {
-    /// The built-in template of a kind.
-    pub fn builtin(kind: PromptKind) -> Self {
+    /// The built-in template of a decoder: fast (one action line) or slow (the six-line S-CoT).
+    pub fn builtin(path: DecodePath) -> Self {
         Self {
-            text: match kind {
-                PromptKind::Fast => FAST_TEMPLATE,
-                PromptKind::Slow => SLOW_TEMPLATE,
+            text: match path {
+                DecodePath::Fast => FAST_TEMPLATE,
+                DecodePath::Slow => SLOW_TEMPLATE,
             }
             .to_string(),
         }
@@ -100,7 +93,7 @@ mod tests {
     #[test]
     fn builtins_parse_and_render_to_the_qwen_chat_layout() {
         let tok = Tokenizer::project();
-        for kind in [PromptKind::Fast, PromptKind::Slow] {
+        for &kind in DecodePath::ALL {
             let t = PromptTemplate::builtin(kind);
             PromptTemplate::parse(FAST_TEMPLATE).unwrap();
             let ego = EgoState { speed_mps: 8.2, accel_mps2: -0.3, yaw_rate_rps: 0.01 };

@@ -143,6 +143,12 @@ impl Merger {
     }
 }
 
+/// Names of the M = 4 feature maps of a Qwen3-VL vision output, in level order: the final
+/// visual embeddings, then the DeepStack levels in `deepstack_visual_indexes` order. Feature
+/// files, the ONNX encoder's outputs, the Arbiter's `feature_names` and the pipeline's features
+/// message all use these names.
+pub const FEATURE_MAP_NAMES: [&str; 4] = ["embeds", "deepstack_0", "deepstack_1", "deepstack_2"];
+
 /// Output of the vision tower for one or more images.
 #[derive(Debug, Clone)]
 pub struct VisionOutput {

@@ -3,9 +3,10 @@
 
 use candle_core::{DType, Device, Tensor};
 use dualpath_qwen3vl::preprocess::{preprocess_rgb8, ImageProcessorConfig};
-use dualpath_qwen3vl::prompts::{EgoState, PromptKind, PromptTemplate};
+use dualpath_qwen3vl::prompts::{EgoState, PromptTemplate};
 use dualpath_qwen3vl::tokenizer::Tokenizer;
 use dualpath_qwen3vl::{init_checkpoint, Checkpoint, GenerateOptions, Preset, TextModel, VisionModel};
+use dualpath_scot::DecodePath;
 
 fn tiny() -> (Checkpoint, Tokenizer) {
     let dir = std::env::temp_dir().join(format!(
@@ -37,7 +38,7 @@ fn cached_decode_equals_full_prefill_and_generation_behaves() {
     let vis = vision.forward(&p.to_tensor(&dev).unwrap(), &grids).unwrap();
     assert_eq!(vis.feature_maps().len(), 4);
     let ego = EgoState { speed_mps: 3.0, accel_mps2: 0.0, yaw_rate_rps: 0.0 };
-    let prompt = PromptTemplate::builtin(PromptKind::Fast).render(&ego, "straight", p.num_patches() / 4);
+    let prompt = PromptTemplate::builtin(DecodePath::Fast).render(&ego, "straight", p.num_patches() / 4);
     let ids = tok.encode(&prompt).unwrap();
 
     let mut text = TextModel::load(&ck.weights, &ck.config, &dev).unwrap();

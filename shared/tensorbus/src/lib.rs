@@ -82,7 +82,7 @@ pub use header::{
 };
 pub use health::{HealthEvent, HealthMonitor, Heartbeater};
 pub use message::{
-    AnswerRoute, AnswerStatus, BoundedText, ControlKind, ControlMessage, DecoderAnswer, FixedMessage,
+    path_code, path_from_code, BoundedText, ControlKind, ControlMessage, DecoderAnswer, FixedMessage,
     FrameTask, Heartbeat, MessagePublisher, MessageSubscriber, PComplex, ReportStatus, StageReport,
     StageState, ANSWER_TEXT_CAP, FRAME_LINE_CAP, MESSAGE_VERSION, REPORT_TEXT_CAP,
 };
@@ -94,7 +94,7 @@ pub use tensor::{
     cast_slice_mut, RawTensorSample, TensorPublisher, TensorSample, TensorSampleMut, TensorSubscriber,
     TensorView,
 };
-pub use topic::{PayloadKind, Qos, StageId, Topic};
+pub use topic::{PayloadKind, Qos, StageId, Topic, Wiring, WIRING};
 
 /// The iceoryx2 crate this transport is built on (for callers that build their own
 /// `WaitSet` around the listeners this crate hands out).

@@ -6,6 +6,7 @@ use std::cell::RefCell;
 use std::marker::PhantomData;
 use std::time::Duration;
 
+use dualpath_scot::DecodePath;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -235,26 +236,14 @@ impl FixedMessage for PComplex {
     }
 }
 
-/// Which decoder answered.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
-pub enum AnswerRoute {
-    /// Fast decoder (one action line).
-    Fast = 1,
-    /// Slow decoder (six-line S-CoT).
-    Slow = 2,
+/// The wire code of a decode path: 1 fast, 2 slow.
+pub const fn path_code(path: DecodePath) -> u32 {
+    path.index() as u32 + 1
 }
 
-/// Whether the decoder produced text.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
-pub enum AnswerStatus {
-    /// Text produced (its content is the supervisor's to validate).
-    Ok = 0,
-    /// The decoder failed on this frame; `text` holds the error.
-    Failed = 1,
-    /// The decoder dropped the frame (cancelled); `text` is empty.
-    Cancelled = 2,
+/// Decodes [`path_code`].
+pub fn path_from_code(code: u64) -> Option<DecodePath> {
+    DecodePath::ALL.get(usize::try_from(code.checked_sub(1)?).ok()?).copied()
 }
 
 /// Fast / slow decoder -> supervisor: the answer text of one frame.
@@ -268,9 +257,10 @@ pub struct DecoderAnswer {
     pub version: u32,
     /// Frame id.
     pub frame_id: u64,
-    /// [`AnswerRoute`] code.
+    /// [`path_code`] of the decoder that answered.
     pub route: u32,
-    /// [`AnswerStatus`] code.
+    /// [`ReportStatus`] code: `Ok` (text produced, the supervisor's to validate), `Failed`
+    /// (`text` holds the error) or `Cancelled` (`text` is empty).
     pub status: u32,
     /// Tokens generated.
     pub tokens: u32,
@@ -288,8 +278,8 @@ impl DecoderAnswer {
     /// An answer; text longer than [`ANSWER_TEXT_CAP`] is cut and marked `truncated`.
     pub fn new(
         frame_id: u64,
-        route: AnswerRoute,
-        status: AnswerStatus,
+        route: DecodePath,
+        status: ReportStatus,
         text: &str,
         tokens: u32,
         start_ns: u64,
@@ -300,7 +290,7 @@ impl DecoderAnswer {
             magic: Self::MAGIC,
             version: MESSAGE_VERSION,
             frame_id,
-            route: route as u32,
+            route: path_code(route),
             status: status as u32,
             tokens,
             truncated: cut as u32,
@@ -311,22 +301,13 @@ impl DecoderAnswer {
     }
 
     /// The route (validated messages always have one).
-    pub fn route(&self) -> Option<AnswerRoute> {
-        match self.route {
-            1 => Some(AnswerRoute::Fast),
-            2 => Some(AnswerRoute::Slow),
-            _ => None,
-        }
+    pub fn route(&self) -> Option<DecodePath> {
+        path_from_code(self.route.into())
     }
 
     /// The status (validated messages always have one).
-    pub fn status(&self) -> Option<AnswerStatus> {
-        match self.status {
-            0 => Some(AnswerStatus::Ok),
-            1 => Some(AnswerStatus::Failed),
-            2 => Some(AnswerStatus::Cancelled),
-            _ => None,
-        }
+    pub fn status(&self) -> Option<ReportStatus> {
+        ReportStatus::from_code(self.status)
     }
 }
 
@@ -355,7 +336,8 @@ impl FixedMessage for DecoderAnswer {
     }
 }
 
-/// What became of a frame in a stage, as its [`StageReport`] says.
+/// What became of a frame in a stage, as its [`StageReport`] (and a decoder's
+/// [`DecoderAnswer`]) says.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[repr(u32)]
 pub enum ReportStatus {
@@ -368,6 +350,19 @@ pub enum ReportStatus {
     Failed = 2,
     /// The frame was cancelled (deadline) before the stage finished it.
     Cancelled = 3,
+}
+
+impl ReportStatus {
+    /// Decodes a wire code.
+    pub fn from_code(code: u32) -> Option<ReportStatus> {
+        Some(match code {
+            0 => ReportStatus::Ok,
+            1 => ReportStatus::BadInput,
+            2 => ReportStatus::Failed,
+            3 => ReportStatus::Cancelled,
+            _ => return None,
+        })
+    }
 }
 
 /// Longest [`StageReport::text`] in bytes.
@@ -438,13 +433,7 @@ impl StageReport {
 
     /// The status (validated reports always have one).
     pub fn status(&self) -> Option<ReportStatus> {
-        Some(match self.status {
-            0 => ReportStatus::Ok,
-            1 => ReportStatus::BadInput,
-            2 => ReportStatus::Failed,
-            3 => ReportStatus::Cancelled,
-            _ => return None,
-        })
+        ReportStatus::from_code(self.status)
     }
 }
 
@@ -567,11 +556,9 @@ pub enum ControlKind {
     Shutdown = 1,
     /// Drop `frame_id` if it is queued or in progress (deadline passed).
     CancelFrame = 2,
-    /// Route `frame_id` to the slow decoder (on [`Topic::Route`]).
-    RouteSlow = 3,
-    /// Route `frame_id` to the fast decoder (on [`Topic::Route`]; read by a fast decoder that
-    /// is not speculative).
-    RouteFast = 4,
+    /// Route `frame_id` to the decoder whose [`path_code`] is `arg` (on [`Topic::Route`]; the
+    /// fast decoder reads it only when it is not speculative).
+    Route = 3,
 }
 
 /// Supervisor -> stages.
@@ -587,7 +574,7 @@ pub struct ControlMessage {
     pub kind: u32,
     /// Target [`StageId`] code, 0 for every stage.
     pub target: u32,
-    /// The frame concerned (CancelFrame, RouteSlow).
+    /// The frame concerned (CancelFrame, Route).
     pub frame_id: u64,
     /// Kind-specific argument.
     pub arg: u64,
@@ -611,10 +598,19 @@ impl ControlMessage {
         Some(match self.kind {
             1 => ControlKind::Shutdown,
             2 => ControlKind::CancelFrame,
-            3 => ControlKind::RouteSlow,
-            4 => ControlKind::RouteFast,
+            3 => ControlKind::Route,
             _ => return None,
         })
+    }
+
+    /// The routing decision of `frame_id` (to every stage).
+    pub fn route_to(path: DecodePath, frame_id: u64) -> Self {
+        ControlMessage::new(ControlKind::Route, None, frame_id, path_code(path).into())
+    }
+
+    /// The path of a `Route` message (`None` for other kinds).
+    pub fn route(&self) -> Option<DecodePath> {
+        (self.kind() == Some(ControlKind::Route)).then(|| path_from_code(self.arg)).flatten()
     }
 
     /// Whether the message addresses `stage`.
@@ -637,6 +633,12 @@ impl FixedMessage for ControlMessage {
     fn validate_fields(&self) -> Result<(), RejectedMessage> {
         if self.kind().is_none() {
             return Err(RejectedMessage::UnknownCode { field: "kind", code: self.kind });
+        }
+        if self.kind() == Some(ControlKind::Route) && self.route().is_none() {
+            return Err(RejectedMessage::UnknownCode {
+                field: "arg",
+                code: self.arg.min(u32::MAX as u64) as u32,
+            });
         }
         if self.target != 0 && StageId::from_code(self.target).is_none() {
             return Err(RejectedMessage::UnknownCode { field: "target", code: self.target });
@@ -824,7 +826,7 @@ mod tests {
             Err(RejectedMessage::OutOfRange { .. })
         ));
         assert!(matches!(PComplex::default().validate(), Err(RejectedMessage::BadMagic { .. })));
-        let mut a = DecoderAnswer::new(3, AnswerRoute::Slow, AnswerStatus::Ok, "x", 1, 1, 2);
+        let mut a = DecoderAnswer::new(3, DecodePath::Slow, ReportStatus::Ok, "x", 1, 1, 2);
         assert!(a.validate().is_ok());
         a.route = 9;
         assert!(matches!(a.validate(), Err(RejectedMessage::UnknownCode { field: "route", .. })));

@@ -1,7 +1,12 @@
 //! The stages of a pipeline and the topics they exchange: the one place that lists every
-//! service of an instance (the stage <-> topic map of `shared/spec/pipeline.md`).
+//! service of an instance and the topology table ([`WIRING`], the stage <-> topic map of
+//! `shared/spec/pipeline.md`). Who publishes and who reads a topic ([`Topic::producer`],
+//! [`Topic::consumers`]), the ports each stage opens, the IPC hop names of the profile and
+//! the stages a result depends on ([`StageId::upstream`]) are all read from the table.
 
 use core::fmt;
+
+use dualpath_scot::DecodePath;
 
 /// A process of the pipeline. The code is what [`crate::TensorHeader::stage`] and
 /// [`crate::Heartbeat::stage`] carry.
@@ -76,6 +81,80 @@ impl StageId {
 impl fmt::Display for StageId {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.name())
+    }
+}
+
+/// How one process is wired: the data topics it reads and writes. Every worker also reads
+/// [`Topic::Control`] and writes its own [`Topic::Report`] and [`Topic::Heartbeat`] (the
+/// stage runtime's business, not the table's).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Wiring {
+    /// The process.
+    pub stage: StageId,
+    /// What it reads. For a worker the first is its main input: the arrival that starts a
+    /// frame's work and whose IPC hop its report measures; the others are joined to it by
+    /// frame id.
+    pub inputs: &'static [Topic],
+    /// What it writes.
+    pub outputs: &'static [Topic],
+}
+
+/// The topology table: every process of an instance, in pipeline order. Adding a stage means
+/// a row here (and a [`StageId`]).
+pub const WIRING: [Wiring; 6] = [
+    Wiring {
+        stage: StageId::Supervisor,
+        inputs: &[Topic::PComplex, Topic::FastAnswer, Topic::SlowAnswer],
+        outputs: &[Topic::Frames, Topic::Route, Topic::Control],
+    },
+    Wiring { stage: StageId::Preprocess, inputs: &[Topic::Frames], outputs: &[Topic::Pixels] },
+    Wiring { stage: StageId::Encoder, inputs: &[Topic::Pixels], outputs: &[Topic::Features] },
+    Wiring { stage: StageId::Arbiter, inputs: &[Topic::Features], outputs: &[Topic::PComplex] },
+    // The decoders read the frame's ego state and command for their prompts, and the route
+    // (the fast decoder only when it is not speculative).
+    Wiring {
+        stage: StageId::FastDecoder,
+        inputs: &[Topic::Features, Topic::Frames, Topic::Route],
+        outputs: &[Topic::FastAnswer],
+    },
+    Wiring {
+        stage: StageId::SlowDecoder,
+        inputs: &[Topic::Features, Topic::Frames, Topic::Route],
+        outputs: &[Topic::SlowAnswer],
+    },
+];
+
+impl StageId {
+    /// The stage's row of [`WIRING`].
+    pub fn wiring(self) -> &'static Wiring {
+        WIRING.iter().find(|w| w.stage == self).expect("every stage has a row in WIRING")
+    }
+
+    /// The topic whose arrival starts the stage's work on a frame (`None` for the supervisor).
+    pub fn main_input(self) -> Option<Topic> {
+        (self != StageId::Supervisor).then(|| self.wiring().inputs[0])
+    }
+
+    /// The stages a result of `self` depends on, from the first to `self` itself, following
+    /// main inputs back to the supervisor (e.g. `[preprocess, encoder, arbiter]`).
+    pub fn upstream(self) -> Vec<StageId> {
+        let mut chain = vec![self];
+        let mut at = self;
+        while let Some(input) = at.main_input() {
+            at = input.producer();
+            if at == StageId::Supervisor || chain.contains(&at) {
+                break;
+            }
+            chain.push(at);
+        }
+        chain.reverse();
+        chain
+    }
+
+    /// The profile's name of the IPC hop into the stage's main input, e.g.
+    /// `"preprocess->encoder"`.
+    pub fn input_hop(self) -> Option<String> {
+        self.main_input().map(|t| t.hop_to(self))
     }
 }
 
@@ -168,37 +247,34 @@ impl Topic {
         }
     }
 
-    /// The stage that publishes on this topic.
+    /// The stage that publishes on this topic ([`WIRING`]; a stage's own reports and
+    /// heartbeats).
     pub fn producer(self) -> StageId {
         match self {
-            Topic::Frames | Topic::Route | Topic::Control => StageId::Supervisor,
-            Topic::Pixels => StageId::Preprocess,
-            Topic::Features => StageId::Encoder,
-            Topic::PComplex => StageId::Arbiter,
-            Topic::FastAnswer => StageId::FastDecoder,
-            Topic::SlowAnswer => StageId::SlowDecoder,
             Topic::Heartbeat(stage) | Topic::Report(stage) => stage,
+            data => WIRING
+                .iter()
+                .find(|w| w.outputs.contains(&data))
+                .map(|w| w.stage)
+                .expect("every data topic is some stage's output in WIRING"),
         }
     }
 
-    /// The stages that subscribe to this topic.
-    pub fn consumers(self) -> &'static [StageId] {
+    /// The stages that subscribe to this topic ([`WIRING`]; control reaches every worker,
+    /// reports and heartbeats go to the supervisor).
+    pub fn consumers(self) -> Vec<StageId> {
         match self {
-            // The decoders read the frame's ego state and command for their prompts.
-            Topic::Frames => &[StageId::Preprocess, StageId::FastDecoder, StageId::SlowDecoder],
-            Topic::Pixels => &[StageId::Encoder],
-            Topic::Features => &[StageId::Arbiter, StageId::FastDecoder, StageId::SlowDecoder],
-            // The fast decoder reads routes only when it is not speculative.
-            Topic::Route => &[StageId::FastDecoder, StageId::SlowDecoder],
             // Stages may watch the supervisor (and exit when it is gone).
-            Topic::Heartbeat(StageId::Supervisor) => &StageId::WORKERS,
-            Topic::PComplex
-            | Topic::FastAnswer
-            | Topic::SlowAnswer
-            | Topic::Heartbeat(_)
-            | Topic::Report(_) => &[StageId::Supervisor],
-            Topic::Control => &StageId::WORKERS,
+            Topic::Heartbeat(StageId::Supervisor) | Topic::Control => StageId::WORKERS.to_vec(),
+            Topic::Heartbeat(_) | Topic::Report(_) => vec![StageId::Supervisor],
+            data => WIRING.iter().filter(|w| w.inputs.contains(&data)).map(|w| w.stage).collect(),
         }
+    }
+
+    /// The profile's name of the IPC hop from this topic's producer to `consumer`, e.g.
+    /// `"encoder->arbiter"`.
+    pub fn hop_to(self, consumer: StageId) -> String {
+        format!("{}->{consumer}", self.producer())
     }
 
     /// Topics a stage publishes on (heartbeat included).
@@ -275,4 +351,65 @@ pub struct Qos {
     /// consumer must never block its producer (the supervisor bounds frames in flight, and a
     /// frame lost to overflow ends as a deadline decision).
     pub safe_overflow: bool,
+}
+
+impl StageId {
+    /// The decoder of a decode path.
+    pub const fn decoder(path: DecodePath) -> StageId {
+        match path {
+            DecodePath::Fast => StageId::FastDecoder,
+            DecodePath::Slow => StageId::SlowDecoder,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_stage_has_one_row_and_every_data_topic_one_producer() {
+        for stage in StageId::ALL {
+            assert_eq!(WIRING.iter().filter(|w| w.stage == stage).count(), 1, "{stage}");
+        }
+        for t in Topic::ALL {
+            let producers = WIRING.iter().filter(|w| w.outputs.contains(&t)).count();
+            let expected = usize::from(!matches!(t, Topic::Heartbeat(_) | Topic::Report(_)));
+            assert_eq!(producers, expected, "{t}");
+        }
+        assert_eq!(
+            Topic::Frames.consumers(),
+            vec![StageId::Preprocess, StageId::FastDecoder, StageId::SlowDecoder]
+        );
+        assert_eq!(
+            Topic::Features.consumers(),
+            vec![StageId::Arbiter, StageId::FastDecoder, StageId::SlowDecoder]
+        );
+        assert_eq!(Topic::SlowAnswer.consumers(), vec![StageId::Supervisor]);
+        assert_eq!(Topic::Route.producer(), StageId::Supervisor);
+    }
+
+    #[test]
+    fn chains_and_hops_follow_main_inputs() {
+        use StageId::*;
+        assert_eq!(Arbiter.upstream(), vec![Preprocess, Encoder, Arbiter]);
+        assert_eq!(FastDecoder.upstream(), vec![Preprocess, Encoder, FastDecoder]);
+        assert_eq!(SlowDecoder.upstream(), vec![Preprocess, Encoder, SlowDecoder]);
+        assert_eq!(Preprocess.upstream(), vec![Preprocess]);
+        assert_eq!(Supervisor.upstream(), vec![Supervisor]);
+        let hops: Vec<_> = StageId::WORKERS.iter().map(|s| s.input_hop().unwrap()).collect();
+        assert_eq!(
+            hops,
+            [
+                "supervisor->preprocess",
+                "preprocess->encoder",
+                "encoder->arbiter",
+                "encoder->fast-decoder",
+                "encoder->slow-decoder"
+            ]
+        );
+        assert_eq!(Supervisor.input_hop(), None);
+        assert_eq!(Topic::FastAnswer.hop_to(Supervisor), "fast-decoder->supervisor");
+        assert_eq!(StageId::decoder(DecodePath::Slow).wiring().outputs, &[Topic::SlowAnswer]);
+    }
 }

@@ -6,6 +6,7 @@ mod common;
 
 use std::time::Duration;
 
+use dualpath_scot::DecodePath;
 use dualpath_tensorbus::*;
 
 const WAIT: Duration = Duration::from_secs(2);
@@ -223,7 +224,7 @@ fn corrupt_fixed_messages_are_rejected() {
     let bus = Bus::open(&id, StageId::Supervisor, BusOptions::default()).unwrap();
     let sub = MessageSubscriber::<DecoderAnswer>::new(&bus, Topic::FastAnswer).unwrap();
     let publ = MessagePublisher::<DecoderAnswer>::new(&bus, Topic::FastAnswer).unwrap();
-    let good = |f| DecoderAnswer::new(f, AnswerRoute::Fast, AnswerStatus::Ok, "straight, keep", 3, 1, 2);
+    let good = |f| DecoderAnswer::new(f, DecodePath::Fast, ReportStatus::Ok, "straight, keep", 3, 1, 2);
 
     let mut m = good(0);
     m.magic = 1;

@@ -5,6 +5,7 @@ mod common;
 
 use std::time::Duration;
 
+use dualpath_scot::DecodePath;
 use dualpath_tensorbus::*;
 
 const WAIT: Duration = Duration::from_secs(2);
@@ -154,10 +155,10 @@ fn fixed_messages_round_trip() {
         let a_pub = MessagePublisher::<DecoderAnswer>::new(&slow, Topic::SlowAnswer).unwrap();
         let text =
             "scene: rain\nagents: none\nrule: yield\nplan: slow\nrisk: low\naction: straight, decelerate";
-        a_pub.send(DecoderAnswer::new(9, AnswerRoute::Slow, AnswerStatus::Ok, text, 42, 1, 2)).unwrap();
+        a_pub.send(DecoderAnswer::new(9, DecodePath::Slow, ReportStatus::Ok, text, 42, 1, 2)).unwrap();
         let ans = a_sub.receive_timeout(WAIT).unwrap().unwrap();
         assert_eq!(ans.text.as_str().unwrap(), text);
-        assert_eq!(ans.route(), Some(AnswerRoute::Slow));
+        assert_eq!(ans.route(), Some(DecodePath::Slow));
         assert_eq!(ans.tokens, 42);
 
         let f_sub = MessageSubscriber::<FrameTask>::new(&slow, Topic::Frames).unwrap();

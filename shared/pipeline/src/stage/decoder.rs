@@ -5,10 +5,11 @@
 //! between tokens, so a frame past its deadline stops costing compute.
 
 use candle_core::Device;
-use dualpath_qwen3vl::prompts::{PromptKind, PromptTemplate};
+use dualpath_qwen3vl::prompts::PromptTemplate;
 use dualpath_qwen3vl::text::sample;
 use dualpath_qwen3vl::tokenizer::Tokenizer;
 use dualpath_qwen3vl::{Checkpoint, GenerateOptions, TextModel, VisionOutput};
+use dualpath_scot::DecodePath;
 
 use crate::config::PipelineConfig;
 use crate::scene::FrameInput;
@@ -28,7 +29,7 @@ pub struct DecodeResult {
 /// A fast or slow decoder.
 #[derive(Debug)]
 pub struct Decoder {
-    kind: PromptKind,
+    kind: DecodePath,
     text: TextModel,
     tokenizer: Tokenizer,
     template: PromptTemplate,
@@ -38,14 +39,14 @@ pub struct Decoder {
 
 impl Decoder {
     /// Loads the planner's text model, tokenizer and the kind's prompt template.
-    pub fn load(config: &PipelineConfig, kind: PromptKind) -> Result<Decoder, PipelineError> {
+    pub fn load(config: &PipelineConfig, kind: DecodePath) -> Result<Decoder, PipelineError> {
         let device = Device::Cpu;
         let ck = Checkpoint::load(&config.planner_dir(), &device, candle_core::DType::F32)?;
         let text = TextModel::load(&ck.weights, &ck.config, &device)?;
         let tokenizer = ck.tokenizer()?;
         let (prompt, max_new) = match kind {
-            PromptKind::Fast => (&config.decoder.fast_prompt, config.decoder.fast_max_new_tokens),
-            PromptKind::Slow => (&config.decoder.slow_prompt, config.decoder.slow_max_new_tokens),
+            DecodePath::Fast => (&config.decoder.fast_prompt, config.decoder.fast_max_new_tokens),
+            DecodePath::Slow => (&config.decoder.slow_prompt, config.decoder.slow_max_new_tokens),
         };
         let template = match prompt {
             Some(p) => PromptTemplate::from_file(&config.resolve(p))?,
@@ -68,7 +69,7 @@ impl Decoder {
     }
 
     /// Fast or slow.
-    pub fn kind(&self) -> PromptKind {
+    pub fn kind(&self) -> DecodePath {
         self.kind
     }
 
@@ -98,7 +99,7 @@ impl Decoder {
                 break;
             }
             tokens.push(tok);
-            if self.kind == PromptKind::Fast && self.tokenizer.decode(&tokens, true)?.contains('\n') {
+            if self.kind == DecodePath::Fast && self.tokenizer.decode(&tokens, true)?.contains('\n') {
                 break;
             }
             if tokens.len() == self.opts.max_new_tokens {
@@ -107,7 +108,7 @@ impl Decoder {
             logits = self.text.decode_step(tok)?;
         }
         let mut text = self.tokenizer.decode(&tokens, true)?;
-        if self.kind == PromptKind::Fast {
+        if self.kind == DecodePath::Fast {
             if let Some(at) = text.find('\n') {
                 text.truncate(at);
             }

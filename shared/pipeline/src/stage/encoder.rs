@@ -7,9 +7,6 @@ use dualpath_qwen3vl::{Checkpoint, VisionModel, VisionOutput};
 use crate::config::PipelineConfig;
 use crate::PipelineError;
 
-/// Names of the four maps in a features message, in order (the Arbiter's `feature_names`).
-pub const FEATURE_NAMES: [&str; 4] = ["embeds", "deepstack_0", "deepstack_1", "deepstack_2"];
-
 /// The encoder stage.
 #[derive(Debug)]
 pub struct Encoder {

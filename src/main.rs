@@ -3,11 +3,10 @@
 //! Each subcommand lives in its own module under `src/commands/`; this file only
 //! declares them and dispatches.
 
-mod commands;
-
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+use dualpath_cli::commands;
 
 /// Dual-process vision-language driving planner: runtime, gates and tooling.
 #[derive(Debug, Parser)]

@@ -1,12 +1,10 @@
 //! `dualpath-supervisor`: the supervisor as its own program (for systemd units in `deploy/`):
-//! exactly `dualpath run`, from the same source file, without the other subcommands.
-
-#[path = "../../src/commands/run.rs"]
-mod run;
+//! exactly `dualpath run` (the same `commands::run` module), without the other subcommands.
 
 use std::process::ExitCode;
 
 use clap::Parser;
+use dualpath_cli::commands::{self, run};
 
 /// The dualpath supervisor: starts, watches and restarts the stage processes, applies the
 /// routing, validation and deadline gates, writes one decision per frame.
@@ -18,10 +16,7 @@ struct Cli {
 }
 
 fn main() -> ExitCode {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
-    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    tracing_subscriber::fmt().with_env_filter(filter).with_ansi(ansi).with_writer(std::io::stderr).init();
+    commands::init_tracing();
     match run::run(Cli::parse().args) {
         Ok(code) => code,
         Err(err) => {

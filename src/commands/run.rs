@@ -3,7 +3,7 @@
 //! processes (or, with `--monolithic`, runs their code in this process), replays the scenes
 //! folder and writes `decisions.jsonl` (flushed per frame), `summary.json` and, with
 //! `--trace`, `trace.json` (Chrome trace; open it in Perfetto). The end-of-run table goes to
-//! stderr. The same module is the `dualpath-supervisor` binary.
+//! stderr. The `dualpath-supervisor` binary runs this module alone.
 
 use std::path::PathBuf;
 use std::process::ExitCode;

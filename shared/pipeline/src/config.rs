@@ -178,6 +178,17 @@ pub struct SupervisorConfig {
     pub stage_logs: bool,
 }
 
+impl SupervisorConfig {
+    /// Bus options of every process of a run (they must agree: iceoryx2 refuses an event
+    /// service opened with another deadline).
+    pub fn bus_options(&self) -> dualpath_tensorbus::BusOptions {
+        dualpath_tensorbus::BusOptions {
+            heartbeat_deadline: std::time::Duration::from_millis(self.heartbeat_timeout_ms),
+            ..dualpath_tensorbus::BusOptions::default()
+        }
+    }
+}
+
 impl Default for SupervisorConfig {
     fn default() -> Self {
         SupervisorConfig {

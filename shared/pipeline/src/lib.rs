@@ -28,6 +28,7 @@ pub mod gate;
 pub mod ledger;
 pub mod monolithic;
 pub mod report;
+pub mod run;
 pub mod scene;
 pub mod service;
 pub mod signal;
@@ -36,7 +37,8 @@ pub mod supervisor;
 
 pub use config::PipelineConfig;
 pub use decision::Decision;
-pub use report::{RunOptions, RunSummary};
+pub use report::RunSummary;
+pub use run::RunOptions;
 
 /// What can go wrong in a run (a frame's problems are decisions, not errors).
 #[derive(Debug, thiserror::Error)]
@@ -64,6 +66,19 @@ pub enum PipelineError {
         /// The OS error.
         error: std::io::Error,
     },
+}
+
+/// Logs of a pipeline process go to stderr, filtered by `RUST_LOG` (else `default_filter`),
+/// coloured on a terminal. The one logging setup of every dualpath binary.
+pub fn init_logging(default_filter: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_filter));
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_ansi(ansi)
+        .with_writer(std::io::stderr)
+        .try_init();
 }
 
 impl From<dualpath_qwen3vl::Error> for PipelineError {

@@ -14,9 +14,8 @@ use crate::config::PipelineConfig;
 use crate::decision::Decision;
 use crate::fault::{FaultKind, FaultPlan, FaultSpec, GARBAGE_TEXT};
 use crate::ledger::{Answer, FrameLedger};
-use crate::report::{
-    eval_against_labels, split_scenes, write_trace, DecisionSink, RunOptions, RunSummary, RunTotals,
-};
+use crate::report::RunSummary;
+use crate::run::{merged_faults, Replay, RunOptions};
 use crate::scene::{read_scenes, FrameInput};
 use crate::stage::arbiter::ArbiterStage;
 use crate::stage::decoder::{DecodeResult, Decoder};
@@ -92,51 +91,33 @@ pub fn run(
     opts: &RunOptions,
     on_decision: &mut dyn FnMut(&Decision, usize),
 ) -> Result<RunSummary, PipelineError> {
-    let mut faults_all = config.faults.clone();
-    faults_all.extend(opts.faults.iter().cloned());
-    check_faults(&faults_all)?;
+    check_faults(&merged_faults(config, &opts.faults))?;
     if config.compute.threads > 0 {
         // Before any model work: rayon's pool and candle's matmuls read it on first use.
         std::env::set_var(crate::config::ComputeConfig::ENV, config.compute.threads.to_string());
     }
     let scenes = read_scenes(&opts.scenes)?;
-    let (frames, skipped) = split_scenes(&scenes);
     let mut planner = MonolithicPlanner::load(config)?;
-    let mut sink = DecisionSink::create(&opts.out, config.gates.tau)?;
-    let mut profiler = Profiler::new(opts.trace);
-    profiler.name_process(std::process::id(), "monolithic");
+    let mut replay = Replay::new("monolithic", "monolithic", config, opts, &scenes)?;
     let mut ledger = FrameLedger::from_config(&config.gates);
     let mut faults =
-        Faults { plans: StageId::WORKERS.iter().map(|s| FaultPlan::for_stage(*s, &faults_all)).collect() };
-    let total = frames.len();
+        Faults { plans: StageId::WORKERS.iter().map(|s| FaultPlan::for_stage(*s, &replay.faults)).collect() };
     let started = Instant::now();
-    for frame in frames {
+    for i in 0..replay.frames.len() {
+        let frame = replay.frames[i];
         let fid = frame.frame_id;
         ledger.admit(fid, &frame.id, monotonic_ns());
         match &frame.input {
             Err(reason) => ledger.bad_input(fid, reason),
-            Ok(input) => run_frame(&mut planner, &mut ledger, &mut faults, &mut profiler, fid, input, config),
+            Ok(input) => {
+                run_frame(&mut planner, &mut ledger, &mut faults, &mut replay.profiler, fid, input, config)
+            }
         }
         ledger.poll(monotonic_ns());
-        sink.emit(&mut ledger, &mut profiler, on_decision, total)?;
+        replay.emit(&mut ledger, on_decision)?;
     }
     let wall_s = started.elapsed().as_secs_f64();
-    write_trace(&profiler, opts)?;
-    let decisions = sink.written();
-    let tally = sink.tally;
-    let eval = eval_against_labels(&opts.scenes, &tally.predictions)?;
-    Ok(RunSummary::new(RunTotals {
-        mode: "monolithic",
-        frames: total,
-        decisions,
-        skipped,
-        tally,
-        faults: faults_all,
-        late_messages: ledger.counts().late_messages,
-        wall_s,
-        profile: profiler.summary(),
-        eval,
-    }))
+    replay.finish(opts, ledger.counts().late_messages, wall_s)
 }
 
 fn span(profiler: &mut Profiler, ledger: &mut FrameLedger, stage: StageId, fid: u64, id: &str, start: u64) {

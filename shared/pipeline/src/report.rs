@@ -15,23 +15,8 @@ use serde::Serialize;
 use crate::decision::Decision;
 use crate::fault::FaultSpec;
 use crate::ledger::FrameLedger;
-use crate::scene::{Frame, SceneLine};
+use crate::run::RunOptions;
 use crate::PipelineError;
-
-/// What `dualpath run` was asked to do.
-#[derive(Debug, Clone)]
-pub struct RunOptions {
-    /// The scenes folder (`scenes.jsonl`, images, optional `labels.jsonl`).
-    pub scenes: PathBuf,
-    /// Output folder.
-    pub out: PathBuf,
-    /// Write `trace.json` (Chrome trace).
-    pub trace: bool,
-    /// Faults added to the config's (from `--fault`).
-    pub faults: Vec<FaultSpec>,
-    /// Show a progress bar on stderr.
-    pub progress: bool,
-}
 
 /// Appends decisions to `decisions.jsonl`, one flushed line each.
 #[derive(Debug)]
@@ -108,22 +93,6 @@ impl DecisionSink {
     pub fn written(&self) -> usize {
         self.writer.written()
     }
-}
-
-/// The frames of a scenes file, in order, and its skipped lines (each logged).
-pub fn split_scenes(scenes: &[SceneLine]) -> (Vec<&Frame>, Vec<SkippedScene>) {
-    let mut frames = Vec::new();
-    let mut skipped = Vec::new();
-    for l in scenes {
-        match l {
-            SceneLine::Frame(f) => frames.push(f),
-            SceneLine::Skipped { line, error } => {
-                tracing::warn!(line, %error, "scenes line skipped");
-                skipped.push(SkippedScene { line: *line, error: error.clone() });
-            }
-        }
-    }
-    (frames, skipped)
 }
 
 /// Writes `<out>/trace.json` when the run was asked for a trace.

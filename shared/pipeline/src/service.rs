@@ -18,10 +18,9 @@ use candle_core::{Device, Tensor};
 use dualpath_qwen3vl::VisionOutput;
 use dualpath_scot::DecodePath;
 use dualpath_tensorbus::{
-    monotonic_ns, wait_any, Bus, BusOptions, ControlKind, ControlMessage, DType, DecoderAnswer, FrameTask,
-    Heartbeater, InstanceId, MessagePublisher, MessageSubscriber, PComplex, RecvError, ReportStatus, StageId,
-    StageReport, StageState, TensorHeader, TensorPublisher, TensorSample, TensorSpec, TensorSubscriber,
-    Topic,
+    monotonic_ns, wait_any, Bus, ControlKind, ControlMessage, DType, DecoderAnswer, FrameTask, Heartbeater,
+    InstanceId, MessagePublisher, MessageSubscriber, PComplex, RecvError, ReportStatus, StageId, StageReport,
+    StageState, TensorHeader, TensorPublisher, TensorSample, TensorSpec, TensorSubscriber, Topic,
 };
 
 /// An iceoryx2 event listener of this transport.
@@ -84,15 +83,6 @@ impl StageArgs {
     }
 }
 
-/// Bus options of every process of a run (they must agree: iceoryx2 refuses an event service
-/// opened with another deadline).
-pub fn bus_options(config: &PipelineConfig) -> BusOptions {
-    BusOptions {
-        heartbeat_deadline: Duration::from_millis(config.supervisor.heartbeat_timeout_ms),
-        ..BusOptions::default()
-    }
-}
-
 /// The parts every stage process has: bus, heartbeats, control, reports, faults.
 struct Runtime {
     stage: StageId,
@@ -112,12 +102,11 @@ struct Runtime {
 impl Runtime {
     fn new(stage: StageId, config: &PipelineConfig, args: &StageArgs) -> Result<Runtime, PipelineError> {
         let instance = InstanceId::new(&args.instance)?;
-        let bus = Bus::open(&instance, stage, bus_options(config))?;
+        let bus = Bus::open(&instance, stage, config.supervisor.bus_options())?;
         let heartbeat = Heartbeater::new(&bus)?;
         let control = MessageSubscriber::new(&bus, Topic::Control)?;
         let reports = MessagePublisher::new(&bus, Topic::Report(stage))?;
-        let mut specs = config.faults.clone();
-        specs.extend(args.faults.iter().cloned());
+        let specs = crate::run::merged_faults(config, &args.faults);
         let rt = Runtime {
             stage,
             heartbeat,
@@ -292,7 +281,7 @@ trait StageInput {
 impl StageInput for MessageSubscriber<FrameTask> {
     type Item = FrameTask;
     fn next(&self) -> Option<FrameTask> {
-        next_message(self)
+        self.next_valid()
     }
     fn frame_id(t: &FrameTask) -> u64 {
         t.frame_id
@@ -311,7 +300,7 @@ impl StageInput for MessageSubscriber<FrameTask> {
 impl StageInput for TensorSubscriber {
     type Item = TensorSample;
     fn next(&self) -> Option<TensorSample> {
-        next_tensor(self)
+        self.next_valid()
     }
     fn frame_id(s: &TensorSample) -> u64 {
         s.frame_id()
@@ -408,32 +397,6 @@ fn preprocess_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), Pipe
         s.send()?;
         Ok(report_of(rt, fid, start, Ok((px.pixel_values.len() * 4) as u64)))
     })
-}
-
-/// The next valid message of a port (`recv` is its `try_receive`): rejected messages (logged
-/// by the port) are counted by `on_rejected` and skipped; a transport error ends the batch.
-pub(crate) fn next_valid<T>(
-    mut recv: impl FnMut() -> Result<Option<T>, RecvError>,
-    mut on_rejected: impl FnMut(),
-) -> Option<T> {
-    loop {
-        match recv() {
-            Ok(m) => return m,
-            Err(RecvError::Rejected(_)) => on_rejected(),
-            Err(RecvError::Bus(e)) => {
-                tracing::warn!(error = %e, "receive failed");
-                return None;
-            }
-        }
-    }
-}
-
-fn next_message<T: dualpath_tensorbus::FixedMessage>(sub: &MessageSubscriber<T>) -> Option<T> {
-    next_valid(|| sub.try_receive(), || {})
-}
-
-fn next_tensor(sub: &TensorSubscriber) -> Option<TensorSample> {
-    next_valid(|| sub.try_receive(), || {})
 }
 
 fn grid_of(sample: &TensorSample, index: usize) -> Result<[usize; 3], PipelineError> {
@@ -572,14 +535,14 @@ fn decoder_loop(config: &PipelineConfig, args: &StageArgs, kind: DecodePath) -> 
             pending.remove(&fid);
         }
         let _ = frames.drain_events();
-        while let Some(task) = next_message(&frames) {
+        while let Some(task) = frames.next_valid() {
             match task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line) {
                 Ok(input) => pending.entry(task.frame_id).or_default().input = Some(input),
                 Err(e) => tracing::warn!(frame_id = task.frame_id, error = %e, "unusable frame task"),
             }
         }
         let _ = routes.drain_events();
-        while let Some(m) = next_message(&routes) {
+        while let Some(m) = routes.next_valid() {
             let Some(route) = m.route() else { continue };
             if !needs_route {
                 // Speculative: every frame is answered, whatever its route (the fast answer is
@@ -595,7 +558,7 @@ fn decoder_loop(config: &PipelineConfig, args: &StageArgs, kind: DecodePath) -> 
             }
         }
         let _ = features.drain_events();
-        while let Some(sample) = next_tensor(&features) {
+        while let Some(sample) = features.next_valid() {
             let fid = sample.frame_id();
             if rt.cancelled.contains(&fid) {
                 continue;
@@ -686,14 +649,7 @@ fn decoder_loop(config: &PipelineConfig, args: &StageArgs, kind: DecodePath) -> 
 /// [`StageArgs`], runs [`run_stage`]; exit 0 on a requested stop, 1 on an error before or while
 /// serving (printed), 2 on bad arguments.
 pub fn stage_main(stage: StageId) -> std::process::ExitCode {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_ansi(ansi)
-        .with_writer(std::io::stderr)
-        .try_init();
+    crate::init_logging("info");
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.iter().any(|a| a == "--help" || a == "-h") {
         println!("{}", StageArgs::usage(stage));

@@ -787,6 +787,12 @@ impl<T: FixedMessage> MessageSubscriber<T> {
         }
     }
 
+    /// The next valid queued message: rejected ones (logged, counted in [`Self::rejected`]) are
+    /// skipped; a transport error is logged and returns `None`.
+    pub fn next_valid(&self) -> Option<T> {
+        ports::next_valid(|| self.try_receive())
+    }
+
     /// Waits on the topic's event listener until a message arrives or `timeout` passes.
     pub fn receive_timeout(&self, timeout: Duration) -> Result<Option<T>, RecvError> {
         ports::receive_until(&self.service_name, &self.listener, timeout, || self.try_receive())

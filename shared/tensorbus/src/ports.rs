@@ -275,3 +275,18 @@ pub fn wait_any(listeners: &[&Listener<ipc::Service>], timeout: Duration) -> Res
         .map(|_| ())
         .map_err(|e| BusError::WaitSet { what: "wait", source: BusError::boxed(e) })
 }
+
+/// The next valid message of a port (`recv` is its `try_receive`): rejected messages (logged
+/// and counted by the port) are skipped; a transport error is logged and ends the batch.
+pub(crate) fn next_valid<T>(mut recv: impl FnMut() -> Result<Option<T>, crate::RecvError>) -> Option<T> {
+    loop {
+        match recv() {
+            Ok(m) => return m,
+            Err(crate::RecvError::Rejected(_)) => {}
+            Err(crate::RecvError::Bus(e)) => {
+                tracing::warn!(error = %e, "receive failed");
+                return None;
+            }
+        }
+    }
+}

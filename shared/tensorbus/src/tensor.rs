@@ -390,6 +390,12 @@ impl TensorSubscriber {
     pub fn receive_timeout(&self, timeout: Duration) -> Result<Option<TensorSample>, RecvError> {
         ports::receive_until(&self.service_name, &self.listener, timeout, || self.try_receive())
     }
+
+    /// The next valid queued sample: rejected ones (logged) are skipped; a transport error is
+    /// logged and returns `None`.
+    pub fn next_valid(&self) -> Option<TensorSample> {
+        ports::next_valid(|| self.try_receive())
+    }
 }
 
 /// A received, validated tensor message. Views borrow it, so they cannot outlive the

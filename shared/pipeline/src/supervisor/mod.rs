@@ -13,9 +13,16 @@
 //! * While a stage is starting or restarting no new frame is dispatched (frames in flight
 //!   are decided as the ledger says); the run never stops because a stage failed.
 //!
+//! The parts: [`procs`] is the process table and the restart policy (pure, unit-tested);
+//! this module spawns and reaps the processes and runs the event loop, translating messages
+//! into ledger events; [`crate::run::Replay`] is the setup and summary shared with the
+//! monolithic runner.
+//!
 //! Waiting is on the iceoryx2 events of every answer, report and heartbeat topic, bounded by
 //! the next frame deadline, the next heartbeat deadline, the next restart and a 25 ms child
 //! reaping tick.
+
+pub mod procs;
 
 use std::collections::{BTreeMap, VecDeque};
 use std::fs::File;
@@ -23,7 +30,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use dualpath_profile::{Profiler, Span};
+use dualpath_profile::Span;
 use dualpath_scot::DecodePath;
 use dualpath_tensorbus::{
     monotonic_ns, purge_instance, wait_any, Bus, ControlKind, ControlMessage, DecoderAnswer, FrameTask,
@@ -33,16 +40,13 @@ use dualpath_tensorbus::{
 
 use crate::config::PipelineConfig;
 use crate::decision::Decision;
-use crate::fault::FaultSpec;
 use crate::ledger::{Answer, FrameLedger};
-use crate::report::{
-    eval_against_labels, split_scenes, write_trace, DecisionSink, RunOptions, RunSummary, RunTotals,
-    TransportSummary,
-};
+use crate::report::{RunSummary, TransportSummary};
+use crate::run::{Replay, RunOptions};
 use crate::scene::{read_scenes, Frame};
-use crate::service::bus_options;
 use crate::signal;
 use crate::PipelineError;
+use procs::{Health, Lost, ProcessTable, RestartPolicy};
 
 /// How often children are reaped when nothing else wakes the supervisor.
 const REAP_TICK: Duration = Duration::from_millis(25);
@@ -62,40 +66,22 @@ pub fn bin_dir(config: &PipelineConfig) -> Result<PathBuf, PipelineError> {
     Ok(exe.parent().map(Path::to_path_buf).unwrap_or_default())
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Health {
-    /// Spawned, loading; not yet ready.
-    Starting { since: Instant },
-    /// Ready (heartbeating).
-    Up,
-    /// Dead or killed; to be restarted at `at`.
-    Restarting { at: Instant },
-    /// Past the restart bound.
-    Down,
-}
-
-struct StageProc {
-    stage: StageId,
-    child: Option<Child>,
-    health: Health,
-    /// Restart times within the window.
-    restarts: VecDeque<Instant>,
-    total_restarts: u32,
-    incarnation: u32,
-}
-
 /// The supervisor of one run.
-struct Supervisor<'a> {
+struct Supervisor<'a, 's> {
     config: &'a PipelineConfig,
     config_path: PathBuf,
     instance: InstanceId,
     bin_dir: PathBuf,
     logs: Option<PathBuf>,
-    faults: Vec<FaultSpec>,
-    procs: Vec<StageProc>,
-    profiler: Profiler,
+    table: ProcessTable,
+    children: BTreeMap<StageId, Child>,
+    replay: Replay<'s>,
     copied: BTreeMap<StageId, (u64, u64)>,
-    rejected: u64,
+}
+
+/// The topic a decoder answers on.
+fn answer_topic(path: DecodePath) -> Topic {
+    StageId::decoder(path).wiring().outputs[0]
 }
 
 /// The ports the supervisor owns (dropped before its bus).
@@ -126,11 +112,14 @@ impl Ports {
             health: HealthMonitor::new(bus, &StageId::WORKERS)?,
         })
     }
-}
 
-/// The topic a decoder answers on.
-fn answer_topic(path: DecodePath) -> Topic {
-    StageId::decoder(path).wiring().outputs[0]
+    /// Messages rejected by the supervisor's readers (bad header or fields).
+    fn rejected(&self) -> u64 {
+        self.p_complex.rejected()
+            + self.fast.rejected()
+            + self.slow.rejected()
+            + self.reports.iter().map(|r| r.rejected()).sum::<u64>()
+    }
 }
 
 /// Runs the replay through the stage processes. `config_path` is handed to the stages;
@@ -153,89 +142,58 @@ pub fn run(
             )));
         }
     }
-    let (frames, skipped) = split_scenes(&scenes);
-    let mut sink = DecisionSink::create(&opts.out, config.gates.tau)?;
+    let replay = Replay::new("pipeline", "supervisor", config, opts, &scenes)?;
     let logs = config.supervisor.stage_logs.then(|| opts.out.join("logs"));
     if let Some(l) = &logs {
         std::fs::create_dir_all(l)
             .map_err(|error| PipelineError::Os { what: format!("cannot create {}", l.display()), error })?;
     }
     let instance = InstanceId::unique("run");
-    let options = bus_options(config);
-    let mut faults = config.faults.clone();
-    faults.extend(opts.faults.iter().cloned());
+    let options = config.supervisor.bus_options();
     let mut sup = Supervisor {
         config,
         config_path: std::path::absolute(config_path).unwrap_or_else(|_| config_path.to_path_buf()),
         instance: instance.clone(),
         bin_dir,
         logs,
-        faults,
-        procs: StageId::WORKERS
-            .iter()
-            .map(|&stage| StageProc {
-                stage,
-                child: None,
-                health: Health::Down,
-                restarts: VecDeque::new(),
-                total_restarts: 0,
-                incarnation: 0,
-            })
-            .collect(),
-        profiler: Profiler::new(opts.trace),
+        table: ProcessTable::new(&StageId::WORKERS, RestartPolicy::from_config(&config.supervisor)),
+        children: BTreeMap::new(),
+        replay,
         copied: BTreeMap::new(),
-        rejected: 0,
     };
-    sup.profiler.name_process(std::process::id(), "supervisor");
-    let result = {
+    let (result, rejected) = {
         let bus = Bus::open(&instance, StageId::Supervisor, options.clone())?;
         let mut ports = Ports::open(&bus)?;
-        let outcome = sup.serve(&mut ports, &frames, &mut sink, on_decision);
+        let outcome = sup.serve(&mut ports, on_decision);
         sup.shutdown(&bus, &ports);
+        let rejected = ports.rejected();
         // Ports before their node.
         drop(ports);
-        outcome
+        (outcome, rejected)
     };
     // Every node of the instance is gone: remove whatever file is left.
     if let Err(e) = purge_instance(&instance, &options) {
         tracing::warn!(error = %e, "could not purge the instance's files");
     }
     let (wall_s, late) = result?;
-    write_trace(&sup.profiler, opts)?;
-    let decisions = sink.written();
-    let tally = sink.tally;
-    let eval = eval_against_labels(&opts.scenes, &tally.predictions)?;
-    let frames = frames.len();
-    let faults = std::mem::take(&mut sup.faults);
+    let Supervisor { table, copied, replay, .. } = sup;
     Ok(RunSummary {
         instance: Some(instance.to_string()),
-        restarts: sup.procs.iter().map(|p| (p.stage.name().to_string(), p.total_restarts)).collect(),
-        stages_down: sup
-            .procs
+        restarts: table.rows().iter().map(|r| (r.stage.name().to_string(), r.total_restarts)).collect(),
+        stages_down: table
+            .rows()
             .iter()
-            .filter(|p| p.health == Health::Down)
-            .map(|p| p.stage.name().to_string())
+            .filter(|r| r.health == Health::Down)
+            .map(|r| r.stage.name().to_string())
             .collect(),
         transport: Some(TransportSummary {
-            bytes_copied_per_frame: sup
-                .copied
+            bytes_copied_per_frame: copied
                 .iter()
                 .map(|(s, (bytes, n))| (s.name().to_string(), *bytes as f64 / (*n).max(1) as f64))
                 .collect(),
-            rejected_messages: sup.rejected,
+            rejected_messages: rejected,
         }),
-        ..RunSummary::new(RunTotals {
-            mode: "pipeline",
-            frames,
-            decisions,
-            skipped,
-            tally,
-            faults,
-            late_messages: late,
-            wall_s,
-            profile: sup.profiler.summary(),
-            eval,
-        })
+        ..replay.finish(opts, late, wall_s)?
     })
 }
 
@@ -246,17 +204,17 @@ fn ms(d: Duration) -> u64 {
     d.as_millis() as u64
 }
 
-impl Supervisor<'_> {
-    fn proc_mut(&mut self, stage: StageId) -> &mut StageProc {
-        self.procs.iter_mut().find(|p| p.stage == stage).expect("worker stage")
+impl Supervisor<'_, '_> {
+    fn log_path(&self, stage: StageId, incarnation: u32) -> Option<PathBuf> {
+        self.logs.as_ref().map(|d| d.join(format!("{}.{incarnation}.log", stage.name())))
     }
 
     fn spawn(&mut self, stage: StageId) -> Result<(), PipelineError> {
         let bin = stage_binary(&self.bin_dir, stage);
-        let incarnation = self.proc_mut(stage).incarnation;
+        let incarnation = self.table.row(stage).incarnation;
         let mut cmd = Command::new(&bin);
         cmd.arg("--config").arg(&self.config_path).arg("--instance").arg(self.instance.as_str());
-        for f in self.faults.iter().filter(|f| f.stage == stage) {
+        for f in self.replay.faults.iter().filter(|f| f.stage == stage) {
             cmd.arg("--fault").arg(f.to_string());
         }
         if self.config.compute.threads > 0 {
@@ -266,8 +224,7 @@ impl Supervisor<'_> {
         // Own process group: a terminal's Ctrl-C reaches the supervisor alone, which then stops
         // the stages in order.
         std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
-        if let Some(dir) = &self.logs {
-            let path = dir.join(format!("{}.{incarnation}.log", stage.name()));
+        if let Some(path) = self.log_path(stage, incarnation) {
             let file = File::create(&path).map_err(|error| PipelineError::Os {
                 what: format!("cannot create {}", path.display()),
                 error,
@@ -279,19 +236,16 @@ impl Supervisor<'_> {
             .map_err(|error| PipelineError::Os { what: format!("cannot start {}", bin.display()), error })?;
         let pid = child.id();
         tracing::info!(stage = %stage, pid, incarnation, "stage started");
-        self.profiler.name_process(pid, &format!("{} #{incarnation}", stage.name()));
-        let p = self.proc_mut(stage);
-        p.child = Some(child);
-        p.health = Health::Starting { since: Instant::now() };
-        p.incarnation += 1;
+        self.replay.profiler.name_process(pid, &format!("{} #{incarnation}", stage.name()));
+        self.children.insert(stage, child);
+        self.table.started(stage, Instant::now());
         Ok(())
     }
 
     /// Where to find a stage's log, for error messages.
     fn log_hint(&self, stage: StageId, incarnation: u32) -> String {
-        match &self.logs {
-            Some(d) => {
-                let path = d.join(format!("{}.{incarnation}.log", stage.name()));
+        match self.log_path(stage, incarnation) {
+            Some(path) => {
                 let tail = std::fs::read_to_string(&path)
                     .ok()
                     .and_then(|t| t.lines().rev().find(|l| !l.trim().is_empty()).map(str::to_string))
@@ -317,10 +271,9 @@ impl Supervisor<'_> {
                     self.on_beat(hb.stage(), hb.state());
                 }
             }
-            for i in 0..self.procs.len() {
-                let stage = self.procs[i].stage;
-                let inc = self.procs[i].incarnation.saturating_sub(1);
-                if let Some(child) = self.procs[i].child.as_mut() {
+            for stage in StageId::WORKERS {
+                let inc = self.table.row(stage).incarnation.saturating_sub(1);
+                if let Some(child) = self.children.get_mut(&stage) {
                     if let Ok(Some(status)) = child.try_wait() {
                         let hint = self.log_hint(stage, inc);
                         return Err(PipelineError::Stage(format!(
@@ -329,15 +282,14 @@ impl Supervisor<'_> {
                     }
                 }
             }
-            if self.procs.iter().all(|p| p.health == Health::Up) {
+            if self.table.all_up() {
                 return Ok(());
             }
             if signal::stop_requested() {
                 return Err(PipelineError::Stage("stopped by a signal during startup".into()));
             }
             if started.elapsed() > timeout {
-                let slow: Vec<_> =
-                    self.procs.iter().filter(|p| p.health != Health::Up).map(|p| p.stage.name()).collect();
+                let slow: Vec<_> = self.table.not_up().iter().map(|s| s.name()).collect();
                 return Err(PipelineError::Stage(format!(
                     "stages not ready after {} ms: {}",
                     ms(timeout),
@@ -351,14 +303,7 @@ impl Supervisor<'_> {
 
     fn on_beat(&mut self, stage: Option<StageId>, state: Option<StageState>) {
         let (Some(stage), Some(state)) = (stage, state) else { return };
-        if stage == StageId::Supervisor {
-            return;
-        }
-        let p = self.proc_mut(stage);
-        if matches!(p.health, Health::Starting { .. })
-            && matches!(state, StageState::Ready | StageState::Busy)
-        {
-            p.health = Health::Up;
+        if self.table.beat(stage, state) {
             tracing::info!(stage = %stage, "stage ready");
         }
     }
@@ -367,8 +312,8 @@ impl Supervisor<'_> {
     /// scheduled (or it stays down past the bound).
     fn on_death(&mut self, stage: StageId, why: &str, ledger: &mut FrameLedger, ports: &mut Ports) {
         ledger.stage_lost(stage, why);
-        let pid = self.proc_mut(stage).child.as_ref().map(|c| c.id()).unwrap_or(0);
-        self.profiler.instant(
+        let pid = self.children.remove(&stage).map(|c| c.id()).unwrap_or(0);
+        self.replay.profiler.instant(
             &format!("{why} {stage}"),
             pid,
             monotonic_ns(),
@@ -377,68 +322,49 @@ impl Supervisor<'_> {
         if let Err(e) = ports.health.cleanup_dead_nodes() {
             tracing::warn!(error = %e, "dead-node cleanup failed");
         }
-        let s = &self.config.supervisor;
-        let period = Duration::from_secs(s.restart_period_s);
-        let now = Instant::now();
-        let p = self.proc_mut(stage);
-        p.child = None;
-        while p.restarts.front().is_some_and(|t| now.duration_since(*t) > period) {
-            p.restarts.pop_front();
+        match self.table.lost(stage, Instant::now()) {
+            Lost::Down => {
+                let s = &self.config.supervisor;
+                let restarts = self.table.row(stage).restarts.len();
+                tracing::error!(stage = %stage, restarts, period_s = s.restart_period_s, "restart bound reached; stage stays down");
+                ledger.set_down(stage, true);
+            }
+            Lost::RestartAfter(backoff) => {
+                tracing::warn!(stage = %stage, why, backoff_ms = ms(backoff), "stage lost; restart scheduled")
+            }
         }
-        if p.restarts.len() as u32 >= s.restart_intensity {
-            p.health = Health::Down;
-            tracing::error!(stage = %stage, restarts = p.restarts.len(), period_s = s.restart_period_s, "restart bound reached; stage stays down");
-            ledger.set_down(stage, true);
-            return;
-        }
-        let backoff =
-            s.backoff_initial_ms.saturating_mul(1 << p.restarts.len().min(16)).min(s.backoff_max_ms);
-        p.restarts.push_back(now);
-        p.total_restarts += 1;
-        p.health = Health::Restarting { at: now + Duration::from_millis(backoff) };
-        tracing::warn!(stage = %stage, why, backoff_ms = backoff, "stage lost; restart scheduled");
     }
 
     fn kill(&mut self, stage: StageId) {
-        if let Some(child) = self.proc_mut(stage).child.as_mut() {
+        if let Some(child) = self.children.get_mut(&stage) {
             let _ = child.kill();
             let _ = child.wait();
         }
     }
 
-    /// Reaps exited children and restarts those whose backoff has passed.
+    /// Reaps exited children, restarts those whose backoff has passed and kills those not
+    /// ready in time.
     fn supervise(&mut self, ledger: &mut FrameLedger, ports: &mut Ports) -> Result<(), PipelineError> {
-        for i in 0..self.procs.len() {
-            let stage = self.procs[i].stage;
-            let exited = match self.procs[i].child.as_mut() {
-                Some(c) => c.try_wait().ok().flatten(),
-                None => None,
-            };
+        for stage in StageId::WORKERS {
+            let exited = self.children.get_mut(&stage).and_then(|c| c.try_wait().ok().flatten());
             if let Some(status) = exited {
                 tracing::error!(stage = %stage, %status, "stage exited");
                 self.on_death(stage, &format!("exited ({status})"), ledger, ports);
             }
-            let timeout = Duration::from_millis(self.config.supervisor.startup_timeout_ms);
-            match self.procs[i].health {
-                Health::Restarting { at } if Instant::now() >= at => {
-                    // Reaped and cleaned: the new node can take the old one's place.
-                    ports.health.reset(stage);
-                    self.spawn(stage)?;
-                    ledger.set_down(stage, false);
-                }
-                Health::Starting { since } if since.elapsed() > timeout => {
-                    tracing::error!(stage = %stage, "stage not ready in time; killing it");
-                    self.kill(stage);
-                    self.on_death(stage, "not ready in time, killed", ledger, ports);
-                }
-                _ => {}
-            }
+        }
+        for stage in self.table.due(Instant::now()) {
+            // Reaped and cleaned: the new node can take the old one's place.
+            ports.health.reset(stage);
+            self.spawn(stage)?;
+            ledger.set_down(stage, false);
+        }
+        let timeout = Duration::from_millis(self.config.supervisor.startup_timeout_ms);
+        for stage in self.table.overdue(Instant::now(), timeout) {
+            tracing::error!(stage = %stage, "stage not ready in time; killing it");
+            self.kill(stage);
+            self.on_death(stage, "not ready in time, killed", ledger, ports);
         }
         Ok(())
-    }
-
-    fn all_up_or_down(&self) -> bool {
-        self.procs.iter().all(|p| matches!(p.health, Health::Up | Health::Down))
     }
 
     fn next_wake(&self, ledger: &FrameLedger, ports: &Ports) -> Duration {
@@ -455,15 +381,12 @@ impl Supervisor<'_> {
     fn serve(
         &mut self,
         ports: &mut Ports,
-        frames: &[&Frame],
-        sink: &mut DecisionSink,
         on_decision: &mut dyn FnMut(&Decision, usize),
     ) -> Result<Served, PipelineError> {
         self.start_all(ports)?;
         let g = &self.config.gates;
         let mut ledger = FrameLedger::from_config(g);
-        let mut queue: VecDeque<&Frame> = frames.iter().copied().collect();
-        let total = queue.len();
+        let mut queue: VecDeque<&Frame> = self.replay.frames.iter().copied().collect();
         let started = Instant::now();
         loop {
             if signal::stop_requested() {
@@ -471,29 +394,9 @@ impl Supervisor<'_> {
                 break;
             }
             // Dispatch while there is room and no stage is (re)starting.
-            while ledger.open_frames() < g.frames_in_flight && self.all_up_or_down() {
+            while ledger.open_frames() < g.frames_in_flight && self.table.settled() {
                 let Some(frame) = queue.pop_front() else { break };
-                let now = monotonic_ns();
-                ledger.admit(frame.frame_id, &frame.id, now);
-                match &frame.input {
-                    Err(reason) => {
-                        // Decided at once; it does not hold a dispatch slot.
-                        ledger.bad_input(frame.frame_id, reason);
-                        Self::decide(&mut ledger, ports);
-                    }
-                    Ok(input) => {
-                        let deadline = ledger.deadline_of(frame.frame_id).unwrap_or(u64::MAX);
-                        match FrameTask::new(frame.frame_id, now, deadline, &input.to_task_line()) {
-                            Some(task) => {
-                                ports.frames.send(task)?;
-                            }
-                            None => ledger.bad_input(
-                                frame.frame_id,
-                                "frame line longer than the transport's 2048 bytes",
-                            ),
-                        }
-                    }
-                }
+                Self::dispatch(frame, &mut ledger, ports)?;
             }
             {
                 let mut listeners =
@@ -505,7 +408,7 @@ impl Supervisor<'_> {
             self.drain(&mut ledger, ports);
             self.supervise(&mut ledger, ports)?;
             Self::decide(&mut ledger, ports);
-            sink.emit(&mut ledger, &mut self.profiler, on_decision, total)?;
+            self.replay.emit(&mut ledger, on_decision)?;
             if queue.is_empty() && ledger.pending() == 0 {
                 break;
             }
@@ -513,12 +416,37 @@ impl Supervisor<'_> {
         Ok((started.elapsed().as_secs_f64(), ledger.counts().late_messages))
     }
 
+    /// Admits a frame and sends its task (a bad input is decided at once and holds no slot).
+    fn dispatch(frame: &Frame, ledger: &mut FrameLedger, ports: &Ports) -> Result<(), PipelineError> {
+        let now = monotonic_ns();
+        ledger.admit(frame.frame_id, &frame.id, now);
+        match &frame.input {
+            Err(reason) => {
+                ledger.bad_input(frame.frame_id, reason);
+                Self::decide(ledger, ports);
+            }
+            Ok(input) => {
+                let deadline = ledger.deadline_of(frame.frame_id).unwrap_or(u64::MAX);
+                match FrameTask::new(frame.frame_id, now, deadline, &input.to_task_line()) {
+                    Some(task) => {
+                        ports.frames.send(task)?;
+                    }
+                    None => {
+                        ledger.bad_input(frame.frame_id, "frame line longer than the transport's 2048 bytes")
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
     fn drain(&mut self, ledger: &mut FrameLedger, ports: &mut Ports) {
         // Deadlines first: an answer arriving after its frame's deadline is late.
         Self::decide(ledger, ports);
+        let profiler = &mut self.replay.profiler;
         let _ = ports.p_complex.drain_events();
-        while let Some(m) = self.next(&ports.p_complex) {
-            self.profiler.record_hop(
+        while let Some(m) = ports.p_complex.next_valid() {
+            profiler.record_hop(
                 &Topic::PComplex.hop_to(StageId::Supervisor),
                 monotonic_ns().saturating_sub(m.end_ns),
             );
@@ -530,10 +458,9 @@ impl Supervisor<'_> {
         }
         for (sub, path) in [(&ports.fast, DecodePath::Fast), (&ports.slow, DecodePath::Slow)] {
             let _ = sub.drain_events();
-            while let Some(a) = self.next(sub) {
-                let from = StageId::decoder(a.route().unwrap_or(path));
-                let hop = from.wiring().outputs[0].hop_to(StageId::Supervisor);
-                self.profiler.record_hop(&hop, monotonic_ns().saturating_sub(a.end_ns));
+            while let Some(a) = sub.next_valid() {
+                let hop = answer_topic(a.route().unwrap_or(path)).hop_to(StageId::Supervisor);
+                profiler.record_hop(&hop, monotonic_ns().saturating_sub(a.end_ns));
                 let text = match a.status() {
                     Some(ReportStatus::Ok) => Ok(a.text.as_str().unwrap_or_default().to_string()),
                     Some(ReportStatus::Failed) => Err(a.text.as_str().unwrap_or_default().to_string()),
@@ -542,12 +469,12 @@ impl Supervisor<'_> {
                 ledger.answer(a.frame_id, path, Answer { text });
             }
         }
-        for i in 0..ports.reports.len() {
-            let _ = ports.reports[i].drain_events();
-            while let Some(r) = self.next(&ports.reports[i]) {
+        for sub in &ports.reports {
+            let _ = sub.drain_events();
+            while let Some(r) = sub.next_valid() {
                 let Some(stage) = r.stage() else { continue };
                 ledger.span(r.frame_id, stage, r.start_ns, r.end_ns);
-                self.profiler.record_span(Span {
+                profiler.record_span(Span {
                     stage: stage.name().to_string(),
                     frame_id: r.frame_id,
                     frame: String::new(),
@@ -556,7 +483,7 @@ impl Supervisor<'_> {
                     pid: r.pid,
                 });
                 if let Some(hop) = stage.input_hop().filter(|_| r.input_hop_ns > 0) {
-                    self.profiler.record_hop(&hop, r.input_hop_ns);
+                    profiler.record_hop(&hop, r.input_hop_ns);
                 }
                 let c = self.copied.entry(stage).or_default();
                 c.0 += r.bytes_copied;
@@ -577,8 +504,8 @@ impl Supervisor<'_> {
                     match ev {
                         HealthEvent::Beat(hb) => self.on_beat(hb.stage(), hb.state()),
                         HealthEvent::MissedDeadline { stage, silent_for } => {
-                            if self.proc_mut(stage).health == Health::Up
-                                && self.proc_mut(stage).child.is_some()
+                            if self.table.row(stage).health == Health::Up
+                                && self.children.contains_key(&stage)
                             {
                                 tracing::error!(stage = %stage, silent_ms = ms(silent_for), "stage hung (missed heartbeats); killing it");
                                 self.kill(stage);
@@ -593,10 +520,6 @@ impl Supervisor<'_> {
         }
     }
 
-    fn next<T: dualpath_tensorbus::FixedMessage>(&mut self, sub: &MessageSubscriber<T>) -> Option<T> {
-        crate::service::next_valid(|| sub.try_receive(), || self.rejected += 1)
-    }
-
     /// Applies the gates to every open frame and cancels the remaining work of those decided
     /// (nobody should spend more time on them; a late answer is dropped anyway).
     fn decide(ledger: &mut FrameLedger, ports: &Ports) {
@@ -609,26 +532,23 @@ impl Supervisor<'_> {
     /// is left, reaps everything and cleans dead nodes.
     fn shutdown(&mut self, bus: &Bus, ports: &Ports) {
         let _ = ports.control.send(ControlMessage::new(ControlKind::Shutdown, None, 0, 0));
-        for p in &self.procs {
-            if let Some(c) = &p.child {
-                // SAFETY: kill(2) on our own child's pid.
-                unsafe {
-                    libc::kill(c.id() as libc::pid_t, libc::SIGTERM);
-                }
+        for c in self.children.values() {
+            // SAFETY: kill(2) on our own child's pid.
+            unsafe {
+                libc::kill(c.id() as libc::pid_t, libc::SIGTERM);
             }
         }
         let grace = Instant::now() + Duration::from_millis(self.config.supervisor.stop_grace_ms);
-        for p in &mut self.procs {
-            let Some(mut c) = p.child.take() else { continue };
+        for (stage, mut c) in std::mem::take(&mut self.children) {
             loop {
                 match c.try_wait() {
                     Ok(Some(status)) => {
-                        tracing::info!(stage = %p.stage, %status, "stage stopped");
+                        tracing::info!(stage = %stage, %status, "stage stopped");
                         break;
                     }
                     Ok(None) if Instant::now() < grace => std::thread::sleep(Duration::from_millis(10)),
                     _ => {
-                        tracing::warn!(stage = %p.stage, "stage did not stop in time; killing it");
+                        tracing::warn!(stage = %stage, "stage did not stop in time; killing it");
                         let _ = c.kill();
                         let _ = c.wait();
                         break;

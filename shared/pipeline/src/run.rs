@@ -1,0 +1,122 @@
+//! What a run is given ([`RunOptions`], the scenes) and what both runners do around their
+//! frame loop, once: split the scenes into frames and skipped lines, merge the faults, open
+//! the decision sink and the profiler ([`Replay::new`]), emit decisions as the ledger
+//! releases them, and at the end write the trace, score against labels and build the
+//! [`RunSummary`] ([`Replay::finish`]).
+
+use std::path::PathBuf;
+
+use dualpath_profile::Profiler;
+
+use crate::config::PipelineConfig;
+use crate::decision::Decision;
+use crate::fault::FaultSpec;
+use crate::ledger::FrameLedger;
+use crate::report::{eval_against_labels, write_trace, DecisionSink, RunSummary, RunTotals, SkippedScene};
+use crate::scene::{Frame, SceneLine};
+use crate::PipelineError;
+
+/// What `dualpath run` was asked to do.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// The scenes folder (`scenes.jsonl`, images, optional `labels.jsonl`).
+    pub scenes: PathBuf,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Write `trace.json` (Chrome trace).
+    pub trace: bool,
+    /// Faults added to the config's (from `--fault`).
+    pub faults: Vec<FaultSpec>,
+    /// Show a progress bar on stderr.
+    pub progress: bool,
+}
+
+/// The frames of a scenes file, in order, and its skipped lines (each logged).
+pub fn split_scenes(scenes: &[SceneLine]) -> (Vec<&Frame>, Vec<SkippedScene>) {
+    let mut frames = Vec::new();
+    let mut skipped = Vec::new();
+    for l in scenes {
+        match l {
+            SceneLine::Frame(f) => frames.push(f),
+            SceneLine::Skipped { line, error } => {
+                tracing::warn!(line, %error, "scenes line skipped");
+                skipped.push(SkippedScene { line: *line, error: error.clone() });
+            }
+        }
+    }
+    (frames, skipped)
+}
+
+/// The faults of a run: the config's `[[faults]]`, then the `--fault` flags.
+pub fn merged_faults(config: &PipelineConfig, extra: &[FaultSpec]) -> Vec<FaultSpec> {
+    config.faults.iter().chain(extra).cloned().collect()
+}
+
+/// A run between its setup and its summary.
+#[derive(Debug)]
+pub struct Replay<'s> {
+    /// `pipeline` or `monolithic`.
+    mode: &'static str,
+    /// The frames, in input order.
+    pub frames: Vec<&'s Frame>,
+    skipped: Vec<SkippedScene>,
+    sink: DecisionSink,
+    /// The run's profile (spans, hops, end-to-end).
+    pub profiler: Profiler,
+    /// Every fault of the run.
+    pub faults: Vec<FaultSpec>,
+}
+
+impl<'s> Replay<'s> {
+    /// Splits `scenes`, creates `<out>/decisions.jsonl` and the profiler (this process named
+    /// `process` in the trace).
+    pub fn new(
+        mode: &'static str,
+        process: &str,
+        config: &PipelineConfig,
+        opts: &RunOptions,
+        scenes: &'s [SceneLine],
+    ) -> Result<Replay<'s>, PipelineError> {
+        let (frames, skipped) = split_scenes(scenes);
+        let sink = DecisionSink::create(&opts.out, config.gates.tau)?;
+        let mut profiler = Profiler::new(opts.trace);
+        profiler.name_process(std::process::id(), process);
+        Ok(Replay { mode, frames, skipped, sink, profiler, faults: merged_faults(config, &opts.faults) })
+    }
+
+    /// Writes every decision the ledger has ready, in input order; `on_decision` sees each
+    /// with the frame total.
+    pub fn emit(
+        &mut self,
+        ledger: &mut FrameLedger,
+        on_decision: &mut dyn FnMut(&Decision, usize),
+    ) -> Result<(), PipelineError> {
+        self.sink.emit(ledger, &mut self.profiler, on_decision, self.frames.len())
+    }
+
+    /// Writes the trace (when asked), scores against `labels.jsonl` (when present) and
+    /// returns the summary; the pipeline-only parts are left for the supervisor to fill.
+    pub fn finish(
+        self,
+        opts: &RunOptions,
+        late_messages: u64,
+        wall_s: f64,
+    ) -> Result<RunSummary, PipelineError> {
+        write_trace(&self.profiler, opts)?;
+        let decisions = self.sink.written();
+        let tally = self.sink.tally;
+        let eval = eval_against_labels(&opts.scenes, &tally.predictions)?;
+        Ok(RunSummary::new(RunTotals {
+            mode: self.mode,
+            frames: self.frames.len(),
+            decisions,
+            skipped: self.skipped,
+            tally,
+            faults: self.faults,
+            late_messages,
+            wall_s,
+            profile: self.profiler.summary(),
+            eval,
+        }))
+    }
+}

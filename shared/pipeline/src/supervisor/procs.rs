@@ -1,0 +1,272 @@
+//! The supervisor's process table: each stage's health state and restart history, and the
+//! restart policy (OTP one_for_one: at most `restart_intensity` restarts within
+//! `restart_period_s`, each after a doubling backoff). Pure state: no processes, no clocks
+//! (callers pass `now`), so every transition is unit-tested.
+
+use std::collections::VecDeque;
+use std::time::{Duration, Instant};
+
+use dualpath_tensorbus::{StageId, StageState};
+
+use crate::config::SupervisorConfig;
+
+/// When a lost stage comes back.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RestartPolicy {
+    /// Restarts allowed within `period`; one more and the stage stays down.
+    pub intensity: u32,
+    /// The sliding window of the bound.
+    pub period: Duration,
+    /// Delay before the first restart in the window.
+    pub backoff_initial: Duration,
+    /// Upper bound of the backoff.
+    pub backoff_max: Duration,
+}
+
+impl RestartPolicy {
+    /// The policy of a run's `[supervisor]`.
+    pub fn from_config(s: &SupervisorConfig) -> RestartPolicy {
+        RestartPolicy {
+            intensity: s.restart_intensity,
+            period: Duration::from_secs(s.restart_period_s),
+            backoff_initial: Duration::from_millis(s.backoff_initial_ms),
+            backoff_max: Duration::from_millis(s.backoff_max_ms),
+        }
+    }
+
+    /// A stage was lost at `now` with the restart times in `history`: forgets the restarts
+    /// older than the period, then returns the delay before the next restart (recorded in the
+    /// history) or `None` when the bound is reached.
+    pub fn next_restart(&self, history: &mut VecDeque<Instant>, now: Instant) -> Option<Duration> {
+        while history.front().is_some_and(|t| now.duration_since(*t) > self.period) {
+            history.pop_front();
+        }
+        if history.len() as u32 >= self.intensity {
+            return None;
+        }
+        let factor = 1u32 << history.len().min(16);
+        let backoff = self.backoff_initial.saturating_mul(factor).min(self.backoff_max);
+        history.push_back(now);
+        Some(backoff)
+    }
+}
+
+/// Where a stage is in its life.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Health {
+    /// Spawned, loading; not yet ready.
+    Starting {
+        /// When it was spawned.
+        since: Instant,
+    },
+    /// Ready (heartbeating).
+    Up,
+    /// Dead or killed; to be restarted at `at`.
+    Restarting {
+        /// When the backoff ends.
+        at: Instant,
+    },
+    /// Not running: before the first start, or past the restart bound.
+    Down,
+}
+
+/// One stage's row.
+#[derive(Debug, Clone)]
+pub struct StageRow {
+    /// The stage.
+    pub stage: StageId,
+    /// Its health.
+    pub health: Health,
+    /// Restart times within the policy's window.
+    pub restarts: VecDeque<Instant>,
+    /// Restarts over the whole run.
+    pub total_restarts: u32,
+    /// Processes started so far (the next one's number, for its log file).
+    pub incarnation: u32,
+}
+
+/// What became of a lost stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lost {
+    /// Restarted after the backoff.
+    RestartAfter(Duration),
+    /// Past the bound: it stays down.
+    Down,
+}
+
+/// Every worker stage's row, in pipeline order.
+#[derive(Debug, Clone)]
+pub struct ProcessTable {
+    policy: RestartPolicy,
+    rows: Vec<StageRow>,
+}
+
+impl ProcessTable {
+    /// Rows for `stages`, all down (not started).
+    pub fn new(stages: &[StageId], policy: RestartPolicy) -> ProcessTable {
+        let rows = stages
+            .iter()
+            .map(|&stage| StageRow {
+                stage,
+                health: Health::Down,
+                restarts: VecDeque::new(),
+                total_restarts: 0,
+                incarnation: 0,
+            })
+            .collect();
+        ProcessTable { policy, rows }
+    }
+
+    /// The rows.
+    pub fn rows(&self) -> &[StageRow] {
+        &self.rows
+    }
+
+    /// A stage's row.
+    pub fn row(&self, stage: StageId) -> &StageRow {
+        self.rows.iter().find(|r| r.stage == stage).expect("a worker stage")
+    }
+
+    fn row_mut(&mut self, stage: StageId) -> &mut StageRow {
+        self.rows.iter_mut().find(|r| r.stage == stage).expect("a worker stage")
+    }
+
+    /// A process of `stage` was spawned at `now`; returns its incarnation number.
+    pub fn started(&mut self, stage: StageId, now: Instant) -> u32 {
+        let r = self.row_mut(stage);
+        r.health = Health::Starting { since: now };
+        r.incarnation += 1;
+        r.incarnation - 1
+    }
+
+    /// A heartbeat: a starting stage that is ready or busy is up. Returns whether it just
+    /// became ready.
+    pub fn beat(&mut self, stage: StageId, state: StageState) -> bool {
+        let Some(r) = self.rows.iter_mut().find(|r| r.stage == stage) else { return false };
+        let ready = matches!(r.health, Health::Starting { .. })
+            && matches!(state, StageState::Ready | StageState::Busy);
+        if ready {
+            r.health = Health::Up;
+        }
+        ready
+    }
+
+    /// `stage` died or was killed at `now`: a restart is scheduled, or it stays down.
+    pub fn lost(&mut self, stage: StageId, now: Instant) -> Lost {
+        let policy = self.policy;
+        let r = self.row_mut(stage);
+        match policy.next_restart(&mut r.restarts, now) {
+            Some(backoff) => {
+                r.total_restarts += 1;
+                r.health = Health::Restarting { at: now + backoff };
+                Lost::RestartAfter(backoff)
+            }
+            None => {
+                r.health = Health::Down;
+                Lost::Down
+            }
+        }
+    }
+
+    /// Stages whose backoff has ended at `now` (to be spawned again).
+    pub fn due(&self, now: Instant) -> Vec<StageId> {
+        self.rows
+            .iter()
+            .filter(|r| matches!(r.health, Health::Restarting { at } if now >= at))
+            .map(|r| r.stage)
+            .collect()
+    }
+
+    /// Stages still starting `timeout` after they were spawned.
+    pub fn overdue(&self, now: Instant, timeout: Duration) -> Vec<StageId> {
+        self.rows
+            .iter()
+            .filter(|r| matches!(r.health, Health::Starting { since } if now.duration_since(since) > timeout))
+            .map(|r| r.stage)
+            .collect()
+    }
+
+    /// Whether every stage is up.
+    pub fn all_up(&self) -> bool {
+        self.rows.iter().all(|r| r.health == Health::Up)
+    }
+
+    /// Whether no stage is starting or restarting (new frames may be dispatched).
+    pub fn settled(&self) -> bool {
+        self.rows.iter().all(|r| matches!(r.health, Health::Up | Health::Down))
+    }
+
+    /// Stages that are not up.
+    pub fn not_up(&self) -> Vec<StageId> {
+        self.rows.iter().filter(|r| r.health != Health::Up).map(|r| r.stage).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn policy(intensity: u32) -> RestartPolicy {
+        RestartPolicy {
+            intensity,
+            period: Duration::from_secs(10),
+            backoff_initial: Duration::from_millis(100),
+            backoff_max: Duration::from_millis(350),
+        }
+    }
+
+    #[test]
+    fn backoff_doubles_up_to_its_bound_then_the_intensity_stops_restarts() {
+        let p = policy(4);
+        let t0 = Instant::now();
+        let mut h = VecDeque::new();
+        let ms = |d: Option<Duration>| d.map(|d| d.as_millis());
+        assert_eq!(ms(p.next_restart(&mut h, t0)), Some(100));
+        assert_eq!(ms(p.next_restart(&mut h, t0 + Duration::from_secs(1))), Some(200));
+        assert_eq!(ms(p.next_restart(&mut h, t0 + Duration::from_secs(2))), Some(350));
+        assert_eq!(ms(p.next_restart(&mut h, t0 + Duration::from_secs(3))), Some(350));
+        assert_eq!(p.next_restart(&mut h, t0 + Duration::from_secs(4)), None);
+        assert_eq!(h.len(), 4);
+    }
+
+    #[test]
+    fn restarts_older_than_the_period_are_forgotten() {
+        let p = policy(2);
+        let t0 = Instant::now();
+        let mut h = VecDeque::new();
+        p.next_restart(&mut h, t0).unwrap();
+        p.next_restart(&mut h, t0 + Duration::from_secs(1)).unwrap();
+        assert_eq!(p.next_restart(&mut h, t0 + Duration::from_secs(5)), None);
+        // 11 s after the first: only the second is in the window, and the backoff restarts low
+        assert_eq!(p.next_restart(&mut h, t0 + Duration::from_secs(11)), Some(Duration::from_millis(200)));
+        assert_eq!(h.len(), 2);
+        assert_eq!(policy(0).next_restart(&mut VecDeque::new(), t0), None);
+    }
+
+    #[test]
+    fn the_table_walks_start_ready_lost_restart_down() {
+        let t0 = Instant::now();
+        let mut t = ProcessTable::new(&[StageId::Encoder, StageId::Arbiter], policy(1));
+        assert!(t.settled() && !t.all_up());
+        assert_eq!(t.started(StageId::Encoder, t0), 0);
+        t.started(StageId::Arbiter, t0);
+        assert!(!t.settled());
+        assert!(!t.beat(StageId::Encoder, StageState::Starting));
+        assert!(t.beat(StageId::Encoder, StageState::Ready));
+        assert!(!t.beat(StageId::Encoder, StageState::Busy), "already up");
+        assert_eq!(t.not_up(), vec![StageId::Arbiter]);
+        assert_eq!(t.overdue(t0 + Duration::from_secs(2), Duration::from_secs(1)), vec![StageId::Arbiter]);
+        assert!(t.beat(StageId::Arbiter, StageState::Busy));
+        assert!(t.all_up() && t.settled());
+
+        assert_eq!(t.lost(StageId::Encoder, t0), Lost::RestartAfter(Duration::from_millis(100)));
+        assert!(!t.settled());
+        assert!(t.due(t0 + Duration::from_millis(99)).is_empty());
+        assert_eq!(t.due(t0 + Duration::from_millis(100)), vec![StageId::Encoder]);
+        assert_eq!(t.started(StageId::Encoder, t0), 1);
+        assert_eq!(t.lost(StageId::Encoder, t0 + Duration::from_secs(1)), Lost::Down);
+        assert_eq!(t.row(StageId::Encoder).health, Health::Down);
+        assert_eq!(t.row(StageId::Encoder).total_restarts, 1);
+        assert!(t.settled());
+    }
+}

@@ -11,6 +11,9 @@ use std::str::FromStr;
 use dualpath_tensorbus::StageId;
 use serde::{Deserialize, Deserializer};
 
+use crate::stage::Stage;
+use crate::PipelineError;
+
 /// What goes wrong.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -158,6 +161,24 @@ impl FaultPlan {
         tracing::warn!(fault = %f, "injecting fault");
         Some(f)
     }
+}
+
+/// Runs `stage` on `input` under the frame's fault: `garbage` puts the stage's junk output in
+/// place of the work; the other kinds act around it (crash, hang and slow before it, in the
+/// runner; corrupt on the publisher).
+pub fn work_under<S: Stage>(
+    stage: &mut S,
+    fault: Option<&FaultSpec>,
+    input: S::Input,
+    cancelled: &mut dyn FnMut() -> bool,
+) -> Result<S::Output, PipelineError> {
+    if fault.is_some_and(|f| f.kind == FaultKind::Garbage) {
+        if let Some(junk) = stage.garbage() {
+            tracing::warn!(stage = %stage.id(), "fault injection: garbage answer");
+            return Ok(junk);
+        }
+    }
+    stage.work(input, cancelled)
 }
 
 /// Junk text a `garbage` decoder emits: not an S-CoT, not an action line.

@@ -12,15 +12,16 @@ use dualpath_tensorbus::{monotonic_ns, StageId};
 
 use crate::config::PipelineConfig;
 use crate::decision::Decision;
-use crate::fault::{FaultKind, FaultPlan, FaultSpec, GARBAGE_TEXT};
+use crate::fault::{work_under, FaultKind, FaultPlan, FaultSpec};
 use crate::ledger::{Answer, FrameLedger};
 use crate::report::RunSummary;
 use crate::run::{merged_faults, Replay, RunOptions};
 use crate::scene::{read_scenes, FrameInput};
 use crate::stage::arbiter::ArbiterStage;
-use crate::stage::decoder::{DecodeResult, Decoder};
+use crate::stage::decoder::Decoder;
 use crate::stage::encoder::Encoder;
 use crate::stage::preprocess::Preprocessor;
+use crate::stage::{DecodeInput, Pixels, Stage};
 use crate::PipelineError;
 
 /// All five stages, loaded in one process.
@@ -143,39 +144,36 @@ fn run_frame(
     config: &PipelineConfig,
 ) {
     let id = input.id.as_str();
+    let never = &mut || false;
     // 1. preprocess
     let t = monotonic_ns();
     slow_fault(&faults.take(StageId::Preprocess, fid));
-    let pre = match p.preprocess.run(input) {
+    let pre = match p.preprocess.work(input.clone(), never) {
         Ok(pre) => pre,
-        Err(reason) => {
-            ledger.bad_input(fid, &reason);
-            return;
-        }
+        Err(reason) => return ledger.bad_input(fid, &reason.to_string()),
     };
     span(profiler, ledger, StageId::Preprocess, fid, id, t);
     // 2. encoder
     let t = monotonic_ns();
     let fault = faults.take(StageId::Encoder, fid);
     slow_fault(&fault);
-    let vision = pre
+    let features = pre
         .to_tensor(p.encoder.device())
         .map_err(PipelineError::from)
-        .and_then(|px| p.encoder.run(&px, pre.grid_thw));
-    let mut vision = match vision {
-        Ok(v) => v,
+        .and_then(|values| p.encoder.work(Pixels { values, grid: pre.grid_thw }, never));
+    let mut features = match features {
+        Ok(f) => f,
         Err(e) => return ledger.stage_failed(fid, StageId::Encoder, &e.to_string()),
     };
     if matches!(fault, Some(FaultSpec { kind: FaultKind::Corrupt, .. })) {
         // In one process there is no header to break: corrupt the features instead.
-        vision = nan_features(&vision).unwrap_or(vision);
+        features.vision = nan_features(&features.vision).unwrap_or(features.vision);
     }
     span(profiler, ledger, StageId::Encoder, fid, id, t);
     // 3. arbiter
     let t = monotonic_ns();
     slow_fault(&faults.take(StageId::Arbiter, fid));
-    let maps = vision.feature_maps().into_iter().cloned().collect::<Vec<_>>();
-    let route = match p.arbiter.score(&maps) {
+    let route = match p.arbiter.work(features.clone(), never) {
         Ok(pc) => ledger.p_complex(fid, pc as f64),
         Err(e) => {
             ledger.stage_failed(fid, StageId::Arbiter, &e.to_string());
@@ -185,29 +183,21 @@ fn run_frame(
     span(profiler, ledger, StageId::Arbiter, fid, id, t);
     let deadline = ledger.deadline_of(fid).unwrap_or(u64::MAX);
     // 4. decoders: the fast one speculatively (or when routed fast), the slow one when routed slow.
-    let decoders = [
-        (
-            StageId::FastDecoder,
-            DecodePath::Fast,
-            config.gates.speculative_fast || route == Some(DecodePath::Fast),
-        ),
-        (StageId::SlowDecoder, DecodePath::Slow, route == Some(DecodePath::Slow)),
-    ];
-    for (stage, path, wanted) in decoders {
+    for path in DecodePath::ALL.iter().copied() {
+        let wanted = match path {
+            DecodePath::Fast => config.gates.speculative_fast || route == Some(DecodePath::Fast),
+            DecodePath::Slow => route == Some(DecodePath::Slow),
+        };
         if !wanted {
             continue;
         }
+        let stage = StageId::decoder(path);
         let t = monotonic_ns();
         let fault = faults.take(stage, fid);
         slow_fault(&fault);
         let decoder = if path == DecodePath::Fast { &mut p.fast } else { &mut p.slow };
-        let garbage = matches!(fault, Some(FaultSpec { kind: FaultKind::Garbage, .. }));
-        let result = if garbage {
-            // The junk replaces the answer; no time is spent decoding it.
-            Ok(DecodeResult { text: GARBAGE_TEXT.to_string(), tokens: 0, cancelled: false })
-        } else {
-            decoder.answer(input, &vision, pre.grid_thw, &mut || monotonic_ns() >= deadline)
-        };
+        let input = DecodeInput { frame: input.clone(), features: features.clone() };
+        let result = work_under(decoder, fault.as_ref(), input, &mut || monotonic_ns() >= deadline);
         span(profiler, ledger, stage, fid, id, t);
         // A late answer is never used: the deadline is applied before it is recorded.
         ledger.poll(monotonic_ns());

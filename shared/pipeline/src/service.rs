@@ -9,18 +9,24 @@
 //! [`StageReport`] per frame beside its output. Tensors are read in place from the shared
 //! memory sample and written into a loaned sample; the copies candle needs (into and out of
 //! its own storage) are counted and reported.
+//!
+//! One generic runtime ([`serve`]) does this for every stage: heartbeats, control messages,
+//! cancellation, reports and faults are handled once. What differs per stage is its
+//! [`Stage`] (the work, shared with the monolithic runner) and its [`StagePorts`]: how the
+//! inputs of its row of the topology table are read (and joined, for the decoders) into the
+//! stage's input, and how its output is published.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
-use dualpath_qwen3vl::VisionOutput;
+use dualpath_qwen3vl::{Preprocessed, VisionOutput};
 use dualpath_scot::DecodePath;
 use dualpath_tensorbus::{
     monotonic_ns, wait_any, Bus, ControlKind, ControlMessage, DType, DecoderAnswer, FrameTask, Heartbeater,
     InstanceId, MessagePublisher, MessageSubscriber, PComplex, RecvError, ReportStatus, StageId, StageReport,
-    StageState, TensorHeader, TensorPublisher, TensorSample, TensorSpec, TensorSubscriber, Topic,
+    StageState, TensorHeader, TensorPublisher, TensorSample, TensorSpec, TensorSubscriber, Topic, Wiring,
 };
 
 /// An iceoryx2 event listener of this transport.
@@ -29,14 +35,14 @@ type Listener = dualpath_tensorbus::iceoryx2::port::listener::Listener<
 >;
 
 use crate::config::PipelineConfig;
-use crate::fault::{FaultKind, FaultPlan, FaultSpec, GARBAGE_TEXT};
+use crate::fault::{work_under, FaultKind, FaultPlan, FaultSpec};
 use crate::scene::FrameInput;
 use crate::signal;
 use crate::stage::arbiter::ArbiterStage;
-use crate::stage::decoder::Decoder;
+use crate::stage::decoder::{DecodeResult, Decoder};
 use crate::stage::encoder::Encoder;
 use crate::stage::preprocess::Preprocessor;
-use crate::stage::{copy_tensor_into, tensor_from_slice};
+use crate::stage::{copy_tensor_into, tensor_from_slice, DecodeInput, Features, Pixels, Stage};
 use crate::PipelineError;
 
 /// A stage process's command line: `--config FILE --instance ID [--fault SPEC]...`.
@@ -234,17 +240,140 @@ pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> 
     let config = PipelineConfig::from_file(&args.config)?;
     let _span = tracing::info_span!("stage", stage = %stage, pid = std::process::id()).entered();
     match stage {
-        StageId::Preprocess => preprocess_loop(&config, args),
-        StageId::Encoder => encoder_loop(&config, args),
-        StageId::Arbiter => arbiter_loop(&config, args),
-        StageId::FastDecoder => decoder_loop(&config, args, DecodePath::Fast),
-        StageId::SlowDecoder => decoder_loop(&config, args, DecodePath::Slow),
+        StageId::Preprocess => launch::<_, OneToTensor<MessageSubscriber<FrameTask>>>(
+            Preprocessor::load(&config)?,
+            &config,
+            args,
+        ),
+        StageId::Encoder => {
+            launch::<_, OneToTensor<TensorSubscriber>>(Encoder::load(&config)?, &config, args)
+        }
+        StageId::Arbiter => launch::<_, ScorePorts>(ArbiterStage::load(&config)?, &config, args),
+        StageId::FastDecoder => {
+            launch::<_, DecoderPorts>(Decoder::load(&config, DecodePath::Fast)?, &config, args)
+        }
+        StageId::SlowDecoder => {
+            launch::<_, DecoderPorts>(Decoder::load(&config, DecodePath::Slow)?, &config, args)
+        }
         StageId::Supervisor => Err(PipelineError::Config("the supervisor is not a stage".into())),
     }
 }
 
-fn is_corrupt(f: &Option<FaultSpec>) -> bool {
-    matches!(f, Some(FaultSpec { kind: FaultKind::Corrupt, .. }))
+/// Joins the bus with a loaded stage, opens its ports and serves.
+fn launch<S: Stage, P: StagePorts<S>>(
+    mut stage: S,
+    config: &PipelineConfig,
+    args: &StageArgs,
+) -> Result<(), PipelineError> {
+    let mut rt = Runtime::new(stage.id(), config, args)?;
+    // Declared after the runtime: dropped before its node.
+    let mut ports = P::open(&rt.bus, stage.id().wiring(), config)?;
+    serve(&mut rt, &mut stage, &mut ports)
+}
+
+/// One frame whose input is complete, as a stage's ports deliver it.
+struct Arrival<I> {
+    frame_id: u64,
+    /// When the stage took the frame up (the start of its span).
+    start_ns: u64,
+    /// Publish-to-receive time of the main input.
+    hop_ns: u64,
+    /// Bytes copied out of shared memory for the input.
+    copied: u64,
+    /// The input, or why it cannot be read.
+    input: Result<I, PipelineError>,
+}
+
+/// What publishing a frame's result made of it, for its report.
+struct Published {
+    status: ReportStatus,
+    text: String,
+    /// Bytes copied into shared memory.
+    copied: u64,
+    end_ns: u64,
+}
+
+impl Published {
+    /// A result published (`copied` bytes) now.
+    fn ok(copied: u64) -> Published {
+        Published { status: ReportStatus::Ok, text: String::new(), copied, end_ns: monotonic_ns() }
+    }
+
+    /// Nothing published: the input was bad or the stage failed.
+    fn failed(e: &PipelineError) -> Published {
+        let status =
+            if matches!(e, PipelineError::Input(_)) { ReportStatus::BadInput } else { ReportStatus::Failed };
+        Published { status, text: e.to_string(), copied: 0, end_ns: monotonic_ns() }
+    }
+}
+
+/// How one stage's frames arrive over the bus and how its output leaves.
+trait StagePorts<S: Stage>: Sized {
+    /// Opens the topics of the stage's row of the topology table.
+    fn open(bus: &Bus, wiring: &Wiring, config: &PipelineConfig) -> Result<Self, PipelineError>;
+    /// The input listeners to wait on.
+    fn listeners(&self) -> Vec<&Listener>;
+    /// The next frame whose input is complete; `now` is when the stage takes it up.
+    fn next(&mut self, rt: &mut Runtime, now: u64) -> Option<Arrival<S::Input>>;
+    /// A cancelled frame: drop what is held for it.
+    fn forget(&mut self, _frame_id: u64) {}
+    /// Publishes a frame's result (`corrupt`: a fault asks for a broken message instead).
+    fn publish(
+        &mut self,
+        frame_id: u64,
+        start_ns: u64,
+        result: Result<S::Output, PipelineError>,
+        corrupt: bool,
+    ) -> Result<Published, PipelineError>;
+}
+
+/// The loop of every stage: sleep on the inputs' events, and for each frame whose input is
+/// complete beat `Busy`, inject its fault, run the work (polling control and beating between
+/// decode tokens), publish, send the report, beat `Ready`. `Err` is a transport failure: the
+/// stage exits and the supervisor restarts it.
+fn serve<S: Stage, P: StagePorts<S>>(
+    rt: &mut Runtime,
+    stage: &mut S,
+    ports: &mut P,
+) -> Result<(), PipelineError> {
+    rt.beat(StageState::Ready, None);
+    while !rt.should_stop() {
+        for fid in rt.poll_control() {
+            ports.forget(fid);
+        }
+        while let Some(a) = ports.next(rt, monotonic_ns()) {
+            let fid = a.frame_id;
+            rt.beat(StageState::Busy, Some(fid));
+            let fault = rt.fault(fid);
+            let _span = tracing::info_span!("frame", stage = %rt.stage, frame_id = fid).entered();
+            let result = a.input.and_then(|input| {
+                work_under(stage, fault.as_ref(), input, &mut || {
+                    rt.beat_if_due(StageState::Busy, Some(fid));
+                    rt.poll_control();
+                    // SIGTERM does not cancel: the frame in hand is finished.
+                    rt.cancelled.contains(&fid)
+                })
+            });
+            let corrupt = matches!(fault, Some(FaultSpec { kind: FaultKind::Corrupt, .. }));
+            if corrupt {
+                tracing::warn!(frame_id = fid, "fault injection: corrupt output message");
+            }
+            let done = ports.publish(fid, a.start_ns, result, corrupt)?;
+            let mut report =
+                StageReport::new(fid, rt.stage, done.status, a.start_ns, done.end_ns).with_text(&done.text);
+            report.bytes_copied = a.copied + done.copied;
+            report.input_hop_ns = a.hop_ns;
+            rt.report(report);
+            rt.beat(StageState::Ready, Some(fid));
+            if rt.should_stop() {
+                break;
+            }
+        }
+        rt.beat_if_due(StageState::Ready, None);
+        rt.wait(&ports.listeners());
+    }
+    rt.beat(StageState::Stopping, None);
+    Ok(())
 }
 
 /// Sends a tensor message whose header claims more bytes than its payload holds (`corrupt`).
@@ -262,143 +391,10 @@ fn send_corrupt(publisher: &TensorPublisher, frame_id: u64, stage: StageId) -> R
         ..TensorHeader::default()
     };
     s.send()?;
-    tracing::warn!(frame_id, "fault injection: sent a corrupt header");
     Ok(())
 }
 
-/// The input port of a single-input stage (preprocess: frame tasks; encoder, arbiter: tensors).
-trait StageInput {
-    type Item;
-    /// The next valid item (rejected ones are logged by the port and skipped).
-    fn next(&self) -> Option<Self::Item>;
-    fn frame_id(item: &Self::Item) -> u64;
-    /// Publish-to-receive time of the item.
-    fn hop_ns(item: &Self::Item) -> u64;
-    fn drain(&self);
-    fn listener(&self) -> &Listener;
-}
-
-impl StageInput for MessageSubscriber<FrameTask> {
-    type Item = FrameTask;
-    fn next(&self) -> Option<FrameTask> {
-        self.next_valid()
-    }
-    fn frame_id(t: &FrameTask) -> u64 {
-        t.frame_id
-    }
-    fn hop_ns(t: &FrameTask) -> u64 {
-        monotonic_ns().saturating_sub(t.issued_ns)
-    }
-    fn drain(&self) {
-        let _ = self.drain_events();
-    }
-    fn listener(&self) -> &Listener {
-        MessageSubscriber::listener(self)
-    }
-}
-
-impl StageInput for TensorSubscriber {
-    type Item = TensorSample;
-    fn next(&self) -> Option<TensorSample> {
-        self.next_valid()
-    }
-    fn frame_id(s: &TensorSample) -> u64 {
-        s.frame_id()
-    }
-    fn hop_ns(s: &TensorSample) -> u64 {
-        s.hop_ns()
-    }
-    fn drain(&self) {
-        let _ = self.drain_events();
-    }
-    fn listener(&self) -> &Listener {
-        TensorSubscriber::listener(self)
-    }
-}
-
-/// The loop of a single-input stage: sleep on the input's event, and for each item beat
-/// `Busy`, inject its fault, run `work` (which publishes the output and returns the frame's
-/// report), send the report with the input hop, beat `Ready`. `Err` from `work` is a transport
-/// failure: the stage exits and the supervisor restarts it.
-fn serve<I: StageInput>(
-    rt: &mut Runtime,
-    input: &I,
-    mut work: impl FnMut(&mut Runtime, I::Item, u64, &Option<FaultSpec>) -> Result<StageReport, PipelineError>,
-) -> Result<(), PipelineError> {
-    rt.beat(StageState::Ready, None);
-    while !rt.should_stop() {
-        rt.poll_control();
-        input.drain();
-        while let Some(item) = input.next() {
-            let start = monotonic_ns();
-            let fid = I::frame_id(&item);
-            let hop = I::hop_ns(&item);
-            rt.beat(StageState::Busy, Some(fid));
-            let fault = rt.fault(fid);
-            let _span = tracing::info_span!("frame", stage = %rt.stage, frame_id = fid).entered();
-            let mut report = work(rt, item, start, &fault)?;
-            report.input_hop_ns = hop;
-            rt.report(report);
-            rt.beat(StageState::Ready, Some(fid));
-            if rt.should_stop() {
-                break;
-            }
-        }
-        rt.beat_if_due(StageState::Ready, None);
-        rt.wait(&[input.listener()]);
-    }
-    rt.beat(StageState::Stopping, None);
-    Ok(())
-}
-
-/// The report of a frame whose work returned `result` (the bytes copied, or why it failed).
-fn report_of(rt: &Runtime, fid: u64, start: u64, result: Result<u64, PipelineError>) -> StageReport {
-    match result {
-        Ok(copied) => {
-            let mut r = StageReport::new(fid, rt.stage, ReportStatus::Ok, start, monotonic_ns());
-            r.bytes_copied = copied;
-            r
-        }
-        Err(e) => StageReport::new(fid, rt.stage, ReportStatus::Failed, start, monotonic_ns())
-            .with_text(&e.to_string()),
-    }
-}
-
-fn preprocess_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), PipelineError> {
-    let pre = Preprocessor::load(config)?;
-    let mut rt = Runtime::new(StageId::Preprocess, config, args)?;
-    let w = StageId::Preprocess.wiring();
-    let frames = MessageSubscriber::<FrameTask>::new(&rt.bus, w.inputs[0])?;
-    let pixels = TensorPublisher::new(&rt.bus, w.outputs[0], 4 << 20)?;
-    serve(&mut rt, &frames, |rt, task, start, fault| {
-        let fid = task.frame_id;
-        let input = task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line);
-        let px = match input.and_then(|i| pre.run(&i)) {
-            Ok(px) => px,
-            Err(reason) => {
-                return Ok(StageReport::new(fid, rt.stage, ReportStatus::BadInput, start, monotonic_ns())
-                    .with_text(&reason))
-            }
-        };
-        if is_corrupt(fault) {
-            send_corrupt(&pixels, fid, rt.stage)?;
-            return Ok(report_of(rt, fid, start, Ok(0)));
-        }
-        let specs = [
-            TensorSpec::new("pixel_values", DType::F32, &[px.num_patches(), px.patch_dim]),
-            TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]),
-        ];
-        let mut s = pixels.loan(fid, &specs)?;
-        s.set_start_ns(start);
-        // The processor writes its own buffer; one copy into shared memory.
-        s.tensor_mut::<f32>(0)?.copy_from_slice(&px.pixel_values);
-        let g = px.grid_thw;
-        s.tensor_mut::<i64>(1)?.copy_from_slice(&[g[0] as i64, g[1] as i64, g[2] as i64]);
-        s.send()?;
-        Ok(report_of(rt, fid, start, Ok((px.pixel_values.len() * 4) as u64)))
-    })
-}
-
+/// The grid `(t, h, w)` stored as tensor `index` of a sample.
 fn grid_of(sample: &TensorSample, index: usize) -> Result<[usize; 3], PipelineError> {
     let g = sample.as_slice::<i64>(index)?;
     if g.len() != 3 || g.iter().any(|&v| v <= 0) {
@@ -407,242 +403,376 @@ fn grid_of(sample: &TensorSample, index: usize) -> Result<[usize; 3], PipelineEr
     Ok([g[0] as usize, g[1] as usize, g[2] as usize])
 }
 
-fn encoder_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), PipelineError> {
-    let enc = Encoder::load(config)?;
-    let mut rt = Runtime::new(StageId::Encoder, config, args)?;
-    let w = StageId::Encoder.wiring();
-    let pixels = TensorSubscriber::new(&rt.bus, w.inputs[0])?;
-    let features = TensorPublisher::new(&rt.bus, w.outputs[0], 1 << 20)?;
-    serve(&mut rt, &pixels, |rt, sample, start, fault| {
-        let fid = sample.frame_id();
-        let computed = (|| -> Result<_, PipelineError> {
-            let view = sample.tensor(0)?;
-            let shape = view.shape();
-            if shape.len() != 2 {
-                return Err(PipelineError::Stage(format!("pixel_values has shape {shape:?}")));
+/// Tensor `index` of a sample as a `[rows, cols]` candle tensor (one copy) and its bytes.
+fn matrix_of(sample: &TensorSample, index: usize, what: &str) -> Result<(Tensor, u64), PipelineError> {
+    let v = sample.tensor(index)?;
+    let shape = v.shape();
+    if shape.len() != 2 {
+        return Err(PipelineError::Stage(format!("{what} has shape {shape:?}")));
+    }
+    let data = v.as_slice::<f32>()?;
+    Ok((tensor_from_slice(data, shape[0], shape[1], &Device::Cpu)?, std::mem::size_of_val(data) as u64))
+}
+
+/// The four maps and the grid of a features sample, copied into candle tensors, and the bytes.
+fn features_of(sample: &TensorSample) -> Result<(Features, u64), PipelineError> {
+    let mut maps = Vec::with_capacity(4);
+    let mut copied = 0;
+    for i in 0..4 {
+        let (t, bytes) = matrix_of(sample, i, &format!("feature map {i}"))?;
+        maps.push(t);
+        copied += bytes;
+    }
+    let grid = grid_of(sample, 4)?;
+    let embeds = maps.remove(0);
+    Ok((Features { vision: VisionOutput { embeds, deepstack: maps }, grid }, copied))
+}
+
+/// A stage with one message or tensor input and a tensor output: preprocess (frame task ->
+/// pixels) and encoder (pixels -> features).
+struct OneToTensor<In> {
+    input: In,
+    output: TensorPublisher,
+    stage: StageId,
+}
+
+/// How a single-input stage reads its input and writes its output tensors.
+trait TensorStage: Stage + Sized {
+    /// The input port.
+    type Port;
+    /// Initial sample size of the output topic.
+    const OUTPUT_BYTES: usize;
+    /// Opens the input port.
+    fn open_input(bus: &Bus, topic: Topic) -> Result<Self::Port, PipelineError>;
+    /// The port's listener.
+    fn listener(port: &Self::Port) -> &Listener;
+    /// The next valid input item, taken up at `now`.
+    fn receive(port: &Self::Port, now: u64) -> Option<Arrival<Self::Input>>;
+    /// Loans and fills the output sample; returns the bytes copied into it.
+    fn write(
+        out: &TensorPublisher,
+        frame_id: u64,
+        start_ns: u64,
+        output: &Self::Output,
+    ) -> Result<u64, PipelineError>;
+}
+
+impl<S: TensorStage> StagePorts<S> for OneToTensor<S::Port> {
+    fn open(bus: &Bus, w: &Wiring, _: &PipelineConfig) -> Result<Self, PipelineError> {
+        Ok(OneToTensor {
+            input: S::open_input(bus, w.inputs[0])?,
+            output: TensorPublisher::new(bus, w.outputs[0], S::OUTPUT_BYTES)?,
+            stage: w.stage,
+        })
+    }
+
+    fn listeners(&self) -> Vec<&Listener> {
+        vec![S::listener(&self.input)]
+    }
+
+    fn next(&mut self, _: &mut Runtime, now: u64) -> Option<Arrival<S::Input>> {
+        S::receive(&self.input, now)
+    }
+
+    fn publish(
+        &mut self,
+        fid: u64,
+        start: u64,
+        result: Result<S::Output, PipelineError>,
+        corrupt: bool,
+    ) -> Result<Published, PipelineError> {
+        match result {
+            Err(e) => Ok(Published::failed(&e)),
+            Ok(_) if corrupt => {
+                send_corrupt(&self.output, fid, self.stage)?;
+                Ok(Published::ok(0))
             }
-            let grid = grid_of(&sample, 1)?;
-            // One copy out of shared memory into candle's storage.
-            let px = tensor_from_slice(view.as_slice::<f32>()?, shape[0], shape[1], enc.device())?;
-            Ok((enc.run(&px, grid)?, grid, (shape[0] * shape[1] * 4) as u64))
-        })();
-        // Release the input sample before publishing.
-        drop(sample);
-        let (out, grid, mut copied) = match computed {
-            Ok(c) => c,
-            Err(e) => return Ok(report_of(rt, fid, start, Err(e))),
-        };
-        if is_corrupt(fault) {
-            send_corrupt(&features, fid, StageId::Encoder)?;
-            return Ok(report_of(rt, fid, start, Ok(copied)));
+            Ok(out) => Ok(Published::ok(S::write(&self.output, fid, start, &out)?)),
         }
-        let (n, d) = out.embeds.dims2()?;
+    }
+}
+
+impl TensorStage for Preprocessor {
+    type Port = MessageSubscriber<FrameTask>;
+    const OUTPUT_BYTES: usize = 4 << 20;
+
+    fn open_input(bus: &Bus, topic: Topic) -> Result<Self::Port, PipelineError> {
+        Ok(MessageSubscriber::new(bus, topic)?)
+    }
+
+    fn listener(port: &Self::Port) -> &Listener {
+        port.listener()
+    }
+
+    fn receive(port: &Self::Port, now: u64) -> Option<Arrival<FrameInput>> {
+        let _ = port.drain_events();
+        let task = port.next_valid()?;
+        let input = task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line);
+        Some(Arrival {
+            frame_id: task.frame_id,
+            start_ns: now,
+            hop_ns: monotonic_ns().saturating_sub(task.issued_ns),
+            copied: 0,
+            input: input.map_err(PipelineError::Input),
+        })
+    }
+
+    fn write(out: &TensorPublisher, fid: u64, start: u64, px: &Preprocessed) -> Result<u64, PipelineError> {
+        let specs = [
+            TensorSpec::new("pixel_values", DType::F32, &[px.num_patches(), px.patch_dim]),
+            TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]),
+        ];
+        let mut s = out.loan(fid, &specs)?;
+        s.set_start_ns(start);
+        // The processor writes its own buffer; one copy into shared memory.
+        s.tensor_mut::<f32>(0)?.copy_from_slice(&px.pixel_values);
+        let g = px.grid_thw;
+        s.tensor_mut::<i64>(1)?.copy_from_slice(&[g[0] as i64, g[1] as i64, g[2] as i64]);
+        s.send()?;
+        Ok(std::mem::size_of_val(px.pixel_values.as_slice()) as u64)
+    }
+}
+
+impl TensorStage for Encoder {
+    type Port = TensorSubscriber;
+    const OUTPUT_BYTES: usize = 1 << 20;
+
+    fn open_input(bus: &Bus, topic: Topic) -> Result<Self::Port, PipelineError> {
+        Ok(TensorSubscriber::new(bus, topic)?)
+    }
+
+    fn listener(port: &Self::Port) -> &Listener {
+        port.listener()
+    }
+
+    fn receive(port: &Self::Port, now: u64) -> Option<Arrival<Pixels>> {
+        let _ = port.drain_events();
+        // The sample is released as soon as its values are copied out.
+        let sample = port.next_valid()?;
+        let read = matrix_of(&sample, 0, "pixel_values")
+            .and_then(|(values, bytes)| Ok((Pixels { values, grid: grid_of(&sample, 1)? }, bytes)));
+        let (input, copied) = match read {
+            Ok((px, bytes)) => (Ok(px), bytes),
+            Err(e) => (Err(e), 0),
+        };
+        Some(Arrival { frame_id: sample.frame_id(), start_ns: now, hop_ns: sample.hop_ns(), copied, input })
+    }
+
+    fn write(out: &TensorPublisher, fid: u64, start: u64, f: &Features) -> Result<u64, PipelineError> {
+        let (n, d) = f.vision.embeds.dims2()?;
         let mut specs: Vec<TensorSpec> = dualpath_qwen3vl::FEATURE_MAP_NAMES
             .iter()
             .map(|name| TensorSpec::new(name, DType::F32, &[n, d]))
             .collect();
         specs.push(TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]));
-        let mut s = features.loan(fid, &specs)?;
+        let mut s = out.loan(fid, &specs)?;
         s.set_start_ns(start);
-        for (i, t) in out.feature_maps().into_iter().enumerate() {
+        let mut copied = 0;
+        for (i, t) in f.vision.feature_maps().into_iter().enumerate() {
             // One copy out of candle's storage into the loaned sample.
             copied += copy_tensor_into(t, s.tensor_mut::<f32>(i)?)? as u64;
         }
-        s.tensor_mut::<i64>(4)?.copy_from_slice(&[grid[0] as i64, grid[1] as i64, grid[2] as i64]);
+        let g = f.grid;
+        s.tensor_mut::<i64>(4)?.copy_from_slice(&[g[0] as i64, g[1] as i64, g[2] as i64]);
         s.send()?;
-        Ok(report_of(rt, fid, start, Ok(copied)))
-    })
-}
-
-/// The four maps and the grid of a features sample, copied into candle tensors.
-fn features_of(
-    sample: &TensorSample,
-    device: &Device,
-) -> Result<(VisionOutput, [usize; 3], u64), PipelineError> {
-    let mut maps = Vec::with_capacity(4);
-    let mut copied = 0u64;
-    for i in 0..4 {
-        let v = sample.tensor(i)?;
-        let shape = v.shape();
-        if shape.len() != 2 {
-            return Err(PipelineError::Stage(format!("feature map {i} has shape {shape:?}")));
-        }
-        let data = v.as_slice::<f32>()?;
-        copied += std::mem::size_of_val(data) as u64;
-        maps.push(tensor_from_slice(data, shape[0], shape[1], device)?);
+        Ok(copied)
     }
-    let grid = grid_of(sample, 4)?;
-    let embeds = maps.remove(0);
-    Ok((VisionOutput { embeds, deepstack: maps }, grid, copied))
 }
 
-fn arbiter_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), PipelineError> {
-    let arb = ArbiterStage::load(config)?;
-    let mut rt = Runtime::new(StageId::Arbiter, config, args)?;
-    let w = StageId::Arbiter.wiring();
-    let features = TensorSubscriber::new(&rt.bus, w.inputs[0])?;
-    let scores = MessagePublisher::<PComplex>::new(&rt.bus, w.outputs[0])?;
-    serve(&mut rt, &features, |rt, sample, start, fault| {
-        let fid = sample.frame_id();
-        let scored = features_of(&sample, &Device::Cpu).and_then(|(v, _, copied)| {
-            drop(sample);
-            let maps: Vec<Tensor> = v.feature_maps().into_iter().cloned().collect();
-            Ok((arb.score(&maps)?, copied))
-        });
-        let (p, copied) = match scored {
-            Ok(s) => s,
-            Err(e) => return Ok(report_of(rt, fid, start, Err(e))),
+/// The arbiter's ports: features in, P_complex out.
+struct ScorePorts {
+    features: TensorSubscriber,
+    scores: MessagePublisher<PComplex>,
+}
+
+impl StagePorts<ArbiterStage> for ScorePorts {
+    fn open(bus: &Bus, w: &Wiring, _: &PipelineConfig) -> Result<Self, PipelineError> {
+        Ok(ScorePorts {
+            features: TensorSubscriber::new(bus, w.inputs[0])?,
+            scores: MessagePublisher::new(bus, w.outputs[0])?,
+        })
+    }
+
+    fn listeners(&self) -> Vec<&Listener> {
+        vec![self.features.listener()]
+    }
+
+    fn next(&mut self, _: &mut Runtime, now: u64) -> Option<Arrival<Features>> {
+        let _ = self.features.drain_events();
+        let sample = self.features.next_valid()?;
+        let (input, copied) = match features_of(&sample) {
+            Ok((f, bytes)) => (Ok(f), bytes),
+            Err(e) => (Err(e), 0),
+        };
+        Some(Arrival { frame_id: sample.frame_id(), start_ns: now, hop_ns: sample.hop_ns(), copied, input })
+    }
+
+    fn publish(
+        &mut self,
+        fid: u64,
+        start: u64,
+        result: Result<f32, PipelineError>,
+        corrupt: bool,
+    ) -> Result<Published, PipelineError> {
+        let p = match result {
+            Ok(p) => p,
+            Err(e) => return Ok(Published::failed(&e)),
         };
         let mut msg = PComplex::new(fid, p, start, monotonic_ns());
-        if is_corrupt(fault) {
+        if corrupt {
             msg.version = 99;
-            tracing::warn!(frame_id = fid, "fault injection: corrupt P_complex message");
         }
-        scores.send(msg)?;
-        Ok(report_of(rt, fid, start, Ok(copied)))
-    })
+        self.scores.send(msg)?;
+        Ok(Published::ok(0))
+    }
 }
 
 /// What a decoder holds for a frame until it can answer.
 #[derive(Default)]
 struct Pending {
     input: Option<FrameInput>,
-    features: Option<(VisionOutput, [usize; 3], u64, u64, u64)>, // + bytes copied, hop ns, received ns
+    features: Option<Arrival<Features>>,
     route: Option<DecodePath>,
 }
 
 /// Frames a decoder keeps waiting for their missing parts, at most.
 const MAX_PENDING: usize = 8;
 
-fn decoder_loop(config: &PipelineConfig, args: &StageArgs, kind: DecodePath) -> Result<(), PipelineError> {
-    let (stage, my_route) = (StageId::decoder(kind), kind);
-    let w = stage.wiring();
-    // The fast decoder runs on every frame when speculative; otherwise it waits for its route.
-    let needs_route = !(kind == DecodePath::Fast && config.gates.speculative_fast);
-    let mut dec = Decoder::load(config, kind)?;
-    let mut rt = Runtime::new(stage, config, args)?;
-    let [features, frames, routes] = w.inputs else {
-        return Err(PipelineError::Config(format!("{stage} joins features, frames and routes")));
-    };
-    let features = TensorSubscriber::new(&rt.bus, *features)?;
-    let frames = MessageSubscriber::<FrameTask>::new(&rt.bus, *frames)?;
-    let routes = MessageSubscriber::<ControlMessage>::new(&rt.bus, *routes)?;
-    let answers = MessagePublisher::<DecoderAnswer>::new(&rt.bus, w.outputs[0])?;
-    let mut pending: BTreeMap<u64, Pending> = BTreeMap::new();
-    rt.beat(StageState::Ready, None);
-    while !rt.should_stop() {
-        for fid in rt.poll_control() {
-            pending.remove(&fid);
-        }
-        let _ = frames.drain_events();
-        while let Some(task) = frames.next_valid() {
+/// A decoder's ports: it joins the frame task (for the prompt), the features and, unless it
+/// is the speculative fast decoder, the route, by frame id.
+struct DecoderPorts {
+    features: TensorSubscriber,
+    frames: MessageSubscriber<FrameTask>,
+    routes: MessageSubscriber<ControlMessage>,
+    answers: MessagePublisher<DecoderAnswer>,
+    path: DecodePath,
+    needs_route: bool,
+    pending: BTreeMap<u64, Pending>,
+}
+
+impl DecoderPorts {
+    /// Reads what arrived on the three inputs into `pending`.
+    fn gather(&mut self, rt: &mut Runtime) {
+        let _ = self.frames.drain_events();
+        while let Some(task) = self.frames.next_valid() {
             match task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line) {
-                Ok(input) => pending.entry(task.frame_id).or_default().input = Some(input),
+                Ok(input) => self.pending.entry(task.frame_id).or_default().input = Some(input),
                 Err(e) => tracing::warn!(frame_id = task.frame_id, error = %e, "unusable frame task"),
             }
         }
-        let _ = routes.drain_events();
-        while let Some(m) = routes.next_valid() {
+        let _ = self.routes.drain_events();
+        while let Some(m) = self.routes.next_valid() {
             let Some(route) = m.route() else { continue };
-            if !needs_route {
+            if !self.needs_route {
                 // Speculative: every frame is answered, whatever its route (the fast answer is
                 // the slow frame's fallback).
                 continue;
             }
-            if route == my_route {
-                pending.entry(m.frame_id).or_default().route = Some(route);
+            if route == self.path {
+                self.pending.entry(m.frame_id).or_default().route = Some(route);
             } else {
                 // Not ours: nothing to do for this frame.
-                pending.remove(&m.frame_id);
+                self.pending.remove(&m.frame_id);
                 rt.cancelled.insert(m.frame_id);
             }
         }
-        let _ = features.drain_events();
-        while let Some(sample) = features.next_valid() {
+        let _ = self.features.drain_events();
+        while let Some(sample) = self.features.next_valid() {
             let fid = sample.frame_id();
             if rt.cancelled.contains(&fid) {
                 continue;
             }
-            let hop = sample.hop_ns();
-            let received = sample.received_ns();
-            match features_of(&sample, &Device::Cpu) {
-                Ok((v, grid, copied)) => {
-                    pending.entry(fid).or_default().features = Some((v, grid, copied, hop, received))
+            match features_of(&sample) {
+                Ok((f, copied)) => {
+                    let start_ns = sample.received_ns();
+                    let a =
+                        Arrival { frame_id: fid, start_ns, hop_ns: sample.hop_ns(), copied, input: Ok(f) };
+                    self.pending.entry(fid).or_default().features = Some(a);
                 }
                 Err(e) => {
                     let now = monotonic_ns();
                     rt.report(
-                        StageReport::new(fid, stage, ReportStatus::Failed, now, now)
+                        StageReport::new(fid, rt.stage, ReportStatus::Failed, now, now)
                             .with_text(&e.to_string()),
                     )
                 }
             }
         }
-        while pending.len() > MAX_PENDING {
-            pending.pop_first();
+        while self.pending.len() > MAX_PENDING {
+            self.pending.pop_first();
         }
-        let ready: Vec<u64> = pending
-            .iter()
-            .filter(|(fid, p)| {
-                p.input.is_some()
-                    && p.features.is_some()
-                    && (!needs_route || p.route.is_some())
-                    && !rt.cancelled.contains(fid)
-            })
-            .map(|(fid, _)| *fid)
-            .collect();
-        for fid in ready {
-            let p = pending.remove(&fid).expect("ready entry");
-            let (input, (vision, grid, copied, hop, received)) =
-                (p.input.expect("input"), p.features.expect("features"));
-            let start = received;
-            rt.beat(StageState::Busy, Some(fid));
-            let fault = rt.fault(fid);
-            let _span = tracing::info_span!("decode", kind = ?kind, frame_id = fid).entered();
-            let garbage = matches!(fault, Some(FaultSpec { kind: FaultKind::Garbage, .. }));
-            let result = if garbage {
-                // The junk replaces the answer; no time is spent decoding it.
-                tracing::warn!(frame_id = fid, "fault injection: garbage answer");
-                Ok(crate::stage::decoder::DecodeResult {
-                    text: GARBAGE_TEXT.to_string(),
-                    tokens: 0,
-                    cancelled: false,
-                })
-            } else {
-                let rt_ref = &mut rt;
-                dec.answer(&input, &vision, grid, &mut || {
-                    rt_ref.beat_if_due(StageState::Busy, Some(fid));
-                    rt_ref.poll_control();
-                    // SIGTERM does not cancel: the frame in hand is finished.
-                    rt_ref.cancelled.contains(&fid)
-                })
-            };
-            let end = monotonic_ns();
-            let (status, text, tokens) = match result {
-                Ok(r) if r.cancelled => (ReportStatus::Cancelled, String::new(), r.tokens),
-                Ok(r) => (ReportStatus::Ok, r.text, r.tokens),
-                Err(e) => (ReportStatus::Failed, e.to_string(), 0),
-            };
-            let mut msg = DecoderAnswer::new(fid, my_route, status, &text, tokens as u32, start, end);
-            if is_corrupt(&fault) {
-                msg.version = 99;
-                tracing::warn!(frame_id = fid, "fault injection: corrupt answer message");
-            }
-            answers.send(msg)?;
-            let mut r = StageReport::new(fid, stage, status, start, end);
-            r.bytes_copied = copied;
-            r.input_hop_ns = hop;
-            rt.report(r);
-            rt.beat(StageState::Ready, Some(fid));
-            if rt.should_stop() {
-                break;
-            }
-        }
-        rt.beat_if_due(StageState::Ready, None);
-        rt.wait(&[frames.listener(), features.listener(), routes.listener()]);
     }
-    rt.beat(StageState::Stopping, None);
-    Ok(())
+}
+
+impl StagePorts<Decoder> for DecoderPorts {
+    fn open(bus: &Bus, w: &Wiring, config: &PipelineConfig) -> Result<Self, PipelineError> {
+        let [features, frames, routes] = w.inputs else {
+            return Err(PipelineError::Config(format!("{} joins features, frames and routes", w.stage)));
+        };
+        let path = if w.stage == StageId::FastDecoder { DecodePath::Fast } else { DecodePath::Slow };
+        Ok(DecoderPorts {
+            features: TensorSubscriber::new(bus, *features)?,
+            frames: MessageSubscriber::new(bus, *frames)?,
+            routes: MessageSubscriber::new(bus, *routes)?,
+            answers: MessagePublisher::new(bus, w.outputs[0])?,
+            path,
+            // The fast decoder runs on every frame when speculative; otherwise it waits for
+            // its route.
+            needs_route: !(path == DecodePath::Fast && config.gates.speculative_fast),
+            pending: BTreeMap::new(),
+        })
+    }
+
+    fn listeners(&self) -> Vec<&Listener> {
+        vec![self.frames.listener(), self.features.listener(), self.routes.listener()]
+    }
+
+    fn next(&mut self, rt: &mut Runtime, _: u64) -> Option<Arrival<DecodeInput>> {
+        self.gather(rt);
+        let fid = *self.pending.iter().find_map(|(fid, p)| {
+            let ready = p.input.is_some()
+                && p.features.is_some()
+                && (!self.needs_route || p.route.is_some())
+                && !rt.cancelled.contains(fid);
+            ready.then_some(fid)
+        })?;
+        let p = self.pending.remove(&fid)?;
+        let (frame, a) = (p.input?, p.features?);
+        let input = a.input.map(|features| DecodeInput { frame, features });
+        Some(Arrival {
+            frame_id: a.frame_id,
+            start_ns: a.start_ns,
+            hop_ns: a.hop_ns,
+            copied: a.copied,
+            input,
+        })
+    }
+
+    fn forget(&mut self, fid: u64) {
+        self.pending.remove(&fid);
+    }
+
+    fn publish(
+        &mut self,
+        fid: u64,
+        start: u64,
+        result: Result<DecodeResult, PipelineError>,
+        corrupt: bool,
+    ) -> Result<Published, PipelineError> {
+        let end_ns = monotonic_ns();
+        let (status, text, tokens) = match result {
+            Ok(r) if r.cancelled => (ReportStatus::Cancelled, String::new(), r.tokens),
+            Ok(r) => (ReportStatus::Ok, r.text, r.tokens),
+            Err(e) => (ReportStatus::Failed, e.to_string(), 0),
+        };
+        let mut msg = DecoderAnswer::new(fid, self.path, status, &text, tokens as u32, start, end_ns);
+        if corrupt {
+            msg.version = 99;
+        }
+        self.answers.send(msg)?;
+        // The answer carries the text; the report only the status.
+        Ok(Published { status, text: String::new(), copied: 0, end_ns })
+    }
 }
 
 /// The `main` of a stage binary: logs to stderr (`RUST_LOG`, default `info`), parses

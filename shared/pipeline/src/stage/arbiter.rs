@@ -5,6 +5,7 @@ use candle_core::{Device, Tensor};
 use dualpath_arbiter::{Arbiter, FeatureMaps};
 
 use crate::config::PipelineConfig;
+use crate::stage::{Features, Stage};
 use crate::PipelineError;
 
 /// The arbiter stage.
@@ -44,5 +45,19 @@ impl ArbiterStage {
             return Err(PipelineError::Stage(format!("Arbiter returned P_complex {p}, outside [0, 1]")));
         }
         Ok(p)
+    }
+}
+
+impl Stage for ArbiterStage {
+    type Input = Features;
+    type Output = f32;
+
+    fn id(&self) -> dualpath_tensorbus::StageId {
+        dualpath_tensorbus::StageId::Arbiter
+    }
+
+    fn work(&mut self, f: Features, _: &mut dyn FnMut() -> bool) -> Result<f32, PipelineError> {
+        let maps: Vec<Tensor> = f.vision.feature_maps().into_iter().cloned().collect();
+        self.score(&maps)
     }
 }

@@ -12,7 +12,9 @@ use dualpath_qwen3vl::{Checkpoint, GenerateOptions, TextModel, VisionOutput};
 use dualpath_scot::DecodePath;
 
 use crate::config::PipelineConfig;
+use crate::fault::GARBAGE_TEXT;
 use crate::scene::FrameInput;
+use crate::stage::{DecodeInput, Stage};
 use crate::PipelineError;
 
 /// What one decode produced.
@@ -114,5 +116,27 @@ impl Decoder {
             }
         }
         Ok(DecodeResult { text: text.trim().to_string(), tokens: tokens.len(), cancelled: was_cancelled })
+    }
+}
+
+impl Stage for Decoder {
+    type Input = DecodeInput;
+    type Output = DecodeResult;
+
+    fn id(&self) -> dualpath_tensorbus::StageId {
+        dualpath_tensorbus::StageId::decoder(self.kind)
+    }
+
+    fn work(
+        &mut self,
+        i: DecodeInput,
+        cancelled: &mut dyn FnMut() -> bool,
+    ) -> Result<DecodeResult, PipelineError> {
+        self.answer(&i.frame, &i.features.vision, i.features.grid, cancelled)
+    }
+
+    /// The junk replaces the answer; no time is spent decoding it.
+    fn garbage(&self) -> Option<DecodeResult> {
+        Some(DecodeResult { text: GARBAGE_TEXT.to_string(), tokens: 0, cancelled: false })
     }
 }

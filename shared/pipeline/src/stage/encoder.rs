@@ -5,6 +5,7 @@ use candle_core::{Device, Tensor};
 use dualpath_qwen3vl::{Checkpoint, VisionModel, VisionOutput};
 
 use crate::config::PipelineConfig;
+use crate::stage::{Features, Pixels, Stage};
 use crate::PipelineError;
 
 /// The encoder stage.
@@ -44,5 +45,18 @@ impl Encoder {
     /// The device tensors live on.
     pub fn device(&self) -> &Device {
         &self.device
+    }
+}
+
+impl Stage for Encoder {
+    type Input = Pixels;
+    type Output = Features;
+
+    fn id(&self) -> dualpath_tensorbus::StageId {
+        dualpath_tensorbus::StageId::Encoder
+    }
+
+    fn work(&mut self, px: Pixels, _: &mut dyn FnMut() -> bool) -> Result<Features, PipelineError> {
+        Ok(Features { vision: self.run(&px.values, px.grid)?, grid: px.grid })
     }
 }

@@ -1,6 +1,6 @@
-//! The work of each stage, in pipeline order, independent of how frames arrive: the stage
-//! processes (`crate::service`) and the monolithic runner (`crate::monolithic`) call the same
-//! code, so both modes compute the same thing.
+//! The work of each stage, in pipeline order, independent of how frames arrive: every stage
+//! implements [`Stage`], and the stage processes (`crate::service`) and the monolithic runner
+//! (`crate::monolithic`) call the same `work`, so both modes compute the same thing.
 //!
 //! 1. [`preprocess`]: image file -> pixel patches + grid (Qwen3-VL's processor).
 //! 2. [`encoder`]: pixel patches -> the M = 4 feature maps (Qwen3-VL vision tower).
@@ -13,8 +13,64 @@ pub mod encoder;
 pub mod preprocess;
 
 use candle_core::{Device, Tensor};
+use dualpath_qwen3vl::VisionOutput;
+use dualpath_tensorbus::StageId;
 
+use crate::scene::FrameInput;
 use crate::PipelineError;
+
+/// One stage's work on one frame: its input (joined from the stage's input topics in the
+/// pipeline), a computation with no I/O, and its output.
+pub trait Stage {
+    /// What the work reads.
+    type Input;
+    /// What it produces.
+    type Output;
+
+    /// Which stage this is (its row of the topology table).
+    fn id(&self) -> StageId;
+
+    /// Works on one frame. `cancelled` is polled where the work can stop early (between
+    /// decode tokens). [`PipelineError::Input`] means the frame's input is unusable
+    /// (`bad_input`), any other error that the stage failed on this frame.
+    fn work(
+        &mut self,
+        input: Self::Input,
+        cancelled: &mut dyn FnMut() -> bool,
+    ) -> Result<Self::Output, PipelineError>;
+
+    /// What a `garbage` fault puts in place of the output (decoders only).
+    fn garbage(&self) -> Option<Self::Output> {
+        None
+    }
+}
+
+/// Pixel patches `[N, patch_dim]` of one image and its grid `(t, h, w)`.
+#[derive(Debug, Clone)]
+pub struct Pixels {
+    /// The patches.
+    pub values: Tensor,
+    /// The grid in patches.
+    pub grid: [usize; 3],
+}
+
+/// The M feature maps of one frame and its grid.
+#[derive(Debug, Clone)]
+pub struct Features {
+    /// Embeddings and DeepStack levels.
+    pub vision: VisionOutput,
+    /// The grid in patches.
+    pub grid: [usize; 3],
+}
+
+/// What a decoder reads: the frame (ego state and command, for the prompt) and its maps.
+#[derive(Debug, Clone)]
+pub struct DecodeInput {
+    /// The frame.
+    pub frame: FrameInput,
+    /// Its feature maps.
+    pub features: Features,
+}
 
 /// Copies a tensor's f32 values into `dst` (one copy: the tensor's own storage to `dst`),
 /// returning the bytes copied. `dst` must hold exactly the tensor's element count.

@@ -6,6 +6,7 @@ use dualpath_qwen3vl::preprocess::{preprocess_file, ImageProcessorConfig, Prepro
 
 use crate::config::PipelineConfig;
 use crate::scene::FrameInput;
+use crate::stage::Stage;
 use crate::PipelineError;
 
 /// The preprocess stage.
@@ -40,5 +41,22 @@ impl Preprocessor {
     /// Preprocesses the frame's image; `Err` is the `bad_input` reason.
     pub fn run(&self, frame: &FrameInput) -> Result<Preprocessed, String> {
         preprocess_file(&frame.image, &self.cfg).map_err(|e| e.to_string())
+    }
+}
+
+impl Stage for Preprocessor {
+    type Input = FrameInput;
+    type Output = Preprocessed;
+
+    fn id(&self) -> dualpath_tensorbus::StageId {
+        dualpath_tensorbus::StageId::Preprocess
+    }
+
+    fn work(
+        &mut self,
+        frame: FrameInput,
+        _: &mut dyn FnMut() -> bool,
+    ) -> Result<Preprocessed, PipelineError> {
+        self.run(&frame).map_err(PipelineError::Input)
     }
 }

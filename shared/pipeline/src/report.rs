@@ -13,8 +13,6 @@ use dualpath_scot::{evaluate, DecodePath, EvalReport, LineOutcome, Prediction, R
 use serde::Serialize;
 
 use crate::decision::Decision;
-use crate::fault::FaultSpec;
-use crate::ledger::FrameLedger;
 use crate::run::RunOptions;
 use crate::PipelineError;
 
@@ -53,45 +51,6 @@ impl DecisionWriter {
     /// Decisions written.
     pub fn written(&self) -> usize {
         self.written
-    }
-}
-
-/// Where decisions go as they leave the ledger, in both runners: `decisions.jsonl`, the tally
-/// and the profile's end-to-end series.
-#[derive(Debug)]
-pub struct DecisionSink {
-    writer: DecisionWriter,
-    /// The tally of what was written.
-    pub tally: DecisionTally,
-}
-
-impl DecisionSink {
-    /// Creates `<out>/decisions.jsonl`; `tau` is recorded in the routing mix.
-    pub fn create(out: &Path, tau: f64) -> Result<DecisionSink, PipelineError> {
-        Ok(DecisionSink { writer: DecisionWriter::create(out)?, tally: DecisionTally::new(tau) })
-    }
-
-    /// Writes every decision the ledger has ready, in input order; `on_decision` sees each
-    /// with the frame total.
-    pub fn emit(
-        &mut self,
-        ledger: &mut FrameLedger,
-        profiler: &mut Profiler,
-        on_decision: &mut dyn FnMut(&Decision, usize),
-        total: usize,
-    ) -> Result<(), PipelineError> {
-        for d in ledger.drain_ready() {
-            profiler.record_frame(d.frame_id, &d.id, d.admitted_ns, d.decided_ns);
-            self.writer.write(&d)?;
-            self.tally.add(&d);
-            on_decision(&d, total);
-        }
-        Ok(())
-    }
-
-    /// Decisions written.
-    pub fn written(&self) -> usize {
-        self.writer.written()
     }
 }
 
@@ -260,57 +219,7 @@ pub fn eval_against_labels(
     Ok(Some(evaluate(&labels, predictions, skipped)))
 }
 
-/// What both runners know at the end of a run.
-#[derive(Debug)]
-pub struct RunTotals {
-    /// `pipeline` or `monolithic`.
-    pub mode: &'static str,
-    /// Frames in the scenes file.
-    pub frames: usize,
-    /// Decisions written.
-    pub decisions: usize,
-    /// Skipped scenes lines.
-    pub skipped: Vec<SkippedScene>,
-    /// The tally of the written decisions.
-    pub tally: DecisionTally,
-    /// Faults injected.
-    pub faults: Vec<FaultSpec>,
-    /// Late messages dropped.
-    pub late_messages: u64,
-    /// Wall time, seconds.
-    pub wall_s: f64,
-    /// Latency profile.
-    pub profile: ProfileSummary,
-    /// Metrics against labels.
-    pub eval: Option<EvalReport>,
-}
-
 impl RunSummary {
-    /// The summary of `totals`; the pipeline-only parts (instance, restarts, transport) empty.
-    pub fn new(t: RunTotals) -> RunSummary {
-        RunSummary {
-            mode: t.mode.to_string(),
-            instance: None,
-            frames: t.frames,
-            decisions: t.decisions,
-            skipped_lines: t.skipped,
-            routing: t.tally.routing,
-            degraded: t.tally.degraded,
-            action_source: t.tally.action_source,
-            validated: t.tally.validated,
-            validation_passed: t.tally.validation_passed,
-            restarts: BTreeMap::new(),
-            stages_down: Vec::new(),
-            faults: t.faults.iter().map(|f| f.to_string()).collect(),
-            late_messages: t.late_messages,
-            transport: None,
-            wall_s: t.wall_s,
-            throughput_fps: t.decisions as f64 / t.wall_s.max(1e-9),
-            profile: t.profile,
-            eval: t.eval,
-        }
-    }
-
     /// Writes `<out>/summary.json`.
     pub fn write(&self, out: &Path) -> Result<(), PipelineError> {
         let path = out.join("summary.json");

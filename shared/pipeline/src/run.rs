@@ -12,7 +12,9 @@ use crate::config::PipelineConfig;
 use crate::decision::Decision;
 use crate::fault::FaultSpec;
 use crate::ledger::FrameLedger;
-use crate::report::{eval_against_labels, write_trace, DecisionSink, RunSummary, RunTotals, SkippedScene};
+use crate::report::{
+    eval_against_labels, write_trace, DecisionTally, DecisionWriter, RunSummary, SkippedScene,
+};
 use crate::scene::{Frame, SceneLine};
 use crate::PipelineError;
 
@@ -60,7 +62,8 @@ pub struct Replay<'s> {
     /// The frames, in input order.
     pub frames: Vec<&'s Frame>,
     skipped: Vec<SkippedScene>,
-    sink: DecisionSink,
+    writer: DecisionWriter,
+    tally: DecisionTally,
     /// The run's profile (spans, hops, end-to-end).
     pub profiler: Profiler,
     /// Every fault of the run.
@@ -78,20 +81,36 @@ impl<'s> Replay<'s> {
         scenes: &'s [SceneLine],
     ) -> Result<Replay<'s>, PipelineError> {
         let (frames, skipped) = split_scenes(scenes);
-        let sink = DecisionSink::create(&opts.out, config.gates.tau)?;
+        let writer = DecisionWriter::create(&opts.out)?;
+        let tally = DecisionTally::new(config.gates.tau);
         let mut profiler = Profiler::new(opts.trace);
         profiler.name_process(std::process::id(), process);
-        Ok(Replay { mode, frames, skipped, sink, profiler, faults: merged_faults(config, &opts.faults) })
+        Ok(Replay {
+            mode,
+            frames,
+            skipped,
+            writer,
+            tally,
+            profiler,
+            faults: merged_faults(config, &opts.faults),
+        })
     }
 
-    /// Writes every decision the ledger has ready, in input order; `on_decision` sees each
-    /// with the frame total.
+    /// Writes every decision the ledger has ready to `decisions.jsonl` (flushed), the tally and
+    /// the profile's end-to-end series, in input order; `on_decision` sees each with the frame
+    /// total.
     pub fn emit(
         &mut self,
         ledger: &mut FrameLedger,
         on_decision: &mut dyn FnMut(&Decision, usize),
     ) -> Result<(), PipelineError> {
-        self.sink.emit(ledger, &mut self.profiler, on_decision, self.frames.len())
+        for d in ledger.drain_ready() {
+            self.profiler.record_frame(d.frame_id, &d.id, d.admitted_ns, d.decided_ns);
+            self.writer.write(&d)?;
+            self.tally.add(&d);
+            on_decision(&d, self.frames.len());
+        }
+        Ok(())
     }
 
     /// Writes the trace (when asked), scores against `labels.jsonl` (when present) and
@@ -103,20 +122,28 @@ impl<'s> Replay<'s> {
         wall_s: f64,
     ) -> Result<RunSummary, PipelineError> {
         write_trace(&self.profiler, opts)?;
-        let decisions = self.sink.written();
-        let tally = self.sink.tally;
-        let eval = eval_against_labels(&opts.scenes, &tally.predictions)?;
-        Ok(RunSummary::new(RunTotals {
-            mode: self.mode,
+        let decisions = self.writer.written();
+        let t = self.tally;
+        Ok(RunSummary {
+            mode: self.mode.to_string(),
+            instance: None,
             frames: self.frames.len(),
             decisions,
-            skipped: self.skipped,
-            tally,
-            faults: self.faults,
+            skipped_lines: self.skipped,
+            eval: eval_against_labels(&opts.scenes, &t.predictions)?,
+            routing: t.routing,
+            degraded: t.degraded,
+            action_source: t.action_source,
+            validated: t.validated,
+            validation_passed: t.validation_passed,
+            restarts: Default::default(),
+            stages_down: Vec::new(),
+            faults: self.faults.iter().map(|f| f.to_string()).collect(),
             late_messages,
+            transport: None,
             wall_s,
+            throughput_fps: decisions as f64 / wall_s.max(1e-9),
             profile: self.profiler.summary(),
-            eval,
-        }))
+        })
     }
 }

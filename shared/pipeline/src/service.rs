@@ -45,7 +45,8 @@ use crate::stage::preprocess::Preprocessor;
 use crate::stage::{copy_tensor_into, tensor_from_slice, DecodeInput, Features, Pixels, Stage};
 use crate::PipelineError;
 
-/// A stage process's command line: `--config FILE --instance ID [--fault SPEC]...`.
+/// A stage process's arguments: `--config FILE --instance ID [--fault SPEC]...` (parsed by the
+/// stage binaries).
 #[derive(Debug, Clone)]
 pub struct StageArgs {
     /// The run config.
@@ -54,39 +55,6 @@ pub struct StageArgs {
     pub instance: String,
     /// Faults (in addition to the config's).
     pub faults: Vec<FaultSpec>,
-}
-
-impl StageArgs {
-    /// Parses the arguments after the program name.
-    pub fn parse(args: impl IntoIterator<Item = String>) -> Result<StageArgs, String> {
-        let mut config = None;
-        let mut instance = None;
-        let mut faults = Vec::new();
-        let mut it = args.into_iter();
-        while let Some(a) = it.next() {
-            let mut value = |name: &str| it.next().ok_or_else(|| format!("{name} needs a value"));
-            match a.as_str() {
-                "--config" => config = Some(PathBuf::from(value("--config")?)),
-                "--instance" => instance = Some(value("--instance")?),
-                "--fault" => faults.push(value("--fault")?.parse::<FaultSpec>()?),
-                other => return Err(format!("unexpected argument `{other}`")),
-            }
-        }
-        Ok(StageArgs {
-            config: config.ok_or("--config FILE is required")?,
-            instance: instance.ok_or("--instance ID is required")?,
-            faults,
-        })
-    }
-
-    /// The usage line of a stage binary.
-    pub fn usage(stage: StageId) -> String {
-        format!(
-            "usage: dualpath-{} --config FILE --instance ID [--fault STAGE:KIND@FRAME[:MS]]...\n\
-             A stage process of the dualpath pipeline, normally started by the supervisor (`dualpath run`).",
-            stage.name()
-        )
-    }
 }
 
 /// The parts every stage process has: bus, heartbeats, control, reports, faults.
@@ -772,59 +740,5 @@ impl StagePorts<Decoder> for DecoderPorts {
         self.answers.send(msg)?;
         // The answer carries the text; the report only the status.
         Ok(Published { status, text: String::new(), copied: 0, end_ns })
-    }
-}
-
-/// The `main` of a stage binary: logs to stderr (`RUST_LOG`, default `info`), parses
-/// [`StageArgs`], runs [`run_stage`]; exit 0 on a requested stop, 1 on an error before or while
-/// serving (printed), 2 on bad arguments.
-pub fn stage_main(stage: StageId) -> std::process::ExitCode {
-    crate::init_logging("info");
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    if args.iter().any(|a| a == "--help" || a == "-h") {
-        println!("{}", StageArgs::usage(stage));
-        return std::process::ExitCode::SUCCESS;
-    }
-    let args = match StageArgs::parse(args) {
-        Ok(a) => a,
-        Err(e) => {
-            eprintln!("dualpath-{}: {e}\n{}", stage.name(), StageArgs::usage(stage));
-            return std::process::ExitCode::from(2);
-        }
-    };
-    match run_stage(stage, &args) {
-        Ok(()) => {
-            tracing::info!("stopped");
-            std::process::ExitCode::SUCCESS
-        }
-        Err(e) => {
-            tracing::error!(error = %e, "stage failed");
-            eprintln!("dualpath-{}: error: {e}", stage.name());
-            std::process::ExitCode::from(1)
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn args(v: &[&str]) -> Result<StageArgs, String> {
-        StageArgs::parse(v.iter().map(|s| s.to_string()))
-    }
-
-    #[test]
-    fn stage_arguments_parse_and_name_what_is_wrong() {
-        let a = args(&["--config", "c.toml", "--instance", "run-1", "--fault", "encoder:crash@3"]).unwrap();
-        assert_eq!(a.config, PathBuf::from("c.toml"));
-        assert_eq!(a.instance, "run-1");
-        assert_eq!(a.faults.len(), 1);
-        assert!(args(&["--instance", "x"]).unwrap_err().contains("--config"));
-        assert!(args(&["--config", "c"]).unwrap_err().contains("--instance"));
-        assert!(args(&["--config"]).unwrap_err().contains("needs a value"));
-        assert!(args(&["--config", "c", "--instance", "x", "--bogus"]).unwrap_err().contains("--bogus"));
-        assert!(args(&["--config", "c", "--instance", "x", "--fault", "encoder:melt@1"])
-            .unwrap_err()
-            .contains("unknown fault kind"));
     }
 }

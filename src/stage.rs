@@ -1,0 +1,94 @@
+//! The `main` of the five stage binaries (`services/<stage>/main.rs`): the command line of a
+//! stage process, then [`dualpath_pipeline::service::run_stage`].
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use dualpath_pipeline::fault::FaultSpec;
+use dualpath_pipeline::service::{run_stage, StageArgs};
+use dualpath_tensorbus::StageId;
+
+/// Parses the arguments after the program name.
+pub fn parse_args(args: impl IntoIterator<Item = String>) -> Result<StageArgs, String> {
+    let mut config = None;
+    let mut instance = None;
+    let mut faults = Vec::new();
+    let mut it = args.into_iter();
+    while let Some(a) = it.next() {
+        let mut value = |name: &str| it.next().ok_or_else(|| format!("{name} needs a value"));
+        match a.as_str() {
+            "--config" => config = Some(PathBuf::from(value("--config")?)),
+            "--instance" => instance = Some(value("--instance")?),
+            "--fault" => faults.push(value("--fault")?.parse::<FaultSpec>()?),
+            other => return Err(format!("unexpected argument `{other}`")),
+        }
+    }
+    Ok(StageArgs {
+        config: config.ok_or("--config FILE is required")?,
+        instance: instance.ok_or("--instance ID is required")?,
+        faults,
+    })
+}
+
+/// The usage line of a stage binary.
+pub fn usage(stage: StageId) -> String {
+    format!(
+        "usage: dualpath-{} --config FILE --instance ID [--fault STAGE:KIND@FRAME[:MS]]...\n\
+         A stage process of the dualpath pipeline, normally started by the supervisor (`dualpath run`).",
+        stage.name()
+    )
+}
+
+/// The `main` of a stage binary: logs to stderr (`RUST_LOG`, default `info`), parses the
+/// arguments, runs [`run_stage`]; exit 0 on a requested stop, 1 on an error before or while
+/// serving (printed), 2 on bad arguments.
+pub fn main(stage: StageId) -> ExitCode {
+    dualpath_pipeline::init_logging("info");
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.iter().any(|a| a == "--help" || a == "-h") {
+        println!("{}", usage(stage));
+        return ExitCode::SUCCESS;
+    }
+    let args = match parse_args(args) {
+        Ok(a) => a,
+        Err(e) => {
+            eprintln!("dualpath-{}: {e}\n{}", stage.name(), usage(stage));
+            return ExitCode::from(2);
+        }
+    };
+    match run_stage(stage, &args) {
+        Ok(()) => {
+            tracing::info!("stopped");
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            tracing::error!(error = %e, "stage failed");
+            eprintln!("dualpath-{}: error: {e}", stage.name());
+            ExitCode::from(1)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(v: &[&str]) -> Result<StageArgs, String> {
+        parse_args(v.iter().map(|s| s.to_string()))
+    }
+
+    #[test]
+    fn stage_arguments_parse_and_name_what_is_wrong() {
+        let a = args(&["--config", "c.toml", "--instance", "run-1", "--fault", "encoder:crash@3"]).unwrap();
+        assert_eq!(a.config, PathBuf::from("c.toml"));
+        assert_eq!(a.instance, "run-1");
+        assert_eq!(a.faults.len(), 1);
+        assert!(args(&["--instance", "x"]).unwrap_err().contains("--config"));
+        assert!(args(&["--config", "c"]).unwrap_err().contains("--instance"));
+        assert!(args(&["--config"]).unwrap_err().contains("needs a value"));
+        assert!(args(&["--config", "c", "--instance", "x", "--bogus"]).unwrap_err().contains("--bogus"));
+        assert!(args(&["--config", "c", "--instance", "x", "--fault", "encoder:melt@1"])
+            .unwrap_err()
+            .contains("unknown fault kind"));
+    }
+}

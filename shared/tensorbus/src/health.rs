@@ -8,77 +8,43 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
-use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
 use crate::bus::{Bus, CleanupReport};
-use crate::clock::monotonic_ns;
-use crate::error::BusError;
-use crate::message::{FixedMessage, Heartbeat, StageState, MESSAGE_VERSION};
-use crate::ports::{self, EventService, FixedService};
+use crate::error::{BusError, RecvError};
+use crate::message::{Heartbeat, MessagePublisher, MessageSubscriber, StageState};
+use crate::ports;
 use crate::topic::{StageId, Topic};
 
-/// Sends a stage's heartbeats.
+/// Sends a stage's heartbeats: a [`MessagePublisher`] of [`Heartbeat`]s on the stage's
+/// heartbeat topic, numbering them.
 #[derive(Debug)]
 pub struct Heartbeater {
     stage: StageId,
-    service_name: String,
     sequence: Cell<u64>,
-    publisher: Publisher<ipc::Service, Heartbeat, ()>,
-    notifier: Notifier<ipc::Service>,
-    _service: FixedService<Heartbeat>,
-    _event: EventService,
+    publisher: MessagePublisher<Heartbeat>,
 }
 
 impl Heartbeater {
     /// Opens (or creates) the heartbeat topic of the bus's stage.
     pub fn new(bus: &Bus) -> Result<Heartbeater, BusError> {
         let stage = bus.stage();
-        let topic = Topic::Heartbeat(stage);
-        let service_name = bus.service_name(topic);
-        let service = ports::open_fixed_service::<Heartbeat>(bus, topic)?;
-        let event = ports::open_event(bus, topic)?;
-        let publisher =
-            service.publisher_builder().create().map_err(BusError::port("publisher", &service_name))?;
-        let notifier = ports::notifier(bus, topic, &event)?;
-        Ok(Heartbeater {
-            stage,
-            service_name,
-            sequence: Cell::new(0),
-            publisher,
-            notifier,
-            _service: service,
-            _event: event,
-        })
+        let publisher = MessagePublisher::new(bus, Topic::Heartbeat(stage))?;
+        Ok(Heartbeater { stage, sequence: Cell::new(0), publisher })
     }
 
     /// The heartbeat deadline of the service (the longest allowed gap between beats).
     pub fn deadline(&self) -> Option<Duration> {
-        self.notifier.deadline()
+        self.publisher.deadline()
     }
 
     /// Sends one heartbeat. A beat after the deadline has passed is delivered (and logged);
     /// the monitor has then already reported the stage as missing.
     pub fn beat(&self, state: StageState, frame_id: Option<u64>) -> Result<(), BusError> {
         let seq = self.sequence.get();
-        let hb = Heartbeat {
-            magic: Heartbeat::MAGIC,
-            version: MESSAGE_VERSION,
-            stage: self.stage.code(),
-            pid: std::process::id(),
-            state: state as u32,
-            reserved: 0,
-            frame_id: frame_id.unwrap_or(u64::MAX),
-            sequence: seq,
-            timestamp_ns: monotonic_ns(),
-        };
-        self.publisher
-            .send_copy(hb)
-            .map_err(|e| BusError::Send { service: self.service_name.clone(), source: BusError::boxed(e) })?;
+        self.publisher.send(Heartbeat::new(self.stage, state, frame_id, seq))?;
         self.sequence.set(seq + 1);
-        ports::notify(&self.service_name, &self.notifier)
+        Ok(())
     }
 }
 
@@ -115,18 +81,15 @@ pub enum HealthEvent {
     Cleaned(CleanupReport),
 }
 
+/// One watched stage: a [`MessageSubscriber`] of its heartbeats and its deadline clock.
 #[derive(Debug)]
 struct Watch {
     stage: StageId,
-    service_name: String,
     deadline: Duration,
     last_seen: Instant,
     missed: bool,
     last: Option<Heartbeat>,
-    subscriber: Subscriber<ipc::Service, Heartbeat, ()>,
-    listener: Listener<ipc::Service>,
-    _service: FixedService<Heartbeat>,
-    _event: EventService,
+    beats: MessageSubscriber<Heartbeat>,
 }
 
 /// The supervisor's view of its stages' liveness.
@@ -142,28 +105,15 @@ impl HealthMonitor {
     pub fn new(bus: &Bus, stages: &[StageId]) -> Result<HealthMonitor, BusError> {
         let mut watches = Vec::with_capacity(stages.len());
         for &stage in stages {
-            let topic = Topic::Heartbeat(stage);
-            let service_name = bus.service_name(topic);
-            let service = ports::open_fixed_service::<Heartbeat>(bus, topic)?;
-            let event = ports::open_event(bus, topic)?;
-            let subscriber = service
-                .subscriber_builder()
-                .buffer_size(topic.qos().buffer)
-                .create()
-                .map_err(BusError::port("subscriber", &service_name))?;
-            let listener = ports::listener(bus, topic, &event)?;
-            let deadline = listener.deadline().unwrap_or(bus.options().heartbeat_deadline);
+            let beats = MessageSubscriber::new(bus, Topic::Heartbeat(stage))?;
+            let deadline = beats.listener().deadline().unwrap_or(bus.options().heartbeat_deadline);
             watches.push(Watch {
                 stage,
-                service_name,
                 deadline,
                 last_seen: Instant::now(),
                 missed: false,
                 last: None,
-                subscriber,
-                listener,
-                _service: service,
-                _event: event,
+                beats,
             });
         }
         Ok(HealthMonitor { config: bus.iceoryx2_config().clone(), watches })
@@ -185,7 +135,7 @@ impl HealthMonitor {
     /// The heartbeat listeners, to attach to the caller's own `WaitSet`; combine with
     /// [`Self::time_to_next_deadline`] as its timeout and call [`Self::poll`] on wake-up.
     pub fn listeners(&self) -> impl Iterator<Item = (StageId, &Listener<ipc::Service>)> {
-        self.watches.iter().map(|w| (w.stage, &w.listener))
+        self.watches.iter().map(|w| (w.stage, w.beats.listener()))
     }
 
     /// Time until the earliest not-yet-reported deadline expires (`None`: every watched
@@ -208,7 +158,8 @@ impl HealthMonitor {
             let mut dead = 0u64;
             let mut created = 0u64;
             let mut dropped = 0u64;
-            w.listener
+            w.beats
+                .listener()
                 .try_wait(|a| match a.id {
                     id if id == ports::EVENT_PRODUCER_DEAD => dead += 1,
                     id if id == ports::EVENT_PRODUCER_CREATED => created += 1,
@@ -216,31 +167,27 @@ impl HealthMonitor {
                     _ => {}
                 })
                 .map_err(|e| BusError::Receive {
-                    service: w.service_name.clone(),
+                    service: w.beats.service_name().to_string(),
                     source: BusError::boxed(e),
                 })?;
             if created > 0 {
                 events.push(HealthEvent::Connected { stage: w.stage });
             }
             loop {
-                let sample = w.subscriber.receive().map_err(|e| BusError::Receive {
-                    service: w.service_name.clone(),
-                    source: BusError::boxed(e),
-                })?;
-                let Some(sample) = sample else { break };
-                let hb = *sample.payload();
-                drop(sample);
-                match hb.validate() {
-                    Ok(()) if hb.stage == w.stage.code() => {
-                        w.last_seen = now;
-                        w.missed = false;
-                        w.last = Some(hb);
-                        events.push(HealthEvent::Beat(hb));
-                    }
-                    Ok(()) => {
-                        tracing::warn!(service = %w.service_name, stage = hb.stage, "heartbeat of another stage on this topic")
-                    }
-                    Err(reason) => tracing::warn!(service = %w.service_name, %reason, "rejected heartbeat"),
+                let hb = match w.beats.try_receive() {
+                    Ok(Some(hb)) => hb,
+                    Ok(None) => break,
+                    // Logged and counted by the port.
+                    Err(RecvError::Rejected(_)) => continue,
+                    Err(RecvError::Bus(e)) => return Err(e),
+                };
+                if hb.stage == w.stage.code() {
+                    w.last_seen = now;
+                    w.missed = false;
+                    w.last = Some(hb);
+                    events.push(HealthEvent::Beat(hb));
+                } else {
+                    tracing::warn!(service = %w.beats.service_name(), stage = hb.stage, "heartbeat of another stage on this topic")
                 }
             }
             if dropped > 0 {
@@ -293,9 +240,8 @@ impl HealthMonitor {
             })?;
             let mut guards = Vec::with_capacity(self.watches.len());
             for w in &self.watches {
-                guards.push(waitset.attach_notification(&w.listener).map_err(|e| BusError::WaitSet {
-                    what: "attach heartbeat listener",
-                    source: BusError::boxed(e),
+                guards.push(waitset.attach_notification(w.beats.listener()).map_err(|e| {
+                    BusError::WaitSet { what: "attach heartbeat listener", source: BusError::boxed(e) }
                 })?);
             }
             waitset

@@ -113,10 +113,89 @@ impl<const N: usize> BoundedText<N> {
     }
 }
 
-macro_rules! magic {
-    ($s:literal) => {
-        u32::from_le_bytes(*$s)
+/// Declares a fixed message: the `#[repr(C)]` struct, whose first fields are always `magic`
+/// and `version`, and its [`FixedMessage`] impl. `ordered` messages are one per frame (their
+/// `frame_id` is checked for monotonicity per producer); `check` holds the kind-specific
+/// field checks.
+macro_rules! fixed_message {
+    (
+        $(#[$meta:meta])*
+        pub struct $name:ident = $magic:literal, ordered = $ordered:literal {
+            $( $(#[$fmeta:meta])* pub $field:ident : $ty:ty, )*
+        }
+        check($m:ident) $check:block
+    ) => {
+        $(#[$meta])*
+        #[repr(C)]
+        pub struct $name {
+            #[doc = concat!("`", stringify!($magic), "`.")]
+            pub magic: u32,
+            /// [`MESSAGE_VERSION`].
+            pub version: u32,
+            $( $(#[$fmeta])* pub $field: $ty, )*
+        }
+
+        impl $name {
+            /// A message with this kind's magic and the current version, every other field
+            /// zero (constructors fill them in).
+            fn blank() -> Self {
+                Self { magic: Self::MAGIC, version: MESSAGE_VERSION, ..Self::default() }
+            }
+        }
+
+        impl FixedMessage for $name {
+            const MAGIC: u32 = u32::from_le_bytes(*$magic);
+            fn magic(&self) -> u32 {
+                self.magic
+            }
+            fn version(&self) -> u32 {
+                self.version
+            }
+            fn frame_id(&self) -> Option<u64> {
+                $ordered.then_some(self.frame_id)
+            }
+            fn validate_fields(&self) -> Result<(), RejectedMessage> {
+                let $m = self;
+                $check
+            }
+        }
     };
+}
+
+/// Declares a `u32` wire code enum and its decoder.
+macro_rules! wire_codes {
+    (
+        $(#[$meta:meta])*
+        pub enum $name:ident { $( $(#[$vmeta:meta])* $variant:ident = $code:literal, )+ }
+    ) => {
+        $(#[$meta])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+        #[repr(u32)]
+        pub enum $name { $( $(#[$vmeta])* $variant = $code, )+ }
+
+        impl $name {
+            /// Decodes a wire code.
+            pub fn from_code(code: u32) -> Option<$name> {
+                match code {
+                    $( $code => Some($name::$variant), )+
+                    _ => None,
+                }
+            }
+        }
+    };
+}
+
+/// A decoded code field, or the rejection naming it.
+fn known<T>(decoded: Option<T>, field: &'static str, code: u32) -> Result<T, RejectedMessage> {
+    decoded.ok_or(RejectedMessage::UnknownCode { field, code })
+}
+
+/// A producer's start and end timestamps, in order.
+fn ordered_span(start_ns: u64, end_ns: u64) -> Result<(), RejectedMessage> {
+    if end_ns < start_ns {
+        return Err(RejectedMessage::BadTimestamps { start_ns, end_ns });
+    }
+    Ok(())
 }
 
 /// Capacity of [`FrameTask::line`].
@@ -124,115 +203,61 @@ pub const FRAME_LINE_CAP: usize = 2048;
 /// Capacity of [`DecoderAnswer::text`].
 pub const ANSWER_TEXT_CAP: usize = 4096;
 
-/// Supervisor -> preprocess: one input frame. The transport does not interpret the line: it
-/// is the frame's `scenes.jsonl` line (or whatever the stages agree on).
-#[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("dualpath.FrameTask.v1")]
-pub struct FrameTask {
-    /// `b"DPFT"`.
-    pub magic: u32,
-    /// [`MESSAGE_VERSION`].
-    pub version: u32,
-    /// Pipeline frame id (input order).
-    pub frame_id: u64,
-    /// CLOCK_MONOTONIC ns when the supervisor issued the frame.
-    pub issued_ns: u64,
-    /// CLOCK_MONOTONIC ns by which the decision is due (0: none).
-    pub deadline_ns: u64,
-    /// The frame description.
-    pub line: BoundedText<FRAME_LINE_CAP>,
+fixed_message! {
+    /// Supervisor -> preprocess: one input frame. The transport does not interpret the line: it
+    /// is the frame's `scenes.jsonl` line (or whatever the stages agree on).
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+    #[type_name("dualpath.FrameTask.v1")]
+    pub struct FrameTask = b"DPFT", ordered = true {
+        /// Pipeline frame id (input order).
+        pub frame_id: u64,
+        /// CLOCK_MONOTONIC ns when the supervisor issued the frame.
+        pub issued_ns: u64,
+        /// CLOCK_MONOTONIC ns by which the decision is due (0: none).
+        pub deadline_ns: u64,
+        /// The frame description.
+        pub line: BoundedText<FRAME_LINE_CAP>,
+    }
+    check(m) {
+        m.line.as_str().map(|_| ())
+    }
 }
 
 impl FrameTask {
     /// A task; `None` if the line does not fit.
     pub fn new(frame_id: u64, issued_ns: u64, deadline_ns: u64, line: &str) -> Option<Self> {
-        Some(FrameTask {
-            magic: Self::MAGIC,
-            version: MESSAGE_VERSION,
-            frame_id,
-            issued_ns,
-            deadline_ns,
-            line: BoundedText::new(line)?,
-        })
+        Some(FrameTask { frame_id, issued_ns, deadline_ns, line: BoundedText::new(line)?, ..Self::blank() })
     }
 }
 
-impl FixedMessage for FrameTask {
-    const MAGIC: u32 = magic!(b"DPFT");
-    fn magic(&self) -> u32 {
-        self.magic
+fixed_message! {
+    /// Arbiter -> supervisor: the complexity score of one frame.
+    #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+    #[type_name("dualpath.PComplex.v1")]
+    pub struct PComplex = b"DPPC", ordered = true {
+        /// Frame id.
+        pub frame_id: u64,
+        /// P_complex in [0, 1].
+        pub p_complex: f32,
+        /// Reserved, 0.
+        pub reserved: u32,
+        /// CLOCK_MONOTONIC ns: producer start.
+        pub start_ns: u64,
+        /// CLOCK_MONOTONIC ns: producer end.
+        pub end_ns: u64,
     }
-    fn version(&self) -> u32 {
-        self.version
+    check(m) {
+        if !(0.0..=1.0).contains(&m.p_complex) {
+            return Err(RejectedMessage::OutOfRange { field: "p_complex", value: m.p_complex as f64, range: "[0, 1]" });
+        }
+        ordered_span(m.start_ns, m.end_ns)
     }
-    fn frame_id(&self) -> Option<u64> {
-        Some(self.frame_id)
-    }
-    fn validate_fields(&self) -> Result<(), RejectedMessage> {
-        self.line.as_str().map(|_| ())
-    }
-}
-
-/// Arbiter -> supervisor: the complexity score of one frame.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("dualpath.PComplex.v1")]
-pub struct PComplex {
-    /// `b"DPPC"`.
-    pub magic: u32,
-    /// [`MESSAGE_VERSION`].
-    pub version: u32,
-    /// Frame id.
-    pub frame_id: u64,
-    /// P_complex in [0, 1].
-    pub p_complex: f32,
-    /// Reserved, 0.
-    pub reserved: u32,
-    /// CLOCK_MONOTONIC ns: producer start.
-    pub start_ns: u64,
-    /// CLOCK_MONOTONIC ns: producer end.
-    pub end_ns: u64,
 }
 
 impl PComplex {
     /// A score message.
     pub fn new(frame_id: u64, p_complex: f32, start_ns: u64, end_ns: u64) -> Self {
-        PComplex {
-            magic: Self::MAGIC,
-            version: MESSAGE_VERSION,
-            frame_id,
-            p_complex,
-            reserved: 0,
-            start_ns,
-            end_ns,
-        }
-    }
-}
-
-impl FixedMessage for PComplex {
-    const MAGIC: u32 = magic!(b"DPPC");
-    fn magic(&self) -> u32 {
-        self.magic
-    }
-    fn version(&self) -> u32 {
-        self.version
-    }
-    fn frame_id(&self) -> Option<u64> {
-        Some(self.frame_id)
-    }
-    fn validate_fields(&self) -> Result<(), RejectedMessage> {
-        if !(0.0..=1.0).contains(&self.p_complex) {
-            return Err(RejectedMessage::OutOfRange {
-                field: "p_complex",
-                value: self.p_complex as f64,
-                range: "[0, 1]",
-            });
-        }
-        if self.end_ns < self.start_ns {
-            return Err(RejectedMessage::BadTimestamps { start_ns: self.start_ns, end_ns: self.end_ns });
-        }
-        Ok(())
+        PComplex { frame_id, p_complex, start_ns, end_ns, ..Self::blank() }
     }
 }
 
@@ -246,32 +271,35 @@ pub fn path_from_code(code: u64) -> Option<DecodePath> {
     DecodePath::ALL.get(usize::try_from(code.checked_sub(1)?).ok()?).copied()
 }
 
-/// Fast / slow decoder -> supervisor: the answer text of one frame.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("dualpath.DecoderAnswer.v1")]
-pub struct DecoderAnswer {
-    /// `b"DPDA"`.
-    pub magic: u32,
-    /// [`MESSAGE_VERSION`].
-    pub version: u32,
-    /// Frame id.
-    pub frame_id: u64,
-    /// [`path_code`] of the decoder that answered.
-    pub route: u32,
-    /// [`ReportStatus`] code: `Ok` (text produced, the supervisor's to validate), `Failed`
-    /// (`text` holds the error) or `Cancelled` (`text` is empty).
-    pub status: u32,
-    /// Tokens generated.
-    pub tokens: u32,
-    /// 1 if the text was cut to fit [`ANSWER_TEXT_CAP`].
-    pub truncated: u32,
-    /// CLOCK_MONOTONIC ns: producer start.
-    pub start_ns: u64,
-    /// CLOCK_MONOTONIC ns: producer end.
-    pub end_ns: u64,
-    /// The answer (UTF-8).
-    pub text: BoundedText<ANSWER_TEXT_CAP>,
+fixed_message! {
+    /// Fast / slow decoder -> supervisor: the answer text of one frame.
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+    #[type_name("dualpath.DecoderAnswer.v1")]
+    pub struct DecoderAnswer = b"DPDA", ordered = true {
+        /// Frame id.
+        pub frame_id: u64,
+        /// [`path_code`] of the decoder that answered.
+        pub route: u32,
+        /// [`ReportStatus`] code: `Ok` (text produced, the supervisor's to validate), `Failed`
+        /// (`text` holds the error) or `Cancelled` (`text` is empty).
+        pub status: u32,
+        /// Tokens generated.
+        pub tokens: u32,
+        /// 1 if the text was cut to fit [`ANSWER_TEXT_CAP`].
+        pub truncated: u32,
+        /// CLOCK_MONOTONIC ns: producer start.
+        pub start_ns: u64,
+        /// CLOCK_MONOTONIC ns: producer end.
+        pub end_ns: u64,
+        /// The answer (UTF-8).
+        pub text: BoundedText<ANSWER_TEXT_CAP>,
+    }
+    check(m) {
+        known(m.route(), "route", m.route)?;
+        known(m.status(), "status", m.status)?;
+        ordered_span(m.start_ns, m.end_ns)?;
+        m.text.as_str().map(|_| ())
+    }
 }
 
 impl DecoderAnswer {
@@ -287,8 +315,6 @@ impl DecoderAnswer {
     ) -> Self {
         let (text, cut) = BoundedText::truncating(text);
         DecoderAnswer {
-            magic: Self::MAGIC,
-            version: MESSAGE_VERSION,
             frame_id,
             route: path_code(route),
             status: status as u32,
@@ -297,6 +323,7 @@ impl DecoderAnswer {
             start_ns,
             end_ns,
             text,
+            ..Self::blank()
         }
     }
 
@@ -311,112 +338,72 @@ impl DecoderAnswer {
     }
 }
 
-impl FixedMessage for DecoderAnswer {
-    const MAGIC: u32 = magic!(b"DPDA");
-    fn magic(&self) -> u32 {
-        self.magic
-    }
-    fn version(&self) -> u32 {
-        self.version
-    }
-    fn frame_id(&self) -> Option<u64> {
-        Some(self.frame_id)
-    }
-    fn validate_fields(&self) -> Result<(), RejectedMessage> {
-        if self.route().is_none() {
-            return Err(RejectedMessage::UnknownCode { field: "route", code: self.route });
-        }
-        if self.status().is_none() {
-            return Err(RejectedMessage::UnknownCode { field: "status", code: self.status });
-        }
-        if self.end_ns < self.start_ns {
-            return Err(RejectedMessage::BadTimestamps { start_ns: self.start_ns, end_ns: self.end_ns });
-        }
-        self.text.as_str().map(|_| ())
-    }
-}
-
-/// What became of a frame in a stage, as its [`StageReport`] (and a decoder's
-/// [`DecoderAnswer`]) says.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
-pub enum ReportStatus {
-    /// Output published.
-    Ok = 0,
-    /// The frame's input is unusable (image missing, unreadable or over the pixel limit);
-    /// `text` says why. Nothing was published for it.
-    BadInput = 1,
-    /// The stage failed on this frame (model error, non-finite values); `text` says why.
-    Failed = 2,
-    /// The frame was cancelled (deadline) before the stage finished it.
-    Cancelled = 3,
-}
-
-impl ReportStatus {
-    /// Decodes a wire code.
-    pub fn from_code(code: u32) -> Option<ReportStatus> {
-        Some(match code {
-            0 => ReportStatus::Ok,
-            1 => ReportStatus::BadInput,
-            2 => ReportStatus::Failed,
-            3 => ReportStatus::Cancelled,
-            _ => return None,
-        })
+wire_codes! {
+    /// What became of a frame in a stage, as its [`StageReport`] (and a decoder's
+    /// [`DecoderAnswer`]) says.
+    pub enum ReportStatus {
+        /// Output published.
+        Ok = 0,
+        /// The frame's input is unusable (image missing, unreadable or over the pixel limit);
+        /// `text` says why. Nothing was published for it.
+        BadInput = 1,
+        /// The stage failed on this frame (model error, non-finite values); `text` says why.
+        Failed = 2,
+        /// The frame was cancelled (deadline) before the stage finished it.
+        Cancelled = 3,
     }
 }
 
 /// Longest [`StageReport::text`] in bytes.
 pub const REPORT_TEXT_CAP: usize = 512;
 
-/// Stage -> supervisor (on [`Topic::Report`]): one per frame a stage finished, beside the data
-/// path: the span for the profile, the IPC time of the input hop, bytes copied, and why a frame
-/// produced nothing.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("dualpath.StageReport.v1")]
-pub struct StageReport {
-    /// `b"DPSR"`.
-    pub magic: u32,
-    /// [`MESSAGE_VERSION`].
-    pub version: u32,
-    /// Frame id.
-    pub frame_id: u64,
-    /// [`StageId`] code of the reporting stage.
-    pub stage: u32,
-    /// [`ReportStatus`] code.
-    pub status: u32,
-    /// OS process id of the reporting stage (a restarted stage has a new one).
-    pub pid: u32,
-    /// Reserved, 0.
-    pub reserved: u32,
-    /// CLOCK_MONOTONIC ns: the stage started the frame (input received).
-    pub start_ns: u64,
-    /// CLOCK_MONOTONIC ns: output published (or the frame given up).
-    pub end_ns: u64,
-    /// Publish-to-receive time of the stage's main input, ns (0 when not measured).
-    pub input_hop_ns: u64,
-    /// Bytes the stage copied out of or into shared memory for this frame.
-    pub bytes_copied: u64,
-    /// Why, for `BadInput` / `Failed` (UTF-8).
-    pub text: BoundedText<REPORT_TEXT_CAP>,
+fixed_message! {
+    /// Stage -> supervisor (on [`Topic::Report`]): one per frame a stage finished, beside the
+    /// data path: the span for the profile, the IPC time of the input hop, bytes copied, and
+    /// why a frame produced nothing.
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+    #[type_name("dualpath.StageReport.v1")]
+    pub struct StageReport = b"DPSR", ordered = true {
+        /// Frame id.
+        pub frame_id: u64,
+        /// [`StageId`] code of the reporting stage.
+        pub stage: u32,
+        /// [`ReportStatus`] code.
+        pub status: u32,
+        /// OS process id of the reporting stage (a restarted stage has a new one).
+        pub pid: u32,
+        /// Reserved, 0.
+        pub reserved: u32,
+        /// CLOCK_MONOTONIC ns: the stage started the frame (input received).
+        pub start_ns: u64,
+        /// CLOCK_MONOTONIC ns: output published (or the frame given up).
+        pub end_ns: u64,
+        /// Publish-to-receive time of the stage's main input, ns (0 when not measured).
+        pub input_hop_ns: u64,
+        /// Bytes the stage copied out of or into shared memory for this frame.
+        pub bytes_copied: u64,
+        /// Why, for `BadInput` / `Failed` (UTF-8).
+        pub text: BoundedText<REPORT_TEXT_CAP>,
+    }
+    check(m) {
+        known(m.stage(), "stage", m.stage)?;
+        known(m.status(), "status", m.status)?;
+        ordered_span(m.start_ns, m.end_ns)?;
+        m.text.as_str().map(|_| ())
+    }
 }
 
 impl StageReport {
     /// A report; `text` longer than [`REPORT_TEXT_CAP`] is cut.
     pub fn new(frame_id: u64, stage: StageId, status: ReportStatus, start_ns: u64, end_ns: u64) -> Self {
         StageReport {
-            magic: Self::MAGIC,
-            version: MESSAGE_VERSION,
             frame_id,
             stage: stage.code(),
             status: status as u32,
             pid: std::process::id(),
-            reserved: 0,
             start_ns,
             end_ns,
-            input_hop_ns: 0,
-            bytes_copied: 0,
-            text: BoundedText::default(),
+            ..Self::blank()
         }
     }
 
@@ -437,84 +424,60 @@ impl StageReport {
     }
 }
 
-impl FixedMessage for StageReport {
-    const MAGIC: u32 = magic!(b"DPSR");
-    fn magic(&self) -> u32 {
-        self.magic
-    }
-    fn version(&self) -> u32 {
-        self.version
-    }
-    fn frame_id(&self) -> Option<u64> {
-        Some(self.frame_id)
-    }
-    fn validate_fields(&self) -> Result<(), RejectedMessage> {
-        if self.stage().is_none() {
-            return Err(RejectedMessage::UnknownCode { field: "stage", code: self.stage });
-        }
-        if self.status().is_none() {
-            return Err(RejectedMessage::UnknownCode { field: "status", code: self.status });
-        }
-        if self.end_ns < self.start_ns {
-            return Err(RejectedMessage::BadTimestamps { start_ns: self.start_ns, end_ns: self.end_ns });
-        }
-        self.text.as_str().map(|_| ())
+wire_codes! {
+    /// A stage's state, as its heartbeats report it.
+    pub enum StageState {
+        /// Loading its config and model.
+        Starting = 1,
+        /// Ready for frames, none in progress.
+        Ready = 2,
+        /// Working on `frame_id`.
+        Busy = 3,
+        /// Finishing the current frame before exiting (SIGTERM received).
+        Stopping = 4,
     }
 }
 
-/// A stage's state, as its heartbeats report it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
-pub enum StageState {
-    /// Loading its config and model.
-    Starting = 1,
-    /// Ready for frames, none in progress.
-    Ready = 2,
-    /// Working on `frame_id`.
-    Busy = 3,
-    /// Finishing the current frame before exiting (SIGTERM received).
-    Stopping = 4,
-}
-
-impl StageState {
-    /// Decodes a wire code.
-    pub fn from_code(code: u32) -> Option<StageState> {
-        Some(match code {
-            1 => StageState::Starting,
-            2 => StageState::Ready,
-            3 => StageState::Busy,
-            4 => StageState::Stopping,
-            _ => return None,
-        })
+fixed_message! {
+    /// Stage -> supervisor: alive signal with what the stage is doing.
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+    #[type_name("dualpath.Heartbeat.v1")]
+    pub struct Heartbeat = b"DPHB", ordered = false {
+        /// [`StageId`] code.
+        pub stage: u32,
+        /// OS process id of the stage.
+        pub pid: u32,
+        /// [`StageState`] code.
+        pub state: u32,
+        /// Reserved, 0.
+        pub reserved: u32,
+        /// Last frame started (with `Busy`) or finished; `u64::MAX` before the first frame.
+        pub frame_id: u64,
+        /// Per-process heartbeat counter.
+        pub sequence: u64,
+        /// CLOCK_MONOTONIC ns when sent.
+        pub timestamp_ns: u64,
     }
-}
-
-/// Stage -> supervisor: alive signal with what the stage is doing.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("dualpath.Heartbeat.v1")]
-pub struct Heartbeat {
-    /// `b"DPHB"`.
-    pub magic: u32,
-    /// [`MESSAGE_VERSION`].
-    pub version: u32,
-    /// [`StageId`] code.
-    pub stage: u32,
-    /// OS process id of the stage.
-    pub pid: u32,
-    /// [`StageState`] code.
-    pub state: u32,
-    /// Reserved, 0.
-    pub reserved: u32,
-    /// Last frame started (with `Busy`) or finished; `u64::MAX` before the first frame.
-    pub frame_id: u64,
-    /// Per-process heartbeat counter.
-    pub sequence: u64,
-    /// CLOCK_MONOTONIC ns when sent.
-    pub timestamp_ns: u64,
+    check(m) {
+        known(m.stage(), "stage", m.stage)?;
+        known(m.state(), "state", m.state).map(|_| ())
+    }
 }
 
 impl Heartbeat {
+    /// A beat of this process: `stage` in `state`, at `frame_id`, number `sequence`, now.
+    pub fn new(stage: StageId, state: StageState, frame_id: Option<u64>, sequence: u64) -> Self {
+        Heartbeat {
+            stage: stage.code(),
+            pid: std::process::id(),
+            state: state as u32,
+            frame_id: frame_id.unwrap_or(u64::MAX),
+            sequence,
+            timestamp_ns: crate::clock::monotonic_ns(),
+            ..Self::blank()
+        }
+    }
+
     /// The stage (validated heartbeats always have one).
     pub fn stage(&self) -> Option<StageId> {
         StageId::from_code(self.stage)
@@ -526,81 +489,60 @@ impl Heartbeat {
     }
 }
 
-impl FixedMessage for Heartbeat {
-    const MAGIC: u32 = magic!(b"DPHB");
-    fn magic(&self) -> u32 {
-        self.magic
+wire_codes! {
+    /// What a control message asks.
+    pub enum ControlKind {
+        /// Finish the current frame, release resources, exit 0 (as SIGTERM).
+        Shutdown = 1,
+        /// Drop `frame_id` if it is queued or in progress (deadline passed).
+        CancelFrame = 2,
+        /// Route `frame_id` to the decoder whose [`path_code`] is `arg` (on [`Topic::Route`];
+        /// the fast decoder reads it only when it is not speculative).
+        Route = 3,
     }
-    fn version(&self) -> u32 {
-        self.version
+}
+
+fixed_message! {
+    /// Supervisor -> stages.
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+    #[type_name("dualpath.ControlMessage.v1")]
+    pub struct ControlMessage = b"DPCM", ordered = false {
+        /// [`ControlKind`] code.
+        pub kind: u32,
+        /// Target [`StageId`] code, 0 for every stage.
+        pub target: u32,
+        /// The frame concerned (CancelFrame, Route).
+        pub frame_id: u64,
+        /// Kind-specific argument.
+        pub arg: u64,
     }
-    fn frame_id(&self) -> Option<u64> {
-        None
-    }
-    fn validate_fields(&self) -> Result<(), RejectedMessage> {
-        if self.stage().is_none() {
-            return Err(RejectedMessage::UnknownCode { field: "stage", code: self.stage });
+    check(m) {
+        let kind = known(m.kind(), "kind", m.kind)?;
+        if kind == ControlKind::Route && m.route().is_none() {
+            return Err(RejectedMessage::UnknownCode { field: "arg", code: m.arg.min(u32::MAX as u64) as u32 });
         }
-        if self.state().is_none() {
-            return Err(RejectedMessage::UnknownCode { field: "state", code: self.state });
+        if m.target != 0 {
+            known(StageId::from_code(m.target), "target", m.target)?;
         }
         Ok(())
     }
-}
-
-/// What a control message asks.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-#[repr(u32)]
-pub enum ControlKind {
-    /// Finish the current frame, release resources, exit 0 (as SIGTERM).
-    Shutdown = 1,
-    /// Drop `frame_id` if it is queued or in progress (deadline passed).
-    CancelFrame = 2,
-    /// Route `frame_id` to the decoder whose [`path_code`] is `arg` (on [`Topic::Route`]; the
-    /// fast decoder reads it only when it is not speculative).
-    Route = 3,
-}
-
-/// Supervisor -> stages.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("dualpath.ControlMessage.v1")]
-pub struct ControlMessage {
-    /// `b"DPCM"`.
-    pub magic: u32,
-    /// [`MESSAGE_VERSION`].
-    pub version: u32,
-    /// [`ControlKind`] code.
-    pub kind: u32,
-    /// Target [`StageId`] code, 0 for every stage.
-    pub target: u32,
-    /// The frame concerned (CancelFrame, Route).
-    pub frame_id: u64,
-    /// Kind-specific argument.
-    pub arg: u64,
 }
 
 impl ControlMessage {
     /// A control message; `target: None` addresses every stage.
     pub fn new(kind: ControlKind, target: Option<StageId>, frame_id: u64, arg: u64) -> Self {
         ControlMessage {
-            magic: Self::MAGIC,
-            version: MESSAGE_VERSION,
             kind: kind as u32,
             target: target.map_or(0, StageId::code),
             frame_id,
             arg,
+            ..Self::blank()
         }
     }
 
     /// The kind (validated messages always have one).
     pub fn kind(&self) -> Option<ControlKind> {
-        Some(match self.kind {
-            1 => ControlKind::Shutdown,
-            2 => ControlKind::CancelFrame,
-            3 => ControlKind::Route,
-            _ => return None,
-        })
+        ControlKind::from_code(self.kind)
     }
 
     /// The routing decision of `frame_id` (to every stage).
@@ -616,34 +558,6 @@ impl ControlMessage {
     /// Whether the message addresses `stage`.
     pub fn is_for(&self, stage: StageId) -> bool {
         self.target == 0 || self.target == stage.code()
-    }
-}
-
-impl FixedMessage for ControlMessage {
-    const MAGIC: u32 = magic!(b"DPCM");
-    fn magic(&self) -> u32 {
-        self.magic
-    }
-    fn version(&self) -> u32 {
-        self.version
-    }
-    fn frame_id(&self) -> Option<u64> {
-        None
-    }
-    fn validate_fields(&self) -> Result<(), RejectedMessage> {
-        if self.kind().is_none() {
-            return Err(RejectedMessage::UnknownCode { field: "kind", code: self.kind });
-        }
-        if self.kind() == Some(ControlKind::Route) && self.route().is_none() {
-            return Err(RejectedMessage::UnknownCode {
-                field: "arg",
-                code: self.arg.min(u32::MAX as u64) as u32,
-            });
-        }
-        if self.target != 0 && StageId::from_code(self.target).is_none() {
-            return Err(RejectedMessage::UnknownCode { field: "target", code: self.target });
-        }
-        Ok(())
     }
 }
 
@@ -684,6 +598,12 @@ impl<T: FixedMessage> MessagePublisher<T> {
     /// The full service name.
     pub fn service_name(&self) -> &str {
         &self.service_name
+    }
+
+    /// The event deadline of the topic (heartbeat topics: the longest allowed gap between
+    /// messages).
+    pub fn deadline(&self) -> Option<Duration> {
+        self.notifier.deadline()
     }
 
     /// Sends `msg` (not validated: fault injection may send bad messages on purpose) and

@@ -1,4 +1,4 @@
-//! One-hop benchmark of the transport (issue 4): a tensor message of 4 KiB, 4 MiB, 40 MiB and
+//! One-hop benchmark of the transport: a tensor message of 4 KiB, 4 MiB, 40 MiB and
 //! 64 MiB from one process to another, p50/p99, through iceoryx2 (`dualpath-tensorbus`) as
 //! the pipeline waits (event-driven) and busy-polling, against the same payload over a Unix
 //! domain socket, in the same run.

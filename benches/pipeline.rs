@@ -1,4 +1,4 @@
-//! The pipeline against `--monolithic` (issue 4): the same frames, model and gates, run as five
+//! The pipeline against `--monolithic`: the same frames, model and gates, run as five
 //! stage processes over iceoryx2 and as one process, in the same run.
 //!
 //! Run: `cargo bench --bench pipeline`. `DP_BENCH_FRAMES=<n>` (default 60) picks how many of

@@ -1,4 +1,4 @@
-//! Qwen3-VL encoder and decoder on CPU (issue 3): latency per image, prefill and decode
+//! Qwen3-VL encoder and decoder on CPU: latency per image, prefill and decode
 //! tokens/s at the `tiny` and `mid` presets, against Hugging Face transformers on the
 //! same weights, inputs and thread count in the same run (target: not slower).
 //!

@@ -1,4 +1,4 @@
-//! S-CoT gate and evaluation costs (issue 2 targets, on one core):
+//! S-CoT gate and evaluation costs on one core, against these targets:
 //! - parse + validate one typical slow output: under 5 µs;
 //! - `eval` on 100k samples (JSON decoding of both files + metrics): under 1 s.
 //!

@@ -42,26 +42,27 @@ pub const TENSOR_ALIGN: usize = 64;
 /// Bytes of a tensor's role name (ASCII, NUL padded).
 pub const NAME_LEN: usize = 16;
 
-/// Element type of a tensor. Stored in the header as its `u32` code.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-#[repr(u32)]
-pub enum DType {
-    /// IEEE-754 binary32.
-    F32 = 1,
-    /// bfloat16 (stored as raw `u16`).
-    BF16 = 2,
-    /// IEEE-754 binary16 (stored as raw `u16`).
-    F16 = 3,
-    /// IEEE-754 binary64.
-    F64 = 4,
-    /// Signed 64-bit integer.
-    I64 = 5,
-    /// Signed 32-bit integer.
-    I32 = 6,
-    /// Unsigned byte.
-    U8 = 7,
-    /// Unsigned 32-bit integer.
-    U32 = 8,
+wire_codes! {
+    /// Element type of a tensor. Stored in the header as its `u32` code.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+    pub enum DType {
+        /// IEEE-754 binary32.
+        F32 = 1,
+        /// bfloat16 (stored as raw `u16`).
+        BF16 = 2,
+        /// IEEE-754 binary16 (stored as raw `u16`).
+        F16 = 3,
+        /// IEEE-754 binary64.
+        F64 = 4,
+        /// Signed 64-bit integer.
+        I64 = 5,
+        /// Signed 32-bit integer.
+        I32 = 6,
+        /// Unsigned byte.
+        U8 = 7,
+        /// Unsigned 32-bit integer.
+        U32 = 8,
+    }
 }
 
 impl DType {
@@ -78,26 +79,6 @@ impl DType {
     /// Required alignment of the element type (equal to its size for all supported types).
     pub const fn align(self) -> usize {
         self.size()
-    }
-
-    /// The header code.
-    pub const fn code(self) -> u32 {
-        self as u32
-    }
-
-    /// Decodes a header code.
-    pub const fn from_code(code: u32) -> Option<DType> {
-        Some(match code {
-            1 => DType::F32,
-            2 => DType::BF16,
-            3 => DType::F16,
-            4 => DType::F64,
-            5 => DType::I64,
-            6 => DType::I32,
-            7 => DType::U8,
-            8 => DType::U32,
-            _ => return None,
-        })
     }
 }
 

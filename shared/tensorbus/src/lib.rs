@@ -1,6 +1,6 @@
 //! # dualpath-tensorbus: zero-copy tensor transport over iceoryx2
 //!
-//! The transport of the multi-process pipeline (issue 4, `shared/spec/pipeline.md`): it owns
+//! The transport of the multi-process pipeline (`shared/spec/pipeline.md`): it owns
 //! every iceoryx2 service of a pipeline instance and the `#[repr(C)]` messages on them.
 //!
 //! * [`Bus`]: one instance ([`InstanceId`]) as seen from one process (one [`StageId`]):
@@ -57,6 +57,34 @@
 //! # Ok(())
 //! # }
 //! ```
+
+/// Declares a `u32` wire-code enum (the derives are the caller's) with its `code` and
+/// `from_code`.
+macro_rules! wire_codes {
+    (
+        $(#[$meta:meta])*
+        pub enum $name:ident { $( $(#[$vmeta:meta])* $variant:ident = $code:literal, )+ }
+    ) => {
+        $(#[$meta])*
+        #[repr(u32)]
+        pub enum $name { $( $(#[$vmeta])* $variant = $code, )+ }
+
+        impl $name {
+            /// The wire code.
+            pub const fn code(self) -> u32 {
+                self as u32
+            }
+
+            /// Decodes a wire code.
+            pub const fn from_code(code: u32) -> Option<$name> {
+                match code {
+                    $( $code => Some($name::$variant), )+
+                    _ => None,
+                }
+            }
+        }
+    };
+}
 
 mod bus;
 mod clock;

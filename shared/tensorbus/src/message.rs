@@ -162,29 +162,6 @@ macro_rules! fixed_message {
     };
 }
 
-/// Declares a `u32` wire code enum and its decoder.
-macro_rules! wire_codes {
-    (
-        $(#[$meta:meta])*
-        pub enum $name:ident { $( $(#[$vmeta:meta])* $variant:ident = $code:literal, )+ }
-    ) => {
-        $(#[$meta])*
-        #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-        #[repr(u32)]
-        pub enum $name { $( $(#[$vmeta])* $variant = $code, )+ }
-
-        impl $name {
-            /// Decodes a wire code.
-            pub fn from_code(code: u32) -> Option<$name> {
-                match code {
-                    $( $code => Some($name::$variant), )+
-                    _ => None,
-                }
-            }
-        }
-    };
-}
-
 /// A decoded code field, or the rejection naming it.
 fn known<T>(decoded: Option<T>, field: &'static str, code: u32) -> Result<T, RejectedMessage> {
     decoded.ok_or(RejectedMessage::UnknownCode { field, code })
@@ -341,6 +318,7 @@ impl DecoderAnswer {
 wire_codes! {
     /// What became of a frame in a stage, as its [`StageReport`] (and a decoder's
     /// [`DecoderAnswer`]) says.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
     pub enum ReportStatus {
         /// Output published.
         Ok = 0,
@@ -426,6 +404,7 @@ impl StageReport {
 
 wire_codes! {
     /// A stage's state, as its heartbeats report it.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
     pub enum StageState {
         /// Loading its config and model.
         Starting = 1,
@@ -491,6 +470,7 @@ impl Heartbeat {
 
 wire_codes! {
     /// What a control message asks.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
     pub enum ControlKind {
         /// Finish the current frame, release resources, exit 0 (as SIGTERM).
         Shutdown = 1,

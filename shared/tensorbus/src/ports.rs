@@ -74,21 +74,30 @@ pub(crate) fn open_event(bus: &Bus, topic: Topic) -> Result<EventService, BusErr
     })
 }
 
+/// Opens (or creates) the publish-subscribe service of `topic` from a typed builder, with the
+/// topic's QoS (one macro: tensor and fixed services have builders of different types).
+macro_rules! open_pubsub {
+    ($bus:expr, $topic:expr, $builder:expr) => {{
+        let q = $topic.qos();
+        $builder
+            .max_subscribers(q.max_subscribers)
+            .max_publishers(q.max_publishers)
+            .subscriber_max_buffer_size(q.buffer)
+            .subscriber_max_borrowed_samples(q.borrowed)
+            .history_size(q.history)
+            .enable_safe_overflow(q.safe_overflow)
+            .open_or_create()
+            .map_err(|e| BusError::Service { service: $bus.service_name($topic), source: BusError::boxed(e) })
+    }};
+}
+
 pub(crate) fn open_tensor_service(bus: &Bus, topic: Topic) -> Result<TensorService, BusError> {
     let name = bus.iox_service_name(topic)?;
-    let q = topic.qos();
-    bus.node()
-        .service_builder(&name)
-        .publish_subscribe::<[u8]>()
-        .user_header::<TensorHeader>()
-        .max_subscribers(q.max_subscribers)
-        .max_publishers(q.max_publishers)
-        .subscriber_max_buffer_size(q.buffer)
-        .subscriber_max_borrowed_samples(q.borrowed)
-        .history_size(q.history)
-        .enable_safe_overflow(q.safe_overflow)
-        .open_or_create()
-        .map_err(|e| BusError::Service { service: bus.service_name(topic), source: BusError::boxed(e) })
+    open_pubsub!(
+        bus,
+        topic,
+        bus.node().service_builder(&name).publish_subscribe::<[u8]>().user_header::<TensorHeader>()
+    )
 }
 
 pub(crate) fn open_fixed_service<T: Debug + ZeroCopySend + 'static>(
@@ -96,18 +105,7 @@ pub(crate) fn open_fixed_service<T: Debug + ZeroCopySend + 'static>(
     topic: Topic,
 ) -> Result<FixedService<T>, BusError> {
     let name = bus.iox_service_name(topic)?;
-    let q = topic.qos();
-    bus.node()
-        .service_builder(&name)
-        .publish_subscribe::<T>()
-        .max_subscribers(q.max_subscribers)
-        .max_publishers(q.max_publishers)
-        .subscriber_max_buffer_size(q.buffer)
-        .subscriber_max_borrowed_samples(q.borrowed)
-        .history_size(q.history)
-        .enable_safe_overflow(q.safe_overflow)
-        .open_or_create()
-        .map_err(|e| BusError::Service { service: bus.service_name(topic), source: BusError::boxed(e) })
+    open_pubsub!(bus, topic, bus.node().service_builder(&name).publish_subscribe::<T>())
 }
 
 pub(crate) fn notifier(

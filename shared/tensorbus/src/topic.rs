@@ -8,23 +8,24 @@ use core::fmt;
 
 use dualpath_scot::DecodePath;
 
-/// A process of the pipeline. The code is what [`crate::TensorHeader::stage`] and
-/// [`crate::Heartbeat::stage`] carry.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-#[repr(u32)]
-pub enum StageId {
-    /// Reads frames, writes pixel patches + grid.
-    Preprocess = 1,
-    /// Reads pixel patches, writes the M = 4 feature maps.
-    Encoder = 2,
-    /// Reads the feature maps, writes P_complex.
-    Arbiter = 3,
-    /// Reads the feature maps, writes the fast (one action line) answer.
-    FastDecoder = 4,
-    /// Reads the feature maps, writes the slow (six-line S-CoT) answer.
-    SlowDecoder = 5,
-    /// Starts and watches the stages, applies the gates, writes decisions.
-    Supervisor = 6,
+wire_codes! {
+    /// A process of the pipeline. The code is what [`crate::TensorHeader::stage`] and
+    /// [`crate::Heartbeat::stage`] carry.
+    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+    pub enum StageId {
+        /// Reads frames, writes pixel patches + grid.
+        Preprocess = 1,
+        /// Reads pixel patches, writes the M = 4 feature maps.
+        Encoder = 2,
+        /// Reads the feature maps, writes P_complex.
+        Arbiter = 3,
+        /// Reads the feature maps, writes the fast (one action line) answer.
+        FastDecoder = 4,
+        /// Reads the feature maps, writes the slow (six-line S-CoT) answer.
+        SlowDecoder = 5,
+        /// Starts and watches the stages, applies the gates, writes decisions.
+        Supervisor = 6,
+    }
 }
 
 impl StageId {
@@ -52,24 +53,6 @@ impl StageId {
             StageId::SlowDecoder => "slow-decoder",
             StageId::Supervisor => "supervisor",
         }
-    }
-
-    /// The wire code.
-    pub const fn code(self) -> u32 {
-        self as u32
-    }
-
-    /// Decodes a wire code.
-    pub const fn from_code(code: u32) -> Option<StageId> {
-        Some(match code {
-            1 => StageId::Preprocess,
-            2 => StageId::Encoder,
-            3 => StageId::Arbiter,
-            4 => StageId::FastDecoder,
-            5 => StageId::SlowDecoder,
-            6 => StageId::Supervisor,
-            _ => return None,
-        })
     }
 
     /// Parses [`StageId::name`].

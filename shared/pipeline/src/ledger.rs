@@ -38,7 +38,8 @@ struct Entry {
     route: Option<DecodePath>,
     fast: Option<Answer>,
     slow: Option<Answer>,
-    spans: BTreeMap<StageId, (u64, u64)>,
+    /// Each stage's span of the frame, CLOCK_MONOTONIC ns.
+    spans: BTreeMap<StageId, std::ops::Range<u64>>,
     lost: BTreeSet<StageId>,
     bad_input: Option<String>,
     note: Option<String>,
@@ -168,7 +169,7 @@ impl FrameLedger {
     pub fn span(&mut self, frame_id: u64, stage: StageId, start_ns: u64, end_ns: u64) {
         if let Some(e) = self.entries.get_mut(&frame_id) {
             // Spans of decided frames still complete the record until it is emitted.
-            e.spans.insert(stage, (start_ns, end_ns));
+            e.spans.insert(stage, start_ns..end_ns);
         }
     }
 
@@ -363,8 +364,8 @@ impl FrameLedger {
     }
 }
 
-fn ms(span: Option<&(u64, u64)>) -> Option<f64> {
-    span.map(|(s, e)| e.saturating_sub(*s) as f64 / 1e6)
+fn ms(span: Option<&std::ops::Range<u64>>) -> Option<f64> {
+    span.map(|s| s.end.saturating_sub(s.start) as f64 / 1e6)
 }
 
 fn stages_ms(e: &Entry, gate: Option<f64>) -> StagesMs {

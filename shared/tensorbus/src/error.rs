@@ -1,7 +1,7 @@
 //! Error types: [`BusError`] for failures of the transport itself, [`RejectedMessage`] for
 //! messages that arrived but failed validation.
 
-use crate::header::DType;
+use crate::dtype::DType;
 
 /// A failure of the transport: creating, opening or using an iceoryx2 resource, or a caller
 /// error such as an invalid instance id or a tensor layout that does not fit the header.

@@ -26,6 +26,7 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
+pub use crate::dtype::{DType, Element};
 use crate::error::RejectedMessage;
 
 /// `b"DPTB"` (dualpath tensor bus), little-endian.
@@ -41,82 +42,6 @@ pub const MAX_RANK: usize = 6;
 pub const TENSOR_ALIGN: usize = 64;
 /// Bytes of a tensor's role name (ASCII, NUL padded).
 pub const NAME_LEN: usize = 16;
-
-wire_codes! {
-    /// Element type of a tensor. Stored in the header as its `u32` code.
-    #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-    pub enum DType {
-        /// IEEE-754 binary32.
-        F32 = 1,
-        /// bfloat16 (stored as raw `u16`).
-        BF16 = 2,
-        /// IEEE-754 binary16 (stored as raw `u16`).
-        F16 = 3,
-        /// IEEE-754 binary64.
-        F64 = 4,
-        /// Signed 64-bit integer.
-        I64 = 5,
-        /// Signed 32-bit integer.
-        I32 = 6,
-        /// Unsigned byte.
-        U8 = 7,
-        /// Unsigned 32-bit integer.
-        U32 = 8,
-    }
-}
-
-impl DType {
-    /// Bytes per element.
-    pub const fn size(self) -> usize {
-        match self {
-            DType::U8 => 1,
-            DType::BF16 | DType::F16 => 2,
-            DType::F32 | DType::I32 | DType::U32 => 4,
-            DType::F64 | DType::I64 => 8,
-        }
-    }
-
-    /// Required alignment of the element type (equal to its size for all supported types).
-    pub const fn align(self) -> usize {
-        self.size()
-    }
-}
-
-/// An element type that a tensor can be viewed as in place.
-///
-/// # Safety
-///
-/// Implementors must be plain-old-data: every bit pattern of `size_of::<Self>()` bytes is a
-/// valid value, no padding, no drop glue, and `align_of::<Self>() <= DTYPE.align()`.
-pub unsafe trait Element: Copy + 'static {
-    /// The dtype code this Rust type corresponds to.
-    const DTYPE: DType;
-}
-
-// SAFETY: f32 is 4 bytes, align 4, every bit pattern valid.
-unsafe impl Element for f32 {
-    const DTYPE: DType = DType::F32;
-}
-// SAFETY: f64 is 8 bytes, align 8, every bit pattern valid.
-unsafe impl Element for f64 {
-    const DTYPE: DType = DType::F64;
-}
-// SAFETY: i64 is 8 bytes, align 8, every bit pattern valid.
-unsafe impl Element for i64 {
-    const DTYPE: DType = DType::I64;
-}
-// SAFETY: i32 is 4 bytes, align 4, every bit pattern valid.
-unsafe impl Element for i32 {
-    const DTYPE: DType = DType::I32;
-}
-// SAFETY: u32 is 4 bytes, align 4, every bit pattern valid.
-unsafe impl Element for u32 {
-    const DTYPE: DType = DType::U32;
-}
-// SAFETY: u8 is 1 byte, every bit pattern valid.
-unsafe impl Element for u8 {
-    const DTYPE: DType = DType::U8;
-}
 
 /// One entry of the tensor table: where a tensor lies in the payload and what it is.
 #[repr(C)]

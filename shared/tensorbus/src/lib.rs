@@ -88,6 +88,7 @@ macro_rules! wire_codes {
 
 mod bus;
 mod clock;
+mod dtype;
 mod error;
 mod header;
 mod health;

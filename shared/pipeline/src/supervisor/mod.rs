@@ -76,7 +76,7 @@ struct Supervisor<'a, 's> {
     table: ProcessTable,
     children: BTreeMap<StageId, Child>,
     replay: Replay<'s>,
-    copied: BTreeMap<StageId, (u64, u64)>,
+    copied: BTreeMap<StageId, Copied>,
 }
 
 /// The topic a decoder answers on.
@@ -175,7 +175,7 @@ pub fn run(
     if let Err(e) = purge_instance(&instance, &options) {
         tracing::warn!(error = %e, "could not purge the instance's files");
     }
-    let (wall_s, late) = result?;
+    let served = result?;
     let Supervisor { table, copied, replay, .. } = sup;
     Ok(RunSummary {
         instance: Some(instance.to_string()),
@@ -189,16 +189,28 @@ pub fn run(
         transport: Some(TransportSummary {
             bytes_copied_per_frame: copied
                 .iter()
-                .map(|(s, (bytes, n))| (s.name().to_string(), *bytes as f64 / (*n).max(1) as f64))
+                .map(|(s, c)| (s.name().to_string(), c.bytes as f64 / c.frames.max(1) as f64))
                 .collect(),
             rejected_messages: rejected,
         }),
-        ..replay.finish(opts, late, wall_s)?
+        ..replay.finish(opts, served.late_messages, served.wall_s)?
     })
 }
 
-/// Wall time of the frames (s) and late messages dropped.
-type Served = (f64, u64);
+/// What the event loop reports at its end.
+struct Served {
+    /// Wall time of the frames, seconds.
+    wall_s: f64,
+    /// Messages for frames already decided, dropped.
+    late_messages: u64,
+}
+
+/// Bytes a stage copied, over the frames it reported.
+#[derive(Debug, Default)]
+struct Copied {
+    bytes: u64,
+    frames: u64,
+}
 
 fn ms(d: Duration) -> u64 {
     d.as_millis() as u64
@@ -413,7 +425,7 @@ impl Supervisor<'_, '_> {
                 break;
             }
         }
-        Ok((started.elapsed().as_secs_f64(), ledger.counts().late_messages))
+        Ok(Served { wall_s: started.elapsed().as_secs_f64(), late_messages: ledger.counts().late_messages })
     }
 
     /// Admits a frame and sends its task (a bad input is decided at once and holds no slot).
@@ -486,8 +498,8 @@ impl Supervisor<'_, '_> {
                     profiler.record_hop(&hop, r.input_hop_ns);
                 }
                 let c = self.copied.entry(stage).or_default();
-                c.0 += r.bytes_copied;
-                c.1 += 1;
+                c.bytes += r.bytes_copied;
+                c.frames += 1;
                 let text = r.text.as_str().unwrap_or_default();
                 match r.status() {
                     Some(ReportStatus::BadInput) => ledger.bad_input(r.frame_id, text),

@@ -15,8 +15,8 @@ use dualpath_scot::{
 };
 use dualpath_scot::{Lighting as ScotLighting, Weather as ScotWeather};
 
-use crate::road::LANE_WIDTH;
-use crate::scene::{LightState, Lighting, NavCommand, Scene, TrafficControl, Weather, EGO_WIDTH};
+use crate::road::{Road, LANE_WIDTH};
+use crate::scene::{Ego, LightState, Lighting, NavCommand, Scene, TrafficControl, Weather, EGO_WIDTH};
 use crate::sim::{Pose, Rollout};
 
 /// Thresholds of the discretisation (docs/world.md lists and justifies them).
@@ -158,6 +158,41 @@ pub fn certainty(
 /// x speed)).
 pub fn signal_range(th: &FactThresholds, ego_speed: f64) -> f64 {
     th.signal_min_m.max(th.signal_headway_s * ego_speed)
+}
+
+/// The intersection zone counts from at least this far before its near edge, m.
+pub const INTERSECTION_ZONE_M: f64 = 50.0;
+/// A crosswalk zone counts from at least this far before it, m.
+pub const CROSSWALK_ZONE_M: f64 = 40.0;
+
+/// How far ahead a zone is entered within the horizon (scot.md section 2a: the
+/// special area the ego is in or enters within the horizon): the horizon's
+/// reach at the ego speed (`near_headway_s` x speed), at least `min_m`.
+pub fn zone_reach(th: &FactThresholds, min_m: f64, ego_speed: f64) -> f64 {
+    min_m.max(th.near_headway_s * ego_speed)
+}
+
+/// Whether the zone the next stop line guards (the intersection's near edge,
+/// else a crosswalk past the line, else the stop line itself) lies beyond the
+/// horizon's reach ([`zone_reach`], [`signal_range`] for a bare stop line);
+/// `false` without a stop line ahead.
+///
+/// Until it is within reach neither the control nor the zone is a fact of the
+/// frame (scot.md 2a: `red` and `stop_sign` are stated only while the plan
+/// halts, and a braking approach before that is explained by the zone it
+/// enters), so the expert's plan neither brakes for the control nor slows for
+/// the turn yet ([`crate::sim::PlanLimits::stop_zone_beyond_reach`]): a plan that
+/// did would decelerate with no fact to state why.
+pub fn stop_zone_beyond_reach(scene: &Scene, th: &FactThresholds) -> bool {
+    let Some(line) = scene.stop_line_s else { return false };
+    let (ego_s, v) = (scene.ego.s, scene.ego.speed);
+    if let Some(i) = scene.road.intersection {
+        return i.near_edge_s() - ego_s >= zone_reach(th, INTERSECTION_ZONE_M, v);
+    }
+    match scene.road.crosswalk_s.filter(|c| *c >= line) {
+        Some(c) => c - ego_s >= zone_reach(th, CROSSWALK_ZONE_M, v),
+        None => line - ego_s >= signal_range(th, v),
+    }
 }
 
 /// The `signal` fact (scot.md section 2a) from the control at the ego lane's
@@ -373,6 +408,21 @@ pub fn turn_side(
     }
 }
 
+/// Half the extent along the road of a footprint (`length` x `width`) turned by
+/// `heading` from the road's direction, m: how far its nearest face lies before
+/// its centre (a crossing car shows its side, half its width before the centre).
+pub fn half_extent_along(length: f64, width: f64, heading: f64) -> f64 {
+    (length * heading.cos().abs() + width * heading.sin().abs()) / 2.0
+}
+
+/// The ego's lane for the facts: the one its centre lies in; exactly on a lane
+/// boundary (half-way through a lane change) the one it is leaving, so the lane
+/// it moves into is the side it enters (scot.md 2a `left` / `right`).
+pub fn ego_lane(road: &Road, ego: &Ego) -> Option<usize> {
+    let leaving = road.lane_at(ego.y - 1e-6 * ego.heading.signum());
+    road.lane_at(ego.y).map(|l| leaving.unwrap_or(l))
+}
+
 /// The S-CoT spelling of a world weather.
 pub fn scot_weather(w: Weather) -> ScotWeather {
     match w {
@@ -476,10 +526,14 @@ pub fn truth(
         .is_some_and(|k| ahead(k.start_s) < th.control_range_m && ahead(k.end_s) > 0.0)
     {
         Zone::Construction
-    } else if road.intersection.is_some_and(|i| ahead(i.near_edge_s()) < 50.0 && ahead(i.far_edge_s()) > 0.0)
-    {
+    } else if road.intersection.is_some_and(|i| {
+        ahead(i.near_edge_s()) < zone_reach(th, INTERSECTION_ZONE_M, ego.speed) && ahead(i.far_edge_s()) > 0.0
+    }) {
         Zone::Intersection
-    } else if road.crosswalk_s.is_some_and(|s| ahead(s) < 40.0 && ahead(s) > -3.0) {
+    } else if road
+        .crosswalk_s
+        .is_some_and(|s| ahead(s) < zone_reach(th, CROSSWALK_ZONE_M, ego.speed) && ahead(s) > -3.0)
+    {
         Zone::Crosswalk
     } else {
         Zone::None
@@ -493,7 +547,7 @@ pub fn truth(
     };
 
     // Lanes.
-    let ego_lane = road.lane_at(ego.y);
+    let ego_lane = ego_lane(road, ego);
     let side = |offset: i64| -> SideLane {
         let Some(lane) = ego_lane else { return SideLane::None };
         let target = lane as i64 + offset;
@@ -525,7 +579,7 @@ pub fn truth(
     if let Some(lane) = ego_lane {
         let yc = road.lane_centre(lane);
         for a in &scene.agents {
-            let rel = ahead(a.s) - a.length / 2.0;
+            let rel = ahead(a.s) - half_extent_along(a.length, a.width, a.heading);
             if !(0.0..=CURRENT_LANE_RANGE_M).contains(&rel)
                 || (a.y - yc).abs() > LANE_WIDTH / 2.0 + a.width / 2.0 - 0.3
             {
@@ -567,7 +621,7 @@ pub fn truth(
     // Objects: region from the expert's future path.
     let mut objects = Vec::new();
     for a in &scene.agents {
-        let rel = ahead(a.s) - a.length / 2.0;
+        let rel = ahead(a.s) - half_extent_along(a.length, a.width, a.heading);
         if rel <= 0.5 {
             continue;
         }
@@ -658,6 +712,57 @@ mod tests {
             classes,
             vec![ObjectClass::Barrier, ObjectClass::Cone, ObjectClass::Vehicle, ObjectClass::Pedestrian]
         );
+    }
+
+    #[test]
+    fn a_turned_footprint_shows_its_side() {
+        assert!((half_extent_along(4.5, 1.8, 0.0) - 2.25).abs() < 1e-9);
+        assert!((half_extent_along(4.5, 1.8, std::f64::consts::PI) - 2.25).abs() < 1e-9);
+        assert!((half_extent_along(4.5, 1.8, std::f64::consts::FRAC_PI_2) - 0.9).abs() < 1e-9);
+    }
+
+    #[test]
+    fn zones_count_from_the_horizons_reach() {
+        let th = FactThresholds::default();
+        assert_eq!(zone_reach(&th, INTERSECTION_ZONE_M, 8.0), 50.0);
+        assert!((zone_reach(&th, INTERSECTION_ZONE_M, 19.4) - 77.6).abs() < 1e-9);
+        assert!((zone_reach(&th, CROSSWALK_ZONE_M, 12.0) - 48.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_stop_zone_is_beyond_reach_until_the_horizon_covers_it() {
+        let th = FactThresholds::default();
+        let mut s = crate::sim::tests_support::empty_scene(1, 10.0);
+        assert!(!stop_zone_beyond_reach(&s, &th), "no stop line, nothing to wait for");
+        // An intersection whose near edge is 62 m ahead: beyond 50 m at 10 m/s, within 4 s at 19 m/s.
+        s.road.intersection = Some(crate::road::Intersection { stop_line_s: 60.0, width: 7.0 });
+        s.stop_line_s = Some(60.0);
+        s.control = Some(TrafficControl::StopSign);
+        assert!(stop_zone_beyond_reach(&s, &th));
+        s.ego.speed = 19.0;
+        assert!(!stop_zone_beyond_reach(&s, &th));
+        // A lone stop sign guards the crossing just past its line.
+        s.road.intersection = None;
+        s.ego.speed = 8.0;
+        s.stop_line_s = Some(45.0);
+        s.road.crosswalk_s = Some(46.0);
+        assert!(stop_zone_beyond_reach(&s, &th));
+        s.ego.s = 10.0;
+        assert!(!stop_zone_beyond_reach(&s, &th));
+    }
+
+    #[test]
+    fn half_way_through_a_lane_change_the_ego_is_in_the_lane_it_leaves() {
+        let mut s = crate::sim::tests_support::empty_scene(2, 10.0);
+        let boundary = (s.road.lane_centre(0) + s.road.lane_centre(1)) / 2.0;
+        s.ego.y = boundary;
+        s.ego.heading = 0.1;
+        assert_eq!(ego_lane(&s.road, &s.ego), Some(0));
+        s.ego.heading = -0.1;
+        assert_eq!(ego_lane(&s.road, &s.ego), Some(1));
+        s.ego.y = s.road.lane_centre(1) - 0.5;
+        s.ego.heading = 0.1;
+        assert_eq!(ego_lane(&s.road, &s.ego), Some(1));
     }
 
     #[test]

@@ -43,7 +43,7 @@ pub fn usage(stage: StageId) -> String {
 /// arguments, runs [`run_stage`]; exit 0 on a requested stop, 1 on an error before or while
 /// serving (printed), 2 on bad arguments.
 pub fn main(stage: StageId) -> ExitCode {
-    dualpath_pipeline::init_logging("info");
+    crate::init_logging("info");
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.iter().any(|a| a == "--help" || a == "-h") {
         println!("{}", usage(stage));

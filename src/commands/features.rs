@@ -16,6 +16,7 @@ use dualpath_pipeline::scene::{read_scenes, Frame, SceneLine};
 use dualpath_pipeline::stage::decoder::Decoder;
 use dualpath_pipeline::stage::encoder::Encoder;
 use dualpath_pipeline::stage::preprocess::Preprocessor;
+use dualpath_pipeline::stage::{DecodeInput, Pixels, Stage};
 use dualpath_pipeline::PipelineConfig;
 
 /// Arguments of `dualpath features`.
@@ -84,8 +85,13 @@ fn dump(
     for line in lines {
         match line {
             SceneLine::Frame(f) => frames.push(f),
-            SceneLine::Skipped { line, error } => {
-                eprintln!("features dump: {}/scenes.jsonl line {line} skipped: {error}", scenes.display())
+            SceneLine::Skipped(s) => {
+                eprintln!(
+                    "features dump: {}/scenes.jsonl line {} skipped: {}",
+                    scenes.display(),
+                    s.line,
+                    s.error
+                )
             }
         }
     }
@@ -93,8 +99,8 @@ fn dump(
         bail!("{}/scenes.jsonl has no frames", scenes.display());
     }
     let load = Instant::now();
-    let pre = Preprocessor::load(&cfg)?;
-    let encoder = Encoder::load(&cfg)?;
+    let mut pre = Preprocessor::load(&cfg)?;
+    let mut encoder = Encoder::load(&cfg)?;
     let mut fast = Decoder::load(&cfg, dualpath_scot::DecodePath::Fast)?;
     let names: Vec<String> = dualpath_qwen3vl::FEATURE_MAP_NAMES.iter().map(|s| s.to_string()).collect();
     let fresh = FeatureIndex::new(&model, &scenes, names, encoder.feature_dim(), shard_size, frames.len());
@@ -178,19 +184,23 @@ fn dump(
                     continue;
                 }
             };
-            let pixels = match pre.run(input) {
+            let never = &mut || false;
+            let pixels = match pre.work(input.clone(), never) {
                 Ok(p) => p,
                 Err(reason) => {
+                    let reason = reason.to_string();
                     skipped.push(SkippedFrame { id: frame.id.clone(), line: frame.line, reason });
                     bar.inc(1);
                     continue;
                 }
             };
             let what = || format!("frame `{}` (line {})", frame.id, frame.line);
-            let tensor = pixels.to_tensor(encoder.device()).with_context(what)?;
-            let vision = encoder.run(&tensor, pixels.grid_thw).with_context(what)?;
-            let answer = fast.answer(input, &vision, pixels.grid_thw, &mut || false).with_context(what)?;
-            let maps = vision.feature_maps().into_iter().cloned().collect();
+            let values = pixels.to_tensor(encoder.device()).with_context(what)?;
+            let features =
+                encoder.work(Pixels { values, grid: pixels.grid_thw }, never).with_context(what)?;
+            let maps = features.vision.feature_maps().into_iter().cloned().collect();
+            let answer =
+                fast.work(DecodeInput { frame: input.clone(), features }, never).with_context(what)?;
             shard_frames.push(ShardFrame { id: frame.id.clone(), maps, fast_output: answer.text });
             bar.inc(1);
         }

@@ -22,7 +22,7 @@ use anyhow::Context;
 
 /// Logs go to stderr, filtered by `RUST_LOG` (default `warn`).
 pub fn init_tracing() {
-    dualpath_pipeline::init_logging("warn");
+    crate::init_logging("warn");
 }
 
 /// One physical line of a JSON-lines input: its text, or why it is not text.

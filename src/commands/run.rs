@@ -5,12 +5,13 @@
 //! `--trace`, `trace.json` (Chrome trace; open it in Perfetto). The end-of-run table goes to
 //! stderr. The `dualpath-supervisor` binary runs this module alone.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
 use dualpath_pipeline::fault::FaultSpec;
-use dualpath_pipeline::{monolithic, supervisor, PipelineConfig, RunOptions};
+use dualpath_pipeline::{monolithic, supervisor, PipelineConfig, RunOptions, RunSummary};
 
 /// Arguments of `dualpath run`.
 #[derive(Debug, clap::Args)]
@@ -57,9 +58,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         out: args.out.clone(),
         trace: args.trace,
         faults: args.faults.clone(),
-        progress: !args.quiet,
     };
-    let bar = if opts.progress {
+    let bar = if !args.quiet {
         let b = indicatif::ProgressBar::new(0);
         b.set_style(
             indicatif::ProgressStyle::with_template("{prefix} {bar:30} {pos}/{len} frames {per_sec} {msg}")
@@ -87,11 +87,65 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     .with_context(|| format!("run on {}", args.scenes.display()))?;
     bar.finish_and_clear();
     summary.write(&args.out)?;
-    eprint!("{}", summary.render());
+    eprint!("{}", render(&summary));
     eprintln!(
         "wrote {} and summary.json{}",
         args.out.join("decisions.jsonl").display(),
         if args.trace { " and trace.json" } else { "" }
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// The end-of-run table on stderr: latency percentiles per stage and hop, routing mix, degraded
+/// counts, restarts, and the eval table when labels were present.
+fn render(summary: &RunSummary) -> String {
+    let mut s = String::new();
+    s.push_str(&format!(
+        "{} run: {} frames, {} decisions in {:.2} s ({:.2} frames/s){}\n",
+        summary.mode,
+        summary.frames,
+        summary.decisions,
+        summary.wall_s,
+        summary.throughput_fps,
+        summary.instance.as_ref().map(|i| format!(", instance {i}")).unwrap_or_default()
+    ));
+    s.push_str(&summary.profile.render_table());
+    let r = &summary.counts.routing;
+    s.push_str(&format!(
+        "routing (tau {:.2}): fast {}  slow {}  unrouted {}\n",
+        r.tau, r.fast, r.slow, r.unrouted
+    ));
+    let join = |m: &BTreeMap<String, usize>| {
+        m.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join("  ")
+    };
+    s.push_str(&format!("degraded: {}\n", join(&summary.counts.degraded)));
+    s.push_str(&format!("action source: {}\n", join(&summary.counts.action_source)));
+    s.push_str(&format!(
+        "slow answers validated: {} passed of {}\n",
+        summary.counts.validation_passed, summary.counts.validated
+    ));
+    if !summary.restarts.is_empty() || !summary.stages_down.is_empty() {
+        let restarts =
+            summary.restarts.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join("  ");
+        s.push_str(&format!("restarts: {restarts}  down: [{}]\n", summary.stages_down.join(", ")));
+    }
+    if let Some(t) = &summary.transport {
+        let copied = t
+            .bytes_copied_per_frame
+            .iter()
+            .map(|(k, v)| format!("{k} {:.1} KiB", v / 1024.0))
+            .collect::<Vec<_>>()
+            .join("  ");
+        s.push_str(&format!(
+            "bytes copied per frame: {copied}  rejected messages: {}\n",
+            t.rejected_messages
+        ));
+    }
+    if !summary.skipped_lines.is_empty() {
+        s.push_str(&format!("scenes lines skipped: {}\n", summary.skipped_lines.len()));
+    }
+    if let Some(e) = &summary.eval {
+        s.push_str(&e.render_table());
+    }
+    s
 }

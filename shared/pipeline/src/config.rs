@@ -183,7 +183,7 @@ impl SupervisorConfig {
     /// service opened with another deadline).
     pub fn bus_options(&self) -> dualpath_tensorbus::BusOptions {
         dualpath_tensorbus::BusOptions {
-            heartbeat_deadline: std::time::Duration::from_millis(self.heartbeat_timeout_ms),
+            heartbeat_deadline: Duration::from_millis(self.heartbeat_timeout_ms),
             ..dualpath_tensorbus::BusOptions::default()
         }
     }
@@ -229,43 +229,39 @@ impl PipelineConfig {
 
     /// Checks value ranges; the message names the key.
     pub fn validate(&self) -> Result<(), PipelineError> {
-        let bad = |m: String| Err(PipelineError::Config(m));
-        let g = &self.gates;
-        if !(g.tau.is_finite() && (0.0..=1.0).contains(&g.tau)) {
-            return bad(format!("gates.tau = {} is outside [0, 1]", g.tau));
-        }
-        if g.deadline_ms == 0 {
-            return bad("gates.deadline_ms must be positive".into());
-        }
-        if !(1..=8).contains(&g.frames_in_flight) {
-            return bad(format!("gates.frames_in_flight = {} is outside 1..=8", g.frames_in_flight));
-        }
-        let d = &self.decoder;
-        if d.fast_max_new_tokens == 0 || d.slow_max_new_tokens == 0 {
-            return bad("decoder.fast_max_new_tokens and decoder.slow_max_new_tokens must be positive".into());
-        }
-        let s = &self.supervisor;
-        if s.heartbeat_interval_ms == 0 {
-            return bad("supervisor.heartbeat_interval_ms must be positive".into());
-        }
-        if s.heartbeat_timeout_ms <= s.heartbeat_interval_ms {
-            return bad(format!(
+        let ensure = |ok: bool, m: String| if ok { Ok(()) } else { Err(PipelineError::Config(m)) };
+        let (g, d, s, p) = (&self.gates, &self.decoder, &self.supervisor, &self.preprocess);
+        ensure(
+            g.tau.is_finite() && (0.0..=1.0).contains(&g.tau),
+            format!("gates.tau = {} is outside [0, 1]", g.tau),
+        )?;
+        ensure(g.deadline_ms > 0, "gates.deadline_ms must be positive".into())?;
+        ensure(
+            (1..=8).contains(&g.frames_in_flight),
+            format!("gates.frames_in_flight = {} is outside 1..=8", g.frames_in_flight),
+        )?;
+        ensure(
+            d.fast_max_new_tokens > 0 && d.slow_max_new_tokens > 0,
+            "decoder.fast_max_new_tokens and decoder.slow_max_new_tokens must be positive".into(),
+        )?;
+        ensure(s.heartbeat_interval_ms > 0, "supervisor.heartbeat_interval_ms must be positive".into())?;
+        ensure(
+            s.heartbeat_timeout_ms > s.heartbeat_interval_ms,
+            format!(
                 "supervisor.heartbeat_timeout_ms ({}) must exceed supervisor.heartbeat_interval_ms ({})",
                 s.heartbeat_timeout_ms, s.heartbeat_interval_ms
-            ));
-        }
-        if s.restart_period_s == 0 {
-            return bad("supervisor.restart_period_s must be positive".into());
-        }
-        if s.backoff_max_ms < s.backoff_initial_ms {
-            return bad("supervisor.backoff_max_ms must be >= supervisor.backoff_initial_ms".into());
-        }
-        if let (Some(lo), Some(hi)) = (self.preprocess.min_pixels, self.preprocess.max_pixels) {
-            if lo > hi {
-                return bad(format!(
-                    "preprocess.min_pixels ({lo}) is larger than preprocess.max_pixels ({hi})"
-                ));
-            }
+            ),
+        )?;
+        ensure(s.restart_period_s > 0, "supervisor.restart_period_s must be positive".into())?;
+        ensure(
+            s.backoff_max_ms >= s.backoff_initial_ms,
+            "supervisor.backoff_max_ms must be >= supervisor.backoff_initial_ms".into(),
+        )?;
+        if let (Some(lo), Some(hi)) = (p.min_pixels, p.max_pixels) {
+            ensure(
+                lo <= hi,
+                format!("preprocess.min_pixels ({lo}) is larger than preprocess.max_pixels ({hi})"),
+            )?;
         }
         for (i, f) in self.faults.iter().enumerate() {
             f.validate().map_err(|m| PipelineError::Config(format!("faults[{i}]: {m}")))?;

@@ -11,7 +11,7 @@ use std::str::FromStr;
 use dualpath_tensorbus::StageId;
 use serde::{Deserialize, Deserializer};
 
-use crate::stage::Stage;
+use crate::stage::{Cancelled, Stage};
 use crate::PipelineError;
 
 /// What goes wrong.
@@ -32,6 +32,10 @@ pub enum FaultKind {
 }
 
 impl FaultKind {
+    /// Every kind.
+    pub const ALL: [FaultKind; 5] =
+        [FaultKind::Crash, FaultKind::Hang, FaultKind::Slow, FaultKind::Corrupt, FaultKind::Garbage];
+
     /// The config / flag spelling.
     pub fn name(self) -> &'static str {
         match self {
@@ -104,18 +108,9 @@ impl FromStr for FaultSpec {
         let (stage, rest) = s.split_once(':').ok_or_else(usage)?;
         let (kind, at) = rest.split_once('@').ok_or_else(usage)?;
         let stage = parse_worker(stage)?;
-        let kind = match kind {
-            "crash" => FaultKind::Crash,
-            "hang" => FaultKind::Hang,
-            "slow" => FaultKind::Slow,
-            "corrupt" => FaultKind::Corrupt,
-            "garbage" => FaultKind::Garbage,
-            other => {
-                return Err(format!(
-                    "unknown fault kind `{other}` (expected crash, hang, slow, corrupt or garbage)"
-                ))
-            }
-        };
+        let kind = FaultKind::ALL.into_iter().find(|k| k.name() == kind).ok_or_else(|| {
+            format!("unknown fault kind `{kind}` (expected crash, hang, slow, corrupt or garbage)")
+        })?;
         let (frame, ms) = match at.split_once(':') {
             Some((f, ms)) => (f, Some(ms.parse::<u64>().map_err(|_| usage())?)),
             None => (at, None),
@@ -137,25 +132,21 @@ impl fmt::Display for FaultSpec {
     }
 }
 
-/// The faults of one stage, consumed as they fire.
+/// The faults of a run, consumed as they fire.
 #[derive(Debug, Clone, Default)]
 pub struct FaultPlan {
-    stage: Option<StageId>,
     pending: Vec<FaultSpec>,
 }
 
 impl FaultPlan {
-    /// The faults of `specs` that belong to `stage`.
-    pub fn for_stage(stage: StageId, specs: &[FaultSpec]) -> FaultPlan {
-        FaultPlan {
-            stage: Some(stage),
-            pending: specs.iter().filter(|f| f.stage == stage).cloned().collect(),
-        }
+    /// A plan of `specs`.
+    pub fn new(specs: &[FaultSpec]) -> FaultPlan {
+        FaultPlan { pending: specs.to_vec() }
     }
 
-    /// The fault to inject on `frame_id`, if any (removed from the plan: it fires once).
-    pub fn take(&mut self, frame_id: u64) -> Option<FaultSpec> {
-        let stage = self.stage?;
+    /// The fault to inject when `stage` works on `frame_id`, if any (removed from the plan: it
+    /// fires once).
+    pub fn take(&mut self, stage: StageId, frame_id: u64) -> Option<FaultSpec> {
         let at = self.pending.iter().position(|f| f.fires(stage, frame_id))?;
         let f = self.pending.remove(at);
         tracing::warn!(fault = %f, "injecting fault");
@@ -170,11 +161,11 @@ pub fn work_under<S: Stage>(
     stage: &mut S,
     fault: Option<&FaultSpec>,
     input: S::Input,
-    cancelled: &mut dyn FnMut() -> bool,
+    cancelled: Cancelled,
 ) -> Result<S::Output, PipelineError> {
     if fault.is_some_and(|f| f.kind == FaultKind::Garbage) {
         if let Some(junk) = stage.garbage() {
-            tracing::warn!(stage = %stage.id(), "fault injection: garbage answer");
+            tracing::warn!("fault injection: garbage answer");
             return Ok(junk);
         }
     }
@@ -204,9 +195,10 @@ mod tests {
     #[test]
     fn a_fault_fires_once_on_its_stage_and_frame() {
         let specs = vec!["encoder:crash@3".parse().unwrap(), "arbiter:hang@1".parse().unwrap()];
-        let mut plan = FaultPlan::for_stage(StageId::Encoder, &specs);
-        assert!(plan.take(2).is_none());
-        assert_eq!(plan.take(3).unwrap().kind, FaultKind::Crash);
-        assert!(plan.take(3).is_none());
+        let mut plan = FaultPlan::new(&specs);
+        assert!(plan.take(StageId::Encoder, 2).is_none());
+        assert!(plan.take(StageId::Encoder, 1).is_none());
+        assert_eq!(plan.take(StageId::Encoder, 3).unwrap().kind, FaultKind::Crash);
+        assert!(plan.take(StageId::Encoder, 3).is_none());
     }
 }

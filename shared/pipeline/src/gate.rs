@@ -135,50 +135,31 @@ impl ValidationGate {
     /// anything else gets the fallback, marked `format` or `validation_failed`.
     /// `fast_answer` is the speculative fast answer for a slow frame.
     pub fn decide(&self, route: DecodePath, answer: &str, fast_answer: Option<&str>) -> GateOutcome {
-        let parsed = parse_output(answer);
-        match parsed {
-            Ok(Output::Fast(action)) if route == DecodePath::Fast => GateOutcome {
-                output: answer.to_string(),
-                action,
-                validation: None,
-                degraded: None,
-                source: ActionSource::Model,
-                rejected_output: None,
-            },
-            Ok(Output::Fast(_)) => {
-                // A lone action line from the slow decoder has no S-CoT to validate.
-                let err = Err("fast output (a lone action line) has no S-CoT to validate".to_string());
-                let mut o = self.fallback(Degraded::Format, None, fast_answer);
-                o.validation = Some(record(&err));
-                o.rejected_output = Some(answer.to_string());
-                o
+        let (reason, stated, checked) = match parse_output(answer) {
+            Ok(Output::Fast(action)) if route == DecodePath::Fast => {
+                return model(answer, action);
             }
+            // A lone action line from the slow decoder has no S-CoT to validate.
+            Ok(Output::Fast(_)) => (
+                Degraded::Format,
+                None,
+                record(&Err("fast output (a lone action line) has no S-CoT to validate".to_string())),
+            ),
             Ok(Output::Slow(scot)) => {
                 let rec = record(&Ok(scot.clone()));
                 if rec.pass {
-                    GateOutcome {
-                        output: answer.to_string(),
-                        action: scot.action,
-                        validation: Some(rec),
-                        degraded: None,
-                        source: ActionSource::Model,
-                        rejected_output: None,
-                    }
-                } else {
-                    let mut o = self.fallback(Degraded::ValidationFailed, Some(&scot), fast_answer);
-                    o.validation = Some(rec);
-                    o.rejected_output = Some(answer.to_string());
-                    o
+                    return GateOutcome { validation: Some(rec), ..model(answer, scot.action) };
                 }
+                (Degraded::ValidationFailed, Some(scot), rec)
             }
-            Err(e) => {
-                let mut o =
-                    self.fallback(Degraded::Format, None, fast_answer.filter(|_| route == DecodePath::Slow));
-                o.validation = Some(record(&Err(e.to_string())));
-                o.rejected_output = Some(answer.to_string());
-                o
-            }
-        }
+            Err(e) => (Degraded::Format, None, record(&Err(e.to_string()))),
+        };
+        // An unparseable answer falls back to the fast answer on the slow route only.
+        let fast_answer = fast_answer.filter(|_| route == DecodePath::Slow || reason != Degraded::Format);
+        let mut o = self.fallback(reason, stated.as_ref(), fast_answer);
+        o.validation = Some(checked);
+        o.rejected_output = Some(answer.to_string());
+        o
     }
 
     /// The fallback chain for `reason`: (1) the fast answer, if it parses as an action line and
@@ -209,6 +190,18 @@ impl ValidationGate {
         }
         let a = MetaAction::MINIMAL_RISK;
         outcome(a.to_string(), a, reason, ActionSource::MinimalRisk)
+    }
+}
+
+/// A model answer emitted as is.
+fn model(answer: &str, action: MetaAction) -> GateOutcome {
+    GateOutcome {
+        output: answer.to_string(),
+        action,
+        validation: None,
+        degraded: None,
+        source: ActionSource::Model,
+        rejected_output: None,
     }
 }
 

@@ -29,7 +29,7 @@ pub struct Answer {
     pub text: Result<String, String>,
 }
 
-#[derive(Debug)]
+#[derive(Debug, Default)]
 struct Entry {
     id: String,
     admitted_ns: u64,
@@ -126,15 +126,7 @@ impl FrameLedger {
                 id: id.to_string(),
                 admitted_ns: now_ns,
                 deadline_ns: now_ns.saturating_add(self.deadline_ns),
-                p: None,
-                route: None,
-                fast: None,
-                slow: None,
-                spans: BTreeMap::new(),
-                lost: BTreeSet::new(),
-                bad_input: None,
-                note: None,
-                decision: None,
+                ..Entry::default()
             },
         );
     }
@@ -219,11 +211,6 @@ impl FrameLedger {
         } else {
             self.down.remove(&stage);
         }
-    }
-
-    /// Stages down for good.
-    pub fn down_stages(&self) -> impl Iterator<Item = StageId> + '_ {
-        self.down.iter().copied()
     }
 
     /// Open (admitted, undecided) frames.

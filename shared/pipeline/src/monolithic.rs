@@ -5,7 +5,6 @@
 
 use std::time::Instant;
 
-use dualpath_profile::{Profiler, Span};
 use dualpath_qwen3vl::VisionOutput;
 use dualpath_scot::DecodePath;
 use dualpath_tensorbus::{monotonic_ns, StageId};
@@ -56,17 +55,6 @@ impl MonolithicPlanner {
     }
 }
 
-struct Faults {
-    plans: Vec<FaultPlan>,
-}
-
-impl Faults {
-    fn take(&mut self, stage: StageId, frame_id: u64) -> Option<FaultSpec> {
-        let i = StageId::WORKERS.iter().position(|s| *s == stage)?;
-        self.plans[i].take(frame_id)
-    }
-}
-
 /// Checks that every fault can be injected in one process.
 pub fn check_faults(faults: &[FaultSpec]) -> Result<(), PipelineError> {
     for f in faults {
@@ -101,8 +89,7 @@ pub fn run(
     let mut planner = MonolithicPlanner::load(config)?;
     let mut replay = Replay::new("monolithic", "monolithic", config, opts, &scenes)?;
     let mut ledger = FrameLedger::from_config(&config.gates);
-    let mut faults =
-        Faults { plans: StageId::WORKERS.iter().map(|s| FaultPlan::for_stage(*s, &replay.faults)).collect() };
+    let mut faults = FaultPlan::new(&replay.faults);
     let started = Instant::now();
     for i in 0..replay.frames.len() {
         let frame = replay.frames[i];
@@ -110,9 +97,7 @@ pub fn run(
         ledger.admit(fid, &frame.id, monotonic_ns());
         match &frame.input {
             Err(reason) => ledger.bad_input(fid, reason),
-            Ok(input) => {
-                run_frame(&mut planner, &mut ledger, &mut faults, &mut replay.profiler, fid, input, config)
-            }
+            Ok(input) => run_frame(&mut planner, &mut ledger, &mut faults, &mut replay, fid, input, config),
         }
         ledger.poll(monotonic_ns());
         replay.emit(&mut ledger, on_decision)?;
@@ -121,24 +106,16 @@ pub fn run(
     replay.finish(opts, ledger.counts().late_messages, wall_s)
 }
 
-fn span(profiler: &mut Profiler, ledger: &mut FrameLedger, stage: StageId, fid: u64, id: &str, start: u64) {
-    let end = monotonic_ns();
-    ledger.span(fid, stage, start, end);
-    profiler.record_span(Span {
-        stage: stage.name().to_string(),
-        frame_id: fid,
-        frame: id.to_string(),
-        start_ns: start,
-        end_ns: end,
-        pid: std::process::id(),
-    });
+/// `stage` worked on the frame from `start` until now.
+fn span(replay: &mut Replay, ledger: &mut FrameLedger, stage: StageId, fid: u64, id: &str, start: u64) {
+    replay.span(ledger, stage, fid, id, start..monotonic_ns(), std::process::id());
 }
 
 fn run_frame(
     p: &mut MonolithicPlanner,
     ledger: &mut FrameLedger,
-    faults: &mut Faults,
-    profiler: &mut Profiler,
+    faults: &mut FaultPlan,
+    replay: &mut Replay,
     fid: u64,
     input: &FrameInput,
     config: &PipelineConfig,
@@ -152,7 +129,7 @@ fn run_frame(
         Ok(pre) => pre,
         Err(reason) => return ledger.bad_input(fid, &reason.to_string()),
     };
-    span(profiler, ledger, StageId::Preprocess, fid, id, t);
+    span(replay, ledger, StageId::Preprocess, fid, id, t);
     // 2. encoder
     let t = monotonic_ns();
     let fault = faults.take(StageId::Encoder, fid);
@@ -169,7 +146,7 @@ fn run_frame(
         // In one process there is no header to break: corrupt the features instead.
         features.vision = nan_features(&features.vision).unwrap_or(features.vision);
     }
-    span(profiler, ledger, StageId::Encoder, fid, id, t);
+    span(replay, ledger, StageId::Encoder, fid, id, t);
     // 3. arbiter
     let t = monotonic_ns();
     slow_fault(&faults.take(StageId::Arbiter, fid));
@@ -180,7 +157,7 @@ fn run_frame(
             None
         }
     };
-    span(profiler, ledger, StageId::Arbiter, fid, id, t);
+    span(replay, ledger, StageId::Arbiter, fid, id, t);
     let deadline = ledger.deadline_of(fid).unwrap_or(u64::MAX);
     // 4. decoders: the fast one speculatively (or when routed fast), the slow one when routed slow.
     for path in DecodePath::ALL.iter().copied() {
@@ -198,7 +175,7 @@ fn run_frame(
         let decoder = if path == DecodePath::Fast { &mut p.fast } else { &mut p.slow };
         let input = DecodeInput { frame: input.clone(), features: features.clone() };
         let result = work_under(decoder, fault.as_ref(), input, &mut || monotonic_ns() >= deadline);
-        span(profiler, ledger, stage, fid, id, t);
+        span(replay, ledger, stage, fid, id, t);
         // A late answer is never used: the deadline is applied before it is recorded.
         ledger.poll(monotonic_ns());
         match result {

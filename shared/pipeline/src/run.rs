@@ -1,21 +1,24 @@
 //! What a run is given ([`RunOptions`], the scenes) and what both runners do around their
 //! frame loop, once: split the scenes into frames and skipped lines, merge the faults, open
-//! the decision sink and the profiler ([`Replay::new`]), emit decisions as the ledger
+//! `decisions.jsonl` and the profiler ([`Replay::new`]), emit decisions as the ledger
 //! releases them, and at the end write the trace, score against labels and build the
 //! [`RunSummary`] ([`Replay::finish`]).
 
+use std::fs::File;
+use std::io::Write;
+use std::ops::Range;
 use std::path::PathBuf;
 
-use dualpath_profile::Profiler;
+use dualpath_profile::{Profiler, Span};
+use dualpath_scot::Prediction;
+use dualpath_tensorbus::StageId;
 
 use crate::config::PipelineConfig;
 use crate::decision::Decision;
 use crate::fault::FaultSpec;
 use crate::ledger::FrameLedger;
-use crate::report::{
-    eval_against_labels, write_trace, DecisionTally, DecisionWriter, RunSummary, SkippedScene,
-};
-use crate::scene::{Frame, SceneLine};
+use crate::report::{eval_against_labels, DecisionCounts, RunSummary};
+use crate::scene::{Frame, SceneLine, SkippedScene};
 use crate::PipelineError;
 
 /// What `dualpath run` was asked to do.
@@ -29,8 +32,6 @@ pub struct RunOptions {
     pub trace: bool,
     /// Faults added to the config's (from `--fault`).
     pub faults: Vec<FaultSpec>,
-    /// Show a progress bar on stderr.
-    pub progress: bool,
 }
 
 /// The frames of a scenes file, in order, and its skipped lines (each logged).
@@ -40,9 +41,9 @@ pub fn split_scenes(scenes: &[SceneLine]) -> (Vec<&Frame>, Vec<SkippedScene>) {
     for l in scenes {
         match l {
             SceneLine::Frame(f) => frames.push(f),
-            SceneLine::Skipped { line, error } => {
-                tracing::warn!(line, %error, "scenes line skipped");
-                skipped.push(SkippedScene { line: *line, error: error.clone() });
+            SceneLine::Skipped(s) => {
+                tracing::warn!(line = s.line, error = %s.error, "scenes line skipped");
+                skipped.push(s.clone());
             }
         }
     }
@@ -62,8 +63,13 @@ pub struct Replay<'s> {
     /// The frames, in input order.
     pub frames: Vec<&'s Frame>,
     skipped: Vec<SkippedScene>,
-    writer: DecisionWriter,
-    tally: DecisionTally,
+    /// `<out>/decisions.jsonl`, appended and flushed per decision (a killed run keeps what it
+    /// decided).
+    decisions: File,
+    decisions_path: PathBuf,
+    counts: DecisionCounts,
+    /// The decisions as predictions, for the eval.
+    predictions: Vec<Prediction>,
     /// The run's profile (spans, hops, end-to-end).
     pub profiler: Profiler,
     /// Every fault of the run.
@@ -81,16 +87,20 @@ impl<'s> Replay<'s> {
         scenes: &'s [SceneLine],
     ) -> Result<Replay<'s>, PipelineError> {
         let (frames, skipped) = split_scenes(scenes);
-        let writer = DecisionWriter::create(&opts.out)?;
-        let tally = DecisionTally::new(config.gates.tau);
+        std::fs::create_dir_all(&opts.out).map_err(PipelineError::os("cannot create", &opts.out))?;
+        let decisions_path = opts.out.join("decisions.jsonl");
+        let decisions =
+            File::create(&decisions_path).map_err(PipelineError::os("cannot create", &decisions_path))?;
         let mut profiler = Profiler::new(opts.trace);
         profiler.name_process(std::process::id(), process);
         Ok(Replay {
             mode,
             frames,
             skipped,
-            writer,
-            tally,
+            decisions,
+            decisions_path,
+            counts: DecisionCounts::new(config.gates.tau),
+            predictions: Vec::new(),
             profiler,
             faults: merged_faults(config, &opts.faults),
         })
@@ -106,11 +116,31 @@ impl<'s> Replay<'s> {
     ) -> Result<(), PipelineError> {
         for d in ledger.drain_ready() {
             self.profiler.record_frame(d.frame_id, &d.id, d.admitted_ns, d.decided_ns);
-            self.writer.write(&d)?;
-            self.tally.add(&d);
+            let line = d.to_json_line() + "\n";
+            let written = self.decisions.write_all(line.as_bytes()).and_then(|_| self.decisions.flush());
+            written.map_err(PipelineError::os("cannot write", &self.decisions_path))?;
+            self.counts.add(&d);
+            self.predictions.push(d.prediction());
             on_decision(&d, self.frames.len());
         }
         Ok(())
+    }
+
+    /// `stage` worked on `frame_id` (scene `frame`, when known) over `span` in process `pid`:
+    /// the ledger and the profile record it.
+    pub fn span(
+        &mut self,
+        ledger: &mut FrameLedger,
+        stage: StageId,
+        frame_id: u64,
+        frame: &str,
+        span: Range<u64>,
+        pid: u32,
+    ) {
+        ledger.span(frame_id, stage, span.start, span.end);
+        let (start_ns, end_ns) = (span.start, span.end);
+        let stage = stage.name().to_string();
+        self.profiler.record_span(Span { stage, frame_id, frame: frame.to_string(), start_ns, end_ns, pid });
     }
 
     /// Writes the trace (when asked), scores against `labels.jsonl` (when present) and
@@ -121,21 +151,19 @@ impl<'s> Replay<'s> {
         late_messages: u64,
         wall_s: f64,
     ) -> Result<RunSummary, PipelineError> {
-        write_trace(&self.profiler, opts)?;
-        let decisions = self.writer.written();
-        let t = self.tally;
+        if opts.trace {
+            let path = opts.out.join("trace.json");
+            self.profiler.write_chrome_trace(&path).map_err(PipelineError::os("cannot write", &path))?;
+        }
+        let decisions = self.predictions.len();
         Ok(RunSummary {
             mode: self.mode.to_string(),
             instance: None,
             frames: self.frames.len(),
             decisions,
             skipped_lines: self.skipped,
-            eval: eval_against_labels(&opts.scenes, &t.predictions)?,
-            routing: t.routing,
-            degraded: t.degraded,
-            action_source: t.action_source,
-            validated: t.validated,
-            validation_passed: t.validation_passed,
+            eval: eval_against_labels(&opts.scenes, &self.predictions)?,
+            counts: self.counts,
             restarts: Default::default(),
             stages_down: Vec::new(),
             faults: self.faults.iter().map(|f| f.to_string()).collect(),

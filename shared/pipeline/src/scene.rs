@@ -44,24 +44,22 @@ impl Command {
     }
 
     fn parse(s: &str) -> Option<Command> {
-        Some(match s {
-            "straight" => Command::Straight,
-            "left" => Command::Left,
-            "right" => Command::Right,
-            "unknown" => Command::Unknown,
-            _ => return None,
-        })
+        [Command::Straight, Command::Left, Command::Right, Command::Unknown]
+            .into_iter()
+            .find(|c| c.name() == s)
     }
 }
 
-/// A usable frame: what the stages read.
-#[derive(Debug, Clone, PartialEq)]
+/// A usable frame: what the stages read. Serialized, it is the one-line JSON the supervisor
+/// sends to the stages ([`FrameInput::to_task_line`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FrameInput {
     /// Scene id.
     pub id: String,
     /// Image file (absolute, or as given when the scenes folder was relative).
     pub image: PathBuf,
     /// Ego state.
+    #[serde(flatten)]
     pub ego: EgoState,
     /// Navigation command.
     pub command: Command,
@@ -87,12 +85,16 @@ pub enum SceneLine {
     /// A frame (usable or `bad_input`).
     Frame(Frame),
     /// A line reported and skipped: no decision.
-    Skipped {
-        /// 1-based line number.
-        line: usize,
-        /// Why.
-        error: String,
-    },
+    Skipped(SkippedScene),
+}
+
+/// A skipped scenes line.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct SkippedScene {
+    /// 1-based line.
+    pub line: usize,
+    /// Why.
+    pub error: String,
 }
 
 /// Reads `<dir>/scenes.jsonl`. Only a missing or unreadable file is an error; bad lines are
@@ -117,16 +119,16 @@ pub fn parse_scenes(text: &str, dir: &Path) -> Vec<SceneLine> {
         let value: serde_json::Value = match serde_json::from_str(raw) {
             Ok(v) => v,
             Err(e) => {
-                out.push(SceneLine::Skipped { line, error: format!("invalid JSON: {e}") });
+                out.push(SceneLine::Skipped(SkippedScene { line, error: format!("invalid JSON: {e}") }));
                 continue;
             }
         };
         let Some(id) = value.get("id").and_then(|v| v.as_str()).filter(|s| !s.is_empty()) else {
-            out.push(SceneLine::Skipped { line, error: "no string `id`".into() });
+            out.push(SceneLine::Skipped(SkippedScene { line, error: "no string `id`".into() }));
             continue;
         };
         if !seen.insert(id.to_string()) {
-            out.push(SceneLine::Skipped { line, error: format!("repeated id `{id}`") });
+            out.push(SceneLine::Skipped(SkippedScene { line, error: format!("repeated id `{id}`") }));
             continue;
         }
         let input = frame_input(&value, id, dir);
@@ -161,40 +163,16 @@ fn frame_input(v: &serde_json::Value, id: &str, dir: &Path) -> Result<FrameInput
     Ok(FrameInput { id: id.to_string(), image: dir.join(image), ego, command })
 }
 
-#[derive(Serialize, Deserialize)]
-struct TaskLine {
-    id: String,
-    image: PathBuf,
-    speed_mps: f64,
-    accel_mps2: f64,
-    yaw_rate_rps: f64,
-    command: Command,
-}
-
 impl FrameInput {
     /// The frame as the one-line JSON the supervisor sends to the stages
     /// ([`dualpath_tensorbus::FrameTask::line`]): validated values, resolved image path.
     pub fn to_task_line(&self) -> String {
-        serde_json::to_string(&TaskLine {
-            id: self.id.clone(),
-            image: self.image.clone(),
-            speed_mps: self.ego.speed_mps,
-            accel_mps2: self.ego.accel_mps2,
-            yaw_rate_rps: self.ego.yaw_rate_rps,
-            command: self.command,
-        })
-        .expect("task line serializes")
+        serde_json::to_string(self).expect("task line serializes")
     }
 
     /// Reads [`FrameInput::to_task_line`]'s output.
     pub fn from_task_line(line: &str) -> Result<FrameInput, String> {
-        let t: TaskLine = serde_json::from_str(line).map_err(|e| format!("bad frame line: {e}"))?;
-        Ok(FrameInput {
-            id: t.id,
-            image: t.image,
-            ego: EgoState { speed_mps: t.speed_mps, accel_mps2: t.accel_mps2, yaw_rate_rps: t.yaw_rate_rps },
-            command: t.command,
-        })
+        serde_json::from_str(line).map_err(|e| format!("bad frame line: {e}"))
     }
 }
 
@@ -224,7 +202,7 @@ not json
         let skipped: Vec<_> = lines
             .iter()
             .filter_map(|l| match l {
-                SceneLine::Skipped { line, error } => Some((*line, error.as_str())),
+                SceneLine::Skipped(s) => Some((s.line, s.error.as_str())),
                 _ => None,
             })
             .collect();

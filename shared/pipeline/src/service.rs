@@ -25,14 +25,10 @@ use dualpath_qwen3vl::{Preprocessed, VisionOutput};
 use dualpath_scot::DecodePath;
 use dualpath_tensorbus::{
     monotonic_ns, wait_any, Bus, ControlKind, ControlMessage, DType, DecoderAnswer, FrameTask, Heartbeater,
-    InstanceId, MessagePublisher, MessageSubscriber, PComplex, RecvError, ReportStatus, StageId, StageReport,
-    StageState, TensorHeader, TensorPublisher, TensorSample, TensorSpec, TensorSubscriber, Topic, Wiring,
+    InstanceId, Listener, MessagePublisher, MessageSubscriber, PComplex, ReportStatus, StageId, StageReport,
+    StageState, TensorHeader, TensorPublisher, TensorSample, TensorSampleMut, TensorSpec, TensorSubscriber,
+    Topic, Wiring,
 };
-
-/// An iceoryx2 event listener of this transport.
-type Listener = dualpath_tensorbus::iceoryx2::port::listener::Listener<
-    dualpath_tensorbus::iceoryx2::prelude::ipc::Service,
->;
 
 use crate::config::PipelineConfig;
 use crate::fault::{work_under, FaultKind, FaultPlan, FaultSpec};
@@ -42,7 +38,7 @@ use crate::stage::arbiter::ArbiterStage;
 use crate::stage::decoder::{DecodeResult, Decoder};
 use crate::stage::encoder::Encoder;
 use crate::stage::preprocess::Preprocessor;
-use crate::stage::{copy_tensor_into, tensor_from_slice, DecodeInput, Features, Pixels, Stage};
+use crate::stage::{copy_tensor_into, DecodeInput, Features, Pixels, Stage};
 use crate::PipelineError;
 
 /// A stage process's arguments: `--config FILE --instance ID [--fault SPEC]...` (parsed by the
@@ -80,13 +76,12 @@ impl Runtime {
         let heartbeat = Heartbeater::new(&bus)?;
         let control = MessageSubscriber::new(&bus, Topic::Control)?;
         let reports = MessagePublisher::new(&bus, Topic::Report(stage))?;
-        let specs = crate::run::merged_faults(config, &args.faults);
         let rt = Runtime {
             stage,
             heartbeat,
             control,
             reports,
-            faults: FaultPlan::for_stage(stage, &specs),
+            faults: FaultPlan::new(&crate::run::merged_faults(config, &args.faults)),
             interval: Duration::from_millis(config.supervisor.heartbeat_interval_ms),
             last_beat: Instant::now(),
             cancelled: BTreeSet::new(),
@@ -116,24 +111,14 @@ impl Runtime {
     /// Reads control messages; returns the frames cancelled by this call.
     fn poll_control(&mut self) -> Vec<u64> {
         let mut newly = Vec::new();
-        let _ = self.control.drain_events();
-        loop {
-            match self.control.try_receive() {
-                Ok(Some(m)) if m.is_for(self.stage) => match m.kind() {
-                    Some(ControlKind::Shutdown) => self.stopping = true,
-                    Some(ControlKind::CancelFrame) => {
-                        self.cancelled.insert(m.frame_id);
-                        newly.push(m.frame_id);
-                    }
-                    _ => {}
-                },
-                Ok(Some(_)) => {}
-                Ok(None) => break,
-                Err(RecvError::Rejected(_)) => {}
-                Err(RecvError::Bus(e)) => {
-                    tracing::warn!(error = %e, "control receive failed");
-                    break;
+        while let Some(m) = self.control.take() {
+            match m.kind().filter(|_| m.is_for(self.stage)) {
+                Some(ControlKind::Shutdown) => self.stopping = true,
+                Some(ControlKind::CancelFrame) => {
+                    self.cancelled.insert(m.frame_id);
+                    newly.push(m.frame_id);
                 }
+                _ => {}
             }
         }
         // Keep the set small: frames are cancelled in rough order.
@@ -155,7 +140,7 @@ impl Runtime {
 
     /// Takes the fault for `frame_id`; `crash` and `hang` act here and never return.
     fn fault(&mut self, frame_id: u64) -> Option<FaultSpec> {
-        let f = self.faults.take(frame_id)?;
+        let f = self.faults.take(self.stage, frame_id)?;
         match f.kind {
             FaultKind::Crash => {
                 tracing::error!(frame_id, "fault injection: crash (abort)");
@@ -208,20 +193,14 @@ pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> 
     let config = PipelineConfig::from_file(&args.config)?;
     let _span = tracing::info_span!("stage", stage = %stage, pid = std::process::id()).entered();
     match stage {
-        StageId::Preprocess => launch::<_, OneToTensor<MessageSubscriber<FrameTask>>>(
-            Preprocessor::load(&config)?,
-            &config,
-            args,
-        ),
-        StageId::Encoder => {
-            launch::<_, OneToTensor<TensorSubscriber>>(Encoder::load(&config)?, &config, args)
-        }
-        StageId::Arbiter => launch::<_, ScorePorts>(ArbiterStage::load(&config)?, &config, args),
+        StageId::Preprocess => launch::<_, Pipe<_, _>>(stage, Preprocessor::load(&config)?, &config, args),
+        StageId::Encoder => launch::<_, Pipe<_, _>>(stage, Encoder::load(&config)?, &config, args),
+        StageId::Arbiter => launch::<_, Pipe<_, _>>(stage, ArbiterStage::load(&config)?, &config, args),
         StageId::FastDecoder => {
-            launch::<_, DecoderPorts>(Decoder::load(&config, DecodePath::Fast)?, &config, args)
+            launch::<_, DecoderPorts>(stage, Decoder::load(&config, DecodePath::Fast)?, &config, args)
         }
         StageId::SlowDecoder => {
-            launch::<_, DecoderPorts>(Decoder::load(&config, DecodePath::Slow)?, &config, args)
+            launch::<_, DecoderPorts>(stage, Decoder::load(&config, DecodePath::Slow)?, &config, args)
         }
         StageId::Supervisor => Err(PipelineError::Config("the supervisor is not a stage".into())),
     }
@@ -229,13 +208,14 @@ pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> 
 
 /// Joins the bus with a loaded stage, opens its ports and serves.
 fn launch<S: Stage, P: StagePorts<S>>(
+    id: StageId,
     mut stage: S,
     config: &PipelineConfig,
     args: &StageArgs,
 ) -> Result<(), PipelineError> {
-    let mut rt = Runtime::new(stage.id(), config, args)?;
+    let mut rt = Runtime::new(id, config, args)?;
     // Declared after the runtime: dropped before its node.
-    let mut ports = P::open(&rt.bus, stage.id().wiring(), config)?;
+    let mut ports = P::open(&rt.bus, id.wiring(), config)?;
     serve(&mut rt, &mut stage, &mut ports)
 }
 
@@ -285,14 +265,18 @@ trait StagePorts<S: Stage>: Sized {
     fn next(&mut self, rt: &mut Runtime, now: u64) -> Option<Arrival<S::Input>>;
     /// A cancelled frame: drop what is held for it.
     fn forget(&mut self, _frame_id: u64) {}
-    /// Publishes a frame's result (`corrupt`: a fault asks for a broken message instead).
-    fn publish(
-        &mut self,
-        frame_id: u64,
-        start_ns: u64,
-        result: Result<S::Output, PipelineError>,
-        corrupt: bool,
-    ) -> Result<Published, PipelineError>;
+    /// Publishes a frame's result.
+    fn publish(&mut self, done: Done<S::Output>) -> Result<Published, PipelineError>;
+}
+
+/// A frame's result, to publish.
+struct Done<O> {
+    frame_id: u64,
+    /// When the stage took the frame up.
+    start_ns: u64,
+    result: Result<O, PipelineError>,
+    /// A `corrupt` fault asks for a broken message instead.
+    corrupt: bool,
 }
 
 /// The loop of every stage: sleep on the inputs' events, and for each frame whose input is
@@ -326,7 +310,7 @@ fn serve<S: Stage, P: StagePorts<S>>(
             if corrupt {
                 tracing::warn!(frame_id = fid, "fault injection: corrupt output message");
             }
-            let done = ports.publish(fid, a.start_ns, result, corrupt)?;
+            let done = ports.publish(Done { frame_id: fid, start_ns: a.start_ns, result, corrupt })?;
             let mut report =
                 StageReport::new(fid, rt.stage, done.status, a.start_ns, done.end_ns).with_text(&done.text);
             report.bytes_copied = a.copied + done.copied;
@@ -345,7 +329,7 @@ fn serve<S: Stage, P: StagePorts<S>>(
 }
 
 /// Sends a tensor message whose header claims more bytes than its payload holds (`corrupt`).
-fn send_corrupt(publisher: &TensorPublisher, frame_id: u64, stage: StageId) -> Result<(), PipelineError> {
+fn send_corrupt(publisher: &TensorPublisher, frame_id: u64) -> Result<(), PipelineError> {
     let mut s = publisher.loan_raw(256)?;
     *s.header_mut() = TensorHeader {
         magic: dualpath_tensorbus::TENSOR_MAGIC,
@@ -353,13 +337,108 @@ fn send_corrupt(publisher: &TensorPublisher, frame_id: u64, stage: StageId) -> R
         header_size: dualpath_tensorbus::HEADER_SIZE,
         frame_id,
         producer_id: publisher.producer_id(),
-        stage: stage.code(),
+        stage: publisher.stage().code(),
         tensor_count: 1,
         payload_len: 1 << 20,
         ..TensorHeader::default()
     };
     s.send()?;
     Ok(())
+}
+
+/// A subscriber a stage reads frames from.
+trait Inbox: Sized {
+    /// What one message on it is.
+    type Item;
+    /// Opens the subscriber of `topic`.
+    fn open(bus: &Bus, topic: Topic) -> Result<Self, PipelineError>;
+    /// Its event listener.
+    fn events(&self) -> &Listener;
+    /// The next valid item (pending events drained first).
+    fn take(&self) -> Option<Self::Item>;
+    /// The item's frame id and publish-to-receive time.
+    fn stamp(item: &Self::Item) -> (u64, u64);
+}
+
+/// Implements [`Inbox`] for a subscriber type of the bus: `stamp` reads the item's frame id
+/// and hop.
+macro_rules! inbox {
+    ($port:ty, $item:ty, |$i:ident| $stamp:expr) => {
+        impl Inbox for $port {
+            type Item = $item;
+            fn open(bus: &Bus, topic: Topic) -> Result<Self, PipelineError> {
+                Ok(<$port>::new(bus, topic)?)
+            }
+            fn events(&self) -> &Listener {
+                self.listener()
+            }
+            fn take(&self) -> Option<$item> {
+                let _ = self.drain_events();
+                self.next_valid()
+            }
+            fn stamp($i: &$item) -> (u64, u64) {
+                $stamp
+            }
+        }
+    };
+}
+
+inbox!(MessageSubscriber<FrameTask>, FrameTask, |t| (t.frame_id, monotonic_ns().saturating_sub(t.issued_ns)));
+inbox!(MessageSubscriber<ControlMessage>, ControlMessage, |m| (m.frame_id, 0));
+inbox!(TensorSubscriber, TensorSample, |s| (s.frame_id(), s.hop_ns()));
+
+/// A stage input read from the message that brings a frame.
+trait Decode: Sized {
+    /// The subscriber it arrives on.
+    type Inbox: Inbox;
+    /// The input and the bytes copied out of shared memory to read it.
+    fn decode(item: &<Self::Inbox as Inbox>::Item) -> Result<(Self, u64), PipelineError>;
+}
+
+/// `item` as the arrival of a frame taken up at `start_ns`.
+fn arrival<I: Decode>(item: &<I::Inbox as Inbox>::Item, start_ns: u64) -> Arrival<I> {
+    let (frame_id, hop_ns) = I::Inbox::stamp(item);
+    let (input, copied) = match I::decode(item) {
+        Ok((input, bytes)) => (Ok(input), bytes),
+        Err(e) => (Err(e), 0),
+    };
+    Arrival { frame_id, start_ns, hop_ns, copied, input }
+}
+
+impl Decode for FrameInput {
+    type Inbox = MessageSubscriber<FrameTask>;
+
+    fn decode(task: &FrameTask) -> Result<(FrameInput, u64), PipelineError> {
+        let frame = task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line);
+        Ok((frame.map_err(PipelineError::Input)?, 0))
+    }
+}
+
+impl Decode for Pixels {
+    type Inbox = TensorSubscriber;
+
+    fn decode(sample: &TensorSample) -> Result<(Pixels, u64), PipelineError> {
+        let (values, bytes) = matrix_of(sample, 0, "pixel_values")?;
+        Ok((Pixels { values, grid: grid_of(sample, 1)? }, bytes))
+    }
+}
+
+impl Decode for Features {
+    type Inbox = TensorSubscriber;
+
+    /// The four maps and the grid, copied into candle tensors.
+    fn decode(sample: &TensorSample) -> Result<(Features, u64), PipelineError> {
+        let mut maps = Vec::with_capacity(4);
+        let mut copied = 0;
+        for i in 0..4 {
+            let (t, bytes) = matrix_of(sample, i, &format!("feature map {i}"))?;
+            maps.push(t);
+            copied += bytes;
+        }
+        let grid = grid_of(sample, 4)?;
+        let embeds = maps.remove(0);
+        Ok((Features { vision: VisionOutput { embeds, deepstack: maps }, grid }, copied))
+    }
 }
 
 /// The grid `(t, h, w)` stored as tensor `index` of a sample.
@@ -379,219 +458,162 @@ fn matrix_of(sample: &TensorSample, index: usize, what: &str) -> Result<(Tensor,
         return Err(PipelineError::Stage(format!("{what} has shape {shape:?}")));
     }
     let data = v.as_slice::<f32>()?;
-    Ok((tensor_from_slice(data, shape[0], shape[1], &Device::Cpu)?, std::mem::size_of_val(data) as u64))
-}
-
-/// The four maps and the grid of a features sample, copied into candle tensors, and the bytes.
-fn features_of(sample: &TensorSample) -> Result<(Features, u64), PipelineError> {
-    let mut maps = Vec::with_capacity(4);
-    let mut copied = 0;
-    for i in 0..4 {
-        let (t, bytes) = matrix_of(sample, i, &format!("feature map {i}"))?;
-        maps.push(t);
-        copied += bytes;
+    if data.len() != shape[0] * shape[1] {
+        return Err(PipelineError::Stage(format!(
+            "{} values for a [{}, {}] tensor",
+            data.len(),
+            shape[0],
+            shape[1]
+        )));
     }
-    let grid = grid_of(sample, 4)?;
-    let embeds = maps.remove(0);
-    Ok((Features { vision: VisionOutput { embeds, deepstack: maps }, grid }, copied))
+    // One copy into the framework's storage, which candle needs.
+    let t = Tensor::from_slice(data, (shape[0], shape[1]), &Device::Cpu)?;
+    Ok((t, std::mem::size_of_val(data) as u64))
 }
 
-/// A stage with one message or tensor input and a tensor output: preprocess (frame task ->
-/// pixels) and encoder (pixels -> features).
-struct OneToTensor<In> {
-    input: In,
-    output: TensorPublisher,
-    stage: StageId,
-}
-
-/// How a single-input stage reads its input and writes its output tensors.
-trait TensorStage: Stage + Sized {
-    /// The input port.
-    type Port;
-    /// Initial sample size of the output topic.
-    const OUTPUT_BYTES: usize;
-    /// Opens the input port.
-    fn open_input(bus: &Bus, topic: Topic) -> Result<Self::Port, PipelineError>;
-    /// The port's listener.
-    fn listener(port: &Self::Port) -> &Listener;
-    /// The next valid input item, taken up at `now`.
-    fn receive(port: &Self::Port, now: u64) -> Option<Arrival<Self::Input>>;
-    /// Loans and fills the output sample; returns the bytes copied into it.
-    fn write(
-        out: &TensorPublisher,
+/// A stage output and the publisher of the stage's output topic.
+trait Encode {
+    /// The publisher.
+    type Outbox;
+    /// Opens the publisher of `topic`.
+    fn open(bus: &Bus, topic: Topic) -> Result<Self::Outbox, PipelineError>;
+    /// Publishes the output of `frame_id`, whose work started at `start_ns` (`corrupt`: a
+    /// broken message instead); returns the bytes copied into shared memory.
+    fn encode(
+        &self,
+        out: &Self::Outbox,
         frame_id: u64,
         start_ns: u64,
-        output: &Self::Output,
+        corrupt: bool,
     ) -> Result<u64, PipelineError>;
 }
 
-impl<S: TensorStage> StagePorts<S> for OneToTensor<S::Port> {
-    fn open(bus: &Bus, w: &Wiring, _: &PipelineConfig) -> Result<Self, PipelineError> {
-        Ok(OneToTensor {
-            input: S::open_input(bus, w.inputs[0])?,
-            output: TensorPublisher::new(bus, w.outputs[0], S::OUTPUT_BYTES)?,
-            stage: w.stage,
-        })
+/// A stage output written as one tensor sample.
+trait TensorOutput {
+    /// First guess of the sample's size.
+    const BYTES: usize;
+    /// The sample's tensors.
+    fn specs(&self) -> Result<Vec<TensorSpec>, PipelineError>;
+    /// Fills the loaned sample; returns the bytes copied into it.
+    fn write(&self, sample: &mut TensorSampleMut) -> Result<u64, PipelineError>;
+}
+
+impl<T: TensorOutput> Encode for T {
+    type Outbox = TensorPublisher;
+
+    fn open(bus: &Bus, topic: Topic) -> Result<TensorPublisher, PipelineError> {
+        Ok(TensorPublisher::new(bus, topic, T::BYTES)?)
     }
 
-    fn listeners(&self) -> Vec<&Listener> {
-        vec![S::listener(&self.input)]
-    }
-
-    fn next(&mut self, _: &mut Runtime, now: u64) -> Option<Arrival<S::Input>> {
-        S::receive(&self.input, now)
-    }
-
-    fn publish(
-        &mut self,
+    fn encode(
+        &self,
+        out: &TensorPublisher,
         fid: u64,
         start: u64,
-        result: Result<S::Output, PipelineError>,
         corrupt: bool,
-    ) -> Result<Published, PipelineError> {
-        match result {
-            Err(e) => Ok(Published::failed(&e)),
-            Ok(_) if corrupt => {
-                send_corrupt(&self.output, fid, self.stage)?;
-                Ok(Published::ok(0))
-            }
-            Ok(out) => Ok(Published::ok(S::write(&self.output, fid, start, &out)?)),
+    ) -> Result<u64, PipelineError> {
+        if corrupt {
+            send_corrupt(out, fid)?;
+            return Ok(0);
         }
-    }
-}
-
-impl TensorStage for Preprocessor {
-    type Port = MessageSubscriber<FrameTask>;
-    const OUTPUT_BYTES: usize = 4 << 20;
-
-    fn open_input(bus: &Bus, topic: Topic) -> Result<Self::Port, PipelineError> {
-        Ok(MessageSubscriber::new(bus, topic)?)
-    }
-
-    fn listener(port: &Self::Port) -> &Listener {
-        port.listener()
-    }
-
-    fn receive(port: &Self::Port, now: u64) -> Option<Arrival<FrameInput>> {
-        let _ = port.drain_events();
-        let task = port.next_valid()?;
-        let input = task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line);
-        Some(Arrival {
-            frame_id: task.frame_id,
-            start_ns: now,
-            hop_ns: monotonic_ns().saturating_sub(task.issued_ns),
-            copied: 0,
-            input: input.map_err(PipelineError::Input),
-        })
-    }
-
-    fn write(out: &TensorPublisher, fid: u64, start: u64, px: &Preprocessed) -> Result<u64, PipelineError> {
-        let specs = [
-            TensorSpec::new("pixel_values", DType::F32, &[px.num_patches(), px.patch_dim]),
-            TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]),
-        ];
-        let mut s = out.loan(fid, &specs)?;
+        let mut s = out.loan(fid, &self.specs()?)?;
         s.set_start_ns(start);
-        // The processor writes its own buffer; one copy into shared memory.
-        s.tensor_mut::<f32>(0)?.copy_from_slice(&px.pixel_values);
-        let g = px.grid_thw;
-        s.tensor_mut::<i64>(1)?.copy_from_slice(&[g[0] as i64, g[1] as i64, g[2] as i64]);
-        s.send()?;
-        Ok(std::mem::size_of_val(px.pixel_values.as_slice()) as u64)
-    }
-}
-
-impl TensorStage for Encoder {
-    type Port = TensorSubscriber;
-    const OUTPUT_BYTES: usize = 1 << 20;
-
-    fn open_input(bus: &Bus, topic: Topic) -> Result<Self::Port, PipelineError> {
-        Ok(TensorSubscriber::new(bus, topic)?)
-    }
-
-    fn listener(port: &Self::Port) -> &Listener {
-        port.listener()
-    }
-
-    fn receive(port: &Self::Port, now: u64) -> Option<Arrival<Pixels>> {
-        let _ = port.drain_events();
-        // The sample is released as soon as its values are copied out.
-        let sample = port.next_valid()?;
-        let read = matrix_of(&sample, 0, "pixel_values")
-            .and_then(|(values, bytes)| Ok((Pixels { values, grid: grid_of(&sample, 1)? }, bytes)));
-        let (input, copied) = match read {
-            Ok((px, bytes)) => (Ok(px), bytes),
-            Err(e) => (Err(e), 0),
-        };
-        Some(Arrival { frame_id: sample.frame_id(), start_ns: now, hop_ns: sample.hop_ns(), copied, input })
-    }
-
-    fn write(out: &TensorPublisher, fid: u64, start: u64, f: &Features) -> Result<u64, PipelineError> {
-        let (n, d) = f.vision.embeds.dims2()?;
-        let mut specs: Vec<TensorSpec> = dualpath_qwen3vl::FEATURE_MAP_NAMES
-            .iter()
-            .map(|name| TensorSpec::new(name, DType::F32, &[n, d]))
-            .collect();
-        specs.push(TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]));
-        let mut s = out.loan(fid, &specs)?;
-        s.set_start_ns(start);
-        let mut copied = 0;
-        for (i, t) in f.vision.feature_maps().into_iter().enumerate() {
-            // One copy out of candle's storage into the loaned sample.
-            copied += copy_tensor_into(t, s.tensor_mut::<f32>(i)?)? as u64;
-        }
-        let g = f.grid;
-        s.tensor_mut::<i64>(4)?.copy_from_slice(&[g[0] as i64, g[1] as i64, g[2] as i64]);
+        let copied = self.write(&mut s)?;
         s.send()?;
         Ok(copied)
     }
 }
 
-/// The arbiter's ports: features in, P_complex out.
-struct ScorePorts {
-    features: TensorSubscriber,
-    scores: MessagePublisher<PComplex>,
+/// The grid `(t, h, w)` as the `image_grid_thw` tensor holds it.
+fn grid_tensor(g: [usize; 3]) -> [i64; 3] {
+    [g[0] as i64, g[1] as i64, g[2] as i64]
 }
 
-impl StagePorts<ArbiterStage> for ScorePorts {
-    fn open(bus: &Bus, w: &Wiring, _: &PipelineConfig) -> Result<Self, PipelineError> {
-        Ok(ScorePorts {
-            features: TensorSubscriber::new(bus, w.inputs[0])?,
-            scores: MessagePublisher::new(bus, w.outputs[0])?,
-        })
+impl TensorOutput for Preprocessed {
+    const BYTES: usize = 4 << 20;
+
+    fn specs(&self) -> Result<Vec<TensorSpec>, PipelineError> {
+        Ok(vec![
+            TensorSpec::new("pixel_values", DType::F32, &[self.num_patches(), self.patch_dim]),
+            TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]),
+        ])
     }
 
-    fn listeners(&self) -> Vec<&Listener> {
-        vec![self.features.listener()]
+    fn write(&self, s: &mut TensorSampleMut) -> Result<u64, PipelineError> {
+        // The processor writes its own buffer; one copy into shared memory.
+        s.tensor_mut::<f32>(0)?.copy_from_slice(&self.pixel_values);
+        s.tensor_mut::<i64>(1)?.copy_from_slice(&grid_tensor(self.grid_thw));
+        Ok(std::mem::size_of_val(self.pixel_values.as_slice()) as u64)
+    }
+}
+
+impl TensorOutput for Features {
+    const BYTES: usize = 1 << 20;
+
+    fn specs(&self) -> Result<Vec<TensorSpec>, PipelineError> {
+        let (n, d) = self.vision.embeds.dims2()?;
+        let maps =
+            dualpath_qwen3vl::FEATURE_MAP_NAMES.iter().map(|name| TensorSpec::new(name, DType::F32, &[n, d]));
+        Ok(maps.chain([TensorSpec::new("image_grid_thw", DType::I64, &[1, 3])]).collect())
     }
 
-    fn next(&mut self, _: &mut Runtime, now: u64) -> Option<Arrival<Features>> {
-        let _ = self.features.drain_events();
-        let sample = self.features.next_valid()?;
-        let (input, copied) = match features_of(&sample) {
-            Ok((f, bytes)) => (Ok(f), bytes),
-            Err(e) => (Err(e), 0),
-        };
-        Some(Arrival { frame_id: sample.frame_id(), start_ns: now, hop_ns: sample.hop_ns(), copied, input })
+    fn write(&self, s: &mut TensorSampleMut) -> Result<u64, PipelineError> {
+        let mut copied = 0;
+        for (i, t) in self.vision.feature_maps().into_iter().enumerate() {
+            // One copy out of candle's storage into the loaned sample.
+            copied += copy_tensor_into(t, s.tensor_mut::<f32>(i)?)? as u64;
+        }
+        s.tensor_mut::<i64>(4)?.copy_from_slice(&grid_tensor(self.grid));
+        Ok(copied)
+    }
+}
+
+/// The arbiter's output: P_complex.
+impl Encode for f32 {
+    type Outbox = MessagePublisher<PComplex>;
+
+    fn open(bus: &Bus, topic: Topic) -> Result<Self::Outbox, PipelineError> {
+        Ok(MessagePublisher::new(bus, topic)?)
     }
 
-    fn publish(
-        &mut self,
-        fid: u64,
-        start: u64,
-        result: Result<f32, PipelineError>,
-        corrupt: bool,
-    ) -> Result<Published, PipelineError> {
-        let p = match result {
-            Ok(p) => p,
-            Err(e) => return Ok(Published::failed(&e)),
-        };
-        let mut msg = PComplex::new(fid, p, start, monotonic_ns());
+    fn encode(&self, out: &Self::Outbox, fid: u64, start: u64, corrupt: bool) -> Result<u64, PipelineError> {
+        let mut msg = PComplex::new(fid, *self, start, monotonic_ns());
         if corrupt {
             msg.version = 99;
         }
-        self.scores.send(msg)?;
-        Ok(Published::ok(0))
+        out.send(msg)?;
+        Ok(0)
+    }
+}
+
+/// The ports of a stage with one input and one output: preprocess (frame task -> pixels),
+/// encoder (pixels -> features) and arbiter (features -> P_complex).
+struct Pipe<I: Decode, O: Encode> {
+    input: I::Inbox,
+    output: O::Outbox,
+}
+
+impl<I: Decode, O: Encode, S: Stage<Input = I, Output = O>> StagePorts<S> for Pipe<I, O> {
+    fn open(bus: &Bus, w: &Wiring, _: &PipelineConfig) -> Result<Self, PipelineError> {
+        Ok(Pipe { input: Inbox::open(bus, w.inputs[0])?, output: O::open(bus, w.outputs[0])? })
+    }
+
+    fn listeners(&self) -> Vec<&Listener> {
+        vec![self.input.events()]
+    }
+
+    fn next(&mut self, _: &mut Runtime, now: u64) -> Option<Arrival<I>> {
+        // The sample is released as soon as its values are copied out.
+        Some(arrival(&self.input.take()?, now))
+    }
+
+    fn publish(&mut self, done: Done<O>) -> Result<Published, PipelineError> {
+        match done.result {
+            Ok(out) => {
+                Ok(Published::ok(out.encode(&self.output, done.frame_id, done.start_ns, done.corrupt)?))
+            }
+            Err(e) => Ok(Published::failed(&e)),
+        }
     }
 }
 
@@ -600,7 +622,7 @@ impl StagePorts<ArbiterStage> for ScorePorts {
 struct Pending {
     input: Option<FrameInput>,
     features: Option<Arrival<Features>>,
-    route: Option<DecodePath>,
+    routed: bool,
 }
 
 /// Frames a decoder keeps waiting for their missing parts, at most.
@@ -621,15 +643,13 @@ struct DecoderPorts {
 impl DecoderPorts {
     /// Reads what arrived on the three inputs into `pending`.
     fn gather(&mut self, rt: &mut Runtime) {
-        let _ = self.frames.drain_events();
-        while let Some(task) = self.frames.next_valid() {
-            match task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line) {
-                Ok(input) => self.pending.entry(task.frame_id).or_default().input = Some(input),
+        while let Some(task) = self.frames.take() {
+            match FrameInput::decode(&task) {
+                Ok((input, _)) => self.pending.entry(task.frame_id).or_default().input = Some(input),
                 Err(e) => tracing::warn!(frame_id = task.frame_id, error = %e, "unusable frame task"),
             }
         }
-        let _ = self.routes.drain_events();
-        while let Some(m) = self.routes.next_valid() {
+        while let Some(m) = self.routes.take() {
             let Some(route) = m.route() else { continue };
             if !self.needs_route {
                 // Speculative: every frame is answered, whatever its route (the fast answer is
@@ -637,26 +657,21 @@ impl DecoderPorts {
                 continue;
             }
             if route == self.path {
-                self.pending.entry(m.frame_id).or_default().route = Some(route);
+                self.pending.entry(m.frame_id).or_default().routed = true;
             } else {
                 // Not ours: nothing to do for this frame.
                 self.pending.remove(&m.frame_id);
                 rt.cancelled.insert(m.frame_id);
             }
         }
-        let _ = self.features.drain_events();
-        while let Some(sample) = self.features.next_valid() {
+        while let Some(sample) = self.features.take() {
             let fid = sample.frame_id();
             if rt.cancelled.contains(&fid) {
                 continue;
             }
-            match features_of(&sample) {
-                Ok((f, copied)) => {
-                    let start_ns = sample.received_ns();
-                    let a =
-                        Arrival { frame_id: fid, start_ns, hop_ns: sample.hop_ns(), copied, input: Ok(f) };
-                    self.pending.entry(fid).or_default().features = Some(a);
-                }
+            let a = arrival::<Features>(&sample, sample.received_ns());
+            match &a.input {
+                Ok(_) => self.pending.entry(fid).or_default().features = Some(a),
                 Err(e) => {
                     let now = monotonic_ns();
                     rt.report(
@@ -679,9 +694,9 @@ impl StagePorts<Decoder> for DecoderPorts {
         };
         let path = if w.stage == StageId::FastDecoder { DecodePath::Fast } else { DecodePath::Slow };
         Ok(DecoderPorts {
-            features: TensorSubscriber::new(bus, *features)?,
-            frames: MessageSubscriber::new(bus, *frames)?,
-            routes: MessageSubscriber::new(bus, *routes)?,
+            features: Inbox::open(bus, *features)?,
+            frames: Inbox::open(bus, *frames)?,
+            routes: Inbox::open(bus, *routes)?,
             answers: MessagePublisher::new(bus, w.outputs[0])?,
             path,
             // The fast decoder runs on every frame when speculative; otherwise it waits for
@@ -700,7 +715,7 @@ impl StagePorts<Decoder> for DecoderPorts {
         let fid = *self.pending.iter().find_map(|(fid, p)| {
             let ready = p.input.is_some()
                 && p.features.is_some()
-                && (!self.needs_route || p.route.is_some())
+                && (!self.needs_route || p.routed)
                 && !rt.cancelled.contains(fid);
             ready.then_some(fid)
         })?;
@@ -720,21 +735,15 @@ impl StagePorts<Decoder> for DecoderPorts {
         self.pending.remove(&fid);
     }
 
-    fn publish(
-        &mut self,
-        fid: u64,
-        start: u64,
-        result: Result<DecodeResult, PipelineError>,
-        corrupt: bool,
-    ) -> Result<Published, PipelineError> {
-        let end_ns = monotonic_ns();
-        let (status, text, tokens) = match result {
+    fn publish(&mut self, done: Done<DecodeResult>) -> Result<Published, PipelineError> {
+        let (fid, start, end_ns) = (done.frame_id, done.start_ns, monotonic_ns());
+        let (status, text, tokens) = match done.result {
             Ok(r) if r.cancelled => (ReportStatus::Cancelled, String::new(), r.tokens),
             Ok(r) => (ReportStatus::Ok, r.text, r.tokens),
             Err(e) => (ReportStatus::Failed, e.to_string(), 0),
         };
         let mut msg = DecoderAnswer::new(fid, self.path, status, &text, tokens as u32, start, end_ns);
-        if corrupt {
+        if done.corrupt {
             msg.version = 99;
         }
         self.answers.send(msg)?;

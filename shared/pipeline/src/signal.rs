@@ -32,7 +32,7 @@ pub fn install_stop_handlers() -> Result<(), crate::PipelineError> {
     Ok(())
 }
 
-/// Whether SIGTERM or SIGINT arrived (or [`request_stop`] was called).
+/// Whether SIGTERM or SIGINT arrived.
 pub fn stop_requested() -> bool {
     STOP.load(Ordering::SeqCst)
 }
@@ -40,9 +40,4 @@ pub fn stop_requested() -> bool {
 /// The signal that asked to stop (0 if none).
 pub fn stop_signal() -> i32 {
     SIGNAL.load(Ordering::SeqCst)
-}
-
-/// Asks this process to stop, as a signal would.
-pub fn request_stop() {
-    STOP.store(true, Ordering::SeqCst);
 }

@@ -341,26 +341,18 @@ mod tests {
 
     #[test]
     fn field_offsets_match_docs_transport_md() {
-        use core::mem::offset_of;
-        assert_eq!(offset_of!(TensorHeader, magic), 0);
-        assert_eq!(offset_of!(TensorHeader, version), 4);
-        assert_eq!(offset_of!(TensorHeader, header_size), 6);
-        assert_eq!(offset_of!(TensorHeader, frame_id), 8);
-        assert_eq!(offset_of!(TensorHeader, producer_id), 16);
-        assert_eq!(offset_of!(TensorHeader, sequence), 24);
-        assert_eq!(offset_of!(TensorHeader, stage), 32);
-        assert_eq!(offset_of!(TensorHeader, tensor_count), 36);
-        assert_eq!(offset_of!(TensorHeader, payload_len), 40);
-        assert_eq!(offset_of!(TensorHeader, start_ns), 48);
-        assert_eq!(offset_of!(TensorHeader, end_ns), 56);
-        assert_eq!(offset_of!(TensorHeader, reserved), 64);
-        assert_eq!(offset_of!(TensorHeader, tensors), 72);
+        // Asserts each `field = offset` of struct `$t`.
+        macro_rules! offsets {
+            ($t:ty: $($field:ident = $at:expr),+) => {
+                $(assert_eq!(core::mem::offset_of!($t, $field), $at, stringify!($field));)+
+            };
+        }
+        offsets!(TensorHeader:
+            magic = 0, version = 4, header_size = 6, frame_id = 8, producer_id = 16, sequence = 24,
+            stage = 32, tensor_count = 36, payload_len = 40, start_ns = 48, end_ns = 56, reserved = 64,
+            tensors = 72);
         assert_eq!(HEADER_SIZE, 832);
-        assert_eq!(offset_of!(TensorDesc, dtype), 16);
-        assert_eq!(offset_of!(TensorDesc, rank), 20);
-        assert_eq!(offset_of!(TensorDesc, shape), 24);
-        assert_eq!(offset_of!(TensorDesc, offset), 72);
-        assert_eq!(offset_of!(TensorDesc, byte_len), 80);
+        offsets!(TensorDesc: dtype = 16, rank = 20, shape = 24, offset = 72, byte_len = 80);
     }
 
     #[test]

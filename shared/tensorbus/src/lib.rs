@@ -125,6 +125,9 @@ pub use tensor::{
 };
 pub use topic::{PayloadKind, Qos, StageId, Topic, Wiring, WIRING};
 
+/// The event listener of a topic, as subscribers hand it out (to wait on with [`wait_any`]).
+pub type Listener = iceoryx2::port::listener::Listener<iceoryx2::prelude::ipc::Service>;
+
 /// The iceoryx2 crate this transport is built on (for callers that build their own
 /// `WaitSet` around the listeners this crate hands out).
 pub use iceoryx2;

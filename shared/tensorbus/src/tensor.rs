@@ -85,6 +85,11 @@ impl TensorPublisher {
         &self.service_name
     }
 
+    /// The stage whose bus opened it (written into every header).
+    pub fn stage(&self) -> StageId {
+        self.stage
+    }
+
     /// This publisher's counters.
     pub fn stats(&self) -> &Arc<TransportStats> {
         &self.stats

@@ -36,6 +36,17 @@ fn child_instance(role: &str) -> Option<InstanceId> {
         .then(|| InstanceId::new(&std::env::var(INSTANCE_ENV).unwrap()).unwrap())
 }
 
+/// As the child for `role`: runs `child` and returns `None`. As the test: logging on, and a
+/// fresh instance named after `prefix`.
+fn test_instance(role: &str, child: fn(&InstanceId), prefix: &str) -> Option<InstanceId> {
+    if let Some(id) = child_instance(role) {
+        child(&id);
+        return None;
+    }
+    common::init_tracing();
+    Some(common::instance(prefix))
+}
+
 fn value(frame: u64, tensor: usize, i: usize) -> f32 {
     (frame as usize * 10_000_000 + tensor * 1_000_000 + i) as f32
 }
@@ -66,11 +77,7 @@ fn run_publisher_child(id: &InstanceId) {
 #[test]
 fn cross_process_round_trip_is_zero_copy() {
     const TEST: &str = "cross_process_round_trip_is_zero_copy";
-    if let Some(id) = child_instance("publisher") {
-        return run_publisher_child(&id);
-    }
-    common::init_tracing();
-    let id = common::instance("xproc");
+    let Some(id) = test_instance("publisher", run_publisher_child, "xproc") else { return };
     {
         let bus = Bus::open(&id, StageId::Arbiter, BusOptions::default()).unwrap();
         let features = TensorSubscriber::new(&bus, Topic::Features).unwrap();
@@ -122,11 +129,7 @@ fn run_heartbeat_child(id: &InstanceId) {
 #[test]
 fn killed_stage_is_detected_by_deadline_and_cleaned_up() {
     const TEST: &str = "killed_stage_is_detected_by_deadline_and_cleaned_up";
-    if let Some(id) = child_instance("heartbeat") {
-        return run_heartbeat_child(&id);
-    }
-    common::init_tracing();
-    let id = common::instance("xkill");
+    let Some(id) = test_instance("heartbeat", run_heartbeat_child, "xkill") else { return };
     {
         let options = BusOptions { heartbeat_deadline: HEARTBEAT_DEADLINE, ..BusOptions::default() };
         let bus = Bus::open(&id, StageId::Supervisor, options).unwrap();

@@ -5,7 +5,7 @@ use candle_core::{Device, Tensor};
 use dualpath_arbiter::{Arbiter, FeatureMaps};
 
 use crate::config::PipelineConfig;
-use crate::stage::{Features, Stage};
+use crate::stage::{Cancelled, Features, Stage};
 use crate::PipelineError;
 
 /// The arbiter stage.
@@ -28,36 +28,28 @@ impl ArbiterStage {
     pub fn feature_dim(&self) -> usize {
         self.net.config().feature_dim
     }
-
-    /// P_complex of one frame's maps (embeddings, then the DeepStack levels). Non-finite maps
-    /// or a non-finite score are errors: a NaN must never be routed.
-    pub fn score(&self, maps: &[Tensor]) -> Result<f32, PipelineError> {
-        for (i, m) in maps.iter().enumerate() {
-            let s = m.sum_all()?.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()?;
-            if !s.is_finite() {
-                return Err(PipelineError::Stage(format!("feature map {i} has non-finite values")));
-            }
-        }
-        let frame = FeatureMaps::new(maps.to_vec())
-            .map_err(|e| PipelineError::Model(format!("Arbiter input: {e}")))?;
-        let p = self.net.score(&frame).map_err(|e| PipelineError::Model(format!("Arbiter: {e}")))?;
-        if !(0.0..=1.0).contains(&p) {
-            return Err(PipelineError::Stage(format!("Arbiter returned P_complex {p}, outside [0, 1]")));
-        }
-        Ok(p)
-    }
 }
 
 impl Stage for ArbiterStage {
     type Input = Features;
     type Output = f32;
 
-    fn id(&self) -> dualpath_tensorbus::StageId {
-        dualpath_tensorbus::StageId::Arbiter
-    }
-
-    fn work(&mut self, f: Features, _: &mut dyn FnMut() -> bool) -> Result<f32, PipelineError> {
+    /// P_complex of one frame's maps (embeddings, then the DeepStack levels). Non-finite maps
+    /// or a non-finite score are errors: a NaN must never be routed.
+    fn work(&mut self, f: Features, _: Cancelled) -> Result<f32, PipelineError> {
         let maps: Vec<Tensor> = f.vision.feature_maps().into_iter().cloned().collect();
-        self.score(&maps)
+        for (i, m) in maps.iter().enumerate() {
+            let s = m.sum_all()?.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()?;
+            if !s.is_finite() {
+                return Err(PipelineError::Stage(format!("feature map {i} has non-finite values")));
+            }
+        }
+        let frame =
+            FeatureMaps::new(maps).map_err(|e| PipelineError::Model(format!("Arbiter input: {e}")))?;
+        let p = self.net.score(&frame).map_err(|e| PipelineError::Model(format!("Arbiter: {e}")))?;
+        if !(0.0..=1.0).contains(&p) {
+            return Err(PipelineError::Stage(format!("Arbiter returned P_complex {p}, outside [0, 1]")));
+        }
+        Ok(p)
     }
 }

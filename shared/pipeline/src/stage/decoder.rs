@@ -8,13 +8,12 @@ use candle_core::Device;
 use dualpath_qwen3vl::prompts::PromptTemplate;
 use dualpath_qwen3vl::text::sample;
 use dualpath_qwen3vl::tokenizer::Tokenizer;
-use dualpath_qwen3vl::{Checkpoint, GenerateOptions, TextModel, VisionOutput};
+use dualpath_qwen3vl::{Checkpoint, GenerateOptions, TextModel};
 use dualpath_scot::DecodePath;
 
 use crate::config::PipelineConfig;
 use crate::fault::GARBAGE_TEXT;
-use crate::scene::FrameInput;
-use crate::stage::{DecodeInput, Stage};
+use crate::stage::{Cancelled, DecodeInput, Stage};
 use crate::PipelineError;
 
 /// What one decode produced.
@@ -69,26 +68,21 @@ impl Decoder {
             image_tokens_per_merge: merge * merge,
         })
     }
+}
 
-    /// Fast or slow.
-    pub fn kind(&self) -> DecodePath {
-        self.kind
-    }
+impl Stage for Decoder {
+    type Input = DecodeInput;
+    type Output = DecodeResult;
 
-    /// Decodes the answer for `frame` over its vision output (grid `(t, h, w)` in patches).
-    /// `cancelled` is polled between tokens.
-    pub fn answer(
-        &mut self,
-        frame: &FrameInput,
-        vision: &VisionOutput,
-        grid: [usize; 3],
-        cancelled: &mut dyn FnMut() -> bool,
-    ) -> Result<DecodeResult, PipelineError> {
+    /// Decodes the answer for the frame over its feature maps; `cancelled` is polled between
+    /// tokens.
+    fn work(&mut self, i: DecodeInput, cancelled: Cancelled) -> Result<DecodeResult, PipelineError> {
+        let (frame, grid) = (&i.frame, i.features.grid);
         let image_tokens = grid.iter().product::<usize>() / self.image_tokens_per_merge;
         let prompt = self.template.render(&frame.ego, frame.command.name(), image_tokens);
         let ids = self.tokenizer.encode(&prompt)?;
         let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(self.opts.seed);
-        let mut logits = self.text.prefill_last(&ids, Some((vision, &[grid])))?;
+        let mut logits = self.text.prefill_last(&ids, Some((&i.features.vision, &[grid])))?;
         let mut tokens: Vec<u32> = Vec::new();
         let mut was_cancelled = false;
         while tokens.len() < self.opts.max_new_tokens {
@@ -116,23 +110,6 @@ impl Decoder {
             }
         }
         Ok(DecodeResult { text: text.trim().to_string(), tokens: tokens.len(), cancelled: was_cancelled })
-    }
-}
-
-impl Stage for Decoder {
-    type Input = DecodeInput;
-    type Output = DecodeResult;
-
-    fn id(&self) -> dualpath_tensorbus::StageId {
-        dualpath_tensorbus::StageId::decoder(self.kind)
-    }
-
-    fn work(
-        &mut self,
-        i: DecodeInput,
-        cancelled: &mut dyn FnMut() -> bool,
-    ) -> Result<DecodeResult, PipelineError> {
-        self.answer(&i.frame, &i.features.vision, i.features.grid, cancelled)
     }
 
     /// The junk replaces the answer; no time is spent decoding it.

@@ -1,11 +1,11 @@
 //! Stage 2: pixel patches -> the M = 4 feature maps (final visual embeddings + the three
 //! DeepStack levels), each `[N, d_model]`, by the planner's Qwen3-VL vision tower.
 
-use candle_core::{Device, Tensor};
-use dualpath_qwen3vl::{Checkpoint, VisionModel, VisionOutput};
+use candle_core::Device;
+use dualpath_qwen3vl::{Checkpoint, VisionModel};
 
 use crate::config::PipelineConfig;
-use crate::stage::{Features, Pixels, Stage};
+use crate::stage::{Cancelled, Features, Pixels, Stage};
 use crate::PipelineError;
 
 /// The encoder stage.
@@ -30,18 +30,6 @@ impl Encoder {
         self.vision.config().out_hidden_size
     }
 
-    /// Encodes `[N, patch_dim]` pixel patches of one image with grid `(t, h, w)`.
-    pub fn run(&self, pixels: &Tensor, grid: [usize; 3]) -> Result<VisionOutput, PipelineError> {
-        let out = self.vision.forward(pixels, &[grid])?;
-        if out.deepstack.len() != 3 {
-            return Err(PipelineError::Stage(format!(
-                "vision tower returned {} DeepStack levels, the pipeline carries 3",
-                out.deepstack.len()
-            )));
-        }
-        Ok(out)
-    }
-
     /// The device tensors live on.
     pub fn device(&self) -> &Device {
         &self.device
@@ -52,11 +40,15 @@ impl Stage for Encoder {
     type Input = Pixels;
     type Output = Features;
 
-    fn id(&self) -> dualpath_tensorbus::StageId {
-        dualpath_tensorbus::StageId::Encoder
-    }
-
-    fn work(&mut self, px: Pixels, _: &mut dyn FnMut() -> bool) -> Result<Features, PipelineError> {
-        Ok(Features { vision: self.run(&px.values, px.grid)?, grid: px.grid })
+    /// Encodes the `[N, patch_dim]` pixel patches of one image.
+    fn work(&mut self, px: Pixels, _: Cancelled) -> Result<Features, PipelineError> {
+        let vision = self.vision.forward(&px.values, &[px.grid])?;
+        if vision.deepstack.len() != 3 {
+            return Err(PipelineError::Stage(format!(
+                "vision tower returned {} DeepStack levels, the pipeline carries 3",
+                vision.deepstack.len()
+            )));
+        }
+        Ok(Features { vision, grid: px.grid })
     }
 }

@@ -12,12 +12,15 @@ pub mod decoder;
 pub mod encoder;
 pub mod preprocess;
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use dualpath_qwen3vl::VisionOutput;
-use dualpath_tensorbus::StageId;
 
 use crate::scene::FrameInput;
 use crate::PipelineError;
+
+/// Polled where a stage's work can stop early (between decode tokens): `true` means the frame
+/// was cancelled.
+pub type Cancelled<'a> = &'a mut dyn FnMut() -> bool;
 
 /// One stage's work on one frame: its input (joined from the stage's input topics in the
 /// pipeline), a computation with no I/O, and its output.
@@ -27,17 +30,10 @@ pub trait Stage {
     /// What it produces.
     type Output;
 
-    /// Which stage this is (its row of the topology table).
-    fn id(&self) -> StageId;
-
     /// Works on one frame. `cancelled` is polled where the work can stop early (between
     /// decode tokens). [`PipelineError::Input`] means the frame's input is unusable
     /// (`bad_input`), any other error that the stage failed on this frame.
-    fn work(
-        &mut self,
-        input: Self::Input,
-        cancelled: &mut dyn FnMut() -> bool,
-    ) -> Result<Self::Output, PipelineError>;
+    fn work(&mut self, input: Self::Input, cancelled: Cancelled) -> Result<Self::Output, PipelineError>;
 
     /// What a `garbage` fault puts in place of the output (decoders only).
     fn garbage(&self) -> Option<Self::Output> {
@@ -96,18 +92,4 @@ pub fn copy_tensor_into(t: &Tensor, dst: &mut [f32]) -> Result<usize, PipelineEr
         }
     }
     Ok(std::mem::size_of_val(dst))
-}
-
-/// A `[rows, cols]` tensor from values in shared memory (one copy into the framework's
-/// storage, which candle needs).
-pub fn tensor_from_slice(
-    v: &[f32],
-    rows: usize,
-    cols: usize,
-    device: &Device,
-) -> Result<Tensor, PipelineError> {
-    if v.len() != rows * cols {
-        return Err(PipelineError::Stage(format!("{} values for a [{rows}, {cols}] tensor", v.len())));
-    }
-    Ok(Tensor::from_slice(v, (rows, cols), device)?)
 }

@@ -6,7 +6,7 @@ use dualpath_qwen3vl::preprocess::{preprocess_file, ImageProcessorConfig, Prepro
 
 use crate::config::PipelineConfig;
 use crate::scene::FrameInput;
-use crate::stage::Stage;
+use crate::stage::{Cancelled, Stage};
 use crate::PipelineError;
 
 /// The preprocess stage.
@@ -32,31 +32,14 @@ impl Preprocessor {
         cfg.validate().map_err(|e| PipelineError::Config(format!("[preprocess]: {e}")))?;
         Ok(Preprocessor { cfg })
     }
-
-    /// The processor settings in use.
-    pub fn config(&self) -> &ImageProcessorConfig {
-        &self.cfg
-    }
-
-    /// Preprocesses the frame's image; `Err` is the `bad_input` reason.
-    pub fn run(&self, frame: &FrameInput) -> Result<Preprocessed, String> {
-        preprocess_file(&frame.image, &self.cfg).map_err(|e| e.to_string())
-    }
 }
 
 impl Stage for Preprocessor {
     type Input = FrameInput;
     type Output = Preprocessed;
 
-    fn id(&self) -> dualpath_tensorbus::StageId {
-        dualpath_tensorbus::StageId::Preprocess
-    }
-
-    fn work(
-        &mut self,
-        frame: FrameInput,
-        _: &mut dyn FnMut() -> bool,
-    ) -> Result<Preprocessed, PipelineError> {
-        self.run(&frame).map_err(PipelineError::Input)
+    /// Preprocesses the frame's image; an image that cannot be used is `bad_input`.
+    fn work(&mut self, frame: FrameInput, _: Cancelled) -> Result<Preprocessed, PipelineError> {
+        preprocess_file(&frame.image, &self.cfg).map_err(|e| PipelineError::Input(e.to_string()))
     }
 }

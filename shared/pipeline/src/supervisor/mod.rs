@@ -27,10 +27,9 @@ pub mod procs;
 use std::collections::{BTreeMap, VecDeque};
 use std::fs::File;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
-use dualpath_profile::Span;
 use dualpath_scot::DecodePath;
 use dualpath_tensorbus::{
     monotonic_ns, purge_instance, wait_any, Bus, ControlKind, ControlMessage, DecoderAnswer, FrameTask,
@@ -133,20 +132,17 @@ pub fn run(
     signal::install_stop_handlers()?;
     let scenes = read_scenes(&opts.scenes)?;
     let bin_dir = bin_dir(config)?;
-    for stage in StageId::WORKERS {
-        let bin = stage_binary(&bin_dir, stage);
-        if !bin.is_file() {
-            return Err(PipelineError::Input(format!(
-                "stage binary {} is missing: build the stages with `cargo build --release` (or set supervisor.bin_dir)",
-                bin.display()
-            )));
-        }
+    if let Some(bin) = StageId::WORKERS.map(|s| stage_binary(&bin_dir, s)).into_iter().find(|b| !b.is_file())
+    {
+        return Err(PipelineError::Input(format!(
+            "stage binary {} is missing: build the stages with `cargo build --release` (or set supervisor.bin_dir)",
+            bin.display()
+        )));
     }
     let replay = Replay::new("pipeline", "supervisor", config, opts, &scenes)?;
     let logs = config.supervisor.stage_logs.then(|| opts.out.join("logs"));
     if let Some(l) = &logs {
-        std::fs::create_dir_all(l)
-            .map_err(|error| PipelineError::Os { what: format!("cannot create {}", l.display()), error })?;
+        std::fs::create_dir_all(l).map_err(PipelineError::os("cannot create", l))?;
     }
     let instance = InstanceId::unique("run");
     let options = config.supervisor.bus_options();
@@ -180,12 +176,7 @@ pub fn run(
     Ok(RunSummary {
         instance: Some(instance.to_string()),
         restarts: table.rows().iter().map(|r| (r.stage.name().to_string(), r.total_restarts)).collect(),
-        stages_down: table
-            .rows()
-            .iter()
-            .filter(|r| r.health == Health::Down)
-            .map(|r| r.stage.name().to_string())
-            .collect(),
+        stages_down: table.down().iter().map(|s| s.name().to_string()).collect(),
         transport: Some(TransportSummary {
             bytes_copied_per_frame: copied
                 .iter()
@@ -237,15 +228,10 @@ impl Supervisor<'_, '_> {
         // the stages in order.
         std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
         if let Some(path) = self.log_path(stage, incarnation) {
-            let file = File::create(&path).map_err(|error| PipelineError::Os {
-                what: format!("cannot create {}", path.display()),
-                error,
-            })?;
+            let file = File::create(&path).map_err(PipelineError::os("cannot create", &path))?;
             cmd.stderr(file);
         }
-        let child = cmd
-            .spawn()
-            .map_err(|error| PipelineError::Os { what: format!("cannot start {}", bin.display()), error })?;
+        let child = cmd.spawn().map_err(PipelineError::os("cannot start", &bin))?;
         let pid = child.id();
         tracing::info!(stage = %stage, pid, incarnation, "stage started");
         self.replay.profiler.name_process(pid, &format!("{} #{incarnation}", stage.name()));
@@ -283,16 +269,11 @@ impl Supervisor<'_, '_> {
                     self.on_beat(hb.stage(), hb.state());
                 }
             }
-            for stage in StageId::WORKERS {
-                let inc = self.table.row(stage).incarnation.saturating_sub(1);
-                if let Some(child) = self.children.get_mut(&stage) {
-                    if let Ok(Some(status)) = child.try_wait() {
-                        let hint = self.log_hint(stage, inc);
-                        return Err(PipelineError::Stage(format!(
-                            "stage {stage} exited during startup ({status}){hint}"
-                        )));
-                    }
-                }
+            if let Some((stage, status)) = self.exited().first() {
+                let hint = self.log_hint(*stage, self.table.row(*stage).incarnation.saturating_sub(1));
+                return Err(PipelineError::Stage(format!(
+                    "stage {stage} exited during startup ({status}){hint}"
+                )));
             }
             if self.table.all_up() {
                 return Ok(());
@@ -347,6 +328,11 @@ impl Supervisor<'_, '_> {
         }
     }
 
+    /// The children that have exited (reaped), in pipeline order.
+    fn exited(&mut self) -> Vec<(StageId, ExitStatus)> {
+        self.children.iter_mut().filter_map(|(s, c)| Some((*s, c.try_wait().ok().flatten()?))).collect()
+    }
+
     fn kill(&mut self, stage: StageId) {
         if let Some(child) = self.children.get_mut(&stage) {
             let _ = child.kill();
@@ -357,12 +343,9 @@ impl Supervisor<'_, '_> {
     /// Reaps exited children, restarts those whose backoff has passed and kills those not
     /// ready in time.
     fn supervise(&mut self, ledger: &mut FrameLedger, ports: &mut Ports) -> Result<(), PipelineError> {
-        for stage in StageId::WORKERS {
-            let exited = self.children.get_mut(&stage).and_then(|c| c.try_wait().ok().flatten());
-            if let Some(status) = exited {
-                tracing::error!(stage = %stage, %status, "stage exited");
-                self.on_death(stage, &format!("exited ({status})"), ledger, ports);
-            }
+        for (stage, status) in self.exited() {
+            tracing::error!(stage = %stage, %status, "stage exited");
+            self.on_death(stage, &format!("exited ({status})"), ledger, ports);
         }
         for stage in self.table.due(Instant::now()) {
             // Reaped and cleaned: the new node can take the old one's place.
@@ -455,10 +438,9 @@ impl Supervisor<'_, '_> {
     fn drain(&mut self, ledger: &mut FrameLedger, ports: &mut Ports) {
         // Deadlines first: an answer arriving after its frame's deadline is late.
         Self::decide(ledger, ports);
-        let profiler = &mut self.replay.profiler;
         let _ = ports.p_complex.drain_events();
         while let Some(m) = ports.p_complex.next_valid() {
-            profiler.record_hop(
+            self.replay.profiler.record_hop(
                 &Topic::PComplex.hop_to(StageId::Supervisor),
                 monotonic_ns().saturating_sub(m.end_ns),
             );
@@ -472,7 +454,7 @@ impl Supervisor<'_, '_> {
             let _ = sub.drain_events();
             while let Some(a) = sub.next_valid() {
                 let hop = answer_topic(a.route().unwrap_or(path)).hop_to(StageId::Supervisor);
-                profiler.record_hop(&hop, monotonic_ns().saturating_sub(a.end_ns));
+                self.replay.profiler.record_hop(&hop, monotonic_ns().saturating_sub(a.end_ns));
                 let text = match a.status() {
                     Some(ReportStatus::Ok) => Ok(a.text.as_str().unwrap_or_default().to_string()),
                     Some(ReportStatus::Failed) => Err(a.text.as_str().unwrap_or_default().to_string()),
@@ -485,17 +467,9 @@ impl Supervisor<'_, '_> {
             let _ = sub.drain_events();
             while let Some(r) = sub.next_valid() {
                 let Some(stage) = r.stage() else { continue };
-                ledger.span(r.frame_id, stage, r.start_ns, r.end_ns);
-                profiler.record_span(Span {
-                    stage: stage.name().to_string(),
-                    frame_id: r.frame_id,
-                    frame: String::new(),
-                    start_ns: r.start_ns,
-                    end_ns: r.end_ns,
-                    pid: r.pid,
-                });
+                self.replay.span(ledger, stage, r.frame_id, "", r.start_ns..r.end_ns, r.pid);
                 if let Some(hop) = stage.input_hop().filter(|_| r.input_hop_ns > 0) {
-                    profiler.record_hop(&hop, r.input_hop_ns);
+                    self.replay.profiler.record_hop(&hop, r.input_hop_ns);
                 }
                 let c = self.copied.entry(stage).or_default();
                 c.bytes += r.bytes_copied;

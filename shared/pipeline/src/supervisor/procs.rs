@@ -168,37 +168,39 @@ impl ProcessTable {
         }
     }
 
+    /// The stages whose health is `which`.
+    fn stages(&self, which: impl Fn(Health) -> bool) -> Vec<StageId> {
+        self.rows.iter().filter(|r| which(r.health)).map(|r| r.stage).collect()
+    }
+
     /// Stages whose backoff has ended at `now` (to be spawned again).
     pub fn due(&self, now: Instant) -> Vec<StageId> {
-        self.rows
-            .iter()
-            .filter(|r| matches!(r.health, Health::Restarting { at } if now >= at))
-            .map(|r| r.stage)
-            .collect()
+        self.stages(|h| matches!(h, Health::Restarting { at } if now >= at))
     }
 
     /// Stages still starting `timeout` after they were spawned.
     pub fn overdue(&self, now: Instant, timeout: Duration) -> Vec<StageId> {
-        self.rows
-            .iter()
-            .filter(|r| matches!(r.health, Health::Starting { since } if now.duration_since(since) > timeout))
-            .map(|r| r.stage)
-            .collect()
+        self.stages(|h| matches!(h, Health::Starting { since } if now.duration_since(since) > timeout))
+    }
+
+    /// Stages that are not up.
+    pub fn not_up(&self) -> Vec<StageId> {
+        self.stages(|h| h != Health::Up)
+    }
+
+    /// Stages down (past the restart bound, or never started).
+    pub fn down(&self) -> Vec<StageId> {
+        self.stages(|h| h == Health::Down)
     }
 
     /// Whether every stage is up.
     pub fn all_up(&self) -> bool {
-        self.rows.iter().all(|r| r.health == Health::Up)
+        self.not_up().is_empty()
     }
 
     /// Whether no stage is starting or restarting (new frames may be dispatched).
     pub fn settled(&self) -> bool {
         self.rows.iter().all(|r| matches!(r.health, Health::Up | Health::Down))
-    }
-
-    /// Stages that are not up.
-    pub fn not_up(&self) -> Vec<StageId> {
-        self.rows.iter().filter(|r| r.health != Health::Up).map(|r| r.stage).collect()
     }
 }
 

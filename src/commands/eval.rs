@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use dualpath_scot::{evaluate, LineOutcome, RecordDecoder, SkippedLine};
+use dualpath_scot::{evaluate, EvalReport, LineOutcome, RecordDecoder, SkippedLine};
 
 use super::{for_each_line, open_input, InputLine};
 
@@ -49,11 +49,17 @@ fn read_records<T>(
     Ok((records, skipped))
 }
 
+/// The metrics of `predictions` (or a `decisions.jsonl`) against `labels`; skipped lines of
+/// either are reported on stderr and counted.
+pub fn evaluate_files(labels: &Path, predictions: &Path) -> anyhow::Result<EvalReport> {
+    let (labels, skipped_labels) = read_records(labels, RecordDecoder::label)?;
+    let (predictions, skipped_predictions) = read_records(predictions, RecordDecoder::prediction)?;
+    Ok(evaluate(&labels, &predictions, skipped_labels + skipped_predictions))
+}
+
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let (labels, skipped_labels) = read_records(&args.labels, RecordDecoder::label)?;
-    let (predictions, skipped_predictions) = read_records(&args.predictions, RecordDecoder::prediction)?;
-    let report = evaluate(&labels, &predictions, skipped_labels + skipped_predictions);
+    let report = evaluate_files(&args.labels, &args.predictions)?;
     println!("{}", serde_json::to_string_pretty(&report)?);
     if !args.quiet {
         eprint!("{}", report.render_table());

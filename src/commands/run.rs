@@ -79,14 +79,21 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             bar.set_message(format!("{degraded} degraded"));
         }
     };
-    let summary = if args.monolithic {
+    let mut summary = if args.monolithic {
         monolithic::run(&config, &opts, &mut on_decision)
     } else {
         supervisor::run(&config, &args.config, &opts, &mut on_decision)
     }
     .with_context(|| format!("run on {}", args.scenes.display()))?;
     bar.finish_and_clear();
-    summary.write(&args.out)?;
+    // The summary's metrics are `dualpath eval`'s, of the decisions against the scenes' labels.
+    let labels = args.scenes.join("labels.jsonl");
+    if labels.is_file() {
+        summary.eval = Some(super::eval::evaluate_files(&labels, &args.out.join("decisions.jsonl"))?);
+    }
+    let path = args.out.join("summary.json");
+    let text = serde_json::to_string_pretty(&summary).expect("summary serializes");
+    std::fs::write(&path, text + "\n").with_context(|| format!("cannot write {}", path.display()))?;
     eprint!("{}", render(&summary));
     eprintln!(
         "wrote {} and summary.json{}",

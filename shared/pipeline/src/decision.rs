@@ -2,7 +2,7 @@
 //! `dualpath eval`'s prediction format. Keys are written in the contract's order; the extra
 //! keys (`action_source`, `rejected_output`, `detail`) come last.
 
-use dualpath_scot::{DecodePath, MetaAction, Prediction};
+use dualpath_scot::{DecodePath, MetaAction};
 use serde::Serialize;
 
 use crate::gate::{ActionSource, Degraded, ValidationRecord};
@@ -70,16 +70,5 @@ impl Decision {
     /// The JSON line (no trailing newline).
     pub fn to_json_line(&self) -> String {
         serde_json::to_string(self).expect("decision serializes")
-    }
-
-    /// The decision as `dualpath eval` reads a prediction.
-    pub fn prediction(&self) -> Prediction {
-        Prediction {
-            id: self.id.clone(),
-            route: self.route,
-            p_complex: self.p_complex,
-            output: self.output.clone(),
-            latency_ms: Some(self.latency_ms),
-        }
     }
 }

@@ -65,8 +65,7 @@ pub struct FaultSpec {
 }
 
 fn stage_by_name<'de, D: Deserializer<'de>>(d: D) -> Result<StageId, D::Error> {
-    let s = String::deserialize(d)?;
-    parse_worker(&s).map_err(serde::de::Error::custom)
+    parse_worker(&String::deserialize(d)?).map_err(serde::de::Error::custom)
 }
 
 fn parse_worker(s: &str) -> Result<StageId, String> {
@@ -91,11 +90,6 @@ impl FaultSpec {
             (k, Some(_)) => Err(format!("`ms` only applies to `slow`, not `{}`", k.name())),
             _ => Ok(()),
         }
-    }
-
-    /// Whether this fault fires for `stage` on `frame_id`.
-    pub fn fires(&self, stage: StageId, frame_id: u64) -> bool {
-        self.stage == stage && self.frame == frame_id
     }
 }
 
@@ -147,7 +141,7 @@ impl FaultPlan {
     /// The fault to inject when `stage` works on `frame_id`, if any (removed from the plan: it
     /// fires once).
     pub fn take(&mut self, stage: StageId, frame_id: u64) -> Option<FaultSpec> {
-        let at = self.pending.iter().position(|f| f.fires(stage, frame_id))?;
+        let at = self.pending.iter().position(|f| f.stage == stage && f.frame == frame_id)?;
         let f = self.pending.remove(at);
         tracing::warn!(fault = %f, "injecting fault");
         Some(f)

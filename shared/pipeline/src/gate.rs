@@ -115,18 +115,19 @@ pub struct ValidationGate {
     pub policy: FallbackPolicy,
 }
 
-fn record(checked: &Result<Scot, String>) -> ValidationRecord {
-    match checked {
-        Ok(scot) => {
-            let v = validate(scot);
-            ValidationRecord {
-                pass: v.is_empty(),
-                violations: v.into_iter().map(|r| r.to_string()).collect(),
-                error: None,
-            }
-        }
-        Err(e) => ValidationRecord { pass: false, violations: Vec::new(), error: Some(e.clone()) },
+/// The verdict on an answer that parsed as an S-CoT.
+fn checked(scot: &Scot) -> ValidationRecord {
+    let v = validate(scot);
+    ValidationRecord {
+        pass: v.is_empty(),
+        violations: v.into_iter().map(|r| r.to_string()).collect(),
+        error: None,
     }
+}
+
+/// The verdict on an answer that is not an S-CoT.
+fn unparsed(error: String) -> ValidationRecord {
+    ValidationRecord { pass: false, violations: Vec::new(), error: Some(error) }
 }
 
 impl ValidationGate {
@@ -143,16 +144,16 @@ impl ValidationGate {
             Ok(Output::Fast(_)) => (
                 Degraded::Format,
                 None,
-                record(&Err("fast output (a lone action line) has no S-CoT to validate".to_string())),
+                unparsed("fast output (a lone action line) has no S-CoT to validate".into()),
             ),
             Ok(Output::Slow(scot)) => {
-                let rec = record(&Ok(scot.clone()));
+                let rec = checked(&scot);
                 if rec.pass {
                     return GateOutcome { validation: Some(rec), ..model(answer, scot.action) };
                 }
                 (Degraded::ValidationFailed, Some(scot), rec)
             }
-            Err(e) => (Degraded::Format, None, record(&Err(e.to_string()))),
+            Err(e) => (Degraded::Format, None, unparsed(e.to_string())),
         };
         // An unparseable answer falls back to the fast answer on the slow route only.
         let fast_answer = fast_answer.filter(|_| route == DecodePath::Slow || reason != Degraded::Format);

@@ -1,19 +1,15 @@
-//! The run's summary, `summary.json`: profile, routing mix, degraded counts, restarts,
-//! transport figures, and the metrics of `dualpath eval` when the scenes folder has
-//! `labels.jsonl`. (`decisions.jsonl` and the trace are written by [`crate::run::Replay`].)
+//! The run's summary (`summary.json`): profile, routing mix, degraded counts, restarts and
+//! transport figures. The runners build it ([`crate::run::Replay::finish`]); the command line
+//! adds `dualpath eval`'s metrics when the scenes folder has `labels.jsonl` and writes it.
 
 use std::collections::BTreeMap;
-use std::fs::File;
-use std::io::{BufRead, BufReader};
-use std::path::Path;
 
 use dualpath_profile::ProfileSummary;
-use dualpath_scot::{evaluate, DecodePath, EvalReport, LineOutcome, Prediction, RecordDecoder};
+use dualpath_scot::{DecodePath, EvalReport};
 use serde::Serialize;
 
 use crate::decision::Decision;
 use crate::scene::SkippedScene;
-use crate::PipelineError;
 
 /// Routing mix.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
@@ -69,7 +65,8 @@ pub struct RunSummary {
     pub throughput_fps: f64,
     /// Per-stage, per-hop and end-to-end latency.
     pub profile: ProfileSummary,
-    /// `dualpath eval` metrics against `labels.jsonl`, when present.
+    /// `dualpath eval`'s metrics of `decisions.jsonl` against `labels.jsonl`, when present
+    /// (filled in by the command line).
     pub eval: Option<EvalReport>,
 }
 
@@ -111,42 +108,5 @@ impl DecisionCounts {
                 self.validation_passed += v.pass as usize;
             }
         }
-    }
-}
-
-/// `dualpath eval`'s report of the run's decisions against `<scenes>/labels.jsonl`, if the file
-/// exists. Skipped label lines are logged and counted, as `dualpath eval` does.
-pub fn eval_against_labels(
-    scenes: &Path,
-    predictions: &[Prediction],
-) -> Result<Option<EvalReport>, PipelineError> {
-    let path = scenes.join("labels.jsonl");
-    if !path.is_file() {
-        return Ok(None);
-    }
-    let file = File::open(&path).map_err(PipelineError::os("cannot open", &path))?;
-    let mut decoder = RecordDecoder::new();
-    let mut labels = Vec::new();
-    let mut skipped = 0;
-    for line in BufReader::new(file).lines() {
-        let line = line.map_err(PipelineError::os("cannot read", &path))?;
-        match decoder.label(&line) {
-            LineOutcome::Blank => {}
-            LineOutcome::Record(l) => labels.push(l),
-            LineOutcome::Skipped(s) => {
-                skipped += 1;
-                tracing::warn!(file = %path.display(), line = s.line, reason = %s.reason, "label skipped");
-            }
-        }
-    }
-    Ok(Some(evaluate(&labels, predictions, skipped)))
-}
-
-impl RunSummary {
-    /// Writes `<out>/summary.json`.
-    pub fn write(&self, out: &Path) -> Result<(), PipelineError> {
-        let path = out.join("summary.json");
-        let text = serde_json::to_string_pretty(self).expect("summary serializes");
-        std::fs::write(&path, text + "\n").map_err(PipelineError::os("cannot write", &path))
     }
 }

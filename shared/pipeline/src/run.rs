@@ -1,8 +1,8 @@
 //! What a run is given ([`RunOptions`], the scenes) and what both runners do around their
 //! frame loop, once: split the scenes into frames and skipped lines, merge the faults, open
 //! `decisions.jsonl` and the profiler ([`Replay::new`]), emit decisions as the ledger
-//! releases them, and at the end write the trace, score against labels and build the
-//! [`RunSummary`] ([`Replay::finish`]).
+//! releases them, and at the end write the trace and build the [`RunSummary`]
+//! ([`Replay::finish`]).
 
 use std::fs::File;
 use std::io::Write;
@@ -10,14 +10,13 @@ use std::ops::Range;
 use std::path::PathBuf;
 
 use dualpath_profile::{Profiler, Span};
-use dualpath_scot::Prediction;
 use dualpath_tensorbus::StageId;
 
 use crate::config::PipelineConfig;
 use crate::decision::Decision;
 use crate::fault::FaultSpec;
 use crate::ledger::FrameLedger;
-use crate::report::{eval_against_labels, DecisionCounts, RunSummary};
+use crate::report::{DecisionCounts, RunSummary};
 use crate::scene::{Frame, SceneLine, SkippedScene};
 use crate::PipelineError;
 
@@ -68,8 +67,8 @@ pub struct Replay<'s> {
     decisions: File,
     decisions_path: PathBuf,
     counts: DecisionCounts,
-    /// The decisions as predictions, for the eval.
-    predictions: Vec<Prediction>,
+    /// Decisions written.
+    written: usize,
     /// The run's profile (spans, hops, end-to-end).
     pub profiler: Profiler,
     /// Every fault of the run.
@@ -100,7 +99,7 @@ impl<'s> Replay<'s> {
             decisions,
             decisions_path,
             counts: DecisionCounts::new(config.gates.tau),
-            predictions: Vec::new(),
+            written: 0,
             profiler,
             faults: merged_faults(config, &opts.faults),
         })
@@ -117,10 +116,10 @@ impl<'s> Replay<'s> {
         for d in ledger.drain_ready() {
             self.profiler.record_frame(d.frame_id, &d.id, d.admitted_ns, d.decided_ns);
             let line = d.to_json_line() + "\n";
-            let written = self.decisions.write_all(line.as_bytes()).and_then(|_| self.decisions.flush());
-            written.map_err(PipelineError::os("cannot write", &self.decisions_path))?;
+            let flushed = self.decisions.write_all(line.as_bytes()).and_then(|_| self.decisions.flush());
+            flushed.map_err(PipelineError::os("cannot write", &self.decisions_path))?;
             self.counts.add(&d);
-            self.predictions.push(d.prediction());
+            self.written += 1;
             on_decision(&d, self.frames.len());
         }
         Ok(())
@@ -143,8 +142,8 @@ impl<'s> Replay<'s> {
         self.profiler.record_span(Span { stage, frame_id, frame: frame.to_string(), start_ns, end_ns, pid });
     }
 
-    /// Writes the trace (when asked), scores against `labels.jsonl` (when present) and
-    /// returns the summary; the pipeline-only parts are left for the supervisor to fill.
+    /// Writes the trace (when asked) and returns the summary; the pipeline-only parts are left
+    /// for the supervisor to fill.
     pub fn finish(
         self,
         opts: &RunOptions,
@@ -155,14 +154,14 @@ impl<'s> Replay<'s> {
             let path = opts.out.join("trace.json");
             self.profiler.write_chrome_trace(&path).map_err(PipelineError::os("cannot write", &path))?;
         }
-        let decisions = self.predictions.len();
+        let decisions = self.written;
         Ok(RunSummary {
             mode: self.mode.to_string(),
             instance: None,
             frames: self.frames.len(),
             decisions,
             skipped_lines: self.skipped,
-            eval: eval_against_labels(&opts.scenes, &self.predictions)?,
+            eval: None,
             counts: self.counts,
             restarts: Default::default(),
             stages_down: Vec::new(),

@@ -73,14 +73,11 @@ impl Runtime {
     fn new(stage: StageId, config: &PipelineConfig, args: &StageArgs) -> Result<Runtime, PipelineError> {
         let instance = InstanceId::new(&args.instance)?;
         let bus = Bus::open(&instance, stage, config.supervisor.bus_options())?;
-        let heartbeat = Heartbeater::new(&bus)?;
-        let control = MessageSubscriber::new(&bus, Topic::Control)?;
-        let reports = MessagePublisher::new(&bus, Topic::Report(stage))?;
         let rt = Runtime {
             stage,
-            heartbeat,
-            control,
-            reports,
+            heartbeat: Heartbeater::new(&bus)?,
+            control: MessageSubscriber::new(&bus, Topic::Control)?,
+            reports: MessagePublisher::new(&bus, Topic::Report(stage))?,
             faults: FaultPlan::new(&crate::run::merged_faults(config, &args.faults)),
             interval: Duration::from_millis(config.supervisor.heartbeat_interval_ms),
             last_beat: Instant::now(),
@@ -196,13 +193,19 @@ pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> 
         StageId::Preprocess => launch::<_, Pipe<_, _>>(stage, Preprocessor::load(&config)?, &config, args),
         StageId::Encoder => launch::<_, Pipe<_, _>>(stage, Encoder::load(&config)?, &config, args),
         StageId::Arbiter => launch::<_, Pipe<_, _>>(stage, ArbiterStage::load(&config)?, &config, args),
-        StageId::FastDecoder => {
-            launch::<_, DecoderPorts>(stage, Decoder::load(&config, DecodePath::Fast)?, &config, args)
-        }
-        StageId::SlowDecoder => {
-            launch::<_, DecoderPorts>(stage, Decoder::load(&config, DecodePath::Slow)?, &config, args)
+        StageId::FastDecoder | StageId::SlowDecoder => {
+            launch::<_, DecoderPorts>(stage, Decoder::load(&config, decode_path(stage))?, &config, args)
         }
         StageId::Supervisor => Err(PipelineError::Config("the supervisor is not a stage".into())),
+    }
+}
+
+/// The path a decoder stage decodes.
+fn decode_path(decoder: StageId) -> DecodePath {
+    if decoder == StageId::FastDecoder {
+        DecodePath::Fast
+    } else {
+        DecodePath::Slow
     }
 }
 
@@ -650,12 +653,9 @@ impl DecoderPorts {
             }
         }
         while let Some(m) = self.routes.take() {
-            let Some(route) = m.route() else { continue };
-            if !self.needs_route {
-                // Speculative: every frame is answered, whatever its route (the fast answer is
-                // the slow frame's fallback).
-                continue;
-            }
+            // Speculative: every frame is answered, whatever its route (the fast answer is the
+            // slow frame's fallback).
+            let Some(route) = m.route().filter(|_| self.needs_route) else { continue };
             if route == self.path {
                 self.pending.entry(m.frame_id).or_default().routed = true;
             } else {
@@ -692,7 +692,7 @@ impl StagePorts<Decoder> for DecoderPorts {
         let [features, frames, routes] = w.inputs else {
             return Err(PipelineError::Config(format!("{} joins features, frames and routes", w.stage)));
         };
-        let path = if w.stage == StageId::FastDecoder { DecodePath::Fast } else { DecodePath::Slow };
+        let path = decode_path(w.stage);
         Ok(DecoderPorts {
             features: Inbox::open(bus, *features)?,
             frames: Inbox::open(bus, *frames)?,

@@ -128,13 +128,6 @@ impl Default for GateConfig {
     }
 }
 
-impl GateConfig {
-    /// The deadline as a duration.
-    pub fn deadline(&self) -> Duration {
-        Duration::from_millis(self.deadline_ms)
-    }
-}
-
 /// `[compute]`.
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields, default)]

@@ -65,10 +65,3 @@ pub struct Decision {
     #[serde(skip)]
     pub decided_ns: u64,
 }
-
-impl Decision {
-    /// The JSON line (no trailing newline).
-    pub fn to_json_line(&self) -> String {
-        serde_json::to_string(self).expect("decision serializes")
-    }
-}

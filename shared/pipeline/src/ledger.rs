@@ -114,7 +114,7 @@ impl FrameLedger {
             RoutingGate { tau: g.tau },
             ValidationGate { policy: g.fallback },
             g.speculative_fast,
-            g.deadline().as_nanos() as u64,
+            g.deadline_ms.saturating_mul(1_000_000),
         )
     }
 

@@ -57,15 +57,13 @@ impl MonolithicPlanner {
 
 /// Checks that every fault can be injected in one process.
 pub fn check_faults(faults: &[FaultSpec]) -> Result<(), PipelineError> {
-    for f in faults {
-        if matches!(f.kind, FaultKind::Crash | FaultKind::Hang) {
-            return Err(PipelineError::Config(format!(
-                "fault {f}: `{}` needs separate stage processes; drop --monolithic",
-                f.kind.name()
-            )));
-        }
+    match faults.iter().find(|f| matches!(f.kind, FaultKind::Crash | FaultKind::Hang)) {
+        Some(f) => Err(PipelineError::Config(format!(
+            "fault {f}: `{}` needs separate stage processes; drop --monolithic",
+            f.kind.name()
+        ))),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 fn slow_fault(f: &Option<FaultSpec>) {
@@ -186,10 +184,8 @@ fn run_frame(
     }
 }
 
-fn nan_features(v: &VisionOutput) -> Result<VisionOutput, PipelineError> {
-    let nan = |t: &candle_core::Tensor| -> Result<candle_core::Tensor, PipelineError> {
-        Ok(t.affine(0.0, f64::NAN)?)
-    };
+fn nan_features(v: &VisionOutput) -> candle_core::Result<VisionOutput> {
+    let nan = |t: &candle_core::Tensor| t.affine(0.0, f64::NAN);
     Ok(VisionOutput {
         embeds: nan(&v.embeds)?,
         deepstack: v.deepstack.iter().map(nan).collect::<Result<_, _>>()?,

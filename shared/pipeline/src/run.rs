@@ -115,7 +115,7 @@ impl<'s> Replay<'s> {
     ) -> Result<(), PipelineError> {
         for d in ledger.drain_ready() {
             self.profiler.record_frame(d.frame_id, &d.id, d.admitted_ns, d.decided_ns);
-            let line = d.to_json_line() + "\n";
+            let line = serde_json::to_string(&d).expect("decision serializes") + "\n";
             let flushed = self.decisions.write_all(line.as_bytes()).and_then(|_| self.decisions.flush());
             flushed.map_err(PipelineError::os("cannot write", &self.decisions_path))?;
             self.counts.add(&d);

@@ -105,9 +105,7 @@ impl Stage for Decoder {
         }
         let mut text = self.tokenizer.decode(&tokens, true)?;
         if self.kind == DecodePath::Fast {
-            if let Some(at) = text.find('\n') {
-                text.truncate(at);
-            }
+            text.truncate(text.find('\n').unwrap_or(text.len()));
         }
         Ok(DecodeResult { text: text.trim().to_string(), tokens: tokens.len(), cancelled: was_cancelled })
     }

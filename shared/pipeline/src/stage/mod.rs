@@ -80,16 +80,11 @@ pub fn copy_tensor_into(t: &Tensor, dst: &mut [f32]) -> Result<usize, PipelineEr
         )));
     }
     let (storage, layout) = t.storage_and_layout();
-    match &*storage {
-        candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)) => {
-            let start = layout.start_offset();
-            dst.copy_from_slice(&v[start..start + dst.len()]);
-        }
-        _ => {
-            drop(storage);
-            let v = t.flatten_all()?.to_vec1::<f32>()?;
-            dst.copy_from_slice(&v);
-        }
-    }
+    let candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)) = &*storage else {
+        // Every stage runs on the CPU.
+        return Err(PipelineError::Stage("tensor is not an f32 tensor in CPU memory".into()));
+    };
+    let start = layout.start_offset();
+    dst.copy_from_slice(&v[start..start + dst.len()]);
     Ok(std::mem::size_of_val(dst))
 }

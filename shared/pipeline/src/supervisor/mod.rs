@@ -484,25 +484,22 @@ impl Supervisor<'_, '_> {
                 }
             }
         }
-        match ports.health.poll() {
-            Ok(events) => {
-                for ev in events {
-                    match ev {
-                        HealthEvent::Beat(hb) => self.on_beat(hb.stage(), hb.state()),
-                        HealthEvent::MissedDeadline { stage, silent_for } => {
-                            if self.table.row(stage).health == Health::Up
-                                && self.children.contains_key(&stage)
-                            {
-                                tracing::error!(stage = %stage, silent_ms = ms(silent_for), "stage hung (missed heartbeats); killing it");
-                                self.kill(stage);
-                                self.on_death(stage, "hung (missed heartbeats), killed", ledger, ports);
-                            }
-                        }
-                        other => tracing::debug!(event = ?other, "health event"),
+        let events = ports.health.poll().unwrap_or_else(|e| {
+            tracing::warn!(error = %e, "health poll failed");
+            Vec::new()
+        });
+        for ev in events {
+            match ev {
+                HealthEvent::Beat(hb) => self.on_beat(hb.stage(), hb.state()),
+                HealthEvent::MissedDeadline { stage, silent_for } => {
+                    if self.table.row(stage).health == Health::Up && self.children.contains_key(&stage) {
+                        tracing::error!(stage = %stage, silent_ms = ms(silent_for), "stage hung (missed heartbeats); killing it");
+                        self.kill(stage);
+                        self.on_death(stage, "hung (missed heartbeats), killed", ledger, ports);
                     }
                 }
+                other => tracing::debug!(event = ?other, "health event"),
             }
-            Err(e) => tracing::warn!(error = %e, "health poll failed"),
         }
     }
 

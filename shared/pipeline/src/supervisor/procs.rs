@@ -54,18 +54,12 @@ impl RestartPolicy {
 /// Where a stage is in its life.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Health {
-    /// Spawned, loading; not yet ready.
-    Starting {
-        /// When it was spawned.
-        since: Instant,
-    },
+    /// Spawned (at the instant), loading; not yet ready.
+    Starting(Instant),
     /// Ready (heartbeating).
     Up,
-    /// Dead or killed; to be restarted at `at`.
-    Restarting {
-        /// When the backoff ends.
-        at: Instant,
-    },
+    /// Dead or killed; to be restarted when the backoff ends (at the instant).
+    Restarting(Instant),
     /// Not running: before the first start, or past the restart bound.
     Down,
 }
@@ -134,7 +128,7 @@ impl ProcessTable {
     /// A process of `stage` was spawned at `now`; returns its incarnation number.
     pub fn started(&mut self, stage: StageId, now: Instant) -> u32 {
         let r = self.row_mut(stage);
-        r.health = Health::Starting { since: now };
+        r.health = Health::Starting(now);
         r.incarnation += 1;
         r.incarnation - 1
     }
@@ -143,8 +137,8 @@ impl ProcessTable {
     /// became ready.
     pub fn beat(&mut self, stage: StageId, state: StageState) -> bool {
         let Some(r) = self.rows.iter_mut().find(|r| r.stage == stage) else { return false };
-        let ready = matches!(r.health, Health::Starting { .. })
-            && matches!(state, StageState::Ready | StageState::Busy);
+        let ready =
+            matches!(r.health, Health::Starting(_)) && matches!(state, StageState::Ready | StageState::Busy);
         if ready {
             r.health = Health::Up;
         }
@@ -158,7 +152,7 @@ impl ProcessTable {
         match policy.next_restart(&mut r.restarts, now) {
             Some(backoff) => {
                 r.total_restarts += 1;
-                r.health = Health::Restarting { at: now + backoff };
+                r.health = Health::Restarting(now + backoff);
                 Lost::RestartAfter(backoff)
             }
             None => {
@@ -175,12 +169,12 @@ impl ProcessTable {
 
     /// Stages whose backoff has ended at `now` (to be spawned again).
     pub fn due(&self, now: Instant) -> Vec<StageId> {
-        self.stages(|h| matches!(h, Health::Restarting { at } if now >= at))
+        self.stages(|h| matches!(h, Health::Restarting(at) if now >= at))
     }
 
     /// Stages still starting `timeout` after they were spawned.
     pub fn overdue(&self, now: Instant, timeout: Duration) -> Vec<StageId> {
-        self.stages(|h| matches!(h, Health::Starting { since } if now.duration_since(since) > timeout))
+        self.stages(|h| matches!(h, Health::Starting(since) if now.duration_since(since) > timeout))
     }
 
     /// Stages that are not up.

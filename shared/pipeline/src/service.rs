@@ -189,23 +189,14 @@ pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> 
     }
     let config = PipelineConfig::from_file(&args.config)?;
     let _span = tracing::info_span!("stage", stage = %stage, pid = std::process::id()).entered();
-    match stage {
-        StageId::Preprocess => launch::<_, Pipe<_, _>>(stage, Preprocessor::load(&config)?, &config, args),
-        StageId::Encoder => launch::<_, Pipe<_, _>>(stage, Encoder::load(&config)?, &config, args),
-        StageId::Arbiter => launch::<_, Pipe<_, _>>(stage, ArbiterStage::load(&config)?, &config, args),
-        StageId::FastDecoder | StageId::SlowDecoder => {
-            launch::<_, DecoderPorts>(stage, Decoder::load(&config, decode_path(stage))?, &config, args)
+    match (stage, stage.decode_path()) {
+        (_, Some(path)) => launch::<_, DecoderPorts>(stage, Decoder::load(&config, path)?, &config, args),
+        (StageId::Preprocess, _) => {
+            launch::<_, Pipe<_, _>>(stage, Preprocessor::load(&config)?, &config, args)
         }
-        StageId::Supervisor => Err(PipelineError::Config("the supervisor is not a stage".into())),
-    }
-}
-
-/// The path a decoder stage decodes.
-fn decode_path(decoder: StageId) -> DecodePath {
-    if decoder == StageId::FastDecoder {
-        DecodePath::Fast
-    } else {
-        DecodePath::Slow
+        (StageId::Encoder, _) => launch::<_, Pipe<_, _>>(stage, Encoder::load(&config)?, &config, args),
+        (StageId::Arbiter, _) => launch::<_, Pipe<_, _>>(stage, ArbiterStage::load(&config)?, &config, args),
+        _ => Err(PipelineError::Config("the supervisor is not a stage".into())),
     }
 }
 
@@ -692,7 +683,10 @@ impl StagePorts<Decoder> for DecoderPorts {
         let [features, frames, routes] = w.inputs else {
             return Err(PipelineError::Config(format!("{} joins features, frames and routes", w.stage)));
         };
-        let path = decode_path(w.stage);
+        let path = w
+            .stage
+            .decode_path()
+            .ok_or_else(|| PipelineError::Config(format!("{} is not a decoder", w.stage)))?;
         Ok(DecoderPorts {
             features: Inbox::open(bus, *features)?,
             frames: Inbox::open(bus, *frames)?,

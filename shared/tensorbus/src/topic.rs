@@ -344,6 +344,16 @@ impl StageId {
             DecodePath::Slow => StageId::SlowDecoder,
         }
     }
+
+    /// The decode path of a decoder (`None` for the other stages): [`StageId::decoder`]'s
+    /// inverse.
+    pub const fn decode_path(self) -> Option<DecodePath> {
+        match self {
+            StageId::FastDecoder => Some(DecodePath::Fast),
+            StageId::SlowDecoder => Some(DecodePath::Slow),
+            _ => None,
+        }
+    }
 }
 
 #[cfg(test)]

@@ -11,6 +11,9 @@ use std::str::FromStr;
 use dualpath_tensorbus::StageId;
 use serde::{Deserialize, Deserializer};
 
+use crate::stage::{Cancelled, Stage};
+use crate::PipelineError;
+
 /// What goes wrong.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -29,6 +32,10 @@ pub enum FaultKind {
 }
 
 impl FaultKind {
+    /// Every kind.
+    pub const ALL: [FaultKind; 5] =
+        [FaultKind::Crash, FaultKind::Hang, FaultKind::Slow, FaultKind::Corrupt, FaultKind::Garbage];
+
     /// The config / flag spelling.
     pub fn name(self) -> &'static str {
         match self {
@@ -58,8 +65,7 @@ pub struct FaultSpec {
 }
 
 fn stage_by_name<'de, D: Deserializer<'de>>(d: D) -> Result<StageId, D::Error> {
-    let s = String::deserialize(d)?;
-    parse_worker(&s).map_err(serde::de::Error::custom)
+    parse_worker(&String::deserialize(d)?).map_err(serde::de::Error::custom)
 }
 
 fn parse_worker(s: &str) -> Result<StageId, String> {
@@ -85,11 +91,6 @@ impl FaultSpec {
             _ => Ok(()),
         }
     }
-
-    /// Whether this fault fires for `stage` on `frame_id`.
-    pub fn fires(&self, stage: StageId, frame_id: u64) -> bool {
-        self.stage == stage && self.frame == frame_id
-    }
 }
 
 /// `STAGE:KIND@FRAME[:MS]`, e.g. `encoder:crash@3`, `slow-decoder:slow@2:800`.
@@ -101,18 +102,9 @@ impl FromStr for FaultSpec {
         let (stage, rest) = s.split_once(':').ok_or_else(usage)?;
         let (kind, at) = rest.split_once('@').ok_or_else(usage)?;
         let stage = parse_worker(stage)?;
-        let kind = match kind {
-            "crash" => FaultKind::Crash,
-            "hang" => FaultKind::Hang,
-            "slow" => FaultKind::Slow,
-            "corrupt" => FaultKind::Corrupt,
-            "garbage" => FaultKind::Garbage,
-            other => {
-                return Err(format!(
-                    "unknown fault kind `{other}` (expected crash, hang, slow, corrupt or garbage)"
-                ))
-            }
-        };
+        let kind = FaultKind::ALL.into_iter().find(|k| k.name() == kind).ok_or_else(|| {
+            format!("unknown fault kind `{kind}` (expected crash, hang, slow, corrupt or garbage)")
+        })?;
         let (frame, ms) = match at.split_once(':') {
             Some((f, ms)) => (f, Some(ms.parse::<u64>().map_err(|_| usage())?)),
             None => (at, None),
@@ -134,30 +126,44 @@ impl fmt::Display for FaultSpec {
     }
 }
 
-/// The faults of one stage, consumed as they fire.
+/// The faults of a run, consumed as they fire.
 #[derive(Debug, Clone, Default)]
 pub struct FaultPlan {
-    stage: Option<StageId>,
     pending: Vec<FaultSpec>,
 }
 
 impl FaultPlan {
-    /// The faults of `specs` that belong to `stage`.
-    pub fn for_stage(stage: StageId, specs: &[FaultSpec]) -> FaultPlan {
-        FaultPlan {
-            stage: Some(stage),
-            pending: specs.iter().filter(|f| f.stage == stage).cloned().collect(),
-        }
+    /// A plan of `specs`.
+    pub fn new(specs: &[FaultSpec]) -> FaultPlan {
+        FaultPlan { pending: specs.to_vec() }
     }
 
-    /// The fault to inject on `frame_id`, if any (removed from the plan: it fires once).
-    pub fn take(&mut self, frame_id: u64) -> Option<FaultSpec> {
-        let stage = self.stage?;
-        let at = self.pending.iter().position(|f| f.fires(stage, frame_id))?;
+    /// The fault to inject when `stage` works on `frame_id`, if any (removed from the plan: it
+    /// fires once).
+    pub fn take(&mut self, stage: StageId, frame_id: u64) -> Option<FaultSpec> {
+        let at = self.pending.iter().position(|f| f.stage == stage && f.frame == frame_id)?;
         let f = self.pending.remove(at);
         tracing::warn!(fault = %f, "injecting fault");
         Some(f)
     }
+}
+
+/// Runs `stage` on `input` under the frame's fault: `garbage` puts the stage's junk output in
+/// place of the work; the other kinds act around it (crash, hang and slow before it, in the
+/// runner; corrupt on the publisher).
+pub fn work_under<S: Stage>(
+    stage: &mut S,
+    fault: Option<&FaultSpec>,
+    input: S::Input,
+    cancelled: Cancelled,
+) -> Result<S::Output, PipelineError> {
+    if fault.is_some_and(|f| f.kind == FaultKind::Garbage) {
+        if let Some(junk) = stage.garbage() {
+            tracing::warn!("fault injection: garbage answer");
+            return Ok(junk);
+        }
+    }
+    stage.work(input, cancelled)
 }
 
 /// Junk text a `garbage` decoder emits: not an S-CoT, not an action line.
@@ -183,9 +189,10 @@ mod tests {
     #[test]
     fn a_fault_fires_once_on_its_stage_and_frame() {
         let specs = vec!["encoder:crash@3".parse().unwrap(), "arbiter:hang@1".parse().unwrap()];
-        let mut plan = FaultPlan::for_stage(StageId::Encoder, &specs);
-        assert!(plan.take(2).is_none());
-        assert_eq!(plan.take(3).unwrap().kind, FaultKind::Crash);
-        assert!(plan.take(3).is_none());
+        let mut plan = FaultPlan::new(&specs);
+        assert!(plan.take(StageId::Encoder, 2).is_none());
+        assert!(plan.take(StageId::Encoder, 1).is_none());
+        assert_eq!(plan.take(StageId::Encoder, 3).unwrap().kind, FaultKind::Crash);
+        assert!(plan.take(StageId::Encoder, 3).is_none());
     }
 }

@@ -29,7 +29,7 @@ pub struct Answer {
     pub text: Result<String, String>,
 }
 
-#[derive(Debug)]
+#[derive(Debug, Default)]
 struct Entry {
     id: String,
     admitted_ns: u64,
@@ -38,7 +38,8 @@ struct Entry {
     route: Option<DecodePath>,
     fast: Option<Answer>,
     slow: Option<Answer>,
-    spans: BTreeMap<StageId, (u64, u64)>,
+    /// Each stage's span of the frame, CLOCK_MONOTONIC ns.
+    spans: BTreeMap<StageId, std::ops::Range<u64>>,
     lost: BTreeSet<StageId>,
     bad_input: Option<String>,
     note: Option<String>,
@@ -113,7 +114,7 @@ impl FrameLedger {
             RoutingGate { tau: g.tau },
             ValidationGate { policy: g.fallback },
             g.speculative_fast,
-            g.deadline().as_nanos() as u64,
+            g.deadline_ms.saturating_mul(1_000_000),
         )
     }
 
@@ -125,15 +126,7 @@ impl FrameLedger {
                 id: id.to_string(),
                 admitted_ns: now_ns,
                 deadline_ns: now_ns.saturating_add(self.deadline_ns),
-                p: None,
-                route: None,
-                fast: None,
-                slow: None,
-                spans: BTreeMap::new(),
-                lost: BTreeSet::new(),
-                bad_input: None,
-                note: None,
-                decision: None,
+                ..Entry::default()
             },
         );
     }
@@ -168,7 +161,7 @@ impl FrameLedger {
     pub fn span(&mut self, frame_id: u64, stage: StageId, start_ns: u64, end_ns: u64) {
         if let Some(e) = self.entries.get_mut(&frame_id) {
             // Spans of decided frames still complete the record until it is emitted.
-            e.spans.insert(stage, (start_ns, end_ns));
+            e.spans.insert(stage, start_ns..end_ns);
         }
     }
 
@@ -218,11 +211,6 @@ impl FrameLedger {
         } else {
             self.down.remove(&stage);
         }
-    }
-
-    /// Stages down for good.
-    pub fn down_stages(&self) -> impl Iterator<Item = StageId> + '_ {
-        self.down.iter().copied()
     }
 
     /// Open (admitted, undecided) frames.
@@ -284,18 +272,13 @@ impl FrameLedger {
         !e.lost.contains(&stage) && !self.down.contains(&stage)
     }
 
-    /// The first stage on the way to `target`'s output that cannot deliver, if any.
+    /// The first stage on the way to `target`'s output (its [`StageId::upstream`] chain of
+    /// the topology table) that cannot deliver, if any.
     fn blocked(&self, e: &Entry, target: StageId) -> Option<StageId> {
         if e.has_output(target) {
             return None;
         }
-        let chain: &[StageId] = match target {
-            StageId::Arbiter => &[StageId::Preprocess, StageId::Encoder, StageId::Arbiter],
-            StageId::FastDecoder => &[StageId::Preprocess, StageId::Encoder, StageId::FastDecoder],
-            StageId::SlowDecoder => &[StageId::Preprocess, StageId::Encoder, StageId::SlowDecoder],
-            other => return (!self.can(e, other)).then_some(other),
-        };
-        chain.iter().copied().find(|&s| !e.has_output(s) && !self.can(e, s))
+        target.upstream().into_iter().find(|&s| !e.has_output(s) && !self.can(e, s))
     }
 
     fn fast_text(e: &Entry) -> Option<&str> {
@@ -338,9 +321,10 @@ impl FrameLedger {
             }
             return None;
         };
-        let (primary, stage) = match route {
-            DecodePath::Fast => (&e.fast, StageId::FastDecoder),
-            DecodePath::Slow => (&e.slow, StageId::SlowDecoder),
+        let stage = StageId::decoder(route);
+        let primary = match route {
+            DecodePath::Fast => &e.fast,
+            DecodePath::Slow => &e.slow,
         };
         let fast_fallback = if route == DecodePath::Slow { Self::fast_text(e) } else { None };
         if let Some(ans) = primary {
@@ -367,8 +351,8 @@ impl FrameLedger {
     }
 }
 
-fn ms(span: Option<&(u64, u64)>) -> Option<f64> {
-    span.map(|(s, e)| e.saturating_sub(*s) as f64 / 1e6)
+fn ms(span: Option<&std::ops::Range<u64>>) -> Option<f64> {
+    span.map(|s| s.end.saturating_sub(s.start) as f64 / 1e6)
 }
 
 fn stages_ms(e: &Entry, gate: Option<f64>) -> StagesMs {

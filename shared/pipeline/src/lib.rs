@@ -28,6 +28,7 @@ pub mod gate;
 pub mod ledger;
 pub mod monolithic;
 pub mod report;
+pub mod run;
 pub mod scene;
 pub mod service;
 pub mod signal;
@@ -36,7 +37,8 @@ pub mod supervisor;
 
 pub use config::PipelineConfig;
 pub use decision::Decision;
-pub use report::{RunOptions, RunSummary};
+pub use report::RunSummary;
+pub use run::RunOptions;
 
 /// What can go wrong in a run (a frame's problems are decisions, not errors).
 #[derive(Debug, thiserror::Error)]
@@ -64,6 +66,14 @@ pub enum PipelineError {
         /// The OS error.
         error: std::io::Error,
     },
+}
+
+impl PipelineError {
+    /// The error of an OS call on `path` that failed: `what` names the call ("cannot create").
+    pub fn os(what: &str, path: &std::path::Path) -> impl FnOnce(std::io::Error) -> PipelineError {
+        let what = format!("{what} {}", path.display());
+        move |error| PipelineError::Os { what, error }
+    }
 }
 
 impl From<dualpath_qwen3vl::Error> for PipelineError {

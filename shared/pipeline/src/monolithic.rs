@@ -5,24 +5,22 @@
 
 use std::time::Instant;
 
-use dualpath_profile::{Profiler, Span};
-use dualpath_qwen3vl::prompts::PromptKind;
 use dualpath_qwen3vl::VisionOutput;
 use dualpath_scot::DecodePath;
 use dualpath_tensorbus::{monotonic_ns, StageId};
 
 use crate::config::PipelineConfig;
 use crate::decision::Decision;
-use crate::fault::{FaultKind, FaultPlan, FaultSpec, GARBAGE_TEXT};
+use crate::fault::{work_under, FaultKind, FaultPlan, FaultSpec};
 use crate::ledger::{Answer, FrameLedger};
-use crate::report::{
-    eval_against_labels, split_scenes, write_trace, DecisionSink, RunOptions, RunSummary, RunTotals,
-};
+use crate::report::RunSummary;
+use crate::run::{merged_faults, Replay, RunOptions};
 use crate::scene::{read_scenes, FrameInput};
 use crate::stage::arbiter::ArbiterStage;
-use crate::stage::decoder::{DecodeResult, Decoder};
+use crate::stage::decoder::Decoder;
 use crate::stage::encoder::Encoder;
 use crate::stage::preprocess::Preprocessor;
+use crate::stage::{DecodeInput, Pixels, Stage};
 use crate::PipelineError;
 
 /// All five stages, loaded in one process.
@@ -51,34 +49,21 @@ impl MonolithicPlanner {
             preprocess: Preprocessor::load(config)?,
             encoder,
             arbiter,
-            fast: Decoder::load(config, PromptKind::Fast)?,
-            slow: Decoder::load(config, PromptKind::Slow)?,
+            fast: Decoder::load(config, DecodePath::Fast)?,
+            slow: Decoder::load(config, DecodePath::Slow)?,
         })
-    }
-}
-
-struct Faults {
-    plans: Vec<FaultPlan>,
-}
-
-impl Faults {
-    fn take(&mut self, stage: StageId, frame_id: u64) -> Option<FaultSpec> {
-        let i = StageId::WORKERS.iter().position(|s| *s == stage)?;
-        self.plans[i].take(frame_id)
     }
 }
 
 /// Checks that every fault can be injected in one process.
 pub fn check_faults(faults: &[FaultSpec]) -> Result<(), PipelineError> {
-    for f in faults {
-        if matches!(f.kind, FaultKind::Crash | FaultKind::Hang) {
-            return Err(PipelineError::Config(format!(
-                "fault {f}: `{}` needs separate stage processes; drop --monolithic",
-                f.kind.name()
-            )));
-        }
+    match faults.iter().find(|f| matches!(f.kind, FaultKind::Crash | FaultKind::Hang)) {
+        Some(f) => Err(PipelineError::Config(format!(
+            "fault {f}: `{}` needs separate stage processes; drop --monolithic",
+            f.kind.name()
+        ))),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 fn slow_fault(f: &Option<FaultSpec>) {
@@ -93,142 +78,102 @@ pub fn run(
     opts: &RunOptions,
     on_decision: &mut dyn FnMut(&Decision, usize),
 ) -> Result<RunSummary, PipelineError> {
-    let mut faults_all = config.faults.clone();
-    faults_all.extend(opts.faults.iter().cloned());
-    check_faults(&faults_all)?;
+    check_faults(&merged_faults(config, &opts.faults))?;
     if config.compute.threads > 0 {
         // Before any model work: rayon's pool and candle's matmuls read it on first use.
         std::env::set_var(crate::config::ComputeConfig::ENV, config.compute.threads.to_string());
     }
     let scenes = read_scenes(&opts.scenes)?;
-    let (frames, skipped) = split_scenes(&scenes);
     let mut planner = MonolithicPlanner::load(config)?;
-    let mut sink = DecisionSink::create(&opts.out, config.gates.tau)?;
-    let mut profiler = Profiler::new(opts.trace);
-    profiler.name_process(std::process::id(), "monolithic");
+    let mut replay = Replay::new("monolithic", "monolithic", config, opts, &scenes)?;
     let mut ledger = FrameLedger::from_config(&config.gates);
-    let mut faults =
-        Faults { plans: StageId::WORKERS.iter().map(|s| FaultPlan::for_stage(*s, &faults_all)).collect() };
-    let total = frames.len();
+    let mut faults = FaultPlan::new(&replay.faults);
     let started = Instant::now();
-    for frame in frames {
+    for i in 0..replay.frames.len() {
+        let frame = replay.frames[i];
         let fid = frame.frame_id;
         ledger.admit(fid, &frame.id, monotonic_ns());
         match &frame.input {
             Err(reason) => ledger.bad_input(fid, reason),
-            Ok(input) => run_frame(&mut planner, &mut ledger, &mut faults, &mut profiler, fid, input, config),
+            Ok(input) => run_frame(&mut planner, &mut ledger, &mut faults, &mut replay, fid, input, config),
         }
         ledger.poll(monotonic_ns());
-        sink.emit(&mut ledger, &mut profiler, on_decision, total)?;
+        replay.emit(&mut ledger, on_decision)?;
     }
     let wall_s = started.elapsed().as_secs_f64();
-    write_trace(&profiler, opts)?;
-    let decisions = sink.written();
-    let tally = sink.tally;
-    let eval = eval_against_labels(&opts.scenes, &tally.predictions)?;
-    Ok(RunSummary::new(RunTotals {
-        mode: "monolithic",
-        frames: total,
-        decisions,
-        skipped,
-        tally,
-        faults: faults_all,
-        late_messages: ledger.counts().late_messages,
-        wall_s,
-        profile: profiler.summary(),
-        eval,
-    }))
+    replay.finish(opts, ledger.counts().late_messages, wall_s)
 }
 
-fn span(profiler: &mut Profiler, ledger: &mut FrameLedger, stage: StageId, fid: u64, id: &str, start: u64) {
-    let end = monotonic_ns();
-    ledger.span(fid, stage, start, end);
-    profiler.record_span(Span {
-        stage: stage.name().to_string(),
-        frame_id: fid,
-        frame: id.to_string(),
-        start_ns: start,
-        end_ns: end,
-        pid: std::process::id(),
-    });
+/// `stage` worked on the frame from `start` until now.
+fn span(replay: &mut Replay, ledger: &mut FrameLedger, stage: StageId, fid: u64, id: &str, start: u64) {
+    replay.span(ledger, stage, fid, id, start..monotonic_ns(), std::process::id());
 }
 
 fn run_frame(
     p: &mut MonolithicPlanner,
     ledger: &mut FrameLedger,
-    faults: &mut Faults,
-    profiler: &mut Profiler,
+    faults: &mut FaultPlan,
+    replay: &mut Replay,
     fid: u64,
     input: &FrameInput,
     config: &PipelineConfig,
 ) {
     let id = input.id.as_str();
+    let never = &mut || false;
     // 1. preprocess
     let t = monotonic_ns();
     slow_fault(&faults.take(StageId::Preprocess, fid));
-    let pre = match p.preprocess.run(input) {
+    let pre = match p.preprocess.work(input.clone(), never) {
         Ok(pre) => pre,
-        Err(reason) => {
-            ledger.bad_input(fid, &reason);
-            return;
-        }
+        Err(reason) => return ledger.bad_input(fid, &reason.to_string()),
     };
-    span(profiler, ledger, StageId::Preprocess, fid, id, t);
+    span(replay, ledger, StageId::Preprocess, fid, id, t);
     // 2. encoder
     let t = monotonic_ns();
     let fault = faults.take(StageId::Encoder, fid);
     slow_fault(&fault);
-    let vision = pre
+    let features = pre
         .to_tensor(p.encoder.device())
         .map_err(PipelineError::from)
-        .and_then(|px| p.encoder.run(&px, pre.grid_thw));
-    let mut vision = match vision {
-        Ok(v) => v,
+        .and_then(|values| p.encoder.work(Pixels { values, grid: pre.grid_thw }, never));
+    let mut features = match features {
+        Ok(f) => f,
         Err(e) => return ledger.stage_failed(fid, StageId::Encoder, &e.to_string()),
     };
     if matches!(fault, Some(FaultSpec { kind: FaultKind::Corrupt, .. })) {
         // In one process there is no header to break: corrupt the features instead.
-        vision = nan_features(&vision).unwrap_or(vision);
+        features.vision = nan_features(&features.vision).unwrap_or(features.vision);
     }
-    span(profiler, ledger, StageId::Encoder, fid, id, t);
+    span(replay, ledger, StageId::Encoder, fid, id, t);
     // 3. arbiter
     let t = monotonic_ns();
     slow_fault(&faults.take(StageId::Arbiter, fid));
-    let maps = vision.feature_maps().into_iter().cloned().collect::<Vec<_>>();
-    let route = match p.arbiter.score(&maps) {
+    let route = match p.arbiter.work(features.clone(), never) {
         Ok(pc) => ledger.p_complex(fid, pc as f64),
         Err(e) => {
             ledger.stage_failed(fid, StageId::Arbiter, &e.to_string());
             None
         }
     };
-    span(profiler, ledger, StageId::Arbiter, fid, id, t);
+    span(replay, ledger, StageId::Arbiter, fid, id, t);
     let deadline = ledger.deadline_of(fid).unwrap_or(u64::MAX);
     // 4. decoders: the fast one speculatively (or when routed fast), the slow one when routed slow.
-    let decoders = [
-        (
-            StageId::FastDecoder,
-            DecodePath::Fast,
-            config.gates.speculative_fast || route == Some(DecodePath::Fast),
-        ),
-        (StageId::SlowDecoder, DecodePath::Slow, route == Some(DecodePath::Slow)),
-    ];
-    for (stage, path, wanted) in decoders {
+    for path in DecodePath::ALL.iter().copied() {
+        let wanted = match path {
+            DecodePath::Fast => config.gates.speculative_fast || route == Some(DecodePath::Fast),
+            DecodePath::Slow => route == Some(DecodePath::Slow),
+        };
         if !wanted {
             continue;
         }
+        let stage = StageId::decoder(path);
         let t = monotonic_ns();
         let fault = faults.take(stage, fid);
         slow_fault(&fault);
         let decoder = if path == DecodePath::Fast { &mut p.fast } else { &mut p.slow };
-        let garbage = matches!(fault, Some(FaultSpec { kind: FaultKind::Garbage, .. }));
-        let result = if garbage {
-            // The junk replaces the answer; no time is spent decoding it.
-            Ok(DecodeResult { text: GARBAGE_TEXT.to_string(), tokens: 0, cancelled: false })
-        } else {
-            decoder.answer(input, &vision, pre.grid_thw, &mut || monotonic_ns() >= deadline)
-        };
-        span(profiler, ledger, stage, fid, id, t);
+        let input = DecodeInput { frame: input.clone(), features: features.clone() };
+        let result = work_under(decoder, fault.as_ref(), input, &mut || monotonic_ns() >= deadline);
+        span(replay, ledger, stage, fid, id, t);
         // A late answer is never used: the deadline is applied before it is recorded.
         ledger.poll(monotonic_ns());
         match result {
@@ -239,10 +184,8 @@ fn run_frame(
     }
 }
 
-fn nan_features(v: &VisionOutput) -> Result<VisionOutput, PipelineError> {
-    let nan = |t: &candle_core::Tensor| -> Result<candle_core::Tensor, PipelineError> {
-        Ok(t.affine(0.0, f64::NAN)?)
-    };
+fn nan_features(v: &VisionOutput) -> candle_core::Result<VisionOutput> {
+    let nan = |t: &candle_core::Tensor| t.affine(0.0, f64::NAN);
     Ok(VisionOutput {
         embeds: nan(&v.embeds)?,
         deepstack: v.deepstack.iter().map(nan).collect::<Result<_, _>>()?,

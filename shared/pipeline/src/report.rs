@@ -1,141 +1,15 @@
-//! The run's outputs: `decisions.jsonl` (appended and flushed per decision, so a killed run
-//! keeps what it decided), `summary.json` (profile, routing mix, degraded counts, restarts,
-//! transport figures, and the metrics of `dualpath eval` when the scenes folder has
-//! `labels.jsonl`), the optional Chrome trace, and the end-of-run table.
+//! The run's summary (`summary.json`): profile, routing mix, degraded counts, restarts and
+//! transport figures. The runners build it ([`crate::run::Replay::finish`]); the command line
+//! adds `dualpath eval`'s metrics when the scenes folder has `labels.jsonl` and writes it.
 
 use std::collections::BTreeMap;
-use std::fs::File;
-use std::io::{BufRead, BufReader, Write};
-use std::path::{Path, PathBuf};
 
-use dualpath_profile::{ProfileSummary, Profiler};
-use dualpath_scot::{evaluate, DecodePath, EvalReport, LineOutcome, Prediction, RecordDecoder};
+use dualpath_profile::ProfileSummary;
+use dualpath_scot::{DecodePath, EvalReport};
 use serde::Serialize;
 
 use crate::decision::Decision;
-use crate::fault::FaultSpec;
-use crate::ledger::FrameLedger;
-use crate::scene::{Frame, SceneLine};
-use crate::PipelineError;
-
-/// What `dualpath run` was asked to do.
-#[derive(Debug, Clone)]
-pub struct RunOptions {
-    /// The scenes folder (`scenes.jsonl`, images, optional `labels.jsonl`).
-    pub scenes: PathBuf,
-    /// Output folder.
-    pub out: PathBuf,
-    /// Write `trace.json` (Chrome trace).
-    pub trace: bool,
-    /// Faults added to the config's (from `--fault`).
-    pub faults: Vec<FaultSpec>,
-    /// Show a progress bar on stderr.
-    pub progress: bool,
-}
-
-/// Appends decisions to `decisions.jsonl`, one flushed line each.
-#[derive(Debug)]
-pub struct DecisionWriter {
-    path: PathBuf,
-    file: File,
-    written: usize,
-}
-
-impl DecisionWriter {
-    /// Creates (truncates) `<out>/decisions.jsonl`.
-    pub fn create(out: &Path) -> Result<DecisionWriter, PipelineError> {
-        std::fs::create_dir_all(out)
-            .map_err(|error| PipelineError::Os { what: format!("cannot create {}", out.display()), error })?;
-        let path = out.join("decisions.jsonl");
-        let file = File::create(&path).map_err(|error| PipelineError::Os {
-            what: format!("cannot create {}", path.display()),
-            error,
-        })?;
-        Ok(DecisionWriter { path, file, written: 0 })
-    }
-
-    /// Writes and flushes one decision.
-    pub fn write(&mut self, d: &Decision) -> Result<(), PipelineError> {
-        let mut line = d.to_json_line();
-        line.push('\n');
-        self.file.write_all(line.as_bytes()).and_then(|_| self.file.flush()).map_err(|error| {
-            PipelineError::Os { what: format!("cannot write {}", self.path.display()), error }
-        })?;
-        self.written += 1;
-        Ok(())
-    }
-
-    /// Decisions written.
-    pub fn written(&self) -> usize {
-        self.written
-    }
-}
-
-/// Where decisions go as they leave the ledger, in both runners: `decisions.jsonl`, the tally
-/// and the profile's end-to-end series.
-#[derive(Debug)]
-pub struct DecisionSink {
-    writer: DecisionWriter,
-    /// The tally of what was written.
-    pub tally: DecisionTally,
-}
-
-impl DecisionSink {
-    /// Creates `<out>/decisions.jsonl`; `tau` is recorded in the routing mix.
-    pub fn create(out: &Path, tau: f64) -> Result<DecisionSink, PipelineError> {
-        Ok(DecisionSink { writer: DecisionWriter::create(out)?, tally: DecisionTally::new(tau) })
-    }
-
-    /// Writes every decision the ledger has ready, in input order; `on_decision` sees each
-    /// with the frame total.
-    pub fn emit(
-        &mut self,
-        ledger: &mut FrameLedger,
-        profiler: &mut Profiler,
-        on_decision: &mut dyn FnMut(&Decision, usize),
-        total: usize,
-    ) -> Result<(), PipelineError> {
-        for d in ledger.drain_ready() {
-            profiler.record_frame(d.frame_id, &d.id, d.admitted_ns, d.decided_ns);
-            self.writer.write(&d)?;
-            self.tally.add(&d);
-            on_decision(&d, total);
-        }
-        Ok(())
-    }
-
-    /// Decisions written.
-    pub fn written(&self) -> usize {
-        self.writer.written()
-    }
-}
-
-/// The frames of a scenes file, in order, and its skipped lines (each logged).
-pub fn split_scenes(scenes: &[SceneLine]) -> (Vec<&Frame>, Vec<SkippedScene>) {
-    let mut frames = Vec::new();
-    let mut skipped = Vec::new();
-    for l in scenes {
-        match l {
-            SceneLine::Frame(f) => frames.push(f),
-            SceneLine::Skipped { line, error } => {
-                tracing::warn!(line, %error, "scenes line skipped");
-                skipped.push(SkippedScene { line: *line, error: error.clone() });
-            }
-        }
-    }
-    (frames, skipped)
-}
-
-/// Writes `<out>/trace.json` when the run was asked for a trace.
-pub fn write_trace(profiler: &Profiler, opts: &RunOptions) -> Result<(), PipelineError> {
-    if !opts.trace {
-        return Ok(());
-    }
-    let path = opts.out.join("trace.json");
-    profiler
-        .write_chrome_trace(&path)
-        .map_err(|error| PipelineError::Os { what: format!("cannot write {}", path.display()), error })
-}
+use crate::scene::SkippedScene;
 
 /// Routing mix.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
@@ -172,16 +46,9 @@ pub struct RunSummary {
     pub decisions: usize,
     /// Scenes lines reported and skipped: `{line, error}`.
     pub skipped_lines: Vec<SkippedScene>,
-    /// Routing mix.
-    pub routing: RoutingMix,
-    /// Decisions by `degraded` reason (`null` reasons as "none").
-    pub degraded: BTreeMap<String, usize>,
-    /// Decisions by action source.
-    pub action_source: BTreeMap<String, usize>,
-    /// Slow answers validated / passed.
-    pub validated: usize,
-    /// Slow answers that passed the validator.
-    pub validation_passed: usize,
+    /// How the decisions came out (routing mix, degraded, sources, validation).
+    #[serde(flatten)]
+    pub counts: DecisionCounts,
     /// Restarts per stage.
     pub restarts: BTreeMap<String, u32>,
     /// Stages down past their restart bound at the end.
@@ -198,40 +65,30 @@ pub struct RunSummary {
     pub throughput_fps: f64,
     /// Per-stage, per-hop and end-to-end latency.
     pub profile: ProfileSummary,
-    /// `dualpath eval` metrics against `labels.jsonl`, when present.
+    /// `dualpath eval`'s metrics of `decisions.jsonl` against `labels.jsonl`, when present
+    /// (filled in by the command line).
     pub eval: Option<EvalReport>,
 }
 
-/// A skipped scenes line.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
-pub struct SkippedScene {
-    /// 1-based line.
-    pub line: usize,
-    /// Why.
-    pub error: String,
-}
-
-/// Tallies decisions as they are written.
-#[derive(Debug, Clone, Default)]
-pub struct DecisionTally {
+/// How a run's decisions came out, counted as they are written.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct DecisionCounts {
     /// Routing mix.
     pub routing: RoutingMix,
-    /// By degraded reason.
+    /// Decisions by `degraded` reason (`null` reasons as "none").
     pub degraded: BTreeMap<String, usize>,
-    /// By action source.
+    /// Decisions by action source.
     pub action_source: BTreeMap<String, usize>,
     /// Slow answers validated.
     pub validated: usize,
-    /// Of which passed.
+    /// Slow answers that passed the validator.
     pub validation_passed: usize,
-    /// The predictions, for the eval.
-    pub predictions: Vec<Prediction>,
 }
 
-impl DecisionTally {
-    /// An empty tally of a run with threshold `tau`.
-    pub fn new(tau: f64) -> DecisionTally {
-        DecisionTally { routing: RoutingMix { tau, ..RoutingMix::default() }, ..DecisionTally::default() }
+impl DecisionCounts {
+    /// No decisions yet, in a run with threshold `tau`.
+    pub fn new(tau: f64) -> DecisionCounts {
+        DecisionCounts { routing: RoutingMix { tau, ..RoutingMix::default() }, ..DecisionCounts::default() }
     }
 
     /// Counts one decision.
@@ -251,156 +108,5 @@ impl DecisionTally {
                 self.validation_passed += v.pass as usize;
             }
         }
-        self.predictions.push(Prediction {
-            id: d.id.clone(),
-            route: d.route,
-            p_complex: d.p_complex,
-            output: d.output.clone(),
-            latency_ms: Some(d.latency_ms),
-        });
-    }
-}
-
-/// `dualpath eval`'s report of the run's decisions against `<scenes>/labels.jsonl`, if the file
-/// exists. Skipped label lines are logged and counted, as `dualpath eval` does.
-pub fn eval_against_labels(
-    scenes: &Path,
-    predictions: &[Prediction],
-) -> Result<Option<EvalReport>, PipelineError> {
-    let path = scenes.join("labels.jsonl");
-    if !path.is_file() {
-        return Ok(None);
-    }
-    let file = File::open(&path)
-        .map_err(|error| PipelineError::Os { what: format!("cannot open {}", path.display()), error })?;
-    let mut decoder = RecordDecoder::new();
-    let mut labels = Vec::new();
-    let mut skipped = 0;
-    for line in BufReader::new(file).lines() {
-        let line = line
-            .map_err(|error| PipelineError::Os { what: format!("cannot read {}", path.display()), error })?;
-        match decoder.label(&line) {
-            LineOutcome::Blank => {}
-            LineOutcome::Record(l) => labels.push(l),
-            LineOutcome::Skipped(s) => {
-                skipped += 1;
-                tracing::warn!(file = %path.display(), line = s.line, reason = %s.reason, "label skipped");
-            }
-        }
-    }
-    Ok(Some(evaluate(&labels, predictions, skipped)))
-}
-
-/// What both runners know at the end of a run.
-#[derive(Debug)]
-pub struct RunTotals {
-    /// `pipeline` or `monolithic`.
-    pub mode: &'static str,
-    /// Frames in the scenes file.
-    pub frames: usize,
-    /// Decisions written.
-    pub decisions: usize,
-    /// Skipped scenes lines.
-    pub skipped: Vec<SkippedScene>,
-    /// The tally of the written decisions.
-    pub tally: DecisionTally,
-    /// Faults injected.
-    pub faults: Vec<FaultSpec>,
-    /// Late messages dropped.
-    pub late_messages: u64,
-    /// Wall time, seconds.
-    pub wall_s: f64,
-    /// Latency profile.
-    pub profile: ProfileSummary,
-    /// Metrics against labels.
-    pub eval: Option<EvalReport>,
-}
-
-impl RunSummary {
-    /// The summary of `totals`; the pipeline-only parts (instance, restarts, transport) empty.
-    pub fn new(t: RunTotals) -> RunSummary {
-        RunSummary {
-            mode: t.mode.to_string(),
-            instance: None,
-            frames: t.frames,
-            decisions: t.decisions,
-            skipped_lines: t.skipped,
-            routing: t.tally.routing,
-            degraded: t.tally.degraded,
-            action_source: t.tally.action_source,
-            validated: t.tally.validated,
-            validation_passed: t.tally.validation_passed,
-            restarts: BTreeMap::new(),
-            stages_down: Vec::new(),
-            faults: t.faults.iter().map(|f| f.to_string()).collect(),
-            late_messages: t.late_messages,
-            transport: None,
-            wall_s: t.wall_s,
-            throughput_fps: t.decisions as f64 / t.wall_s.max(1e-9),
-            profile: t.profile,
-            eval: t.eval,
-        }
-    }
-
-    /// Writes `<out>/summary.json`.
-    pub fn write(&self, out: &Path) -> Result<(), PipelineError> {
-        let path = out.join("summary.json");
-        let text = serde_json::to_string_pretty(self).expect("summary serializes");
-        std::fs::write(&path, text + "\n")
-            .map_err(|error| PipelineError::Os { what: format!("cannot write {}", path.display()), error })
-    }
-
-    /// The end-of-run table: latency percentiles per stage and hop, routing mix, degraded
-    /// counts, restarts, and the eval table when labels were present.
-    pub fn render(&self) -> String {
-        let mut s = String::new();
-        s.push_str(&format!(
-            "{} run: {} frames, {} decisions in {:.2} s ({:.2} frames/s){}\n",
-            self.mode,
-            self.frames,
-            self.decisions,
-            self.wall_s,
-            self.throughput_fps,
-            self.instance.as_ref().map(|i| format!(", instance {i}")).unwrap_or_default()
-        ));
-        s.push_str(&self.profile.render_table());
-        let r = &self.routing;
-        s.push_str(&format!(
-            "routing (tau {:.2}): fast {}  slow {}  unrouted {}\n",
-            r.tau, r.fast, r.slow, r.unrouted
-        ));
-        let join = |m: &BTreeMap<String, usize>| {
-            m.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join("  ")
-        };
-        s.push_str(&format!("degraded: {}\n", join(&self.degraded)));
-        s.push_str(&format!("action source: {}\n", join(&self.action_source)));
-        s.push_str(&format!(
-            "slow answers validated: {} passed of {}\n",
-            self.validation_passed, self.validated
-        ));
-        if !self.restarts.is_empty() || !self.stages_down.is_empty() {
-            let restarts =
-                self.restarts.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join("  ");
-            s.push_str(&format!("restarts: {restarts}  down: [{}]\n", self.stages_down.join(", ")));
-        }
-        if let Some(t) = &self.transport {
-            let copied = t
-                .bytes_copied_per_frame
-                .iter()
-                .map(|(k, v)| format!("{k} {:.1} KiB", v / 1024.0))
-                .collect::<Vec<_>>()
-                .join("  ");
-            s.push_str(&format!(
-                "bytes copied per frame: {copied}  rejected messages: {}\n",
-                t.rejected_messages
-            ));
-        }
-        if !self.skipped_lines.is_empty() {
-            s.push_str(&format!("scenes lines skipped: {}\n", self.skipped_lines.len()));
-        }
-        if let Some(e) = &self.eval {
-            s.push_str(&e.render_table());
-        }
-        s
     }
 }

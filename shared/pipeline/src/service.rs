@@ -9,38 +9,40 @@
 //! [`StageReport`] per frame beside its output. Tensors are read in place from the shared
 //! memory sample and written into a loaned sample; the copies candle needs (into and out of
 //! its own storage) are counted and reported.
+//!
+//! One generic runtime ([`serve`]) does this for every stage: heartbeats, control messages,
+//! cancellation, reports and faults are handled once. What differs per stage is its
+//! [`Stage`] (the work, shared with the monolithic runner) and its [`StagePorts`]: how the
+//! inputs of its row of the topology table are read (and joined, for the decoders) into the
+//! stage's input, and how its output is published.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
-use dualpath_qwen3vl::prompts::PromptKind;
-use dualpath_qwen3vl::VisionOutput;
+use dualpath_qwen3vl::{Preprocessed, VisionOutput};
+use dualpath_scot::DecodePath;
 use dualpath_tensorbus::{
-    monotonic_ns, wait_any, AnswerRoute, AnswerStatus, Bus, BusOptions, ControlKind, ControlMessage, DType,
-    DecoderAnswer, FrameTask, Heartbeater, InstanceId, MessagePublisher, MessageSubscriber, PComplex,
-    RecvError, ReportStatus, StageId, StageReport, StageState, TensorHeader, TensorPublisher, TensorSample,
-    TensorSpec, TensorSubscriber, Topic,
+    monotonic_ns, wait_any, Bus, ControlKind, ControlMessage, DType, DecoderAnswer, FrameTask, Heartbeater,
+    InstanceId, Listener, MessagePublisher, MessageSubscriber, PComplex, ReportStatus, StageId, StageReport,
+    StageState, TensorHeader, TensorPublisher, TensorSample, TensorSampleMut, TensorSpec, TensorSubscriber,
+    Topic, Wiring,
 };
 
-/// An iceoryx2 event listener of this transport.
-type Listener = dualpath_tensorbus::iceoryx2::port::listener::Listener<
-    dualpath_tensorbus::iceoryx2::prelude::ipc::Service,
->;
-
 use crate::config::PipelineConfig;
-use crate::fault::{FaultKind, FaultPlan, FaultSpec, GARBAGE_TEXT};
+use crate::fault::{work_under, FaultKind, FaultPlan, FaultSpec};
 use crate::scene::FrameInput;
 use crate::signal;
 use crate::stage::arbiter::ArbiterStage;
-use crate::stage::decoder::Decoder;
-use crate::stage::encoder::{Encoder, FEATURE_NAMES};
+use crate::stage::decoder::{DecodeResult, Decoder};
+use crate::stage::encoder::Encoder;
 use crate::stage::preprocess::Preprocessor;
-use crate::stage::{copy_tensor_into, tensor_from_slice};
+use crate::stage::{copy_tensor_into, DecodeInput, Features, Pixels, Stage};
 use crate::PipelineError;
 
-/// A stage process's command line: `--config FILE --instance ID [--fault SPEC]...`.
+/// A stage process's arguments: `--config FILE --instance ID [--fault SPEC]...` (parsed by the
+/// stage binaries).
 #[derive(Debug, Clone)]
 pub struct StageArgs {
     /// The run config.
@@ -49,48 +51,6 @@ pub struct StageArgs {
     pub instance: String,
     /// Faults (in addition to the config's).
     pub faults: Vec<FaultSpec>,
-}
-
-impl StageArgs {
-    /// Parses the arguments after the program name.
-    pub fn parse(args: impl IntoIterator<Item = String>) -> Result<StageArgs, String> {
-        let mut config = None;
-        let mut instance = None;
-        let mut faults = Vec::new();
-        let mut it = args.into_iter();
-        while let Some(a) = it.next() {
-            let mut value = |name: &str| it.next().ok_or_else(|| format!("{name} needs a value"));
-            match a.as_str() {
-                "--config" => config = Some(PathBuf::from(value("--config")?)),
-                "--instance" => instance = Some(value("--instance")?),
-                "--fault" => faults.push(value("--fault")?.parse::<FaultSpec>()?),
-                other => return Err(format!("unexpected argument `{other}`")),
-            }
-        }
-        Ok(StageArgs {
-            config: config.ok_or("--config FILE is required")?,
-            instance: instance.ok_or("--instance ID is required")?,
-            faults,
-        })
-    }
-
-    /// The usage line of a stage binary.
-    pub fn usage(stage: StageId) -> String {
-        format!(
-            "usage: dualpath-{} --config FILE --instance ID [--fault STAGE:KIND@FRAME[:MS]]...\n\
-             A stage process of the dualpath pipeline, normally started by the supervisor (`dualpath run`).",
-            stage.name()
-        )
-    }
-}
-
-/// Bus options of every process of a run (they must agree: iceoryx2 refuses an event service
-/// opened with another deadline).
-pub fn bus_options(config: &PipelineConfig) -> BusOptions {
-    BusOptions {
-        heartbeat_deadline: Duration::from_millis(config.supervisor.heartbeat_timeout_ms),
-        ..BusOptions::default()
-    }
 }
 
 /// The parts every stage process has: bus, heartbeats, control, reports, faults.
@@ -112,18 +72,13 @@ struct Runtime {
 impl Runtime {
     fn new(stage: StageId, config: &PipelineConfig, args: &StageArgs) -> Result<Runtime, PipelineError> {
         let instance = InstanceId::new(&args.instance)?;
-        let bus = Bus::open(&instance, stage, bus_options(config))?;
-        let heartbeat = Heartbeater::new(&bus)?;
-        let control = MessageSubscriber::new(&bus, Topic::Control)?;
-        let reports = MessagePublisher::new(&bus, Topic::Report(stage))?;
-        let mut specs = config.faults.clone();
-        specs.extend(args.faults.iter().cloned());
+        let bus = Bus::open(&instance, stage, config.supervisor.bus_options())?;
         let rt = Runtime {
             stage,
-            heartbeat,
-            control,
-            reports,
-            faults: FaultPlan::for_stage(stage, &specs),
+            heartbeat: Heartbeater::new(&bus)?,
+            control: MessageSubscriber::new(&bus, Topic::Control)?,
+            reports: MessagePublisher::new(&bus, Topic::Report(stage))?,
+            faults: FaultPlan::new(&crate::run::merged_faults(config, &args.faults)),
             interval: Duration::from_millis(config.supervisor.heartbeat_interval_ms),
             last_beat: Instant::now(),
             cancelled: BTreeSet::new(),
@@ -153,24 +108,14 @@ impl Runtime {
     /// Reads control messages; returns the frames cancelled by this call.
     fn poll_control(&mut self) -> Vec<u64> {
         let mut newly = Vec::new();
-        let _ = self.control.drain_events();
-        loop {
-            match self.control.try_receive() {
-                Ok(Some(m)) if m.is_for(self.stage) => match m.kind() {
-                    Some(ControlKind::Shutdown) => self.stopping = true,
-                    Some(ControlKind::CancelFrame) => {
-                        self.cancelled.insert(m.frame_id);
-                        newly.push(m.frame_id);
-                    }
-                    _ => {}
-                },
-                Ok(Some(_)) => {}
-                Ok(None) => break,
-                Err(RecvError::Rejected(_)) => {}
-                Err(RecvError::Bus(e)) => {
-                    tracing::warn!(error = %e, "control receive failed");
-                    break;
+        while let Some(m) = self.control.take() {
+            match m.kind().filter(|_| m.is_for(self.stage)) {
+                Some(ControlKind::Shutdown) => self.stopping = true,
+                Some(ControlKind::CancelFrame) => {
+                    self.cancelled.insert(m.frame_id);
+                    newly.push(m.frame_id);
                 }
+                _ => {}
             }
         }
         // Keep the set small: frames are cancelled in rough order.
@@ -192,7 +137,7 @@ impl Runtime {
 
     /// Takes the fault for `frame_id`; `crash` and `hang` act here and never return.
     fn fault(&mut self, frame_id: u64) -> Option<FaultSpec> {
-        let f = self.faults.take(frame_id)?;
+        let f = self.faults.take(self.stage, frame_id)?;
         match f.kind {
             FaultKind::Crash => {
                 tracing::error!(frame_id, "fault injection: crash (abort)");
@@ -244,111 +189,126 @@ pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> 
     }
     let config = PipelineConfig::from_file(&args.config)?;
     let _span = tracing::info_span!("stage", stage = %stage, pid = std::process::id()).entered();
-    match stage {
-        StageId::Preprocess => preprocess_loop(&config, args),
-        StageId::Encoder => encoder_loop(&config, args),
-        StageId::Arbiter => arbiter_loop(&config, args),
-        StageId::FastDecoder => decoder_loop(&config, args, PromptKind::Fast),
-        StageId::SlowDecoder => decoder_loop(&config, args, PromptKind::Slow),
-        StageId::Supervisor => Err(PipelineError::Config("the supervisor is not a stage".into())),
+    match (stage, stage.decode_path()) {
+        (_, Some(path)) => launch::<_, DecoderPorts>(stage, Decoder::load(&config, path)?, &config, args),
+        (StageId::Preprocess, _) => {
+            launch::<_, Pipe<_, _>>(stage, Preprocessor::load(&config)?, &config, args)
+        }
+        (StageId::Encoder, _) => launch::<_, Pipe<_, _>>(stage, Encoder::load(&config)?, &config, args),
+        (StageId::Arbiter, _) => launch::<_, Pipe<_, _>>(stage, ArbiterStage::load(&config)?, &config, args),
+        _ => Err(PipelineError::Config("the supervisor is not a stage".into())),
     }
 }
 
-fn is_corrupt(f: &Option<FaultSpec>) -> bool {
-    matches!(f, Some(FaultSpec { kind: FaultKind::Corrupt, .. }))
+/// Joins the bus with a loaded stage, opens its ports and serves.
+fn launch<S: Stage, P: StagePorts<S>>(
+    id: StageId,
+    mut stage: S,
+    config: &PipelineConfig,
+    args: &StageArgs,
+) -> Result<(), PipelineError> {
+    let mut rt = Runtime::new(id, config, args)?;
+    // Declared after the runtime: dropped before its node.
+    let mut ports = P::open(&rt.bus, id.wiring(), config)?;
+    serve(&mut rt, &mut stage, &mut ports)
 }
 
-/// Sends a tensor message whose header claims more bytes than its payload holds (`corrupt`).
-fn send_corrupt(publisher: &TensorPublisher, frame_id: u64, stage: StageId) -> Result<(), PipelineError> {
-    let mut s = publisher.loan_raw(256)?;
-    *s.header_mut() = TensorHeader {
-        magic: dualpath_tensorbus::TENSOR_MAGIC,
-        version: dualpath_tensorbus::FORMAT_VERSION,
-        header_size: dualpath_tensorbus::HEADER_SIZE,
-        frame_id,
-        producer_id: publisher.producer_id(),
-        stage: stage.code(),
-        tensor_count: 1,
-        payload_len: 1 << 20,
-        ..TensorHeader::default()
-    };
-    s.send()?;
-    tracing::warn!(frame_id, "fault injection: sent a corrupt header");
-    Ok(())
+/// One frame whose input is complete, as a stage's ports deliver it.
+struct Arrival<I> {
+    frame_id: u64,
+    /// When the stage took the frame up (the start of its span).
+    start_ns: u64,
+    /// Publish-to-receive time of the main input.
+    hop_ns: u64,
+    /// Bytes copied out of shared memory for the input.
+    copied: u64,
+    /// The input, or why it cannot be read.
+    input: Result<I, PipelineError>,
 }
 
-/// The input port of a single-input stage (preprocess: frame tasks; encoder, arbiter: tensors).
-trait StageInput {
-    type Item;
-    /// The next valid item (rejected ones are logged by the port and skipped).
-    fn next(&self) -> Option<Self::Item>;
-    fn frame_id(item: &Self::Item) -> u64;
-    /// Publish-to-receive time of the item.
-    fn hop_ns(item: &Self::Item) -> u64;
-    fn drain(&self);
-    fn listener(&self) -> &Listener;
+/// What publishing a frame's result made of it, for its report.
+struct Published {
+    status: ReportStatus,
+    text: String,
+    /// Bytes copied into shared memory.
+    copied: u64,
+    end_ns: u64,
 }
 
-impl StageInput for MessageSubscriber<FrameTask> {
-    type Item = FrameTask;
-    fn next(&self) -> Option<FrameTask> {
-        next_message(self)
+impl Published {
+    /// A result published (`copied` bytes) now.
+    fn ok(copied: u64) -> Published {
+        Published { status: ReportStatus::Ok, text: String::new(), copied, end_ns: monotonic_ns() }
     }
-    fn frame_id(t: &FrameTask) -> u64 {
-        t.frame_id
-    }
-    fn hop_ns(t: &FrameTask) -> u64 {
-        monotonic_ns().saturating_sub(t.issued_ns)
-    }
-    fn drain(&self) {
-        let _ = self.drain_events();
-    }
-    fn listener(&self) -> &Listener {
-        MessageSubscriber::listener(self)
+
+    /// Nothing published: the input was bad or the stage failed.
+    fn failed(e: &PipelineError) -> Published {
+        let status =
+            if matches!(e, PipelineError::Input(_)) { ReportStatus::BadInput } else { ReportStatus::Failed };
+        Published { status, text: e.to_string(), copied: 0, end_ns: monotonic_ns() }
     }
 }
 
-impl StageInput for TensorSubscriber {
-    type Item = TensorSample;
-    fn next(&self) -> Option<TensorSample> {
-        next_tensor(self)
-    }
-    fn frame_id(s: &TensorSample) -> u64 {
-        s.frame_id()
-    }
-    fn hop_ns(s: &TensorSample) -> u64 {
-        s.hop_ns()
-    }
-    fn drain(&self) {
-        let _ = self.drain_events();
-    }
-    fn listener(&self) -> &Listener {
-        TensorSubscriber::listener(self)
-    }
+/// How one stage's frames arrive over the bus and how its output leaves.
+trait StagePorts<S: Stage>: Sized {
+    /// Opens the topics of the stage's row of the topology table.
+    fn open(bus: &Bus, wiring: &Wiring, config: &PipelineConfig) -> Result<Self, PipelineError>;
+    /// The input listeners to wait on.
+    fn listeners(&self) -> Vec<&Listener>;
+    /// The next frame whose input is complete; `now` is when the stage takes it up.
+    fn next(&mut self, rt: &mut Runtime, now: u64) -> Option<Arrival<S::Input>>;
+    /// A cancelled frame: drop what is held for it.
+    fn forget(&mut self, _frame_id: u64) {}
+    /// Publishes a frame's result.
+    fn publish(&mut self, done: Done<S::Output>) -> Result<Published, PipelineError>;
 }
 
-/// The loop of a single-input stage: sleep on the input's event, and for each item beat
-/// `Busy`, inject its fault, run `work` (which publishes the output and returns the frame's
-/// report), send the report with the input hop, beat `Ready`. `Err` from `work` is a transport
-/// failure: the stage exits and the supervisor restarts it.
-fn serve<I: StageInput>(
+/// A frame's result, to publish.
+struct Done<O> {
+    frame_id: u64,
+    /// When the stage took the frame up.
+    start_ns: u64,
+    result: Result<O, PipelineError>,
+    /// A `corrupt` fault asks for a broken message instead.
+    corrupt: bool,
+}
+
+/// The loop of every stage: sleep on the inputs' events, and for each frame whose input is
+/// complete beat `Busy`, inject its fault, run the work (polling control and beating between
+/// decode tokens), publish, send the report, beat `Ready`. `Err` is a transport failure: the
+/// stage exits and the supervisor restarts it.
+fn serve<S: Stage, P: StagePorts<S>>(
     rt: &mut Runtime,
-    input: &I,
-    mut work: impl FnMut(&mut Runtime, I::Item, u64, &Option<FaultSpec>) -> Result<StageReport, PipelineError>,
+    stage: &mut S,
+    ports: &mut P,
 ) -> Result<(), PipelineError> {
     rt.beat(StageState::Ready, None);
     while !rt.should_stop() {
-        rt.poll_control();
-        input.drain();
-        while let Some(item) = input.next() {
-            let start = monotonic_ns();
-            let fid = I::frame_id(&item);
-            let hop = I::hop_ns(&item);
+        for fid in rt.poll_control() {
+            ports.forget(fid);
+        }
+        while let Some(a) = ports.next(rt, monotonic_ns()) {
+            let fid = a.frame_id;
             rt.beat(StageState::Busy, Some(fid));
             let fault = rt.fault(fid);
             let _span = tracing::info_span!("frame", stage = %rt.stage, frame_id = fid).entered();
-            let mut report = work(rt, item, start, &fault)?;
-            report.input_hop_ns = hop;
+            let result = a.input.and_then(|input| {
+                work_under(stage, fault.as_ref(), input, &mut || {
+                    rt.beat_if_due(StageState::Busy, Some(fid));
+                    rt.poll_control();
+                    // SIGTERM does not cancel: the frame in hand is finished.
+                    rt.cancelled.contains(&fid)
+                })
+            });
+            let corrupt = matches!(fault, Some(FaultSpec { kind: FaultKind::Corrupt, .. }));
+            if corrupt {
+                tracing::warn!(frame_id = fid, "fault injection: corrupt output message");
+            }
+            let done = ports.publish(Done { frame_id: fid, start_ns: a.start_ns, result, corrupt })?;
+            let mut report =
+                StageReport::new(fid, rt.stage, done.status, a.start_ns, done.end_ns).with_text(&done.text);
+            report.bytes_copied = a.copied + done.copied;
+            report.input_hop_ns = a.hop_ns;
             rt.report(report);
             rt.beat(StageState::Ready, Some(fid));
             if rt.should_stop() {
@@ -356,85 +316,126 @@ fn serve<I: StageInput>(
             }
         }
         rt.beat_if_due(StageState::Ready, None);
-        rt.wait(&[input.listener()]);
+        rt.wait(&ports.listeners());
     }
     rt.beat(StageState::Stopping, None);
     Ok(())
 }
 
-/// The report of a frame whose work returned `result` (the bytes copied, or why it failed).
-fn report_of(rt: &Runtime, fid: u64, start: u64, result: Result<u64, PipelineError>) -> StageReport {
-    match result {
-        Ok(copied) => {
-            let mut r = StageReport::new(fid, rt.stage, ReportStatus::Ok, start, monotonic_ns());
-            r.bytes_copied = copied;
-            r
+/// Sends a tensor message whose header claims more bytes than its payload holds (`corrupt`).
+fn send_corrupt(publisher: &TensorPublisher, frame_id: u64) -> Result<(), PipelineError> {
+    let mut s = publisher.loan_raw(256)?;
+    *s.header_mut() = TensorHeader {
+        magic: dualpath_tensorbus::TENSOR_MAGIC,
+        version: dualpath_tensorbus::FORMAT_VERSION,
+        header_size: dualpath_tensorbus::HEADER_SIZE,
+        frame_id,
+        producer_id: publisher.producer_id(),
+        stage: publisher.stage().code(),
+        tensor_count: 1,
+        payload_len: 1 << 20,
+        ..TensorHeader::default()
+    };
+    s.send()?;
+    Ok(())
+}
+
+/// A subscriber a stage reads frames from.
+trait Inbox: Sized {
+    /// What one message on it is.
+    type Item;
+    /// Opens the subscriber of `topic`.
+    fn open(bus: &Bus, topic: Topic) -> Result<Self, PipelineError>;
+    /// Its event listener.
+    fn events(&self) -> &Listener;
+    /// The next valid item (pending events drained first).
+    fn take(&self) -> Option<Self::Item>;
+    /// The item's frame id and publish-to-receive time.
+    fn stamp(item: &Self::Item) -> (u64, u64);
+}
+
+/// Implements [`Inbox`] for a subscriber type of the bus: `stamp` reads the item's frame id
+/// and hop.
+macro_rules! inbox {
+    ($port:ty, $item:ty, |$i:ident| $stamp:expr) => {
+        impl Inbox for $port {
+            type Item = $item;
+            fn open(bus: &Bus, topic: Topic) -> Result<Self, PipelineError> {
+                Ok(<$port>::new(bus, topic)?)
+            }
+            fn events(&self) -> &Listener {
+                self.listener()
+            }
+            fn take(&self) -> Option<$item> {
+                let _ = self.drain_events();
+                self.next_valid()
+            }
+            fn stamp($i: &$item) -> (u64, u64) {
+                $stamp
+            }
         }
-        Err(e) => StageReport::new(fid, rt.stage, ReportStatus::Failed, start, monotonic_ns())
-            .with_text(&e.to_string()),
+    };
+}
+
+inbox!(MessageSubscriber<FrameTask>, FrameTask, |t| (t.frame_id, monotonic_ns().saturating_sub(t.issued_ns)));
+inbox!(MessageSubscriber<ControlMessage>, ControlMessage, |m| (m.frame_id, 0));
+inbox!(TensorSubscriber, TensorSample, |s| (s.frame_id(), s.hop_ns()));
+
+/// A stage input read from the message that brings a frame.
+trait Decode: Sized {
+    /// The subscriber it arrives on.
+    type Inbox: Inbox;
+    /// The input and the bytes copied out of shared memory to read it.
+    fn decode(item: &<Self::Inbox as Inbox>::Item) -> Result<(Self, u64), PipelineError>;
+}
+
+/// `item` as the arrival of a frame taken up at `start_ns`.
+fn arrival<I: Decode>(item: &<I::Inbox as Inbox>::Item, start_ns: u64) -> Arrival<I> {
+    let (frame_id, hop_ns) = I::Inbox::stamp(item);
+    let (input, copied) = match I::decode(item) {
+        Ok((input, bytes)) => (Ok(input), bytes),
+        Err(e) => (Err(e), 0),
+    };
+    Arrival { frame_id, start_ns, hop_ns, copied, input }
+}
+
+impl Decode for FrameInput {
+    type Inbox = MessageSubscriber<FrameTask>;
+
+    fn decode(task: &FrameTask) -> Result<(FrameInput, u64), PipelineError> {
+        let frame = task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line);
+        Ok((frame.map_err(PipelineError::Input)?, 0))
     }
 }
 
-fn preprocess_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), PipelineError> {
-    let pre = Preprocessor::load(config)?;
-    let mut rt = Runtime::new(StageId::Preprocess, config, args)?;
-    let frames = MessageSubscriber::<FrameTask>::new(&rt.bus, Topic::Frames)?;
-    let pixels = TensorPublisher::new(&rt.bus, Topic::Pixels, 4 << 20)?;
-    serve(&mut rt, &frames, |rt, task, start, fault| {
-        let fid = task.frame_id;
-        let input = task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line);
-        let px = match input.and_then(|i| pre.run(&i)) {
-            Ok(px) => px,
-            Err(reason) => {
-                return Ok(StageReport::new(fid, rt.stage, ReportStatus::BadInput, start, monotonic_ns())
-                    .with_text(&reason))
-            }
-        };
-        if is_corrupt(fault) {
-            send_corrupt(&pixels, fid, rt.stage)?;
-            return Ok(report_of(rt, fid, start, Ok(0)));
-        }
-        let specs = [
-            TensorSpec::new("pixel_values", DType::F32, &[px.num_patches(), px.patch_dim]),
-            TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]),
-        ];
-        let mut s = pixels.loan(fid, &specs)?;
-        s.set_start_ns(start);
-        // The processor writes its own buffer; one copy into shared memory.
-        s.tensor_mut::<f32>(0)?.copy_from_slice(&px.pixel_values);
-        let g = px.grid_thw;
-        s.tensor_mut::<i64>(1)?.copy_from_slice(&[g[0] as i64, g[1] as i64, g[2] as i64]);
-        s.send()?;
-        Ok(report_of(rt, fid, start, Ok((px.pixel_values.len() * 4) as u64)))
-    })
-}
+impl Decode for Pixels {
+    type Inbox = TensorSubscriber;
 
-/// The next valid message of a port (`recv` is its `try_receive`): rejected messages (logged
-/// by the port) are counted by `on_rejected` and skipped; a transport error ends the batch.
-pub(crate) fn next_valid<T>(
-    mut recv: impl FnMut() -> Result<Option<T>, RecvError>,
-    mut on_rejected: impl FnMut(),
-) -> Option<T> {
-    loop {
-        match recv() {
-            Ok(m) => return m,
-            Err(RecvError::Rejected(_)) => on_rejected(),
-            Err(RecvError::Bus(e)) => {
-                tracing::warn!(error = %e, "receive failed");
-                return None;
-            }
-        }
+    fn decode(sample: &TensorSample) -> Result<(Pixels, u64), PipelineError> {
+        let (values, bytes) = matrix_of(sample, 0, "pixel_values")?;
+        Ok((Pixels { values, grid: grid_of(sample, 1)? }, bytes))
     }
 }
 
-fn next_message<T: dualpath_tensorbus::FixedMessage>(sub: &MessageSubscriber<T>) -> Option<T> {
-    next_valid(|| sub.try_receive(), || {})
+impl Decode for Features {
+    type Inbox = TensorSubscriber;
+
+    /// The four maps and the grid, copied into candle tensors.
+    fn decode(sample: &TensorSample) -> Result<(Features, u64), PipelineError> {
+        let mut maps = Vec::with_capacity(4);
+        let mut copied = 0;
+        for i in 0..4 {
+            let (t, bytes) = matrix_of(sample, i, &format!("feature map {i}"))?;
+            maps.push(t);
+            copied += bytes;
+        }
+        let grid = grid_of(sample, 4)?;
+        let embeds = maps.remove(0);
+        Ok((Features { vision: VisionOutput { embeds, deepstack: maps }, grid }, copied))
+    }
 }
 
-fn next_tensor(sub: &TensorSubscriber) -> Option<TensorSample> {
-    next_valid(|| sub.try_receive(), || {})
-}
-
+/// The grid `(t, h, w)` stored as tensor `index` of a sample.
 fn grid_of(sample: &TensorSample, index: usize) -> Result<[usize; 3], PipelineError> {
     let g = sample.as_slice::<i64>(index)?;
     if g.len() != 3 || g.iter().any(|&v| v <= 0) {
@@ -443,305 +444,304 @@ fn grid_of(sample: &TensorSample, index: usize) -> Result<[usize; 3], PipelineEr
     Ok([g[0] as usize, g[1] as usize, g[2] as usize])
 }
 
-fn encoder_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), PipelineError> {
-    let enc = Encoder::load(config)?;
-    let mut rt = Runtime::new(StageId::Encoder, config, args)?;
-    let pixels = TensorSubscriber::new(&rt.bus, Topic::Pixels)?;
-    let features = TensorPublisher::new(&rt.bus, Topic::Features, 1 << 20)?;
-    serve(&mut rt, &pixels, |rt, sample, start, fault| {
-        let fid = sample.frame_id();
-        let computed = (|| -> Result<_, PipelineError> {
-            let view = sample.tensor(0)?;
-            let shape = view.shape();
-            if shape.len() != 2 {
-                return Err(PipelineError::Stage(format!("pixel_values has shape {shape:?}")));
-            }
-            let grid = grid_of(&sample, 1)?;
-            // One copy out of shared memory into candle's storage.
-            let px = tensor_from_slice(view.as_slice::<f32>()?, shape[0], shape[1], enc.device())?;
-            Ok((enc.run(&px, grid)?, grid, (shape[0] * shape[1] * 4) as u64))
-        })();
-        // Release the input sample before publishing.
-        drop(sample);
-        let (out, grid, mut copied) = match computed {
-            Ok(c) => c,
-            Err(e) => return Ok(report_of(rt, fid, start, Err(e))),
-        };
-        if is_corrupt(fault) {
-            send_corrupt(&features, fid, StageId::Encoder)?;
-            return Ok(report_of(rt, fid, start, Ok(copied)));
+/// Tensor `index` of a sample as a `[rows, cols]` candle tensor (one copy) and its bytes.
+fn matrix_of(sample: &TensorSample, index: usize, what: &str) -> Result<(Tensor, u64), PipelineError> {
+    let v = sample.tensor(index)?;
+    let shape = v.shape();
+    if shape.len() != 2 {
+        return Err(PipelineError::Stage(format!("{what} has shape {shape:?}")));
+    }
+    let data = v.as_slice::<f32>()?;
+    if data.len() != shape[0] * shape[1] {
+        return Err(PipelineError::Stage(format!(
+            "{} values for a [{}, {}] tensor",
+            data.len(),
+            shape[0],
+            shape[1]
+        )));
+    }
+    // One copy into the framework's storage, which candle needs.
+    let t = Tensor::from_slice(data, (shape[0], shape[1]), &Device::Cpu)?;
+    Ok((t, std::mem::size_of_val(data) as u64))
+}
+
+/// A stage output and the publisher of the stage's output topic.
+trait Encode {
+    /// The publisher.
+    type Outbox;
+    /// Opens the publisher of `topic`.
+    fn open(bus: &Bus, topic: Topic) -> Result<Self::Outbox, PipelineError>;
+    /// Publishes the output of `frame_id`, whose work started at `start_ns` (`corrupt`: a
+    /// broken message instead); returns the bytes copied into shared memory.
+    fn encode(
+        &self,
+        out: &Self::Outbox,
+        frame_id: u64,
+        start_ns: u64,
+        corrupt: bool,
+    ) -> Result<u64, PipelineError>;
+}
+
+/// A stage output written as one tensor sample.
+trait TensorOutput {
+    /// First guess of the sample's size.
+    const BYTES: usize;
+    /// The sample's tensors.
+    fn specs(&self) -> Result<Vec<TensorSpec>, PipelineError>;
+    /// Fills the loaned sample; returns the bytes copied into it.
+    fn write(&self, sample: &mut TensorSampleMut) -> Result<u64, PipelineError>;
+}
+
+impl<T: TensorOutput> Encode for T {
+    type Outbox = TensorPublisher;
+
+    fn open(bus: &Bus, topic: Topic) -> Result<TensorPublisher, PipelineError> {
+        Ok(TensorPublisher::new(bus, topic, T::BYTES)?)
+    }
+
+    fn encode(
+        &self,
+        out: &TensorPublisher,
+        fid: u64,
+        start: u64,
+        corrupt: bool,
+    ) -> Result<u64, PipelineError> {
+        if corrupt {
+            send_corrupt(out, fid)?;
+            return Ok(0);
         }
-        let (n, d) = out.embeds.dims2()?;
-        let mut specs: Vec<TensorSpec> =
-            FEATURE_NAMES.iter().map(|name| TensorSpec::new(name, DType::F32, &[n, d])).collect();
-        specs.push(TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]));
-        let mut s = features.loan(fid, &specs)?;
+        let mut s = out.loan(fid, &self.specs()?)?;
         s.set_start_ns(start);
-        for (i, t) in out.feature_maps().into_iter().enumerate() {
+        let copied = self.write(&mut s)?;
+        s.send()?;
+        Ok(copied)
+    }
+}
+
+/// The grid `(t, h, w)` as the `image_grid_thw` tensor holds it.
+fn grid_tensor(g: [usize; 3]) -> [i64; 3] {
+    [g[0] as i64, g[1] as i64, g[2] as i64]
+}
+
+impl TensorOutput for Preprocessed {
+    const BYTES: usize = 4 << 20;
+
+    fn specs(&self) -> Result<Vec<TensorSpec>, PipelineError> {
+        Ok(vec![
+            TensorSpec::new("pixel_values", DType::F32, &[self.num_patches(), self.patch_dim]),
+            TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]),
+        ])
+    }
+
+    fn write(&self, s: &mut TensorSampleMut) -> Result<u64, PipelineError> {
+        // The processor writes its own buffer; one copy into shared memory.
+        s.tensor_mut::<f32>(0)?.copy_from_slice(&self.pixel_values);
+        s.tensor_mut::<i64>(1)?.copy_from_slice(&grid_tensor(self.grid_thw));
+        Ok(std::mem::size_of_val(self.pixel_values.as_slice()) as u64)
+    }
+}
+
+impl TensorOutput for Features {
+    const BYTES: usize = 1 << 20;
+
+    fn specs(&self) -> Result<Vec<TensorSpec>, PipelineError> {
+        let (n, d) = self.vision.embeds.dims2()?;
+        let maps =
+            dualpath_qwen3vl::FEATURE_MAP_NAMES.iter().map(|name| TensorSpec::new(name, DType::F32, &[n, d]));
+        Ok(maps.chain([TensorSpec::new("image_grid_thw", DType::I64, &[1, 3])]).collect())
+    }
+
+    fn write(&self, s: &mut TensorSampleMut) -> Result<u64, PipelineError> {
+        let mut copied = 0;
+        for (i, t) in self.vision.feature_maps().into_iter().enumerate() {
             // One copy out of candle's storage into the loaned sample.
             copied += copy_tensor_into(t, s.tensor_mut::<f32>(i)?)? as u64;
         }
-        s.tensor_mut::<i64>(4)?.copy_from_slice(&[grid[0] as i64, grid[1] as i64, grid[2] as i64]);
-        s.send()?;
-        Ok(report_of(rt, fid, start, Ok(copied)))
-    })
-}
-
-/// The four maps and the grid of a features sample, copied into candle tensors.
-fn features_of(
-    sample: &TensorSample,
-    device: &Device,
-) -> Result<(VisionOutput, [usize; 3], u64), PipelineError> {
-    let mut maps = Vec::with_capacity(4);
-    let mut copied = 0u64;
-    for i in 0..4 {
-        let v = sample.tensor(i)?;
-        let shape = v.shape();
-        if shape.len() != 2 {
-            return Err(PipelineError::Stage(format!("feature map {i} has shape {shape:?}")));
-        }
-        let data = v.as_slice::<f32>()?;
-        copied += std::mem::size_of_val(data) as u64;
-        maps.push(tensor_from_slice(data, shape[0], shape[1], device)?);
+        s.tensor_mut::<i64>(4)?.copy_from_slice(&grid_tensor(self.grid));
+        Ok(copied)
     }
-    let grid = grid_of(sample, 4)?;
-    let embeds = maps.remove(0);
-    Ok((VisionOutput { embeds, deepstack: maps }, grid, copied))
 }
 
-fn arbiter_loop(config: &PipelineConfig, args: &StageArgs) -> Result<(), PipelineError> {
-    let arb = ArbiterStage::load(config)?;
-    let mut rt = Runtime::new(StageId::Arbiter, config, args)?;
-    let features = TensorSubscriber::new(&rt.bus, Topic::Features)?;
-    let scores = MessagePublisher::<PComplex>::new(&rt.bus, Topic::PComplex)?;
-    serve(&mut rt, &features, |rt, sample, start, fault| {
-        let fid = sample.frame_id();
-        let scored = features_of(&sample, &Device::Cpu).and_then(|(v, _, copied)| {
-            drop(sample);
-            let maps: Vec<Tensor> = v.feature_maps().into_iter().cloned().collect();
-            Ok((arb.score(&maps)?, copied))
-        });
-        let (p, copied) = match scored {
-            Ok(s) => s,
-            Err(e) => return Ok(report_of(rt, fid, start, Err(e))),
-        };
-        let mut msg = PComplex::new(fid, p, start, monotonic_ns());
-        if is_corrupt(fault) {
+/// The arbiter's output: P_complex.
+impl Encode for f32 {
+    type Outbox = MessagePublisher<PComplex>;
+
+    fn open(bus: &Bus, topic: Topic) -> Result<Self::Outbox, PipelineError> {
+        Ok(MessagePublisher::new(bus, topic)?)
+    }
+
+    fn encode(&self, out: &Self::Outbox, fid: u64, start: u64, corrupt: bool) -> Result<u64, PipelineError> {
+        let mut msg = PComplex::new(fid, *self, start, monotonic_ns());
+        if corrupt {
             msg.version = 99;
-            tracing::warn!(frame_id = fid, "fault injection: corrupt P_complex message");
         }
-        scores.send(msg)?;
-        Ok(report_of(rt, fid, start, Ok(copied)))
-    })
+        out.send(msg)?;
+        Ok(0)
+    }
+}
+
+/// The ports of a stage with one input and one output: preprocess (frame task -> pixels),
+/// encoder (pixels -> features) and arbiter (features -> P_complex).
+struct Pipe<I: Decode, O: Encode> {
+    input: I::Inbox,
+    output: O::Outbox,
+}
+
+impl<I: Decode, O: Encode, S: Stage<Input = I, Output = O>> StagePorts<S> for Pipe<I, O> {
+    fn open(bus: &Bus, w: &Wiring, _: &PipelineConfig) -> Result<Self, PipelineError> {
+        Ok(Pipe { input: Inbox::open(bus, w.inputs[0])?, output: O::open(bus, w.outputs[0])? })
+    }
+
+    fn listeners(&self) -> Vec<&Listener> {
+        vec![self.input.events()]
+    }
+
+    fn next(&mut self, _: &mut Runtime, now: u64) -> Option<Arrival<I>> {
+        // The sample is released as soon as its values are copied out.
+        Some(arrival(&self.input.take()?, now))
+    }
+
+    fn publish(&mut self, done: Done<O>) -> Result<Published, PipelineError> {
+        match done.result {
+            Ok(out) => {
+                Ok(Published::ok(out.encode(&self.output, done.frame_id, done.start_ns, done.corrupt)?))
+            }
+            Err(e) => Ok(Published::failed(&e)),
+        }
+    }
 }
 
 /// What a decoder holds for a frame until it can answer.
 #[derive(Default)]
 struct Pending {
     input: Option<FrameInput>,
-    features: Option<(VisionOutput, [usize; 3], u64, u64, u64)>, // + bytes copied, hop ns, received ns
-    route: Option<AnswerRoute>,
+    features: Option<Arrival<Features>>,
+    routed: bool,
 }
 
 /// Frames a decoder keeps waiting for their missing parts, at most.
 const MAX_PENDING: usize = 8;
 
-fn decoder_loop(config: &PipelineConfig, args: &StageArgs, kind: PromptKind) -> Result<(), PipelineError> {
-    let (stage, topic, my_route) = match kind {
-        PromptKind::Fast => (StageId::FastDecoder, Topic::FastAnswer, AnswerRoute::Fast),
-        PromptKind::Slow => (StageId::SlowDecoder, Topic::SlowAnswer, AnswerRoute::Slow),
-    };
-    // The fast decoder runs on every frame when speculative; otherwise it waits for its route.
-    let needs_route = !(kind == PromptKind::Fast && config.gates.speculative_fast);
-    let mut dec = Decoder::load(config, kind)?;
-    let mut rt = Runtime::new(stage, config, args)?;
-    let frames = MessageSubscriber::<FrameTask>::new(&rt.bus, Topic::Frames)?;
-    let features = TensorSubscriber::new(&rt.bus, Topic::Features)?;
-    let routes = MessageSubscriber::<ControlMessage>::new(&rt.bus, Topic::Route)?;
-    let answers = MessagePublisher::<DecoderAnswer>::new(&rt.bus, topic)?;
-    let mut pending: BTreeMap<u64, Pending> = BTreeMap::new();
-    rt.beat(StageState::Ready, None);
-    while !rt.should_stop() {
-        for fid in rt.poll_control() {
-            pending.remove(&fid);
-        }
-        let _ = frames.drain_events();
-        while let Some(task) = next_message(&frames) {
-            match task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line) {
-                Ok(input) => pending.entry(task.frame_id).or_default().input = Some(input),
+/// A decoder's ports: it joins the frame task (for the prompt), the features and, unless it
+/// is the speculative fast decoder, the route, by frame id.
+struct DecoderPorts {
+    features: TensorSubscriber,
+    frames: MessageSubscriber<FrameTask>,
+    routes: MessageSubscriber<ControlMessage>,
+    answers: MessagePublisher<DecoderAnswer>,
+    path: DecodePath,
+    needs_route: bool,
+    pending: BTreeMap<u64, Pending>,
+}
+
+impl DecoderPorts {
+    /// Reads what arrived on the three inputs into `pending`.
+    fn gather(&mut self, rt: &mut Runtime) {
+        while let Some(task) = self.frames.take() {
+            match FrameInput::decode(&task) {
+                Ok((input, _)) => self.pending.entry(task.frame_id).or_default().input = Some(input),
                 Err(e) => tracing::warn!(frame_id = task.frame_id, error = %e, "unusable frame task"),
             }
         }
-        let _ = routes.drain_events();
-        while let Some(m) = next_message(&routes) {
-            let route = match m.kind() {
-                Some(ControlKind::RouteSlow) => AnswerRoute::Slow,
-                Some(ControlKind::RouteFast) => AnswerRoute::Fast,
-                _ => continue,
-            };
-            if !needs_route {
-                // Speculative: every frame is answered, whatever its route (the fast answer is
-                // the slow frame's fallback).
-                continue;
-            }
-            if route == my_route {
-                pending.entry(m.frame_id).or_default().route = Some(route);
+        while let Some(m) = self.routes.take() {
+            // Speculative: every frame is answered, whatever its route (the fast answer is the
+            // slow frame's fallback).
+            let Some(route) = m.route().filter(|_| self.needs_route) else { continue };
+            if route == self.path {
+                self.pending.entry(m.frame_id).or_default().routed = true;
             } else {
                 // Not ours: nothing to do for this frame.
-                pending.remove(&m.frame_id);
+                self.pending.remove(&m.frame_id);
                 rt.cancelled.insert(m.frame_id);
             }
         }
-        let _ = features.drain_events();
-        while let Some(sample) = next_tensor(&features) {
+        while let Some(sample) = self.features.take() {
             let fid = sample.frame_id();
             if rt.cancelled.contains(&fid) {
                 continue;
             }
-            let hop = sample.hop_ns();
-            let received = sample.received_ns();
-            match features_of(&sample, &Device::Cpu) {
-                Ok((v, grid, copied)) => {
-                    pending.entry(fid).or_default().features = Some((v, grid, copied, hop, received))
-                }
+            let a = arrival::<Features>(&sample, sample.received_ns());
+            match &a.input {
+                Ok(_) => self.pending.entry(fid).or_default().features = Some(a),
                 Err(e) => {
                     let now = monotonic_ns();
                     rt.report(
-                        StageReport::new(fid, stage, ReportStatus::Failed, now, now)
+                        StageReport::new(fid, rt.stage, ReportStatus::Failed, now, now)
                             .with_text(&e.to_string()),
                     )
                 }
             }
         }
-        while pending.len() > MAX_PENDING {
-            pending.pop_first();
-        }
-        let ready: Vec<u64> = pending
-            .iter()
-            .filter(|(fid, p)| {
-                p.input.is_some()
-                    && p.features.is_some()
-                    && (!needs_route || p.route.is_some())
-                    && !rt.cancelled.contains(fid)
-            })
-            .map(|(fid, _)| *fid)
-            .collect();
-        for fid in ready {
-            let p = pending.remove(&fid).expect("ready entry");
-            let (input, (vision, grid, copied, hop, received)) =
-                (p.input.expect("input"), p.features.expect("features"));
-            let start = received;
-            rt.beat(StageState::Busy, Some(fid));
-            let fault = rt.fault(fid);
-            let _span = tracing::info_span!("decode", kind = ?kind, frame_id = fid).entered();
-            let garbage = matches!(fault, Some(FaultSpec { kind: FaultKind::Garbage, .. }));
-            let result = if garbage {
-                // The junk replaces the answer; no time is spent decoding it.
-                tracing::warn!(frame_id = fid, "fault injection: garbage answer");
-                Ok(crate::stage::decoder::DecodeResult {
-                    text: GARBAGE_TEXT.to_string(),
-                    tokens: 0,
-                    cancelled: false,
-                })
-            } else {
-                let rt_ref = &mut rt;
-                dec.answer(&input, &vision, grid, &mut || {
-                    rt_ref.beat_if_due(StageState::Busy, Some(fid));
-                    rt_ref.poll_control();
-                    // SIGTERM does not cancel: the frame in hand is finished.
-                    rt_ref.cancelled.contains(&fid)
-                })
-            };
-            let end = monotonic_ns();
-            let (status, text, tokens) = match result {
-                Ok(r) if r.cancelled => (AnswerStatus::Cancelled, String::new(), r.tokens),
-                Ok(r) => (AnswerStatus::Ok, r.text, r.tokens),
-                Err(e) => (AnswerStatus::Failed, e.to_string(), 0),
-            };
-            let mut msg = DecoderAnswer::new(fid, my_route, status, &text, tokens as u32, start, end);
-            if is_corrupt(&fault) {
-                msg.version = 99;
-                tracing::warn!(frame_id = fid, "fault injection: corrupt answer message");
-            }
-            answers.send(msg)?;
-            let rs = match status {
-                AnswerStatus::Ok => ReportStatus::Ok,
-                AnswerStatus::Failed => ReportStatus::Failed,
-                AnswerStatus::Cancelled => ReportStatus::Cancelled,
-            };
-            let mut r = StageReport::new(fid, stage, rs, start, end);
-            r.bytes_copied = copied;
-            r.input_hop_ns = hop;
-            rt.report(r);
-            rt.beat(StageState::Ready, Some(fid));
-            if rt.should_stop() {
-                break;
-            }
-        }
-        rt.beat_if_due(StageState::Ready, None);
-        rt.wait(&[frames.listener(), features.listener(), routes.listener()]);
-    }
-    rt.beat(StageState::Stopping, None);
-    Ok(())
-}
-
-/// The `main` of a stage binary: logs to stderr (`RUST_LOG`, default `info`), parses
-/// [`StageArgs`], runs [`run_stage`]; exit 0 on a requested stop, 1 on an error before or while
-/// serving (printed), 2 on bad arguments.
-pub fn stage_main(stage: StageId) -> std::process::ExitCode {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_ansi(ansi)
-        .with_writer(std::io::stderr)
-        .try_init();
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    if args.iter().any(|a| a == "--help" || a == "-h") {
-        println!("{}", StageArgs::usage(stage));
-        return std::process::ExitCode::SUCCESS;
-    }
-    let args = match StageArgs::parse(args) {
-        Ok(a) => a,
-        Err(e) => {
-            eprintln!("dualpath-{}: {e}\n{}", stage.name(), StageArgs::usage(stage));
-            return std::process::ExitCode::from(2);
-        }
-    };
-    match run_stage(stage, &args) {
-        Ok(()) => {
-            tracing::info!("stopped");
-            std::process::ExitCode::SUCCESS
-        }
-        Err(e) => {
-            tracing::error!(error = %e, "stage failed");
-            eprintln!("dualpath-{}: error: {e}", stage.name());
-            std::process::ExitCode::from(1)
+        while self.pending.len() > MAX_PENDING {
+            self.pending.pop_first();
         }
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn args(v: &[&str]) -> Result<StageArgs, String> {
-        StageArgs::parse(v.iter().map(|s| s.to_string()))
+impl StagePorts<Decoder> for DecoderPorts {
+    fn open(bus: &Bus, w: &Wiring, config: &PipelineConfig) -> Result<Self, PipelineError> {
+        let [features, frames, routes] = w.inputs else {
+            return Err(PipelineError::Config(format!("{} joins features, frames and routes", w.stage)));
+        };
+        let path = w
+            .stage
+            .decode_path()
+            .ok_or_else(|| PipelineError::Config(format!("{} is not a decoder", w.stage)))?;
+        Ok(DecoderPorts {
+            features: Inbox::open(bus, *features)?,
+            frames: Inbox::open(bus, *frames)?,
+            routes: Inbox::open(bus, *routes)?,
+            answers: MessagePublisher::new(bus, w.outputs[0])?,
+            path,
+            // The fast decoder runs on every frame when speculative; otherwise it waits for
+            // its route.
+            needs_route: !(path == DecodePath::Fast && config.gates.speculative_fast),
+            pending: BTreeMap::new(),
+        })
     }
 
-    #[test]
-    fn stage_arguments_parse_and_name_what_is_wrong() {
-        let a = args(&["--config", "c.toml", "--instance", "run-1", "--fault", "encoder:crash@3"]).unwrap();
-        assert_eq!(a.config, PathBuf::from("c.toml"));
-        assert_eq!(a.instance, "run-1");
-        assert_eq!(a.faults.len(), 1);
-        assert!(args(&["--instance", "x"]).unwrap_err().contains("--config"));
-        assert!(args(&["--config", "c"]).unwrap_err().contains("--instance"));
-        assert!(args(&["--config"]).unwrap_err().contains("needs a value"));
-        assert!(args(&["--config", "c", "--instance", "x", "--bogus"]).unwrap_err().contains("--bogus"));
-        assert!(args(&["--config", "c", "--instance", "x", "--fault", "encoder:melt@1"])
-            .unwrap_err()
-            .contains("unknown fault kind"));
+    fn listeners(&self) -> Vec<&Listener> {
+        vec![self.frames.listener(), self.features.listener(), self.routes.listener()]
+    }
+
+    fn next(&mut self, rt: &mut Runtime, _: u64) -> Option<Arrival<DecodeInput>> {
+        self.gather(rt);
+        let fid = *self.pending.iter().find_map(|(fid, p)| {
+            let ready = p.input.is_some()
+                && p.features.is_some()
+                && (!self.needs_route || p.routed)
+                && !rt.cancelled.contains(fid);
+            ready.then_some(fid)
+        })?;
+        let p = self.pending.remove(&fid)?;
+        let (frame, a) = (p.input?, p.features?);
+        let input = a.input.map(|features| DecodeInput { frame, features });
+        Some(Arrival {
+            frame_id: a.frame_id,
+            start_ns: a.start_ns,
+            hop_ns: a.hop_ns,
+            copied: a.copied,
+            input,
+        })
+    }
+
+    fn forget(&mut self, fid: u64) {
+        self.pending.remove(&fid);
+    }
+
+    fn publish(&mut self, done: Done<DecodeResult>) -> Result<Published, PipelineError> {
+        let (fid, start, end_ns) = (done.frame_id, done.start_ns, monotonic_ns());
+        let (status, text, tokens) = match done.result {
+            Ok(r) if r.cancelled => (ReportStatus::Cancelled, String::new(), r.tokens),
+            Ok(r) => (ReportStatus::Ok, r.text, r.tokens),
+            Err(e) => (ReportStatus::Failed, e.to_string(), 0),
+        };
+        let mut msg = DecoderAnswer::new(fid, self.path, status, &text, tokens as u32, start, end_ns);
+        if done.corrupt {
+            msg.version = 99;
+        }
+        self.answers.send(msg)?;
+        // The answer carries the text; the report only the status.
+        Ok(Published { status, text: String::new(), copied: 0, end_ns })
     }
 }

@@ -26,6 +26,7 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
+pub use crate::dtype::{DType, Element};
 use crate::error::RejectedMessage;
 
 /// `b"DPTB"` (dualpath tensor bus), little-endian.
@@ -41,101 +42,6 @@ pub const MAX_RANK: usize = 6;
 pub const TENSOR_ALIGN: usize = 64;
 /// Bytes of a tensor's role name (ASCII, NUL padded).
 pub const NAME_LEN: usize = 16;
-
-/// Element type of a tensor. Stored in the header as its `u32` code.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-#[repr(u32)]
-pub enum DType {
-    /// IEEE-754 binary32.
-    F32 = 1,
-    /// bfloat16 (stored as raw `u16`).
-    BF16 = 2,
-    /// IEEE-754 binary16 (stored as raw `u16`).
-    F16 = 3,
-    /// IEEE-754 binary64.
-    F64 = 4,
-    /// Signed 64-bit integer.
-    I64 = 5,
-    /// Signed 32-bit integer.
-    I32 = 6,
-    /// Unsigned byte.
-    U8 = 7,
-    /// Unsigned 32-bit integer.
-    U32 = 8,
-}
-
-impl DType {
-    /// Bytes per element.
-    pub const fn size(self) -> usize {
-        match self {
-            DType::U8 => 1,
-            DType::BF16 | DType::F16 => 2,
-            DType::F32 | DType::I32 | DType::U32 => 4,
-            DType::F64 | DType::I64 => 8,
-        }
-    }
-
-    /// Required alignment of the element type (equal to its size for all supported types).
-    pub const fn align(self) -> usize {
-        self.size()
-    }
-
-    /// The header code.
-    pub const fn code(self) -> u32 {
-        self as u32
-    }
-
-    /// Decodes a header code.
-    pub const fn from_code(code: u32) -> Option<DType> {
-        Some(match code {
-            1 => DType::F32,
-            2 => DType::BF16,
-            3 => DType::F16,
-            4 => DType::F64,
-            5 => DType::I64,
-            6 => DType::I32,
-            7 => DType::U8,
-            8 => DType::U32,
-            _ => return None,
-        })
-    }
-}
-
-/// An element type that a tensor can be viewed as in place.
-///
-/// # Safety
-///
-/// Implementors must be plain-old-data: every bit pattern of `size_of::<Self>()` bytes is a
-/// valid value, no padding, no drop glue, and `align_of::<Self>() <= DTYPE.align()`.
-pub unsafe trait Element: Copy + 'static {
-    /// The dtype code this Rust type corresponds to.
-    const DTYPE: DType;
-}
-
-// SAFETY: f32 is 4 bytes, align 4, every bit pattern valid.
-unsafe impl Element for f32 {
-    const DTYPE: DType = DType::F32;
-}
-// SAFETY: f64 is 8 bytes, align 8, every bit pattern valid.
-unsafe impl Element for f64 {
-    const DTYPE: DType = DType::F64;
-}
-// SAFETY: i64 is 8 bytes, align 8, every bit pattern valid.
-unsafe impl Element for i64 {
-    const DTYPE: DType = DType::I64;
-}
-// SAFETY: i32 is 4 bytes, align 4, every bit pattern valid.
-unsafe impl Element for i32 {
-    const DTYPE: DType = DType::I32;
-}
-// SAFETY: u32 is 4 bytes, align 4, every bit pattern valid.
-unsafe impl Element for u32 {
-    const DTYPE: DType = DType::U32;
-}
-// SAFETY: u8 is 1 byte, every bit pattern valid.
-unsafe impl Element for u8 {
-    const DTYPE: DType = DType::U8;
-}
 
 /// One entry of the tensor table: where a tensor lies in the payload and what it is.
 #[repr(C)]
@@ -435,26 +341,18 @@ mod tests {
 
     #[test]
     fn field_offsets_match_docs_transport_md() {
-        use core::mem::offset_of;
-        assert_eq!(offset_of!(TensorHeader, magic), 0);
-        assert_eq!(offset_of!(TensorHeader, version), 4);
-        assert_eq!(offset_of!(TensorHeader, header_size), 6);
-        assert_eq!(offset_of!(TensorHeader, frame_id), 8);
-        assert_eq!(offset_of!(TensorHeader, producer_id), 16);
-        assert_eq!(offset_of!(TensorHeader, sequence), 24);
-        assert_eq!(offset_of!(TensorHeader, stage), 32);
-        assert_eq!(offset_of!(TensorHeader, tensor_count), 36);
-        assert_eq!(offset_of!(TensorHeader, payload_len), 40);
-        assert_eq!(offset_of!(TensorHeader, start_ns), 48);
-        assert_eq!(offset_of!(TensorHeader, end_ns), 56);
-        assert_eq!(offset_of!(TensorHeader, reserved), 64);
-        assert_eq!(offset_of!(TensorHeader, tensors), 72);
+        // Asserts each `field = offset` of struct `$t`.
+        macro_rules! offsets {
+            ($t:ty: $($field:ident = $at:expr),+) => {
+                $(assert_eq!(core::mem::offset_of!($t, $field), $at, stringify!($field));)+
+            };
+        }
+        offsets!(TensorHeader:
+            magic = 0, version = 4, header_size = 6, frame_id = 8, producer_id = 16, sequence = 24,
+            stage = 32, tensor_count = 36, payload_len = 40, start_ns = 48, end_ns = 56, reserved = 64,
+            tensors = 72);
         assert_eq!(HEADER_SIZE, 832);
-        assert_eq!(offset_of!(TensorDesc, dtype), 16);
-        assert_eq!(offset_of!(TensorDesc, rank), 20);
-        assert_eq!(offset_of!(TensorDesc, shape), 24);
-        assert_eq!(offset_of!(TensorDesc, offset), 72);
-        assert_eq!(offset_of!(TensorDesc, byte_len), 80);
+        offsets!(TensorDesc: dtype = 16, rank = 20, shape = 24, offset = 72, byte_len = 80);
     }
 
     #[test]

@@ -1,6 +1,6 @@
 //! # dualpath-tensorbus: zero-copy tensor transport over iceoryx2
 //!
-//! The transport of the multi-process pipeline (issue 4, `shared/spec/pipeline.md`): it owns
+//! The transport of the multi-process pipeline (`shared/spec/pipeline.md`): it owns
 //! every iceoryx2 service of a pipeline instance and the `#[repr(C)]` messages on them.
 //!
 //! * [`Bus`]: one instance ([`InstanceId`]) as seen from one process (one [`StageId`]):
@@ -58,8 +58,37 @@
 //! # }
 //! ```
 
+/// Declares a `u32` wire-code enum (the derives are the caller's) with its `code` and
+/// `from_code`.
+macro_rules! wire_codes {
+    (
+        $(#[$meta:meta])*
+        pub enum $name:ident { $( $(#[$vmeta:meta])* $variant:ident = $code:literal, )+ }
+    ) => {
+        $(#[$meta])*
+        #[repr(u32)]
+        pub enum $name { $( $(#[$vmeta])* $variant = $code, )+ }
+
+        impl $name {
+            /// The wire code.
+            pub const fn code(self) -> u32 {
+                self as u32
+            }
+
+            /// Decodes a wire code.
+            pub const fn from_code(code: u32) -> Option<$name> {
+                match code {
+                    $( $code => Some($name::$variant), )+
+                    _ => None,
+                }
+            }
+        }
+    };
+}
+
 mod bus;
 mod clock;
+mod dtype;
 mod error;
 mod header;
 mod health;
@@ -82,7 +111,7 @@ pub use header::{
 };
 pub use health::{HealthEvent, HealthMonitor, Heartbeater};
 pub use message::{
-    AnswerRoute, AnswerStatus, BoundedText, ControlKind, ControlMessage, DecoderAnswer, FixedMessage,
+    path_code, path_from_code, BoundedText, ControlKind, ControlMessage, DecoderAnswer, FixedMessage,
     FrameTask, Heartbeat, MessagePublisher, MessageSubscriber, PComplex, ReportStatus, StageReport,
     StageState, ANSWER_TEXT_CAP, FRAME_LINE_CAP, MESSAGE_VERSION, REPORT_TEXT_CAP,
 };
@@ -94,7 +123,10 @@ pub use tensor::{
     cast_slice_mut, RawTensorSample, TensorPublisher, TensorSample, TensorSampleMut, TensorSubscriber,
     TensorView,
 };
-pub use topic::{PayloadKind, Qos, StageId, Topic};
+pub use topic::{PayloadKind, Qos, StageId, Topic, Wiring, WIRING};
+
+/// The event listener of a topic, as subscribers hand it out (to wait on with [`wait_any`]).
+pub type Listener = iceoryx2::port::listener::Listener<iceoryx2::prelude::ipc::Service>;
 
 /// The iceoryx2 crate this transport is built on (for callers that build their own
 /// `WaitSet` around the listeners this crate hands out).

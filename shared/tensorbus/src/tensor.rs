@@ -85,6 +85,11 @@ impl TensorPublisher {
         &self.service_name
     }
 
+    /// The stage whose bus opened it (written into every header).
+    pub fn stage(&self) -> StageId {
+        self.stage
+    }
+
     /// This publisher's counters.
     pub fn stats(&self) -> &Arc<TransportStats> {
         &self.stats
@@ -389,6 +394,12 @@ impl TensorSubscriber {
     /// [`Self::try_receive`].
     pub fn receive_timeout(&self, timeout: Duration) -> Result<Option<TensorSample>, RecvError> {
         ports::receive_until(&self.service_name, &self.listener, timeout, || self.try_receive())
+    }
+
+    /// The next valid queued sample: rejected ones (logged) are skipped; a transport error is
+    /// logged and returns `None`.
+    pub fn next_valid(&self) -> Option<TensorSample> {
+        ports::next_valid(|| self.try_receive())
     }
 }
 

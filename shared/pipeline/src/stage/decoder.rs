@@ -5,13 +5,15 @@
 //! between tokens, so a frame past its deadline stops costing compute.
 
 use candle_core::Device;
-use dualpath_qwen3vl::prompts::{PromptKind, PromptTemplate};
+use dualpath_qwen3vl::prompts::PromptTemplate;
 use dualpath_qwen3vl::text::sample;
 use dualpath_qwen3vl::tokenizer::Tokenizer;
-use dualpath_qwen3vl::{Checkpoint, GenerateOptions, TextModel, VisionOutput};
+use dualpath_qwen3vl::{Checkpoint, GenerateOptions, TextModel};
+use dualpath_scot::DecodePath;
 
 use crate::config::PipelineConfig;
-use crate::scene::FrameInput;
+use crate::fault::GARBAGE_TEXT;
+use crate::stage::{Cancelled, DecodeInput, Stage};
 use crate::PipelineError;
 
 /// What one decode produced.
@@ -28,7 +30,7 @@ pub struct DecodeResult {
 /// A fast or slow decoder.
 #[derive(Debug)]
 pub struct Decoder {
-    kind: PromptKind,
+    kind: DecodePath,
     text: TextModel,
     tokenizer: Tokenizer,
     template: PromptTemplate,
@@ -38,14 +40,14 @@ pub struct Decoder {
 
 impl Decoder {
     /// Loads the planner's text model, tokenizer and the kind's prompt template.
-    pub fn load(config: &PipelineConfig, kind: PromptKind) -> Result<Decoder, PipelineError> {
+    pub fn load(config: &PipelineConfig, kind: DecodePath) -> Result<Decoder, PipelineError> {
         let device = Device::Cpu;
         let ck = Checkpoint::load(&config.planner_dir(), &device, candle_core::DType::F32)?;
         let text = TextModel::load(&ck.weights, &ck.config, &device)?;
         let tokenizer = ck.tokenizer()?;
         let (prompt, max_new) = match kind {
-            PromptKind::Fast => (&config.decoder.fast_prompt, config.decoder.fast_max_new_tokens),
-            PromptKind::Slow => (&config.decoder.slow_prompt, config.decoder.slow_max_new_tokens),
+            DecodePath::Fast => (&config.decoder.fast_prompt, config.decoder.fast_max_new_tokens),
+            DecodePath::Slow => (&config.decoder.slow_prompt, config.decoder.slow_max_new_tokens),
         };
         let template = match prompt {
             Some(p) => PromptTemplate::from_file(&config.resolve(p))?,
@@ -66,26 +68,21 @@ impl Decoder {
             image_tokens_per_merge: merge * merge,
         })
     }
+}
 
-    /// Fast or slow.
-    pub fn kind(&self) -> PromptKind {
-        self.kind
-    }
+impl Stage for Decoder {
+    type Input = DecodeInput;
+    type Output = DecodeResult;
 
-    /// Decodes the answer for `frame` over its vision output (grid `(t, h, w)` in patches).
-    /// `cancelled` is polled between tokens.
-    pub fn answer(
-        &mut self,
-        frame: &FrameInput,
-        vision: &VisionOutput,
-        grid: [usize; 3],
-        cancelled: &mut dyn FnMut() -> bool,
-    ) -> Result<DecodeResult, PipelineError> {
+    /// Decodes the answer for the frame over its feature maps; `cancelled` is polled between
+    /// tokens.
+    fn work(&mut self, i: DecodeInput, cancelled: Cancelled) -> Result<DecodeResult, PipelineError> {
+        let (frame, grid) = (&i.frame, i.features.grid);
         let image_tokens = grid.iter().product::<usize>() / self.image_tokens_per_merge;
         let prompt = self.template.render(&frame.ego, frame.command.name(), image_tokens);
         let ids = self.tokenizer.encode(&prompt)?;
         let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(self.opts.seed);
-        let mut logits = self.text.prefill_last(&ids, Some((vision, &[grid])))?;
+        let mut logits = self.text.prefill_last(&ids, Some((&i.features.vision, &[grid])))?;
         let mut tokens: Vec<u32> = Vec::new();
         let mut was_cancelled = false;
         while tokens.len() < self.opts.max_new_tokens {
@@ -98,7 +95,7 @@ impl Decoder {
                 break;
             }
             tokens.push(tok);
-            if self.kind == PromptKind::Fast && self.tokenizer.decode(&tokens, true)?.contains('\n') {
+            if self.kind == DecodePath::Fast && self.tokenizer.decode(&tokens, true)?.contains('\n') {
                 break;
             }
             if tokens.len() == self.opts.max_new_tokens {
@@ -107,11 +104,14 @@ impl Decoder {
             logits = self.text.decode_step(tok)?;
         }
         let mut text = self.tokenizer.decode(&tokens, true)?;
-        if self.kind == PromptKind::Fast {
-            if let Some(at) = text.find('\n') {
-                text.truncate(at);
-            }
+        if self.kind == DecodePath::Fast {
+            text.truncate(text.find('\n').unwrap_or(text.len()));
         }
         Ok(DecodeResult { text: text.trim().to_string(), tokens: tokens.len(), cancelled: was_cancelled })
+    }
+
+    /// The junk replaces the answer; no time is spent decoding it.
+    fn garbage(&self) -> Option<DecodeResult> {
+        Some(DecodeResult { text: GARBAGE_TEXT.to_string(), tokens: 0, cancelled: false })
     }
 }

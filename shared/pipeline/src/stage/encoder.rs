@@ -1,14 +1,12 @@
 //! Stage 2: pixel patches -> the M = 4 feature maps (final visual embeddings + the three
 //! DeepStack levels), each `[N, d_model]`, by the planner's Qwen3-VL vision tower.
 
-use candle_core::{Device, Tensor};
-use dualpath_qwen3vl::{Checkpoint, VisionModel, VisionOutput};
+use candle_core::Device;
+use dualpath_qwen3vl::{Checkpoint, VisionModel};
 
 use crate::config::PipelineConfig;
+use crate::stage::{Cancelled, Features, Pixels, Stage};
 use crate::PipelineError;
-
-/// Names of the four maps in a features message, in order (the Arbiter's `feature_names`).
-pub const FEATURE_NAMES: [&str; 4] = ["embeds", "deepstack_0", "deepstack_1", "deepstack_2"];
 
 /// The encoder stage.
 #[derive(Debug)]
@@ -32,20 +30,25 @@ impl Encoder {
         self.vision.config().out_hidden_size
     }
 
-    /// Encodes `[N, patch_dim]` pixel patches of one image with grid `(t, h, w)`.
-    pub fn run(&self, pixels: &Tensor, grid: [usize; 3]) -> Result<VisionOutput, PipelineError> {
-        let out = self.vision.forward(pixels, &[grid])?;
-        if out.deepstack.len() != 3 {
-            return Err(PipelineError::Stage(format!(
-                "vision tower returned {} DeepStack levels, the pipeline carries 3",
-                out.deepstack.len()
-            )));
-        }
-        Ok(out)
-    }
-
     /// The device tensors live on.
     pub fn device(&self) -> &Device {
         &self.device
+    }
+}
+
+impl Stage for Encoder {
+    type Input = Pixels;
+    type Output = Features;
+
+    /// Encodes the `[N, patch_dim]` pixel patches of one image.
+    fn work(&mut self, px: Pixels, _: Cancelled) -> Result<Features, PipelineError> {
+        let vision = self.vision.forward(&px.values, &[px.grid])?;
+        if vision.deepstack.len() != 3 {
+            return Err(PipelineError::Stage(format!(
+                "vision tower returned {} DeepStack levels, the pipeline carries 3",
+                vision.deepstack.len()
+            )));
+        }
+        Ok(Features { vision, grid: px.grid })
     }
 }

@@ -1,0 +1,176 @@
+//! What a run is given ([`RunOptions`], the scenes) and what both runners do around their
+//! frame loop, once: split the scenes into frames and skipped lines, merge the faults, open
+//! `decisions.jsonl` and the profiler ([`Replay::new`]), emit decisions as the ledger
+//! releases them, and at the end write the trace and build the [`RunSummary`]
+//! ([`Replay::finish`]).
+
+use std::fs::File;
+use std::io::Write;
+use std::ops::Range;
+use std::path::PathBuf;
+
+use dualpath_profile::{Profiler, Span};
+use dualpath_tensorbus::StageId;
+
+use crate::config::PipelineConfig;
+use crate::decision::Decision;
+use crate::fault::FaultSpec;
+use crate::ledger::FrameLedger;
+use crate::report::{DecisionCounts, RunSummary};
+use crate::scene::{Frame, SceneLine, SkippedScene};
+use crate::PipelineError;
+
+/// What `dualpath run` was asked to do.
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// The scenes folder (`scenes.jsonl`, images, optional `labels.jsonl`).
+    pub scenes: PathBuf,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Write `trace.json` (Chrome trace).
+    pub trace: bool,
+    /// Faults added to the config's (from `--fault`).
+    pub faults: Vec<FaultSpec>,
+}
+
+/// The frames of a scenes file, in order, and its skipped lines (each logged).
+pub fn split_scenes(scenes: &[SceneLine]) -> (Vec<&Frame>, Vec<SkippedScene>) {
+    let mut frames = Vec::new();
+    let mut skipped = Vec::new();
+    for l in scenes {
+        match l {
+            SceneLine::Frame(f) => frames.push(f),
+            SceneLine::Skipped(s) => {
+                tracing::warn!(line = s.line, error = %s.error, "scenes line skipped");
+                skipped.push(s.clone());
+            }
+        }
+    }
+    (frames, skipped)
+}
+
+/// The faults of a run: the config's `[[faults]]`, then the `--fault` flags.
+pub fn merged_faults(config: &PipelineConfig, extra: &[FaultSpec]) -> Vec<FaultSpec> {
+    config.faults.iter().chain(extra).cloned().collect()
+}
+
+/// A run between its setup and its summary.
+#[derive(Debug)]
+pub struct Replay<'s> {
+    /// `pipeline` or `monolithic`.
+    mode: &'static str,
+    /// The frames, in input order.
+    pub frames: Vec<&'s Frame>,
+    skipped: Vec<SkippedScene>,
+    /// `<out>/decisions.jsonl`, appended and flushed per decision (a killed run keeps what it
+    /// decided).
+    decisions: File,
+    decisions_path: PathBuf,
+    counts: DecisionCounts,
+    /// Decisions written.
+    written: usize,
+    /// The run's profile (spans, hops, end-to-end).
+    pub profiler: Profiler,
+    /// Every fault of the run.
+    pub faults: Vec<FaultSpec>,
+}
+
+impl<'s> Replay<'s> {
+    /// Splits `scenes`, creates `<out>/decisions.jsonl` and the profiler (this process named
+    /// `process` in the trace).
+    pub fn new(
+        mode: &'static str,
+        process: &str,
+        config: &PipelineConfig,
+        opts: &RunOptions,
+        scenes: &'s [SceneLine],
+    ) -> Result<Replay<'s>, PipelineError> {
+        let (frames, skipped) = split_scenes(scenes);
+        std::fs::create_dir_all(&opts.out).map_err(PipelineError::os("cannot create", &opts.out))?;
+        let decisions_path = opts.out.join("decisions.jsonl");
+        let decisions =
+            File::create(&decisions_path).map_err(PipelineError::os("cannot create", &decisions_path))?;
+        let mut profiler = Profiler::new(opts.trace);
+        profiler.name_process(std::process::id(), process);
+        Ok(Replay {
+            mode,
+            frames,
+            skipped,
+            decisions,
+            decisions_path,
+            counts: DecisionCounts::new(config.gates.tau),
+            written: 0,
+            profiler,
+            faults: merged_faults(config, &opts.faults),
+        })
+    }
+
+    /// Writes every decision the ledger has ready to `decisions.jsonl` (flushed), the tally and
+    /// the profile's end-to-end series, in input order; `on_decision` sees each with the frame
+    /// total.
+    pub fn emit(
+        &mut self,
+        ledger: &mut FrameLedger,
+        on_decision: &mut dyn FnMut(&Decision, usize),
+    ) -> Result<(), PipelineError> {
+        for d in ledger.drain_ready() {
+            self.profiler.record_frame(d.frame_id, &d.id, d.admitted_ns, d.decided_ns);
+            let line = serde_json::to_string(&d).expect("decision serializes") + "\n";
+            let flushed = self.decisions.write_all(line.as_bytes()).and_then(|_| self.decisions.flush());
+            flushed.map_err(PipelineError::os("cannot write", &self.decisions_path))?;
+            self.counts.add(&d);
+            self.written += 1;
+            on_decision(&d, self.frames.len());
+        }
+        Ok(())
+    }
+
+    /// `stage` worked on `frame_id` (scene `frame`, when known) over `span` in process `pid`:
+    /// the ledger and the profile record it.
+    pub fn span(
+        &mut self,
+        ledger: &mut FrameLedger,
+        stage: StageId,
+        frame_id: u64,
+        frame: &str,
+        span: Range<u64>,
+        pid: u32,
+    ) {
+        ledger.span(frame_id, stage, span.start, span.end);
+        let (start_ns, end_ns) = (span.start, span.end);
+        let stage = stage.name().to_string();
+        self.profiler.record_span(Span { stage, frame_id, frame: frame.to_string(), start_ns, end_ns, pid });
+    }
+
+    /// Writes the trace (when asked) and returns the summary; the pipeline-only parts are left
+    /// for the supervisor to fill.
+    pub fn finish(
+        self,
+        opts: &RunOptions,
+        late_messages: u64,
+        wall_s: f64,
+    ) -> Result<RunSummary, PipelineError> {
+        if opts.trace {
+            let path = opts.out.join("trace.json");
+            self.profiler.write_chrome_trace(&path).map_err(PipelineError::os("cannot write", &path))?;
+        }
+        let decisions = self.written;
+        Ok(RunSummary {
+            mode: self.mode.to_string(),
+            instance: None,
+            frames: self.frames.len(),
+            decisions,
+            skipped_lines: self.skipped,
+            eval: None,
+            counts: self.counts,
+            restarts: Default::default(),
+            stages_down: Vec::new(),
+            faults: self.faults.iter().map(|f| f.to_string()).collect(),
+            late_messages,
+            transport: None,
+            wall_s,
+            throughput_fps: decisions as f64 / wall_s.max(1e-9),
+            profile: self.profiler.summary(),
+        })
+    }
+}

@@ -1,0 +1,545 @@
+//! The supervisor: starts the five stage processes, watches them, restarts them, applies the
+//! gates and writes exactly one decision per frame, in input order.
+//!
+//! Supervision follows OTP's one_for_one strategy with AUTOSAR PHM's alive supervision:
+//!
+//! * A stage is **dead** when `waitpid` reaps it (crash, abort, exit) and **hung** when its
+//!   heartbeats stop for `heartbeat_timeout_ms` after it was ready; a hung stage is
+//!   SIGKILLed and reaped. Either way the frames it held lose it (the ledger decides them
+//!   `stage_down:<stage>`), dead iceoryx2 nodes are cleaned, and a restart is scheduled after
+//!   a backoff (`backoff_initial_ms`, doubling, at most `backoff_max_ms`).
+//! * At most `restart_intensity` restarts per stage within `restart_period_s`; past the bound
+//!   the stage stays down and every frame that needs it is decided `stage_down:<stage>`.
+//! * While a stage is starting or restarting no new frame is dispatched (frames in flight
+//!   are decided as the ledger says); the run never stops because a stage failed.
+//!
+//! The parts: [`procs`] is the process table and the restart policy (pure, unit-tested);
+//! this module spawns and reaps the processes and runs the event loop, translating messages
+//! into ledger events; [`crate::run::Replay`] is the setup and summary shared with the
+//! monolithic runner.
+//!
+//! Waiting is on the iceoryx2 events of every answer, report and heartbeat topic, bounded by
+//! the next frame deadline, the next heartbeat deadline, the next restart and a 25 ms child
+//! reaping tick.
+
+pub mod procs;
+
+use std::collections::{BTreeMap, VecDeque};
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::{Duration, Instant};
+
+use dualpath_scot::DecodePath;
+use dualpath_tensorbus::{
+    monotonic_ns, purge_instance, wait_any, Bus, ControlKind, ControlMessage, DecoderAnswer, FrameTask,
+    HealthEvent, HealthMonitor, InstanceId, MessagePublisher, MessageSubscriber, PComplex, ReportStatus,
+    StageId, StageReport, StageState, Topic,
+};
+
+use crate::config::PipelineConfig;
+use crate::decision::Decision;
+use crate::ledger::{Answer, FrameLedger};
+use crate::report::{RunSummary, TransportSummary};
+use crate::run::{Replay, RunOptions};
+use crate::scene::{read_scenes, Frame};
+use crate::signal;
+use crate::PipelineError;
+use procs::{Health, Lost, ProcessTable, RestartPolicy};
+
+/// How often children are reaped when nothing else wakes the supervisor.
+const REAP_TICK: Duration = Duration::from_millis(25);
+
+/// The binary of a stage: `dualpath-<stage>`.
+pub fn stage_binary(bin_dir: &Path, stage: StageId) -> PathBuf {
+    bin_dir.join(format!("dualpath-{}", stage.name()))
+}
+
+/// The folder of the stage binaries: `supervisor.bin_dir`, else the running executable's.
+pub fn bin_dir(config: &PipelineConfig) -> Result<PathBuf, PipelineError> {
+    if let Some(d) = &config.supervisor.bin_dir {
+        return Ok(config.resolve(d));
+    }
+    let exe = std::env::current_exe()
+        .map_err(|error| PipelineError::Os { what: "cannot locate the running executable".into(), error })?;
+    Ok(exe.parent().map(Path::to_path_buf).unwrap_or_default())
+}
+
+/// The supervisor of one run.
+struct Supervisor<'a, 's> {
+    config: &'a PipelineConfig,
+    config_path: PathBuf,
+    instance: InstanceId,
+    bin_dir: PathBuf,
+    logs: Option<PathBuf>,
+    table: ProcessTable,
+    children: BTreeMap<StageId, Child>,
+    replay: Replay<'s>,
+    copied: BTreeMap<StageId, Copied>,
+}
+
+/// The topic a decoder answers on.
+fn answer_topic(path: DecodePath) -> Topic {
+    StageId::decoder(path).wiring().outputs[0]
+}
+
+/// The ports the supervisor owns (dropped before its bus).
+struct Ports {
+    frames: MessagePublisher<FrameTask>,
+    routes: MessagePublisher<ControlMessage>,
+    control: MessagePublisher<ControlMessage>,
+    p_complex: MessageSubscriber<PComplex>,
+    fast: MessageSubscriber<DecoderAnswer>,
+    slow: MessageSubscriber<DecoderAnswer>,
+    reports: Vec<MessageSubscriber<StageReport>>,
+    health: HealthMonitor,
+}
+
+impl Ports {
+    fn open(bus: &Bus) -> Result<Ports, PipelineError> {
+        Ok(Ports {
+            frames: MessagePublisher::new(bus, Topic::Frames)?,
+            routes: MessagePublisher::new(bus, Topic::Route)?,
+            control: MessagePublisher::new(bus, Topic::Control)?,
+            p_complex: MessageSubscriber::new(bus, Topic::PComplex)?,
+            fast: MessageSubscriber::new(bus, answer_topic(DecodePath::Fast))?,
+            slow: MessageSubscriber::new(bus, answer_topic(DecodePath::Slow))?,
+            reports: StageId::WORKERS
+                .iter()
+                .map(|s| MessageSubscriber::new(bus, Topic::Report(*s)))
+                .collect::<Result<_, _>>()?,
+            health: HealthMonitor::new(bus, &StageId::WORKERS)?,
+        })
+    }
+
+    /// Messages rejected by the supervisor's readers (bad header or fields).
+    fn rejected(&self) -> u64 {
+        self.p_complex.rejected()
+            + self.fast.rejected()
+            + self.slow.rejected()
+            + self.reports.iter().map(|r| r.rejected()).sum::<u64>()
+    }
+}
+
+/// Runs the replay through the stage processes. `config_path` is handed to the stages;
+/// `on_decision` sees each decision as it is written, with the frame total.
+pub fn run(
+    config: &PipelineConfig,
+    config_path: &Path,
+    opts: &RunOptions,
+    on_decision: &mut dyn FnMut(&Decision, usize),
+) -> Result<RunSummary, PipelineError> {
+    signal::install_stop_handlers()?;
+    let scenes = read_scenes(&opts.scenes)?;
+    let bin_dir = bin_dir(config)?;
+    if let Some(bin) = StageId::WORKERS.map(|s| stage_binary(&bin_dir, s)).into_iter().find(|b| !b.is_file())
+    {
+        return Err(PipelineError::Input(format!(
+            "stage binary {} is missing: build the stages with `cargo build --release` (or set supervisor.bin_dir)",
+            bin.display()
+        )));
+    }
+    let replay = Replay::new("pipeline", "supervisor", config, opts, &scenes)?;
+    let logs = config.supervisor.stage_logs.then(|| opts.out.join("logs"));
+    if let Some(l) = &logs {
+        std::fs::create_dir_all(l).map_err(PipelineError::os("cannot create", l))?;
+    }
+    let instance = InstanceId::unique("run");
+    let options = config.supervisor.bus_options();
+    let mut sup = Supervisor {
+        config,
+        config_path: std::path::absolute(config_path).unwrap_or_else(|_| config_path.to_path_buf()),
+        instance: instance.clone(),
+        bin_dir,
+        logs,
+        table: ProcessTable::new(&StageId::WORKERS, RestartPolicy::from_config(&config.supervisor)),
+        children: BTreeMap::new(),
+        replay,
+        copied: BTreeMap::new(),
+    };
+    let (result, rejected) = {
+        let bus = Bus::open(&instance, StageId::Supervisor, options.clone())?;
+        let mut ports = Ports::open(&bus)?;
+        let outcome = sup.serve(&mut ports, on_decision);
+        sup.shutdown(&bus, &ports);
+        let rejected = ports.rejected();
+        // Ports before their node.
+        drop(ports);
+        (outcome, rejected)
+    };
+    // Every node of the instance is gone: remove whatever file is left.
+    if let Err(e) = purge_instance(&instance, &options) {
+        tracing::warn!(error = %e, "could not purge the instance's files");
+    }
+    let served = result?;
+    let Supervisor { table, copied, replay, .. } = sup;
+    Ok(RunSummary {
+        instance: Some(instance.to_string()),
+        restarts: table.rows().iter().map(|r| (r.stage.name().to_string(), r.total_restarts)).collect(),
+        stages_down: table.down().iter().map(|s| s.name().to_string()).collect(),
+        transport: Some(TransportSummary {
+            bytes_copied_per_frame: copied
+                .iter()
+                .map(|(s, c)| (s.name().to_string(), c.bytes as f64 / c.frames.max(1) as f64))
+                .collect(),
+            rejected_messages: rejected,
+        }),
+        ..replay.finish(opts, served.late_messages, served.wall_s)?
+    })
+}
+
+/// What the event loop reports at its end.
+struct Served {
+    /// Wall time of the frames, seconds.
+    wall_s: f64,
+    /// Messages for frames already decided, dropped.
+    late_messages: u64,
+}
+
+/// Bytes a stage copied, over the frames it reported.
+#[derive(Debug, Default)]
+struct Copied {
+    bytes: u64,
+    frames: u64,
+}
+
+fn ms(d: Duration) -> u64 {
+    d.as_millis() as u64
+}
+
+impl Supervisor<'_, '_> {
+    fn log_path(&self, stage: StageId, incarnation: u32) -> Option<PathBuf> {
+        self.logs.as_ref().map(|d| d.join(format!("{}.{incarnation}.log", stage.name())))
+    }
+
+    fn spawn(&mut self, stage: StageId) -> Result<(), PipelineError> {
+        let bin = stage_binary(&self.bin_dir, stage);
+        let incarnation = self.table.row(stage).incarnation;
+        let mut cmd = Command::new(&bin);
+        cmd.arg("--config").arg(&self.config_path).arg("--instance").arg(self.instance.as_str());
+        for f in self.replay.faults.iter().filter(|f| f.stage == stage) {
+            cmd.arg("--fault").arg(f.to_string());
+        }
+        if self.config.compute.threads > 0 {
+            cmd.env(crate::config::ComputeConfig::ENV, self.config.compute.threads.to_string());
+        }
+        cmd.stdin(Stdio::null()).stdout(Stdio::null());
+        // Own process group: a terminal's Ctrl-C reaches the supervisor alone, which then stops
+        // the stages in order.
+        std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
+        if let Some(path) = self.log_path(stage, incarnation) {
+            let file = File::create(&path).map_err(PipelineError::os("cannot create", &path))?;
+            cmd.stderr(file);
+        }
+        let child = cmd.spawn().map_err(PipelineError::os("cannot start", &bin))?;
+        let pid = child.id();
+        tracing::info!(stage = %stage, pid, incarnation, "stage started");
+        self.replay.profiler.name_process(pid, &format!("{} #{incarnation}", stage.name()));
+        self.children.insert(stage, child);
+        self.table.started(stage, Instant::now());
+        Ok(())
+    }
+
+    /// Where to find a stage's log, for error messages.
+    fn log_hint(&self, stage: StageId, incarnation: u32) -> String {
+        match self.log_path(stage, incarnation) {
+            Some(path) => {
+                let tail = std::fs::read_to_string(&path)
+                    .ok()
+                    .and_then(|t| t.lines().rev().find(|l| !l.trim().is_empty()).map(str::to_string))
+                    .unwrap_or_default();
+                format!("; see {} ({tail})", path.display())
+            }
+            None => String::new(),
+        }
+    }
+
+    /// Starts every stage and waits until all are ready. A stage that exits or does not get
+    /// ready in `startup_timeout_ms` fails the run (a config or model problem).
+    fn start_all(&mut self, ports: &mut Ports) -> Result<(), PipelineError> {
+        for stage in StageId::WORKERS {
+            self.spawn(stage)?;
+            ports.health.reset(stage);
+        }
+        let timeout = Duration::from_millis(self.config.supervisor.startup_timeout_ms);
+        let started = Instant::now();
+        loop {
+            for ev in ports.health.poll()? {
+                if let HealthEvent::Beat(hb) = ev {
+                    self.on_beat(hb.stage(), hb.state());
+                }
+            }
+            if let Some((stage, status)) = self.exited().first() {
+                let hint = self.log_hint(*stage, self.table.row(*stage).incarnation.saturating_sub(1));
+                return Err(PipelineError::Stage(format!(
+                    "stage {stage} exited during startup ({status}){hint}"
+                )));
+            }
+            if self.table.all_up() {
+                return Ok(());
+            }
+            if signal::stop_requested() {
+                return Err(PipelineError::Stage("stopped by a signal during startup".into()));
+            }
+            if started.elapsed() > timeout {
+                let slow: Vec<_> = self.table.not_up().iter().map(|s| s.name()).collect();
+                return Err(PipelineError::Stage(format!(
+                    "stages not ready after {} ms: {}",
+                    ms(timeout),
+                    slow.join(", ")
+                )));
+            }
+            let listeners: Vec<_> = ports.health.listeners().map(|(_, l)| l).collect();
+            wait_any(&listeners, REAP_TICK)?;
+        }
+    }
+
+    fn on_beat(&mut self, stage: Option<StageId>, state: Option<StageState>) {
+        let (Some(stage), Some(state)) = (stage, state) else { return };
+        if self.table.beat(stage, state) {
+            tracing::info!(stage = %stage, "stage ready");
+        }
+    }
+
+    /// A stage died or was killed: the ledger loses it, its node is cleaned, and a restart is
+    /// scheduled (or it stays down past the bound).
+    fn on_death(&mut self, stage: StageId, why: &str, ledger: &mut FrameLedger, ports: &mut Ports) {
+        ledger.stage_lost(stage, why);
+        let pid = self.children.remove(&stage).map(|c| c.id()).unwrap_or(0);
+        self.replay.profiler.instant(
+            &format!("{why} {stage}"),
+            pid,
+            monotonic_ns(),
+            serde_json::json!({ "stage": stage.name() }),
+        );
+        if let Err(e) = ports.health.cleanup_dead_nodes() {
+            tracing::warn!(error = %e, "dead-node cleanup failed");
+        }
+        match self.table.lost(stage, Instant::now()) {
+            Lost::Down => {
+                let s = &self.config.supervisor;
+                let restarts = self.table.row(stage).restarts.len();
+                tracing::error!(stage = %stage, restarts, period_s = s.restart_period_s, "restart bound reached; stage stays down");
+                ledger.set_down(stage, true);
+            }
+            Lost::RestartAfter(backoff) => {
+                tracing::warn!(stage = %stage, why, backoff_ms = ms(backoff), "stage lost; restart scheduled")
+            }
+        }
+    }
+
+    /// The children that have exited (reaped), in pipeline order.
+    fn exited(&mut self) -> Vec<(StageId, ExitStatus)> {
+        self.children.iter_mut().filter_map(|(s, c)| Some((*s, c.try_wait().ok().flatten()?))).collect()
+    }
+
+    fn kill(&mut self, stage: StageId) {
+        if let Some(child) = self.children.get_mut(&stage) {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
+
+    /// Reaps exited children, restarts those whose backoff has passed and kills those not
+    /// ready in time.
+    fn supervise(&mut self, ledger: &mut FrameLedger, ports: &mut Ports) -> Result<(), PipelineError> {
+        for (stage, status) in self.exited() {
+            tracing::error!(stage = %stage, %status, "stage exited");
+            self.on_death(stage, &format!("exited ({status})"), ledger, ports);
+        }
+        for stage in self.table.due(Instant::now()) {
+            // Reaped and cleaned: the new node can take the old one's place.
+            ports.health.reset(stage);
+            self.spawn(stage)?;
+            ledger.set_down(stage, false);
+        }
+        let timeout = Duration::from_millis(self.config.supervisor.startup_timeout_ms);
+        for stage in self.table.overdue(Instant::now(), timeout) {
+            tracing::error!(stage = %stage, "stage not ready in time; killing it");
+            self.kill(stage);
+            self.on_death(stage, "not ready in time, killed", ledger, ports);
+        }
+        Ok(())
+    }
+
+    fn next_wake(&self, ledger: &FrameLedger, ports: &Ports) -> Duration {
+        let mut t = REAP_TICK;
+        if let Some(d) = ledger.next_deadline() {
+            t = t.min(Duration::from_nanos(d.saturating_sub(monotonic_ns())));
+        }
+        if let Some(h) = ports.health.time_to_next_deadline() {
+            t = t.min(h + Duration::from_millis(1));
+        }
+        t.max(Duration::from_micros(200))
+    }
+
+    fn serve(
+        &mut self,
+        ports: &mut Ports,
+        on_decision: &mut dyn FnMut(&Decision, usize),
+    ) -> Result<Served, PipelineError> {
+        self.start_all(ports)?;
+        let g = &self.config.gates;
+        let mut ledger = FrameLedger::from_config(g);
+        let mut queue: VecDeque<&Frame> = self.replay.frames.iter().copied().collect();
+        let started = Instant::now();
+        loop {
+            if signal::stop_requested() {
+                tracing::warn!(signal = signal::stop_signal(), "stop requested; ending the run");
+                break;
+            }
+            // Dispatch while there is room and no stage is (re)starting.
+            while ledger.open_frames() < g.frames_in_flight && self.table.settled() {
+                let Some(frame) = queue.pop_front() else { break };
+                Self::dispatch(frame, &mut ledger, ports)?;
+            }
+            {
+                let mut listeners =
+                    vec![ports.p_complex.listener(), ports.fast.listener(), ports.slow.listener()];
+                listeners.extend(ports.reports.iter().map(|r| r.listener()));
+                listeners.extend(ports.health.listeners().map(|(_, l)| l));
+                wait_any(&listeners, self.next_wake(&ledger, ports))?;
+            }
+            self.drain(&mut ledger, ports);
+            self.supervise(&mut ledger, ports)?;
+            Self::decide(&mut ledger, ports);
+            self.replay.emit(&mut ledger, on_decision)?;
+            if queue.is_empty() && ledger.pending() == 0 {
+                break;
+            }
+        }
+        Ok(Served { wall_s: started.elapsed().as_secs_f64(), late_messages: ledger.counts().late_messages })
+    }
+
+    /// Admits a frame and sends its task (a bad input is decided at once and holds no slot).
+    fn dispatch(frame: &Frame, ledger: &mut FrameLedger, ports: &Ports) -> Result<(), PipelineError> {
+        let now = monotonic_ns();
+        ledger.admit(frame.frame_id, &frame.id, now);
+        match &frame.input {
+            Err(reason) => {
+                ledger.bad_input(frame.frame_id, reason);
+                Self::decide(ledger, ports);
+            }
+            Ok(input) => {
+                let deadline = ledger.deadline_of(frame.frame_id).unwrap_or(u64::MAX);
+                match FrameTask::new(frame.frame_id, now, deadline, &input.to_task_line()) {
+                    Some(task) => {
+                        ports.frames.send(task)?;
+                    }
+                    None => {
+                        ledger.bad_input(frame.frame_id, "frame line longer than the transport's 2048 bytes")
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn drain(&mut self, ledger: &mut FrameLedger, ports: &mut Ports) {
+        // Deadlines first: an answer arriving after its frame's deadline is late.
+        Self::decide(ledger, ports);
+        let _ = ports.p_complex.drain_events();
+        while let Some(m) = ports.p_complex.next_valid() {
+            self.replay.profiler.record_hop(
+                &Topic::PComplex.hop_to(StageId::Supervisor),
+                monotonic_ns().saturating_sub(m.end_ns),
+            );
+            if let Some(route) = ledger.p_complex(m.frame_id, m.p_complex as f64) {
+                if let Err(e) = ports.routes.send(ControlMessage::route_to(route, m.frame_id)) {
+                    tracing::warn!(error = %e, "route send failed");
+                }
+            }
+        }
+        for (sub, path) in [(&ports.fast, DecodePath::Fast), (&ports.slow, DecodePath::Slow)] {
+            let _ = sub.drain_events();
+            while let Some(a) = sub.next_valid() {
+                let hop = answer_topic(a.route().unwrap_or(path)).hop_to(StageId::Supervisor);
+                self.replay.profiler.record_hop(&hop, monotonic_ns().saturating_sub(a.end_ns));
+                let text = match a.status() {
+                    Some(ReportStatus::Ok) => Ok(a.text.as_str().unwrap_or_default().to_string()),
+                    Some(ReportStatus::Failed) => Err(a.text.as_str().unwrap_or_default().to_string()),
+                    _ => continue,
+                };
+                ledger.answer(a.frame_id, path, Answer { text });
+            }
+        }
+        for sub in &ports.reports {
+            let _ = sub.drain_events();
+            while let Some(r) = sub.next_valid() {
+                let Some(stage) = r.stage() else { continue };
+                self.replay.span(ledger, stage, r.frame_id, "", r.start_ns..r.end_ns, r.pid);
+                if let Some(hop) = stage.input_hop().filter(|_| r.input_hop_ns > 0) {
+                    self.replay.profiler.record_hop(&hop, r.input_hop_ns);
+                }
+                let c = self.copied.entry(stage).or_default();
+                c.bytes += r.bytes_copied;
+                c.frames += 1;
+                let text = r.text.as_str().unwrap_or_default();
+                match r.status() {
+                    Some(ReportStatus::BadInput) => ledger.bad_input(r.frame_id, text),
+                    Some(ReportStatus::Failed) if matches!(stage, StageId::Encoder | StageId::Arbiter) => {
+                        ledger.stage_failed(r.frame_id, stage, text)
+                    }
+                    _ => {}
+                }
+            }
+        }
+        let events = ports.health.poll().unwrap_or_else(|e| {
+            tracing::warn!(error = %e, "health poll failed");
+            Vec::new()
+        });
+        for ev in events {
+            match ev {
+                HealthEvent::Beat(hb) => self.on_beat(hb.stage(), hb.state()),
+                HealthEvent::MissedDeadline { stage, silent_for } => {
+                    if self.table.row(stage).health == Health::Up && self.children.contains_key(&stage) {
+                        tracing::error!(stage = %stage, silent_ms = ms(silent_for), "stage hung (missed heartbeats); killing it");
+                        self.kill(stage);
+                        self.on_death(stage, "hung (missed heartbeats), killed", ledger, ports);
+                    }
+                }
+                other => tracing::debug!(event = ?other, "health event"),
+            }
+        }
+    }
+
+    /// Applies the gates to every open frame and cancels the remaining work of those decided
+    /// (nobody should spend more time on them; a late answer is dropped anyway).
+    fn decide(ledger: &mut FrameLedger, ports: &Ports) {
+        for fid in ledger.poll(monotonic_ns()) {
+            let _ = ports.control.send(ControlMessage::new(ControlKind::CancelFrame, None, fid, 0));
+        }
+    }
+
+    /// Asks every stage to stop (control message + SIGTERM), waits `stop_grace_ms`, kills what
+    /// is left, reaps everything and cleans dead nodes.
+    fn shutdown(&mut self, bus: &Bus, ports: &Ports) {
+        let _ = ports.control.send(ControlMessage::new(ControlKind::Shutdown, None, 0, 0));
+        for c in self.children.values() {
+            // SAFETY: kill(2) on our own child's pid.
+            unsafe {
+                libc::kill(c.id() as libc::pid_t, libc::SIGTERM);
+            }
+        }
+        let grace = Instant::now() + Duration::from_millis(self.config.supervisor.stop_grace_ms);
+        for (stage, mut c) in std::mem::take(&mut self.children) {
+            loop {
+                match c.try_wait() {
+                    Ok(Some(status)) => {
+                        tracing::info!(stage = %stage, %status, "stage stopped");
+                        break;
+                    }
+                    Ok(None) if Instant::now() < grace => std::thread::sleep(Duration::from_millis(10)),
+                    _ => {
+                        tracing::warn!(stage = %stage, "stage did not stop in time; killing it");
+                        let _ = c.kill();
+                        let _ = c.wait();
+                        break;
+                    }
+                }
+            }
+        }
+        let report = bus.cleanup_dead_nodes();
+        tracing::debug!(?report, "dead nodes cleaned at shutdown");
+    }
+}

@@ -11,8 +11,12 @@ commands that measure them.
     WORK/ann/{train,val,test}   annotate splits, WORK/ann/labels.jsonl
     WORK/previous-planner       the planner shipped before this recipe (a copy)
     WORK/init-planner           the random init
-    WORK/sft/model              the SFT planner
-    WORK/grpo/model             the SFT+GRPO planner
+    WORK/sft/model              the SFT planner (first SFT run)
+    WORK/sft2/model             SFT continued from it (optional; docs/training.md)
+    WORK/grpo/model             the SFT+GRPO planner (the shipped one)
+    WORK/grpo-{base,logic,risk} the reward ablation: GRPO from WORK/sft/model for the same
+                                steps with R_base, R_base + R_logic and the full R; and
+    WORK/grpo-risk960           the full R for four times the steps (optional)
     WORK/arbiter                scripts/train_arbiter.sh's WORK (w_r ablation, tau sweep)
 
 Each measurement is written under WORK/results/ and reused when it is already there (delete
@@ -22,11 +26,13 @@ long-tail table. Nothing here trains; a row whose inputs are missing is reported
 import argparse
 import json
 import pathlib
+import re
 import subprocess
 import sys
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+ACTION_LINE = re.compile(r"action: lateral=(\w+); longitudinal=(\w+)\s*$")
 LONGTAIL = ["night", "low_visibility", "construction", "intersection", "dense_urban", "traffic_sign"]
 
 
@@ -96,8 +102,9 @@ class Results:
         base = self.baselines()
         planners = [("shipped before this recipe (plain SFT, old labels)", "previous", self.work / "previous-planner"),
                     ("random init", "init", self.work / "init-planner"),
-                    ("SFT", "sft", self.work / "sft/model"),
-                    ("SFT + GRPO", "grpo", self.work / "grpo/model")]
+                    ("SFT (1,200 steps)", "sft", self.work / "sft/model"),
+                    ("SFT (continued, 2,400 steps)", "sft2", self.work / "sft2/model"),
+                    ("SFT + GRPO (shipped)", "grpo", self.work / "grpo/model")]
         lines = [
             "| planner | Plan Acc | straight | left | right | keep | accel | decel | stop | F1_per | LCS | fast-path Plan Acc |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -123,6 +130,66 @@ class Results:
                 lines.append(f"| {label} | missing: no {path} | | | | | | | | | | |")
             else:
                 row(f"{label} (slow path, every frame)", o["slow"], o["fast"])
+        return "\n".join(lines)
+
+    def by_complexity(self, predictions):
+        """Planning accuracy on the complex and on the simple test frames (the label's
+        `complex`) of one prediction file: the dual-process premise compares the paths there."""
+        labels = {}
+        for line in self.test_labels.read_text().splitlines():
+            if line.strip():
+                l = json.loads(line)
+                labels[l["id"]] = l
+        hits = {True: [0, 0], False: [0, 0]}
+        for line in pathlib.Path(predictions).read_text().splitlines():
+            if not line.strip():
+                continue
+            p = json.loads(line)
+            l = labels.get(p["id"])
+            if l is None:
+                continue
+            m = ACTION_LINE.search(p.get("output") or "")
+            a = l["action"]
+            hit = bool(m) and (m.group(1), m.group(2)) == (a["lateral"], a["longitudinal"])
+            hits[bool(l["complex"])][0] += hit
+            hits[bool(l["complex"])][1] += 1
+        return {k: (h / n if n else None, n) for k, (h, n) in (("complex", hits[True]), ("simple", hits[False]))}
+
+    def premise(self):
+        """Fast against slow path per frame kind, for every trained planner."""
+        lines = ["| planner | complex: fast | complex: slow | simple: fast | simple: slow |", "|---|---|---|---|---|"]
+        n = None
+        for label, name in (("shipped before this recipe", "previous"), ("SFT (1,200 steps)", "sft"),
+                            ("SFT (2,400 steps)", "sft2"), ("SFT + GRPO (shipped)", "grpo")):
+            out = self.res / f"planner-{name}"
+            if not (out / "predictions_all_slow.jsonl").is_file():
+                lines.append(f"| {label} | missing | | | |")
+                continue
+            f = self.by_complexity(out / "predictions_all_fast.jsonl")
+            sl = self.by_complexity(out / "predictions_all_slow.jsonl")
+            n = (f["complex"][1], f["simple"][1])
+            lines.append(f"| {label} | {pct(f['complex'][0])} | {pct(sl['complex'][0])} | {pct(f['simple'][0])} | "
+                         f"{pct(sl['simple'][0])} |")
+        if n:
+            lines.append(f"\n(test split: {n[0]} complex, {n[1]} simple frames)")
+        return "\n".join(lines)
+
+    def rewards(self):
+        """The reward ablation: GRPO from the same SFT planner for the same steps, with R_base,
+        then + R_logic, then + R_risk; each planner's slow path on every test frame."""
+        lines = ["| rewards | Plan Acc (slow) | complex frames | F1_per | LCS |", "|---|---|---|---|---|"]
+        rows = [("none (SFT)", "sft", self.work / "sft/model")]
+        rows += [(label, f"grpo-{k}", self.work / f"grpo-{k}/model")
+                 for label, k in (("R_base", "base"), ("R_base + R_logic", "logic"), ("R_base + R_logic + R_risk", "risk"),
+                                  ("R_base + R_logic + R_risk, 4x the steps", "risk960"))]
+        for label, name, path in rows:
+            o = self.planner_outputs(name, path)
+            if o is None:
+                lines.append(f"| {label} | missing: no {path} | | | |")
+                continue
+            e = o["slow"]
+            c = self.by_complexity(self.res / f"planner-{name}/predictions_all_slow.jsonl")["complex"][0]
+            lines.append(f"| {label} | {pct(e['planning_accuracy'])} | {pct(c)} | {pct(e.get('f1_per'))} | {pct(e.get('lcs'))} |")
         return "\n".join(lines)
 
     # ------------------------------------------------------------ Table 2 and long tail
@@ -197,13 +264,17 @@ def main():
     ap.add_argument("--python", default=sys.executable, help="a Python with torch/transformers (train_planner.py eval)")
     ap.add_argument("--ceiling-python", default=None, help="a Python with scikit-learn (facts_ceiling.py)")
     ap.add_argument("--out", default=str(ROOT / "docs/RESULTS-tables.md"))
-    ap.add_argument("--skip", nargs="*", default=[], choices=["table1", "table2", "longtail", "arbiter"])
+    ap.add_argument("--skip", nargs="*", default=[], choices=["table1", "premise", "rewards", "table2", "longtail", "arbiter"])
     args = ap.parse_args()
     r = Results(args)
     load = open("/proc/loadavg").read().split()[:3]
     parts = {}
     if "table1" not in args.skip:
         parts["table1"] = r.table1()
+    if "premise" not in args.skip:
+        parts["premise"] = r.premise()
+    if "rewards" not in args.skip:
+        parts["rewards"] = r.rewards()
     if "table2" not in args.skip:
         parts["table2"], parts["tau"] = r.table2()
     if "longtail" not in args.skip:

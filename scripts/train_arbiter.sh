@@ -51,7 +51,7 @@ log "uptime: $(uptime)"
 # 1. data
 if [ ! -f "$WORK/data/scenes.jsonl" ]; then
     log "datagen: $FRAMES frames, seed $SEED"
-    "$D" datagen --frames "$FRAMES" --seed "$SEED" --no-depth --out "$WORK/data"
+    "$D" datagen --frames "$FRAMES" --seed "$SEED" --out "$WORK/data"
 fi
 if [ ! -f "$WORK/ann/labels.jsonl" ]; then
     log "annotate (template expert)"

@@ -13,7 +13,7 @@ commands that measure them.
     WORK/init-planner           the random init
     WORK/sft/model              the SFT planner (first SFT run)
     WORK/sft2/model             SFT continued from it (optional; docs/training.md)
-    WORK/grpo/model             the SFT+GRPO planner (the shipped one)
+    WORK/grpo/model             GRPO from the last SFT planner
     WORK/grpo-{base,logic,risk} the reward ablation: GRPO from WORK/sft/model for the same
                                 steps with R_base, R_base + R_logic and the full R; and
     WORK/grpo-risk960           the full R for four times the steps (optional)
@@ -103,8 +103,8 @@ class Results:
         planners = [("shipped before this recipe (plain SFT, old labels)", "previous", self.work / "previous-planner"),
                     ("random init", "init", self.work / "init-planner"),
                     ("SFT (1,200 steps)", "sft", self.work / "sft/model"),
-                    ("SFT (continued, 2,400 steps)", "sft2", self.work / "sft2/model"),
-                    ("SFT + GRPO (shipped)", "grpo", self.work / "grpo/model")]
+                    ("SFT (continued, 2,400 steps; shipped)", "sft2", self.work / "sft2/model"),
+                    ("SFT (2,400 steps) + GRPO (240 steps)", "grpo", self.work / "grpo/model")]
         lines = [
             "| planner | Plan Acc | straight | left | right | keep | accel | decel | stop | F1_per | LCS | fast-path Plan Acc |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -160,7 +160,7 @@ class Results:
         lines = ["| planner | complex: fast | complex: slow | simple: fast | simple: slow |", "|---|---|---|---|---|"]
         n = None
         for label, name in (("shipped before this recipe", "previous"), ("SFT (1,200 steps)", "sft"),
-                            ("SFT (2,400 steps)", "sft2"), ("SFT + GRPO (shipped)", "grpo")):
+                            ("SFT (2,400 steps; shipped)", "sft2"), ("SFT (2,400 steps) + GRPO", "grpo")):
             out = self.res / f"planner-{name}"
             if not (out / "predictions_all_slow.jsonl").is_file():
                 lines.append(f"| {label} | missing | | | |")
@@ -194,11 +194,18 @@ class Results:
 
     # ------------------------------------------------------------ Table 2 and long tail
 
-    def run_summary(self, name, scenes, tau):
+    def run_summary(self, name, scenes, tau, previous=False):
+        """`dualpath run --monolithic` of the shipped config (tau replaced when given), or with
+        `previous` the config and models shipped before this recipe (WORK/previous-*)."""
         out = self.res / f"run-{name}"
         if not (out / "summary.json").is_file():
-            cfg = (ROOT / "configs/default.toml").read_text()
-            cfg = cfg.replace('"../models/', f'"{ROOT}/models/')
+            if previous:
+                cfg = (self.work / "previous-default.toml").read_text()
+                cfg = cfg.replace('"../models/tiny-planner"', f'"{self.work}/previous-planner"')
+                cfg = cfg.replace('"../models/tiny-arbiter"', f'"{self.work}/previous-arbiter"')
+            else:
+                cfg = (ROOT / "configs/default.toml").read_text()
+                cfg = cfg.replace('"../models/', f'"{ROOT}/models/')
             lines = [f"tau = {tau}" if l.startswith("tau = ") and tau is not None else l for l in cfg.splitlines()]
             out.mkdir(parents=True, exist_ok=True)
             (out / "config.toml").write_text("\n".join(lines) + "\n")
@@ -208,6 +215,9 @@ class Results:
     def table2(self):
         rows = [("always-fast", "fast", 1.0), ("always-slow", "slow", 0.0), ("routed (shipped tau)", "routed", None)]
         s = {name: self.run_summary(name, self.test, tau) for _, name, tau in rows}
+        if (self.work / "previous-default.toml").is_file():
+            rows.append(("routed, the models shipped before this recipe", "previous-routed", None))
+            s["previous-routed"] = self.run_summary("previous-routed", self.test, None, previous=True)
         slow_mean = s["slow"]["eval"]["latency_ms"]["all"]["mean"]
         lines = ["| mode | mean latency (ms) | x always-slow | routing F1 | FNR | slow share | Plan Acc | LCS |",
                  "|---|---|---|---|---|---|---|---|"]
@@ -247,6 +257,22 @@ class Results:
             c = json.loads(f.read_text())["chosen"]
             rows.append(f"| {wr} | {c['tau']:.2f} | {pct(c.get('f1'))} | {pct(c.get('fnr'))} | {pct(c.get('slow_share'))} |")
         out.append("| w_r | tau (chosen on val) | routing F1 (test) | FNR (test) | slow share |\n|---|---|---|---|---|\n" + "\n".join(rows))
+        # The same comparison at fixed taus: the risk term moves complex frames' scores up,
+        # so at one tau it lowers the FNR; each model's own val-chosen tau hides that.
+        sweeps = {}
+        for wr in (1, 0):
+            f = w / f"cal-test-wr{wr}/sweep.json"
+            if f.is_file():
+                sweeps[wr] = {round(r["tau"], 2): r for r in json.loads(f.read_text())["sweep"]}
+        if len(sweeps) == 2:
+            taus = sorted({round(json.loads((w / f"cal-test-wr{wr}/sweep.json").read_text())["chosen"]["tau"], 2)
+                           for wr in (1, 0)} | {0.5, 0.6, 0.7})
+            fixed = ["| tau | FNR w_r = 1 | FNR w_r = 0 | slow share w_r = 1 | slow share w_r = 0 |", "|---|---|---|---|---|"]
+            for t in taus:
+                a, b = sweeps[1].get(t), sweeps[0].get(t)
+                if a and b:
+                    fixed.append(f"| {t:.2f} | {pct(a['fnr'])} | {pct(b['fnr'])} | {pct(a['slow_share'])} | {pct(b['slow_share'])} |")
+            out.append("\n".join(fixed))
         sweep = w / "cal-val-wr1/sweep.md"
         out.append(sweep.read_text() if sweep.is_file() else f"missing: {sweep}")
         return out

@@ -288,6 +288,18 @@ def last_checkpoint(work):
     return str(cks[-1]) if cks else None
 
 
+def train_resumable(trainer, stage, args, work, curve_keys):
+    """Trains from the newest checkpoint in `work` (if any), then saves the state, the planner
+    in the init's layout and the curves: the same tail for both trainers."""
+    resume = last_checkpoint(work)
+    log(f"{stage}: training to step {args.max_steps}" + (f", resuming {resume}" if resume else ""))
+    trainer.train(resume_from_checkpoint=resume)
+    trainer.state.save_to_json(str(work / "trainer_state.json"))
+    save_planner(trainer.model, args.init, args.out)
+    log(f"{stage}: step {trainer.state.global_step} of {args.max_steps} -> {args.out}")
+    plot_curves(work, work / f"{stage}_curves.png", curve_keys)
+
+
 class WallClock:
     """A TrainerCallback that stops training after `minutes` of this process's time and
     saves, so a long run is cut into resumable steps."""
@@ -376,13 +388,7 @@ def cmd_sft(args):
         processing_class=hf_tok,
         callbacks=[WallClock(args.max_minutes)],
     )
-    resume = last_checkpoint(work)
-    log(f"sft: training to step {args.max_steps}" + (f", resuming {resume}" if resume else ""))
-    trainer.train(resume_from_checkpoint=resume)
-    trainer.state.save_to_json(str(work / "trainer_state.json"))
-    save_planner(trainer.model, args.init, args.out)
-    log(f"sft: step {trainer.state.global_step} of {args.max_steps} -> {args.out}")
-    plot_curves(work, work / "sft_curves.png", ["loss"])
+    train_resumable(trainer, "sft", args, work, ["loss"])
 
 
 # ---------------------------------------------------------------- grpo
@@ -503,13 +509,7 @@ def cmd_grpo(args):
         processing_class=proc,
         callbacks=[WallClock(args.max_minutes)],
     )
-    resume = last_checkpoint(work)
-    log(f"grpo: training to step {args.max_steps}" + (f", resuming {resume}" if resume else ""))
-    trainer.train(resume_from_checkpoint=resume)
-    trainer.state.save_to_json(str(work / "trainer_state.json"))
-    save_planner(trainer.model, args.init, args.out)
-    log(f"grpo: step {trainer.state.global_step} of {args.max_steps} -> {args.out}")
-    plot_curves(work, work / "grpo_curves.png", ["loss", "reward", "kl"])
+    train_resumable(trainer, "grpo", args, work, ["loss", "reward", "kl"])
 
 
 # ---------------------------------------------------------------- curves

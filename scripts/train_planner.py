@@ -288,6 +288,17 @@ def last_checkpoint(work):
     return str(cks[-1]) if cks else None
 
 
+def open_run(args, stage):
+    """The run's work folder (created; train.log is written there), its `[stage]` settings
+    from the training config, and the torch thread count: the start of both trainers."""
+    global LOG
+    work = pathlib.Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    LOG = work / "train.log"
+    torch.set_num_threads(args.threads)
+    return work, read_config(args.config)[stage]
+
+
 def train_resumable(trainer, stage, args, work, curve_keys):
     """Trains from the newest checkpoint in `work` (if any), then saves the state, the planner
     in the init's layout and the curves: the same tail for both trainers."""
@@ -328,12 +339,7 @@ def cmd_sft(args):
     from transformers import PreTrainedTokenizerFast
     from trl import SFTConfig, SFTTrainer
 
-    global LOG
-    work = pathlib.Path(args.work)
-    work.mkdir(parents=True, exist_ok=True)
-    LOG = work / "train.log"
-    cfg = read_config(args.config)["sft"]
-    torch.set_num_threads(args.threads)
+    work, cfg = open_run(args, "sft")
     tok = Tokenizer.from_file(str(pathlib.Path(args.init) / "tokenizer.json"))
     frames = split_frames(args.split, args.labels)
     n_img = int(preprocess(processor(), image_path(args.split, frames[0]))[1].prod()) // 4
@@ -440,12 +446,7 @@ def cmd_grpo(args):
                  "maturin build --release --manifest-path python/Cargo.toml, then pip install the wheel "
                  "(docs/training.md)")
 
-    global LOG
-    work = pathlib.Path(args.work)
-    work.mkdir(parents=True, exist_ok=True)
-    LOG = work / "train.log"
-    cfg = read_config(args.config)["grpo"]
-    torch.set_num_threads(args.threads)
+    work, cfg = open_run(args, "grpo")
     frames = [f for f in split_frames(args.split, args.labels) if f["label"].get("scot")]
     random.Random(args.seed).shuffle(frames)
     tok = Tokenizer.from_file(str(pathlib.Path(args.init) / "tokenizer.json"))

@@ -42,9 +42,13 @@ pub enum BusError {
         #[source]
         source: Box<dyn std::error::Error + Send + Sync>,
     },
-    /// A service could not be opened or created (incompatible settings, permissions, ...).
-    #[error("opening or creating service {service:?} failed")]
+    /// An iceoryx2 call on a service failed: opening or creating it (incompatible settings,
+    /// permissions, ...), sending on it, or receiving or waiting for an event on it (not a
+    /// validation failure: those are [`RejectedMessage`]s).
+    #[error("{op} {service:?} failed")]
     Service {
+        /// What was attempted.
+        op: ServiceOp,
         /// The full service name.
         service: String,
         /// iceoryx2's error.
@@ -70,25 +74,6 @@ pub enum BusError {
         service: String,
         /// The requested payload size.
         bytes: usize,
-        /// iceoryx2's error.
-        #[source]
-        source: Box<dyn std::error::Error + Send + Sync>,
-    },
-    /// Sending a sample or a notification failed.
-    #[error("sending on {service:?} failed")]
-    Send {
-        /// The full service name.
-        service: String,
-        /// iceoryx2's error.
-        #[source]
-        source: Box<dyn std::error::Error + Send + Sync>,
-    },
-    /// Receiving a sample or waiting for an event failed (not a validation failure: those are
-    /// [`RejectedMessage`]s).
-    #[error("receiving on {service:?} failed")]
-    Receive {
-        /// The full service name.
-        service: String,
         /// iceoryx2's error.
         #[source]
         source: Box<dyn std::error::Error + Send + Sync>,
@@ -143,6 +128,27 @@ pub enum BusError {
     },
 }
 
+/// The operation on a service that a [`BusError::Service`] names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ServiceOp {
+    /// Opening or creating the service.
+    Open,
+    /// Sending a sample or a notification.
+    Send,
+    /// Receiving a sample or waiting for an event.
+    Receive,
+}
+
+impl std::fmt::Display for ServiceOp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            ServiceOp::Open => "opening or creating service",
+            ServiceOp::Send => "sending on",
+            ServiceOp::Receive => "receiving on",
+        })
+    }
+}
+
 impl BusError {
     /// The `map_err` of every port creation: which port of which service failed.
     pub(crate) fn port<'a, E: std::error::Error + Send + Sync + 'static>(
@@ -150,6 +156,13 @@ impl BusError {
         service: &'a str,
     ) -> impl FnOnce(E) -> BusError + 'a {
         move |e| BusError::Port { port, service: service.to_owned(), source: BusError::boxed(e) }
+    }
+
+    pub(crate) fn service<E: std::error::Error + Send + Sync + 'static>(
+        op: ServiceOp,
+        service: &str,
+    ) -> impl FnOnce(E) -> BusError + '_ {
+        move |e| BusError::Service { op, service: service.to_owned(), source: BusError::boxed(e) }
     }
 
     pub(crate) fn boxed<E: std::error::Error + Send + Sync + 'static>(

@@ -11,7 +11,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::prelude::*;
 
 use crate::bus::{Bus, CleanupReport};
-use crate::error::{BusError, RecvError};
+use crate::error::{BusError, RecvError, ServiceOp};
 use crate::message::{Heartbeat, MessagePublisher, MessageSubscriber, StageState};
 use crate::ports;
 use crate::topic::{StageId, Topic};
@@ -166,10 +166,7 @@ impl HealthMonitor {
                     id if id == ports::EVENT_PRODUCER_DROPPED => dropped += 1,
                     _ => {}
                 })
-                .map_err(|e| BusError::Receive {
-                    service: w.beats.service_name().to_string(),
-                    source: BusError::boxed(e),
-                })?;
+                .map_err(BusError::service(ServiceOp::Receive, w.beats.service_name()))?;
             if created > 0 {
                 events.push(HealthEvent::Connected { stage: w.stage });
             }

@@ -83,6 +83,12 @@ macro_rules! wire_codes {
                 }
             }
         }
+
+        impl $crate::message::FromCode for $name {
+            fn from_code(code: u32) -> Option<$name> {
+                $name::from_code(code)
+            }
+        }
     };
 }
 
@@ -104,7 +110,7 @@ pub use bus::{
     MAX_INSTANCE_LEN, SHM_DIR,
 };
 pub use clock::monotonic_ns;
-pub use error::{BusError, RecvError, RejectedMessage};
+pub use error::{BusError, RecvError, RejectedMessage, ServiceOp};
 pub use header::{
     align_up, layout, validate, DType, Element, TensorDesc, TensorHeader, TensorSpec, FORMAT_VERSION,
     HEADER_SIZE, MAX_RANK, MAX_TENSORS, NAME_LEN, TENSOR_ALIGN, TENSOR_MAGIC,

@@ -2,20 +2,16 @@
 //! heartbeats, control) and the typed publisher / subscriber that carry them.
 
 use core::fmt::Debug;
-use std::cell::RefCell;
-use std::marker::PhantomData;
 use std::time::Duration;
 
 use dualpath_scot::DecodePath;
-use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
 use crate::bus::Bus;
-use crate::error::{BusError, RecvError, RejectedMessage};
-use crate::ports::{self, EventService, EventSummary, FixedService, FrameTracker};
+use crate::error::{BusError, RecvError, RejectedMessage, ServiceOp};
+use crate::ports::{self, EventService, FixedService, SubscriberPort};
 use crate::topic::{PayloadKind, StageId, Topic};
 
 /// Format revision of the fixed messages.
@@ -113,15 +109,28 @@ impl<const N: usize> BoundedText<N> {
     }
 }
 
+/// A type a `u32` code field of a message decodes to.
+pub(crate) trait FromCode: Sized {
+    /// Decodes `code`; `None` when no value has it.
+    fn from_code(code: u32) -> Option<Self>;
+}
+
+impl FromCode for DecodePath {
+    fn from_code(code: u32) -> Option<DecodePath> {
+        path_from_code(code.into())
+    }
+}
+
 /// Declares a fixed message: the `#[repr(C)]` struct, whose first fields are always `magic`
 /// and `version`, and its [`FixedMessage`] impl. `ordered` messages are one per frame (their
-/// `frame_id` is checked for monotonicity per producer); `check` holds the kind-specific
-/// field checks.
+/// `frame_id` is checked for monotonicity per producer). A field written `pub f: u32 as T` is
+/// a code of `T`: it gets the accessor `f() -> Option<T>`, and a message whose code is unknown
+/// is rejected. `check` holds the kind's other field checks.
 macro_rules! fixed_message {
     (
         $(#[$meta:meta])*
         pub struct $name:ident = $magic:literal, ordered = $ordered:literal {
-            $( $(#[$fmeta:meta])* pub $field:ident : $ty:ty, )*
+            $( $(#[$fmeta:meta])* pub $field:ident : $ty:ty $(as $code:ty)?, )*
         }
         check($m:ident) $check:block
     ) => {
@@ -141,6 +150,13 @@ macro_rules! fixed_message {
             fn blank() -> Self {
                 Self { magic: Self::MAGIC, version: MESSAGE_VERSION, ..Self::default() }
             }
+
+            $( $(
+                #[doc = concat!("The `", stringify!($field), "` code decoded (validated messages always have one).")]
+                pub fn $field(&self) -> Option<$code> {
+                    <$code as FromCode>::from_code(self.$field)
+                }
+            )? )*
         }
 
         impl FixedMessage for $name {
@@ -155,6 +171,7 @@ macro_rules! fixed_message {
                 $ordered.then_some(self.frame_id)
             }
             fn validate_fields(&self) -> Result<(), RejectedMessage> {
+                $( $( known(<$code as FromCode>::from_code(self.$field), stringify!($field), self.$field)?; )? )*
                 let $m = self;
                 $check
             }
@@ -256,10 +273,10 @@ fixed_message! {
         /// Frame id.
         pub frame_id: u64,
         /// [`path_code`] of the decoder that answered.
-        pub route: u32,
+        pub route: u32 as DecodePath,
         /// [`ReportStatus`] code: `Ok` (text produced, the supervisor's to validate), `Failed`
         /// (`text` holds the error) or `Cancelled` (`text` is empty).
-        pub status: u32,
+        pub status: u32 as ReportStatus,
         /// Tokens generated.
         pub tokens: u32,
         /// 1 if the text was cut to fit [`ANSWER_TEXT_CAP`].
@@ -272,8 +289,6 @@ fixed_message! {
         pub text: BoundedText<ANSWER_TEXT_CAP>,
     }
     check(m) {
-        known(m.route(), "route", m.route)?;
-        known(m.status(), "status", m.status)?;
         ordered_span(m.start_ns, m.end_ns)?;
         m.text.as_str().map(|_| ())
     }
@@ -302,16 +317,6 @@ impl DecoderAnswer {
             text,
             ..Self::blank()
         }
-    }
-
-    /// The route (validated messages always have one).
-    pub fn route(&self) -> Option<DecodePath> {
-        path_from_code(self.route.into())
-    }
-
-    /// The status (validated messages always have one).
-    pub fn status(&self) -> Option<ReportStatus> {
-        ReportStatus::from_code(self.status)
     }
 }
 
@@ -345,9 +350,9 @@ fixed_message! {
         /// Frame id.
         pub frame_id: u64,
         /// [`StageId`] code of the reporting stage.
-        pub stage: u32,
+        pub stage: u32 as StageId,
         /// [`ReportStatus`] code.
-        pub status: u32,
+        pub status: u32 as ReportStatus,
         /// OS process id of the reporting stage (a restarted stage has a new one).
         pub pid: u32,
         /// Reserved, 0.
@@ -364,8 +369,6 @@ fixed_message! {
         pub text: BoundedText<REPORT_TEXT_CAP>,
     }
     check(m) {
-        known(m.stage(), "stage", m.stage)?;
-        known(m.status(), "status", m.status)?;
         ordered_span(m.start_ns, m.end_ns)?;
         m.text.as_str().map(|_| ())
     }
@@ -390,16 +393,6 @@ impl StageReport {
         self.text = BoundedText::truncating(text).0;
         self
     }
-
-    /// The stage (validated reports always have one).
-    pub fn stage(&self) -> Option<StageId> {
-        StageId::from_code(self.stage)
-    }
-
-    /// The status (validated reports always have one).
-    pub fn status(&self) -> Option<ReportStatus> {
-        ReportStatus::from_code(self.status)
-    }
 }
 
 wire_codes! {
@@ -423,11 +416,11 @@ fixed_message! {
     #[type_name("dualpath.Heartbeat.v1")]
     pub struct Heartbeat = b"DPHB", ordered = false {
         /// [`StageId`] code.
-        pub stage: u32,
+        pub stage: u32 as StageId,
         /// OS process id of the stage.
         pub pid: u32,
         /// [`StageState`] code.
-        pub state: u32,
+        pub state: u32 as StageState,
         /// Reserved, 0.
         pub reserved: u32,
         /// Last frame started (with `Busy`) or finished; `u64::MAX` before the first frame.
@@ -437,9 +430,8 @@ fixed_message! {
         /// CLOCK_MONOTONIC ns when sent.
         pub timestamp_ns: u64,
     }
-    check(m) {
-        known(m.stage(), "stage", m.stage)?;
-        known(m.state(), "state", m.state).map(|_| ())
+    check(_m) {
+        Ok(())
     }
 }
 
@@ -455,16 +447,6 @@ impl Heartbeat {
             timestamp_ns: crate::clock::monotonic_ns(),
             ..Self::blank()
         }
-    }
-
-    /// The stage (validated heartbeats always have one).
-    pub fn stage(&self) -> Option<StageId> {
-        StageId::from_code(self.stage)
-    }
-
-    /// The state (validated heartbeats always have one).
-    pub fn state(&self) -> Option<StageState> {
-        StageState::from_code(self.state)
     }
 }
 
@@ -488,7 +470,7 @@ fixed_message! {
     #[type_name("dualpath.ControlMessage.v1")]
     pub struct ControlMessage = b"DPCM", ordered = false {
         /// [`ControlKind`] code.
-        pub kind: u32,
+        pub kind: u32 as ControlKind,
         /// Target [`StageId`] code, 0 for every stage.
         pub target: u32,
         /// The frame concerned (CancelFrame, Route).
@@ -497,8 +479,7 @@ fixed_message! {
         pub arg: u64,
     }
     check(m) {
-        let kind = known(m.kind(), "kind", m.kind)?;
-        if kind == ControlKind::Route && m.route().is_none() {
+        if m.kind() == Some(ControlKind::Route) && m.route().is_none() {
             return Err(RejectedMessage::UnknownCode { field: "arg", code: m.arg.min(u32::MAX as u64) as u32 });
         }
         if m.target != 0 {
@@ -518,11 +499,6 @@ impl ControlMessage {
             arg,
             ..Self::blank()
         }
-    }
-
-    /// The kind (validated messages always have one).
-    pub fn kind(&self) -> Option<ControlKind> {
-        ControlKind::from_code(self.kind)
     }
 
     /// The routing decision of `frame_id` (to every stage).
@@ -592,7 +568,7 @@ impl<T: FixedMessage> MessagePublisher<T> {
         let n = self
             .publisher
             .send_copy(msg)
-            .map_err(|e| BusError::Send { service: self.service_name.clone(), source: BusError::boxed(e) })?;
+            .map_err(BusError::service(ServiceOp::Send, &self.service_name))?;
         ports::notify(&self.service_name, &self.notifier)?;
         Ok(n)
     }
@@ -601,101 +577,41 @@ impl<T: FixedMessage> MessagePublisher<T> {
 /// Receives fixed messages of type `T` from one topic, validating each.
 #[derive(Debug)]
 pub struct MessageSubscriber<T: FixedMessage> {
-    service_name: String,
-    tracker: RefCell<FrameTracker>,
-    rejected: std::cell::Cell<u64>,
-    subscriber: Subscriber<ipc::Service, T, ()>,
-    listener: Listener<ipc::Service>,
-    _service: FixedService<T>,
-    _event: EventService,
-    _marker: PhantomData<T>,
+    port: SubscriberPort<T, ()>,
 }
 
 impl<T: FixedMessage> MessageSubscriber<T> {
     /// Opens (or creates) `topic` and creates subscriber and listener.
     pub fn new(bus: &Bus, topic: Topic) -> Result<Self, BusError> {
         check_fixed_topic(topic)?;
-        let service_name = bus.service_name(topic);
         let service = ports::open_fixed_service::<T>(bus, topic)?;
-        let event = ports::open_event(bus, topic)?;
-        let subscriber = service
-            .subscriber_builder()
-            .buffer_size(topic.qos().buffer)
-            .create()
-            .map_err(BusError::port("subscriber", &service_name))?;
-        let listener = ports::listener(bus, topic, &event)?;
-        Ok(MessageSubscriber {
-            service_name,
-            tracker: RefCell::new(FrameTracker::default()),
-            rejected: std::cell::Cell::new(0),
-            subscriber,
-            listener,
-            _service: service,
-            _event: event,
-            _marker: PhantomData,
-        })
+        Ok(MessageSubscriber { port: SubscriberPort::open(bus, topic, service)? })
     }
 
-    /// The full service name.
-    pub fn service_name(&self) -> &str {
-        &self.service_name
-    }
+    ports::subscriber_port_methods!(T);
 
-    /// Messages rejected so far.
-    pub fn rejected(&self) -> u64 {
-        self.rejected.get()
-    }
-
-    /// The topic's event listener, to attach to a caller's `WaitSet`.
-    pub fn listener(&self) -> &Listener<ipc::Service> {
-        &self.listener
-    }
-
-    /// Consumes pending notifications without blocking.
-    pub fn drain_events(&self) -> Result<EventSummary, BusError> {
-        ports::drain(&self.service_name, &self.listener)
-    }
-
-    /// Takes the next queued message without waiting.
+    /// Takes the next queued message without waiting. The message is copied out and the
+    /// sample released before it is checked (magic, version, fields, then frame order).
     pub fn try_receive(&self) -> Result<Option<T>, RecvError> {
-        let sample = self.subscriber.receive().map_err(|e| BusError::Receive {
-            service: self.service_name.clone(),
-            source: BusError::boxed(e),
-        })?;
-        let Some(sample) = sample else {
+        let Some(sample) = self.port.subscriber.receive().map_err(|e| self.port.receive_failed(e))? else {
             return Ok(None);
         };
         let msg: T = *sample.payload();
         let producer = ports::fold_id(sample.origin().value());
         drop(sample);
         let verdict = msg.validate().and_then(|()| match msg.frame_id() {
-            Some(f) => self.tracker.borrow().check(producer, f),
+            Some(f) => self.port.check_order(producer, f),
             None => Ok(()),
         });
         match verdict {
             Ok(()) => {
                 if let Some(f) = msg.frame_id() {
-                    self.tracker.borrow_mut().accept(producer, f);
+                    self.port.accept(producer, f);
                 }
                 Ok(Some(msg))
             }
-            Err(reason) => {
-                self.rejected.set(self.rejected.get() + 1);
-                tracing::warn!(service = %self.service_name, %reason, "rejected message");
-                Err(RecvError::Rejected(reason))
-            }
+            Err(reason) => Err(self.port.reject("fixed", reason, producer, msg.frame_id())),
         }
-    }
-
-    /// The next valid queued message: rejected ones (logged, counted in [`Self::rejected`]) are
-    /// skipped; a transport error is logged and returns `None`.
-    pub fn next_valid(&self) -> Option<T> {
-        ports::next_valid(|| self.try_receive())
-    }
-
-    /// Waits on the topic's event listener until a message arrives or `timeout` passes.
-    pub fn receive_timeout(&self, timeout: Duration) -> Result<Option<T>, RecvError> {
-        ports::receive_until(&self.service_name, &self.listener, timeout, || self.try_receive())
     }
 }
 

@@ -3,14 +3,16 @@
 
 use core::fmt::Debug;
 use core::time::Duration;
+use std::cell::{Cell, RefCell};
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 
 use crate::bus::Bus;
-use crate::error::BusError;
+use crate::error::{BusError, ServiceOp};
 use crate::header::TensorHeader;
 use crate::topic::Topic;
 
@@ -68,10 +70,7 @@ pub(crate) fn open_event(bus: &Bus, topic: Topic) -> Result<EventService, BusErr
         Topic::Heartbeat(_) => builder.deadline(bus.options().heartbeat_deadline),
         _ => builder.disable_deadline(),
     };
-    builder.open_or_create().map_err(|e| BusError::Service {
-        service: format!("{} (event)", bus.service_name(topic)),
-        source: BusError::boxed(e),
-    })
+    builder.open_or_create().map_err(BusError::service(ServiceOp::Open, &format!("{} (event)", bus.service_name(topic))))
 }
 
 /// Opens (or creates) the publish-subscribe service of `topic` from a typed builder, with the
@@ -87,7 +86,7 @@ macro_rules! open_pubsub {
             .history_size(q.history)
             .enable_safe_overflow(q.safe_overflow)
             .open_or_create()
-            .map_err(|e| BusError::Service { service: $bus.service_name($topic), source: BusError::boxed(e) })
+            .map_err(BusError::service(ServiceOp::Open, &$bus.service_name($topic)))
     }};
 }
 
@@ -108,6 +107,148 @@ pub(crate) fn open_fixed_service<T: Debug + ZeroCopySend + 'static>(
     open_pubsub!(bus, topic, bus.node().service_builder(&name).publish_subscribe::<T>())
 }
 
+/// What every subscriber of a topic holds, whatever its payload: the iceoryx2 subscriber
+/// and the topic's event listener, the service name that its errors and logs name, the
+/// per-producer frame order and the count of rejected messages. A subscriber kind adds only
+/// how it reads and validates one sample.
+#[derive(Debug)]
+pub(crate) struct SubscriberPort<P: IceoryxSend + Debug + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> {
+    pub(crate) service_name: String,
+    tracker: RefCell<FrameTracker>,
+    rejected: Cell<u64>,
+    // Field order = drop order: ports before their services.
+    pub(crate) subscriber: Subscriber<ipc::Service, P, H>,
+    listener: Listener<ipc::Service>,
+    _service: publish_subscribe::PortFactory<ipc::Service, P, H>,
+    _event: EventService,
+}
+
+impl<P: IceoryxSend + Debug + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> SubscriberPort<P, H> {
+    /// Creates the subscriber (with the topic's buffer size) of the opened `service` and the
+    /// listener of the topic's event service.
+    pub(crate) fn open(
+        bus: &Bus,
+        topic: Topic,
+        service: publish_subscribe::PortFactory<ipc::Service, P, H>,
+    ) -> Result<Self, BusError> {
+        let service_name = bus.service_name(topic);
+        let event = open_event(bus, topic)?;
+        let subscriber = service
+            .subscriber_builder()
+            .buffer_size(topic.qos().buffer)
+            .create()
+            .map_err(BusError::port("subscriber", &service_name))?;
+        let listener = event.listener_builder().create().map_err(BusError::port("listener", &service_name))?;
+        Ok(SubscriberPort {
+            service_name,
+            tracker: RefCell::new(FrameTracker::default()),
+            rejected: Cell::new(0),
+            subscriber,
+            listener,
+            _service: service,
+            _event: event,
+        })
+    }
+
+    pub(crate) fn listener(&self) -> &Listener<ipc::Service> {
+        &self.listener
+    }
+
+    pub(crate) fn drain_events(&self) -> Result<EventSummary, BusError> {
+        drain(&self.service_name, &self.listener)
+    }
+
+    /// The error of a failed `receive` on this port.
+    pub(crate) fn receive_failed<E: std::error::Error + Send + Sync + 'static>(&self, e: E) -> BusError {
+        BusError::service(ServiceOp::Receive, &self.service_name)(e)
+    }
+
+    /// Whether `frame_id` from `producer` keeps that producer's frame order.
+    pub(crate) fn check_order(&self, producer: u64, frame_id: u64) -> Result<(), crate::RejectedMessage> {
+        self.tracker.borrow().check(producer, frame_id)
+    }
+
+    /// Records an accepted message of `producer` for `frame_id`.
+    pub(crate) fn accept(&self, producer: u64, frame_id: u64) {
+        self.tracker.borrow_mut().accept(producer, frame_id);
+    }
+
+    /// Counts and logs a rejected message (`kind`: "tensor" or "fixed"); returns the error the
+    /// caller hands out.
+    pub(crate) fn reject(
+        &self,
+        kind: &'static str,
+        reason: crate::RejectedMessage,
+        producer: u64,
+        frame_id: Option<u64>,
+    ) -> crate::RecvError {
+        self.rejected.set(self.rejected.get() + 1);
+        tracing::warn!(service = %self.service_name, producer, frame_id, %reason, "rejected {kind} message");
+        crate::RecvError::Rejected(reason)
+    }
+
+    /// Messages rejected so far.
+    pub(crate) fn rejected(&self) -> u64 {
+        self.rejected.get()
+    }
+
+    /// Waits on the listener until `try_receive` gives a message or `timeout` passes.
+    pub(crate) fn receive_until<R>(
+        &self,
+        timeout: Duration,
+        try_receive: impl FnMut() -> Result<Option<R>, crate::RecvError>,
+    ) -> Result<Option<R>, crate::RecvError> {
+        receive_until(&self.service_name, &self.listener, timeout, try_receive)
+    }
+}
+
+/// The public methods every subscriber kind takes from its [`SubscriberPort`] (a field
+/// `port`) and its `try_receive`, written once so their names and meaning cannot drift.
+/// `$item` is what one receive hands out.
+macro_rules! subscriber_port_methods {
+    ($item:ty) => {
+        /// The full service name.
+        pub fn service_name(&self) -> &str {
+            &self.port.service_name
+        }
+
+        /// Messages rejected so far (each is logged as it is rejected).
+        pub fn rejected(&self) -> u64 {
+            self.port.rejected()
+        }
+
+        /// The topic's event listener, to attach to a caller's iceoryx2 `WaitSet`
+        /// (`waitset.attach_notification(sub.listener())`). After a wake-up call
+        /// `drain_events`, then `try_receive` until it returns `None`.
+        pub fn listener(&self) -> &iceoryx2::port::listener::Listener<iceoryx2::prelude::ipc::Service> {
+            self.port.listener()
+        }
+
+        /// Consumes pending notifications without blocking (producer lifecycle events are
+        /// logged).
+        pub fn drain_events(&self) -> Result<$crate::EventSummary, $crate::BusError> {
+            self.port.drain_events()
+        }
+
+        /// Waits (on the topic's event listener: the thread sleeps in the kernel) until a
+        /// message arrives or `timeout` passes. `Ok(None)` on timeout; rejections as in
+        /// `try_receive`.
+        pub fn receive_timeout(
+            &self,
+            timeout: std::time::Duration,
+        ) -> Result<Option<$item>, $crate::RecvError> {
+            self.port.receive_until(timeout, || self.try_receive())
+        }
+
+        /// The next valid queued message: rejected ones (logged, counted in `rejected`) are
+        /// skipped; a transport error is logged and returns `None`.
+        pub fn next_valid(&self) -> Option<$item> {
+            $crate::ports::next_valid(|| self.try_receive())
+        }
+    };
+}
+pub(crate) use subscriber_port_methods;
+
 pub(crate) fn notifier(
     bus: &Bus,
     topic: Topic,
@@ -117,14 +258,6 @@ pub(crate) fn notifier(
         .default_event_id(EVENT_SAMPLE)
         .create()
         .map_err(BusError::port("notifier", &bus.service_name(topic)))
-}
-
-pub(crate) fn listener(
-    bus: &Bus,
-    topic: Topic,
-    ev: &EventService,
-) -> Result<Listener<ipc::Service>, BusError> {
-    ev.listener_builder().create().map_err(BusError::port("listener", &bus.service_name(topic)))
 }
 
 /// Sends the "data ready" event; a missed deadline is logged, not an error (the sample and
@@ -137,7 +270,7 @@ pub(crate) fn notify(service: &str, notifier: &Notifier<ipc::Service>) -> Result
             tracing::warn!(service, "notification sent after the service deadline had passed");
             Ok(())
         }
-        Err(e) => Err(BusError::Send { service: service.to_owned(), source: BusError::boxed(e) }),
+        Err(e) => Err(BusError::service(ServiceOp::Send, service)(e)),
     }
 }
 
@@ -146,7 +279,7 @@ pub(crate) fn drain(service: &str, listener: &Listener<ipc::Service>) -> Result<
     let mut summary = EventSummary::default();
     listener
         .try_wait(|a| summary.count(a.id, a.count))
-        .map_err(|e| BusError::Receive { service: service.to_owned(), source: BusError::boxed(e) })?;
+        .map_err(BusError::service(ServiceOp::Receive, service))?;
     log_lifecycle(service, &summary);
     Ok(summary)
 }
@@ -154,7 +287,7 @@ pub(crate) fn drain(service: &str, listener: &Listener<ipc::Service>) -> Result<
 /// The event-driven receive loop of every subscriber: try, and while nothing is there,
 /// sleep on the topic's listener until `timeout` has passed in all. A timeout too large
 /// to represent (e.g. `Duration::MAX`) waits without end.
-pub(crate) fn receive_until<R>(
+fn receive_until<R>(
     service: &str,
     listener: &Listener<ipc::Service>,
     timeout: core::time::Duration,
@@ -185,7 +318,7 @@ pub(crate) fn wait(
     let mut summary = EventSummary::default();
     listener
         .timed_wait(|a| summary.count(a.id, a.count), timeout)
-        .map_err(|e| BusError::Receive { service: service.to_owned(), source: BusError::boxed(e) })?;
+        .map_err(BusError::service(ServiceOp::Receive, service))?;
     log_lifecycle(service, &summary);
     Ok(summary)
 }

@@ -2,23 +2,20 @@
 //! lets the producer write them in place, and a subscriber that validates every header
 //! against its payload and hands out views into shared memory.
 
-use std::cell::{Cell, RefCell};
+use std::cell::Cell;
 use std::sync::Arc;
-use std::time::Duration;
 
-use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut::SampleMut;
 
 use crate::bus::Bus;
 use crate::clock::monotonic_ns;
-use crate::error::{BusError, RecvError, RejectedMessage};
+use crate::error::{BusError, RecvError, RejectedMessage, ServiceOp};
 use crate::header::{self, DType, Element, TensorDesc, TensorHeader, TensorSpec, TENSOR_ALIGN};
-use crate::ports::{self, EventService, EventSummary, FrameTracker, TensorService};
+use crate::ports::{self, EventService, SubscriberPort, TensorService};
 use crate::stats::TransportStats;
 use crate::topic::{PayloadKind, StageId, Topic};
 
@@ -160,7 +157,7 @@ impl TensorPublisher {
         let bytes = sample.payload().len();
         let receivers = sample
             .send()
-            .map_err(|e| BusError::Send { service: self.service_name.clone(), source: BusError::boxed(e) })?;
+            .map_err(BusError::service(ServiceOp::Send, &self.service_name))?;
         self.sequence.set(seq + 1);
         self.stats.sent(bytes);
         ports::notify(&self.service_name, &self.notifier)?;
@@ -277,10 +274,7 @@ impl RawTensorSample<'_> {
     /// Sends as is (sequence and `end_ns` are not touched) and notifies.
     pub fn send(self) -> Result<usize, BusError> {
         let bytes = self.sample.payload().len();
-        let receivers = self.sample.send().map_err(|e| BusError::Send {
-            service: self.publisher.service_name.clone(),
-            source: BusError::boxed(e),
-        })?;
+        let receivers = self.sample.send().map_err(BusError::service(ServiceOp::Send, &self.publisher.service_name))?;
         self.publisher.stats.sent(bytes);
         ports::notify(&self.publisher.service_name, &self.publisher.notifier)?;
         Ok(receivers)
@@ -290,91 +284,46 @@ impl RawTensorSample<'_> {
 /// Receives tensor messages from one topic, validating each before exposing it.
 #[derive(Debug)]
 pub struct TensorSubscriber {
-    service_name: String,
-    tracker: RefCell<FrameTracker>,
+    port: SubscriberPort<[u8], TensorHeader>,
     stats: Arc<TransportStats>,
-    subscriber: Subscriber<ipc::Service, [u8], TensorHeader>,
-    listener: Listener<ipc::Service>,
-    _service: TensorService,
-    _event: EventService,
 }
 
 impl TensorSubscriber {
     /// Opens (or creates) `topic` and its event service and creates subscriber and listener.
     pub fn new(bus: &Bus, topic: Topic) -> Result<TensorSubscriber, BusError> {
         check_tensor_topic(topic)?;
-        let service_name = bus.service_name(topic);
         let service = ports::open_tensor_service(bus, topic)?;
-        let event = ports::open_event(bus, topic)?;
-        let subscriber = service
-            .subscriber_builder()
-            .buffer_size(topic.qos().buffer)
-            .create()
-            .map_err(BusError::port("subscriber", &service_name))?;
-        let listener = ports::listener(bus, topic, &event)?;
         Ok(TensorSubscriber {
-            service_name,
-            tracker: RefCell::new(FrameTracker::default()),
+            port: SubscriberPort::open(bus, topic, service)?,
             stats: Arc::new(TransportStats::default()),
-            subscriber,
-            listener,
-            _service: service,
-            _event: event,
         })
     }
 
-    /// The full service name.
-    pub fn service_name(&self) -> &str {
-        &self.service_name
-    }
+    ports::subscriber_port_methods!(TensorSample);
 
     /// This subscriber's counters (views and copies of its samples count here).
     pub fn stats(&self) -> &Arc<TransportStats> {
         &self.stats
     }
 
-    /// The topic's event listener, to attach to a caller's iceoryx2 `WaitSet`
-    /// (`waitset.attach_notification(sub.listener())`). After a wake-up call
-    /// [`Self::drain_events`] then [`Self::try_receive`] until it returns `None`.
-    pub fn listener(&self) -> &Listener<ipc::Service> {
-        &self.listener
-    }
-
-    /// Consumes pending notifications without blocking (lifecycle events are logged).
-    pub fn drain_events(&self) -> Result<EventSummary, BusError> {
-        ports::drain(&self.service_name, &self.listener)
-    }
-
     /// Takes the next queued message without waiting (polling). `Ok(None)`: nothing queued.
     /// `Err(Rejected)`: a message arrived and failed validation; it is released and logged,
     /// and the next call returns the next message.
     pub fn try_receive(&self) -> Result<Option<TensorSample>, RecvError> {
-        let sample = self.subscriber.receive().map_err(|e| BusError::Receive {
-            service: self.service_name.clone(),
-            source: BusError::boxed(e),
-        })?;
-        let Some(sample) = sample else {
+        let Some(sample) = self.port.subscriber.receive().map_err(|e| self.port.receive_failed(e))? else {
             return Ok(None);
         };
         let received_ns = monotonic_ns();
+        let h = *sample.user_header();
         match self.check(&sample) {
             Ok(()) => {
-                let h = sample.user_header();
-                self.tracker.borrow_mut().accept(h.producer_id, h.frame_id);
+                self.port.accept(h.producer_id, h.frame_id);
                 self.stats.received(sample.payload().len());
                 Ok(Some(TensorSample { sample, received_ns, stats: Arc::clone(&self.stats) }))
             }
             Err(reason) => {
                 self.stats.rejected();
-                let h = sample.user_header();
-                tracing::warn!(
-                    service = %self.service_name,
-                    frame_id = h.frame_id,
-                    producer = h.producer_id,
-                    %reason,
-                    "rejected tensor message"
-                );
-                Err(RecvError::Rejected(reason))
+                Err(self.port.reject("tensor", reason, h.producer_id, Some(h.frame_id)))
             }
         }
     }
@@ -386,20 +335,7 @@ impl TensorSubscriber {
         if h.producer_id != origin {
             return Err(RejectedMessage::ProducerMismatch { header: h.producer_id, origin });
         }
-        self.tracker.borrow().check(h.producer_id, h.frame_id)
-    }
-
-    /// Waits (on the topic's event listener: the thread sleeps in the kernel) until a message
-    /// arrives or `timeout` passes. `Ok(None)` on timeout; rejections as in
-    /// [`Self::try_receive`].
-    pub fn receive_timeout(&self, timeout: Duration) -> Result<Option<TensorSample>, RecvError> {
-        ports::receive_until(&self.service_name, &self.listener, timeout, || self.try_receive())
-    }
-
-    /// The next valid queued sample: rejected ones (logged) are skipped; a transport error is
-    /// logged and returns `None`.
-    pub fn next_valid(&self) -> Option<TensorSample> {
-        ports::next_valid(|| self.try_receive())
+        self.port.check_order(h.producer_id, h.frame_id)
     }
 }
 

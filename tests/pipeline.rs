@@ -365,7 +365,8 @@ fn sigterm_mid_run_keeps_what_was_decided_and_cleans_up() {
         libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
     }
     let status = child.wait().unwrap();
-    assert!(status.success(), "{status}");
+    // An interrupted run is not a success: the shell's 128 + SIGTERM.
+    assert_eq!(status.code(), Some(128 + libc::SIGTERM), "{status}");
     let text = std::fs::read_to_string(&decisions).unwrap();
     let got: Vec<String> = text
         .lines()
@@ -376,7 +377,103 @@ fn sigterm_mid_run_keeps_what_was_decided_and_cleans_up() {
     let summary: Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["decisions"].as_u64().unwrap() as usize, got.len());
+    assert_eq!(summary["interrupted_by"], "SIGTERM");
+    assert!(summary["eval"].is_null(), "no metrics over a partial run: {}", summary["eval"]);
     assert_no_leftovers(&Run { decisions: Vec::new(), summary, out });
+}
+
+fn mkfifo(path: &Path) {
+    let c = std::ffi::CString::new(path.to_str().unwrap()).unwrap();
+    // SAFETY: a valid NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0, "mkfifo {}", path.display());
+}
+
+#[test]
+fn hostile_image_paths_are_bad_input_and_planted_output_links_are_not_followed() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write_config(tmp.path(), "tau = 0.70");
+    let line = |id: &str, image: &str| {
+        format!(
+            r#"{{"id":"{id}","image":"{image}","ego":{{"speed_mps":5,"accel_mps2":0,"yaw_rate_rps":0}},"command":"straight"}}"#
+        )
+    };
+    let hostile = [
+        ("fifo", "extra/fifo.png", "a FIFO"),
+        ("zero", "extra/zero.png", "character device"),
+        ("dir", "extra", "a directory"),
+        ("climb", "../../../../etc/passwd", "outside the scenes folder"),
+        ("absolute", "/proc/self/environ", "outside the scenes folder"),
+    ];
+    let extra: Vec<String> = hostile.iter().map(|(id, image, _)| line(id, image)).collect();
+    let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
+    let sc = scenes(tmp.path(), 2, &extra);
+    std::fs::create_dir_all(sc.join("extra")).unwrap();
+    mkfifo(&sc.join("extra/fifo.png"));
+    std::os::unix::fs::symlink("/dev/zero", sc.join("extra/zero.png")).unwrap();
+    // Planted links where the run writes its outputs.
+    let victim = tmp.path().join("victim");
+    std::fs::write(&victim, "keep").unwrap();
+    let out = tmp.path().join("out");
+    std::fs::create_dir_all(out.join("logs")).unwrap();
+    for planted in ["decisions.jsonl", "summary.json", "logs/preprocess.0.log"] {
+        std::os::unix::fs::symlink(&victim, out.join(planted)).unwrap();
+    }
+    let done = dualpath_run(&cfg, &sc, &out).output().unwrap();
+    assert!(done.status.success(), "{}\n{}", done.status, String::from_utf8_lossy(&done.stderr));
+    assert_eq!(std::fs::read_to_string(&victim).unwrap(), "keep", "an output was written through a link");
+    let decisions: Vec<Value> = std::fs::read_to_string(out.join("decisions.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(decisions.len(), 2 + hostile.len());
+    for (d, (id, _, why)) in decisions[2..].iter().zip(hostile) {
+        check_decision(d, 0.70);
+        assert_eq!(d["id"], id);
+        assert_eq!(d["degraded"], "bad_input", "{d}");
+        assert!(d["detail"].as_str().unwrap().contains(why), "{id}: {d}");
+    }
+    let summary: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["restarts"]["preprocess"], 0, "a special file took the stage down: {summary}");
+    assert_no_leftovers(&Run { decisions, summary, out });
+}
+
+#[test]
+fn a_fifo_or_a_device_as_scenes_file_fails_the_run_at_once() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write_config(tmp.path(), "tau = 0.70");
+    let fifo = tmp.path().join("fifo-scenes");
+    std::fs::create_dir_all(&fifo).unwrap();
+    mkfifo(&fifo.join("scenes.jsonl"));
+    let zero = tmp.path().join("zero-scenes");
+    std::fs::create_dir_all(&zero).unwrap();
+    std::os::unix::fs::symlink("/dev/zero", zero.join("scenes.jsonl")).unwrap();
+    for (dir, why) in [(&fifo, "a FIFO"), (&zero, "character device")] {
+        for mode in [&[][..], &["--monolithic"][..]] {
+            let mut child = dualpath_run(&cfg, dir, &tmp.path().join("o"))
+                .args(mode)
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap();
+            let started = std::time::Instant::now();
+            let status = loop {
+                if let Some(status) = child.try_wait().unwrap() {
+                    break status;
+                }
+                if started.elapsed().as_secs() > 30 {
+                    child.kill().unwrap();
+                    panic!("{why} as scenes file {mode:?}: still running after 30 s");
+                }
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            };
+            let mut stderr = String::new();
+            std::io::Read::read_to_string(&mut child.stderr.take().unwrap(), &mut stderr).unwrap();
+            assert!(!status.success() && stderr.contains(why), "{why} {mode:?}: {status}\n{stderr}");
+        }
+    }
 }
 
 #[test]

@@ -12,7 +12,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use dualpath_arbiter::dataset::{write_shard, FeatureIndex, ShardFrame, SkippedFrame};
-use dualpath_pipeline::scene::{read_scenes, Frame, SceneLine};
+use dualpath_pipeline::scene::{read_scenes, Frame, ImagePaths, SceneLine};
 use dualpath_pipeline::stage::decoder::Decoder;
 use dualpath_pipeline::stage::encoder::Encoder;
 use dualpath_pipeline::stage::preprocess::Preprocessor;
@@ -80,7 +80,9 @@ fn dump(
     let mut cfg = PipelineConfig::from_file(&config)?;
     cfg.models.planner =
         std::path::absolute(&model).with_context(|| format!("cannot resolve {}", model.display()))?;
-    let lines = read_scenes(&scenes)?;
+    // An offline tool on the user's own dataset: images may be anywhere (training sets refer
+    // to shared image folders by absolute path).
+    let lines = read_scenes(&scenes, ImagePaths::Anywhere)?;
     let mut frames: Vec<Frame> = Vec::new();
     for line in lines {
         match line {

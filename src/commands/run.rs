@@ -11,6 +11,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use dualpath_pipeline::fault::FaultSpec;
+use dualpath_pipeline::scene::ImagePaths;
 use dualpath_pipeline::{monolithic, supervisor, PipelineConfig, RunOptions, RunSummary};
 
 /// Arguments of `dualpath run`.
@@ -41,6 +42,10 @@ pub struct Args {
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Let the scenes' `image` paths point outside the scenes folder (absolute paths, `..`,
+    /// symlinks out); by default such a frame is `bad_input`.
+    #[arg(long)]
+    pub images_anywhere: bool,
 }
 
 fn parse_fault(s: &str) -> Result<FaultSpec, String> {
@@ -58,6 +63,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         out: args.out.clone(),
         trace: args.trace,
         faults: args.faults.clone(),
+        images: if args.images_anywhere { ImagePaths::Anywhere } else { ImagePaths::Confined },
     };
     let bar = if !args.quiet {
         let b = indicatif::ProgressBar::new(0);
@@ -86,20 +92,31 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     .with_context(|| format!("run on {}", args.scenes.display()))?;
     bar.finish_and_clear();
-    // The summary's metrics are `dualpath eval`'s, of the decisions against the scenes' labels.
+    // The summary's metrics are `dualpath eval`'s, of the decisions against the scenes' labels;
+    // an interrupted run decided only some frames, so it has none.
     let labels = args.scenes.join("labels.jsonl");
-    if labels.is_file() {
+    if labels.is_file() && summary.interrupted_by.is_none() {
         summary.eval = Some(super::eval::evaluate_files(&labels, &args.out.join("decisions.jsonl"))?);
     }
     let path = args.out.join("summary.json");
     let text = serde_json::to_string_pretty(&summary).expect("summary serializes");
-    std::fs::write(&path, text + "\n").with_context(|| format!("cannot write {}", path.display()))?;
+    dualpath_qwen3vl::file::create_output(&path)
+        .and_then(|mut file| std::io::Write::write_all(&mut file, (text + "\n").as_bytes()))
+        .with_context(|| format!("cannot write {}", path.display()))?;
     eprint!("{}", render(&summary));
     eprintln!(
         "wrote {} and summary.json{}",
         args.out.join("decisions.jsonl").display(),
         if args.trace { " and trace.json" } else { "" }
     );
+    if let Some(signal) = &summary.interrupted_by {
+        eprintln!(
+            "run interrupted by {signal} after {} of {} frames: the summary has no eval",
+            summary.decisions, summary.frames
+        );
+        // The shell's convention for a process ended by a signal: 128 + its number.
+        return Ok(ExitCode::from(128 + dualpath_pipeline::signal::stop_signal() as u8));
+    }
     Ok(ExitCode::SUCCESS)
 }
 

@@ -10,6 +10,11 @@ use serde::Deserialize;
 use crate::fault::FaultSpec;
 use crate::PipelineError;
 
+/// Largest config file read.
+const CONFIG_MAX_BYTES: u64 = 1 << 20;
+const MINUTE_MS: u64 = 60_000;
+const HOUR_MS: u64 = 60 * MINUTE_MS;
+
 /// The whole run configuration.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -60,6 +65,8 @@ pub struct PreprocessConfig {
     pub max_pixels: Option<usize>,
     /// Largest `width * height` an image header may declare (larger: `bad_input`).
     pub max_input_pixels: Option<u64>,
+    /// Largest image file, bytes (larger, or not a regular file: `bad_input`).
+    pub max_input_bytes: Option<u64>,
 }
 
 /// `[decoder]`.
@@ -202,7 +209,7 @@ impl Default for SupervisorConfig {
 impl PipelineConfig {
     /// Reads and checks a config file; relative paths in it are taken from its folder.
     pub fn from_file(path: &Path) -> Result<PipelineConfig, PipelineError> {
-        let text = std::fs::read_to_string(path)
+        let text = dualpath_qwen3vl::file::read_regular_text(path, CONFIG_MAX_BYTES)
             .map_err(|e| PipelineError::Config(format!("cannot read {}: {e}", path.display())))?;
         let base = path.parent().map(Path::to_path_buf).unwrap_or_default();
         Self::from_toml(&text, &base).map_err(|e| match e {
@@ -228,7 +235,10 @@ impl PipelineConfig {
             g.tau.is_finite() && (0.0..=1.0).contains(&g.tau),
             format!("gates.tau = {} is outside [0, 1]", g.tau),
         )?;
-        ensure(g.deadline_ms > 0, "gates.deadline_ms must be positive".into())?;
+        let within = |key: &str, v: u64, lo: u64, hi: u64| {
+            ensure((lo..=hi).contains(&v), format!("{key} = {v} is outside {lo}..={hi}"))
+        };
+        within("gates.deadline_ms", g.deadline_ms, 1, HOUR_MS)?;
         ensure(
             (1..=8).contains(&g.frames_in_flight),
             format!("gates.frames_in_flight = {} is outside 1..=8", g.frames_in_flight),
@@ -237,7 +247,14 @@ impl PipelineConfig {
             d.fast_max_new_tokens > 0 && d.slow_max_new_tokens > 0,
             "decoder.fast_max_new_tokens and decoder.slow_max_new_tokens must be positive".into(),
         )?;
-        ensure(s.heartbeat_interval_ms > 0, "supervisor.heartbeat_interval_ms must be positive".into())?;
+        within("supervisor.heartbeat_interval_ms", s.heartbeat_interval_ms, 1, MINUTE_MS)?;
+        within("supervisor.heartbeat_timeout_ms", s.heartbeat_timeout_ms, 1, 10 * MINUTE_MS)?;
+        within("supervisor.startup_timeout_ms", s.startup_timeout_ms, 1, HOUR_MS)?;
+        within("supervisor.stop_grace_ms", s.stop_grace_ms, 0, 10 * MINUTE_MS)?;
+        within("supervisor.backoff_initial_ms", s.backoff_initial_ms, 0, MINUTE_MS)?;
+        within("supervisor.backoff_max_ms", s.backoff_max_ms, 0, 10 * MINUTE_MS)?;
+        within("supervisor.restart_period_s", s.restart_period_s, 1, 24 * 3600)?;
+        within("supervisor.restart_intensity", s.restart_intensity.into(), 0, 1000)?;
         ensure(
             s.heartbeat_timeout_ms > s.heartbeat_interval_ms,
             format!(
@@ -245,11 +262,22 @@ impl PipelineConfig {
                 s.heartbeat_timeout_ms, s.heartbeat_interval_ms
             ),
         )?;
-        ensure(s.restart_period_s > 0, "supervisor.restart_period_s must be positive".into())?;
         ensure(
             s.backoff_max_ms >= s.backoff_initial_ms,
             "supervisor.backoff_max_ms must be >= supervisor.backoff_initial_ms".into(),
         )?;
+        use dualpath_qwen3vl::preprocess::{INPUT_BYTES_CEILING, INPUT_PIXEL_CEILING, RESIZE_PIXEL_CEILING};
+        for (key, v) in [("preprocess.min_pixels", p.min_pixels), ("preprocess.max_pixels", p.max_pixels)] {
+            if let Some(v) = v {
+                within(key, v as u64, 1, RESIZE_PIXEL_CEILING as u64)?;
+            }
+        }
+        if let Some(v) = p.max_input_pixels {
+            within("preprocess.max_input_pixels", v, 1, INPUT_PIXEL_CEILING)?;
+        }
+        if let Some(v) = p.max_input_bytes {
+            within("preprocess.max_input_bytes", v, 1, INPUT_BYTES_CEILING)?;
+        }
         if let (Some(lo), Some(hi)) = (p.min_pixels, p.max_pixels) {
             ensure(
                 lo <= hi,
@@ -315,5 +343,30 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("faults[0]"), "{e}");
+    }
+
+    #[test]
+    fn durations_and_pixel_budgets_are_bounded() {
+        for (section, key, value) in [
+            ("supervisor", "backoff_initial_ms", "18446744073709551615"),
+            ("supervisor", "backoff_max_ms", "18446744073709551615"),
+            ("supervisor", "startup_timeout_ms", "18446744073709551615"),
+            ("supervisor", "restart_period_s", "18446744073709551615"),
+            ("gates", "deadline_ms", "18446744073709551615"),
+            ("preprocess", "min_pixels", "4000000000"),
+            ("preprocess", "max_pixels", "4000000000"),
+            ("preprocess", "max_input_pixels", "4000000000000"),
+            ("preprocess", "max_input_bytes", "0"),
+        ] {
+            let text = format!("{MIN}[{section}]\n{key} = {value}\n");
+            let e = PipelineConfig::from_toml(&text, Path::new(".")).unwrap_err();
+            assert!(e.to_string().contains(&format!("{section}.{key}")), "{key}: {e}");
+        }
+    }
+
+    #[test]
+    fn a_config_that_is_not_a_regular_file_is_refused() {
+        let e = PipelineConfig::from_file(Path::new("/dev/zero")).unwrap_err();
+        assert!(e.to_string().contains("character device"), "{e}");
     }
 }

@@ -83,13 +83,18 @@ pub fn run(
         // Before any model work: rayon's pool and candle's matmuls read it on first use.
         std::env::set_var(crate::config::ComputeConfig::ENV, config.compute.threads.to_string());
     }
-    let scenes = read_scenes(&opts.scenes)?;
+    crate::signal::install_stop_handlers()?;
+    let scenes = read_scenes(&opts.scenes, opts.images)?;
     let mut planner = MonolithicPlanner::load(config)?;
     let mut replay = Replay::new("monolithic", "monolithic", config, opts, &scenes)?;
     let mut ledger = FrameLedger::from_config(&config.gates);
     let mut faults = FaultPlan::new(&replay.faults);
     let started = Instant::now();
     for i in 0..replay.frames.len() {
+        if crate::signal::stop_requested() {
+            tracing::warn!(signal = crate::signal::stop_signal(), "stop requested; ending the run");
+            break;
+        }
         let frame = replay.frames[i];
         let fid = frame.frame_id;
         ledger.admit(fid, &frame.id, monotonic_ns());

@@ -44,6 +44,9 @@ pub struct RunSummary {
     pub frames: usize,
     /// Decisions written.
     pub decisions: usize,
+    /// The signal (`SIGTERM`, `SIGINT`) that ended the run before every frame was decided;
+    /// `null` for a run that finished. An interrupted run has no `eval`.
+    pub interrupted_by: Option<String>,
     /// Scenes lines reported and skipped: `{line, error}`.
     pub skipped_lines: Vec<SkippedScene>,
     /// How the decisions came out (routing mix, degraded, sources, validation).

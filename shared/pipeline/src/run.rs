@@ -10,6 +10,7 @@ use std::ops::Range;
 use std::path::PathBuf;
 
 use dualpath_profile::{Profiler, Span};
+use dualpath_qwen3vl::file::create_output;
 use dualpath_tensorbus::StageId;
 
 use crate::config::PipelineConfig;
@@ -17,7 +18,7 @@ use crate::decision::Decision;
 use crate::fault::FaultSpec;
 use crate::ledger::FrameLedger;
 use crate::report::{DecisionCounts, RunSummary};
-use crate::scene::{Frame, SceneLine, SkippedScene};
+use crate::scene::{Frame, ImagePaths, SceneLine, SkippedScene};
 use crate::PipelineError;
 
 /// What `dualpath run` was asked to do.
@@ -31,6 +32,8 @@ pub struct RunOptions {
     pub trace: bool,
     /// Faults added to the config's (from `--fault`).
     pub faults: Vec<FaultSpec>,
+    /// Where the scenes' images may be (inside the scenes folder unless asked otherwise).
+    pub images: ImagePaths,
 }
 
 /// The frames of a scenes file, in order, and its skipped lines (each logged).
@@ -89,7 +92,7 @@ impl<'s> Replay<'s> {
         std::fs::create_dir_all(&opts.out).map_err(PipelineError::os("cannot create", &opts.out))?;
         let decisions_path = opts.out.join("decisions.jsonl");
         let decisions =
-            File::create(&decisions_path).map_err(PipelineError::os("cannot create", &decisions_path))?;
+            create_output(&decisions_path).map_err(PipelineError::os("cannot create", &decisions_path))?;
         let mut profiler = Profiler::new(opts.trace);
         profiler.name_process(std::process::id(), process);
         Ok(Replay {
@@ -152,7 +155,9 @@ impl<'s> Replay<'s> {
     ) -> Result<RunSummary, PipelineError> {
         if opts.trace {
             let path = opts.out.join("trace.json");
-            self.profiler.write_chrome_trace(&path).map_err(PipelineError::os("cannot write", &path))?;
+            create_output(&path)
+                .and_then(|file| self.profiler.write_chrome_trace_to(file))
+                .map_err(PipelineError::os("cannot write", &path))?;
         }
         let decisions = self.written;
         Ok(RunSummary {
@@ -160,6 +165,7 @@ impl<'s> Replay<'s> {
             instance: None,
             frames: self.frames.len(),
             decisions,
+            interrupted_by: crate::signal::stop_signal_name().map(str::to_string),
             skipped_lines: self.skipped,
             eval: None,
             counts: self.counts,

@@ -1,9 +1,11 @@
 //! Replay input: `scenes.jsonl` (one frame a line, `shared/spec/pipeline.md` "Input and
 //! output") read into [`SceneLine`]s, and the frame line that travels to the stages.
 //!
-//! A line that is not JSON, has no string `id` or repeats an earlier `id` is reported with its
-//! line number and skipped (no decision). A frame whose ego state or command is unusable is
-//! kept and decided `bad_input`. The image itself is checked by the preprocess stage.
+//! A line that is not UTF-8, not JSON, has no string `id` or repeats an earlier `id` is
+//! reported with its line number and skipped (no decision); a UTF-8 byte-order mark before the
+//! first line is ignored. A frame whose ego state or command is unusable, or whose image path
+//! leaves the scenes folder ([`ImagePaths`]), is kept and decided `bad_input`. The image itself
+//! is checked by the preprocess stage.
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
@@ -97,22 +99,51 @@ pub struct SkippedScene {
     pub error: String,
 }
 
-/// Reads `<dir>/scenes.jsonl`. Only a missing or unreadable file is an error; bad lines are
-/// [`SceneLine::Skipped`] and bad frames carry their reason.
-pub fn read_scenes(dir: &Path) -> Result<Vec<SceneLine>, crate::PipelineError> {
-    let path = dir.join("scenes.jsonl");
-    let text = std::fs::read_to_string(&path)
-        .map_err(|e| crate::PipelineError::Input(format!("cannot read {}: {e}", path.display())))?;
-    Ok(parse_scenes(&text, dir))
+/// Largest `scenes.jsonl` read (about a million frames).
+pub const SCENES_MAX_BYTES: u64 = 256 << 20;
+
+/// Where the `image` of a scenes line may point.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum ImagePaths {
+    /// Inside the scenes folder (the default): a relative path that does not climb out of it
+    /// with `..`. Symlinks inside the folder are followed: whoever wrote the folder placed them
+    /// (a replay folder commonly links a shared image folder), while the paths a scenes file
+    /// names are the input to distrust.
+    #[default]
+    Confined,
+    /// Any path the process can read (`dualpath run --images-anywhere`, and the offline
+    /// tools, which read a user's own datasets).
+    Anywhere,
 }
 
-/// Parses scenes text; image paths are resolved against `dir`.
-pub fn parse_scenes(text: &str, dir: &Path) -> Vec<SceneLine> {
+/// Reads `<dir>/scenes.jsonl` (a regular file of at most [`SCENES_MAX_BYTES`]). Only a
+/// missing, unreadable or oversized file is an error; bad lines are [`SceneLine::Skipped`]
+/// and bad frames carry their reason.
+pub fn read_scenes(dir: &Path, images: ImagePaths) -> Result<Vec<SceneLine>, crate::PipelineError> {
+    let path = dir.join("scenes.jsonl");
+    let bytes = dualpath_qwen3vl::file::read_regular(&path, SCENES_MAX_BYTES)
+        .map_err(|e| crate::PipelineError::Input(format!("cannot read {}: {e}", path.display())))?;
+    Ok(parse_scenes(&bytes, dir, images))
+}
+
+/// Parses scenes bytes; image paths are resolved against `dir` and checked by `images`.
+pub fn parse_scenes(bytes: &[u8], dir: &Path, images: ImagePaths) -> Vec<SceneLine> {
     let mut out = Vec::new();
     let mut seen = HashSet::new();
     let mut next_id = 0u64;
-    for (i, raw) in text.lines().enumerate() {
+    let folder = Folder::new(dir, images);
+    let bytes = bytes.strip_prefix("\u{feff}".as_bytes()).unwrap_or(bytes);
+    for (i, raw) in bytes.split(|&b| b == b'\n').enumerate() {
         let line = i + 1;
+        let raw = raw.strip_suffix(b"\r").unwrap_or(raw);
+        let raw = match std::str::from_utf8(raw) {
+            Ok(r) => r,
+            Err(e) => {
+                let error = format!("not UTF-8 (invalid byte at column {})", e.valid_up_to() + 1);
+                out.push(SceneLine::Skipped(SkippedScene { line, error }));
+                continue;
+            }
+        };
         if raw.trim().is_empty() {
             continue;
         }
@@ -131,18 +162,53 @@ pub fn parse_scenes(text: &str, dir: &Path) -> Vec<SceneLine> {
             out.push(SceneLine::Skipped(SkippedScene { line, error: format!("repeated id `{id}`") }));
             continue;
         }
-        let input = frame_input(&value, id, dir);
+        let input = frame_input(&value, id, &folder);
         out.push(SceneLine::Frame(Frame { frame_id: next_id, id: id.to_string(), line, input }));
         next_id += 1;
     }
     out
 }
 
-fn frame_input(v: &serde_json::Value, id: &str, dir: &Path) -> Result<FrameInput, String> {
+/// The scenes folder as image paths are resolved and confined against it.
+struct Folder<'d> {
+    dir: &'d Path,
+    images: ImagePaths,
+}
+
+impl<'d> Folder<'d> {
+    fn new(dir: &'d Path, images: ImagePaths) -> Folder<'d> {
+        Folder { dir, images }
+    }
+
+    /// The image path of a line, resolved, or why it is refused.
+    fn image(&self, image: &str) -> Result<PathBuf, String> {
+        if self.images == ImagePaths::Anywhere {
+            return Ok(self.dir.join(image));
+        }
+        let outside =
+            || format!("`image` = `{image}` is outside the scenes folder (--images-anywhere allows it)");
+        let mut depth = 0i64;
+        for c in Path::new(image).components() {
+            match c {
+                std::path::Component::Normal(_) => depth += 1,
+                std::path::Component::CurDir => {}
+                std::path::Component::ParentDir => depth -= 1,
+                std::path::Component::RootDir | std::path::Component::Prefix(_) => return Err(outside()),
+            }
+            if depth < 0 {
+                return Err(outside());
+            }
+        }
+        Ok(self.dir.join(image))
+    }
+}
+
+fn frame_input(v: &serde_json::Value, id: &str, folder: &Folder) -> Result<FrameInput, String> {
     let image = v.get("image").and_then(|i| i.as_str()).ok_or("no string `image`")?;
     if image.is_empty() {
         return Err("empty `image`".into());
     }
+    let image = folder.image(image)?;
     let ego = v.get("ego").ok_or("no `ego`")?;
     let num = |key: &str, (lo, hi): (f64, f64)| -> Result<f64, String> {
         let x = ego.get(key).ok_or_else(|| format!("no `ego.{key}`"))?;
@@ -160,7 +226,7 @@ fn frame_input(v: &serde_json::Value, id: &str, dir: &Path) -> Result<FrameInput
     let command = v.get("command").and_then(|c| c.as_str()).ok_or("no string `command`")?;
     let command = Command::parse(command)
         .ok_or_else(|| format!("`command` = `{command}` is not one of straight, left, right, unknown"))?;
-    Ok(FrameInput { id: id.to_string(), image: dir.join(image), ego, command })
+    Ok(FrameInput { id: id.to_string(), image, ego, command })
 }
 
 impl FrameInput {
@@ -191,7 +257,7 @@ not json
 {"id":"a","image":"i/a.png"}
 {"id":"d","image":"i/d.png","ego":{"speed_mps":1,"accel_mps2":0},"command":"right"}
 "#;
-        let lines = parse_scenes(text, Path::new("/r"));
+        let lines = parse_scenes(text.as_bytes(), Path::new("/r"), ImagePaths::Anywhere);
         let frames: Vec<_> = lines
             .iter()
             .filter_map(|l| match l {
@@ -219,5 +285,55 @@ not json
         assert_eq!(skipped[2], (7, "repeated id `a`"));
         let back = FrameInput::from_task_line(&a.to_task_line()).unwrap();
         assert_eq!(&back, a);
+    }
+
+    const EGO: &str = r#""ego":{"speed_mps":1,"accel_mps2":0,"yaw_rate_rps":0},"command":"left""#;
+
+    fn frames(lines: &[SceneLine]) -> Vec<(&str, Result<&FrameInput, &str>)> {
+        lines
+            .iter()
+            .filter_map(|l| match l {
+                SceneLine::Frame(f) => Some((f.id.as_str(), f.input.as_ref().map_err(String::as_str))),
+                _ => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_bad_utf8_line_is_skipped_alone_and_a_bom_is_ignored() {
+        let mut text = "\u{feff}".as_bytes().to_vec();
+        text.extend(format!("{{\"id\":\"a\",\"image\":\"a.png\",{EGO}}}\r\n").as_bytes());
+        text.extend(b"{\"id\":\"b\xff\"}\n");
+        text.extend(format!("{{\"id\":\"c\",\"image\":\"c.png\",{EGO}}}\n").as_bytes());
+        let lines = parse_scenes(&text, Path::new("/r"), ImagePaths::Anywhere);
+        let ids: Vec<_> = frames(&lines).into_iter().map(|(id, _)| id).collect();
+        assert_eq!(ids, ["a", "c"]);
+        assert!(matches!(&lines[1], SceneLine::Skipped(s) if s.line == 2 && s.error.contains("UTF-8")));
+    }
+
+    #[test]
+    fn images_are_confined_to_the_scenes_folder() {
+        let dir = std::env::temp_dir().join(format!("dualpath-confine-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(dir.join("img")).unwrap();
+        let text: String = [
+            "img/ok.png",
+            "./img/../img/ok.png",
+            "../../etc/passwd",
+            "/proc/self/environ",
+            "img/../../x.png",
+        ]
+        .iter()
+        .enumerate()
+        .map(|(i, image)| format!("{{\"id\":\"f{i}\",\"image\":\"{image}\",{EGO}}}\n"))
+        .collect();
+        let lines = parse_scenes(text.as_bytes(), &dir, ImagePaths::Confined);
+        let verdicts: Vec<bool> = frames(&lines).iter().map(|(_, input)| input.is_ok()).collect();
+        assert_eq!(verdicts, [true, true, false, false, false]);
+        let (_, refused) = &frames(&lines)[2];
+        assert!(refused.unwrap_err().contains("outside the scenes folder"), "{refused:?}");
+        let lines = parse_scenes(text.as_bytes(), &dir, ImagePaths::Anywhere);
+        assert!(frames(&lines).iter().all(|(_, input)| input.is_ok()));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

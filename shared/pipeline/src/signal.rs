@@ -41,3 +41,12 @@ pub fn stop_requested() -> bool {
 pub fn stop_signal() -> i32 {
     SIGNAL.load(Ordering::SeqCst)
 }
+
+/// The name of the signal that asked to stop (`SIGTERM`, `SIGINT`), if one did.
+pub fn stop_signal_name() -> Option<&'static str> {
+    match stop_signal() {
+        libc::SIGTERM => Some("SIGTERM"),
+        libc::SIGINT => Some("SIGINT"),
+        _ => None,
+    }
+}

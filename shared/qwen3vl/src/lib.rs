@@ -16,6 +16,7 @@ use std::path::{Path, PathBuf};
 
 pub mod checkpoint;
 pub mod config;
+pub mod file;
 pub mod io;
 mod ops;
 pub mod preprocess;

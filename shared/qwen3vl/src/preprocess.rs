@@ -33,10 +33,20 @@ pub struct ImageProcessorConfig {
     /// Largest `width * height` a file header may declare before it is decoded
     /// (decompression-bomb guard; not part of Hugging Face's processor).
     pub max_input_pixels: u64,
+    /// Largest image file read, bytes (not part of Hugging Face's processor).
+    pub max_input_bytes: u64,
 }
 
+/// The most pixels a resize target (`min_pixels`, `max_pixels`) may have: 64 Mpx, four times
+/// Qwen3-VL's default budget. Beyond it one frame's patches alone would take gigabytes.
+pub const RESIZE_PIXEL_CEILING: usize = 1 << 26;
+/// The most pixels `max_input_pixels` may allow: 256 Mpx (768 MB decoded as RGB8).
+pub const INPUT_PIXEL_CEILING: u64 = 1 << 28;
+/// The most bytes `max_input_bytes` may allow: 1 GiB.
+pub const INPUT_BYTES_CEILING: u64 = 1 << 30;
+
 impl Default for ImageProcessorConfig {
-    /// Qwen3-VL's `preprocessor_config.json`, with a 64-megapixel input limit.
+    /// Qwen3-VL's `preprocessor_config.json`, with a 64-megapixel and 64 MiB input limit.
     fn default() -> Self {
         Self {
             min_pixels: 65536,
@@ -47,9 +57,13 @@ impl Default for ImageProcessorConfig {
             image_mean: [0.5; 3],
             image_std: [0.5; 3],
             max_input_pixels: 64 * 1024 * 1024,
+            max_input_bytes: 64 * 1024 * 1024,
         }
     }
 }
+
+/// Largest `preprocessor_config.json` read.
+const CONFIG_FILE_MAX_BYTES: u64 = 1 << 20;
 
 #[derive(Deserialize)]
 struct SizeJson {
@@ -72,7 +86,8 @@ struct PreprocessorJson {
 impl ImageProcessorConfig {
     /// Reads a Hugging Face `preprocessor_config.json`; absent keys keep Qwen3-VL's defaults.
     pub fn from_file(path: &Path) -> Result<Self, Error> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text =
+            crate::file::read_regular_text(path, CONFIG_FILE_MAX_BYTES).map_err(|e| Error::io(path, e))?;
         let j: PreprocessorJson =
             serde_json::from_str(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
         let mut c = Self::default();
@@ -102,7 +117,31 @@ impl ImageProcessorConfig {
                 self.min_pixels, self.max_pixels
             ));
         }
+        if self.max_pixels > RESIZE_PIXEL_CEILING {
+            return Err(format!(
+                "max_pixels ({}) is over the ceiling of {RESIZE_PIXEL_CEILING}",
+                self.max_pixels
+            ));
+        }
+        if self.max_input_pixels == 0 || self.max_input_pixels > INPUT_PIXEL_CEILING {
+            return Err(format!(
+                "max_input_pixels ({}) is outside 1..={INPUT_PIXEL_CEILING}",
+                self.max_input_pixels
+            ));
+        }
+        if self.max_input_bytes == 0 || self.max_input_bytes > INPUT_BYTES_CEILING {
+            return Err(format!(
+                "max_input_bytes ({}) is outside 1..={INPUT_BYTES_CEILING}",
+                self.max_input_bytes
+            ));
+        }
         let f = self.factor();
+        if self.patch_size > 1024 || self.merge_size > 64 || self.temporal_patch_size > 64 {
+            return Err(
+                "patch_size (at most 1024), merge_size or temporal_patch_size (at most 64) is too large"
+                    .into(),
+            );
+        }
         if self.max_pixels < f * f {
             return Err(format!("max_pixels ({}) is below one merged patch ({f} x {f})", self.max_pixels));
         }
@@ -352,11 +391,12 @@ pub fn preprocess_rgb8(
     Ok(Preprocessed { pixel_values: values, patch_dim: dim, grid_thw: [1, gh, gw] })
 }
 
-/// Decodes a PNG or JPEG file and runs the processor. The header's declared size is
-/// checked against `cfg.max_input_pixels` before any pixel is decoded.
+/// Decodes a PNG or JPEG file and runs the processor. Only a regular file of at most
+/// `cfg.max_input_bytes` is read, and the header's declared size is checked against
+/// `cfg.max_input_pixels` before any pixel is decoded.
 #[tracing::instrument(level = "debug", skip(cfg), fields(path = %path.display()))]
 pub fn preprocess_file(path: &Path, cfg: &ImageProcessorConfig) -> Result<Preprocessed, Error> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = crate::file::read_regular(path, cfg.max_input_bytes).map_err(|e| Error::io(path, e))?;
     preprocess_bytes(&bytes, path, cfg)
 }
 

@@ -33,6 +33,9 @@ pub struct EgoState {
     pub yaw_rate_rps: f64,
 }
 
+/// Largest prompt template file read (the built-in ones are under 2 KiB).
+pub const TEMPLATE_MAX_BYTES: u64 = 64 * 1024;
+
 /// A prompt template.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct PromptTemplate {
@@ -66,9 +69,10 @@ impl PromptTemplate {
         Ok(Self { text: text.to_string() })
     }
 
-    /// Reads a template file.
+    /// Reads a template file (a regular file of at most [`TEMPLATE_MAX_BYTES`]).
     pub fn from_file(path: &Path) -> Result<Self, Error> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text =
+            crate::file::read_regular_text(path, TEMPLATE_MAX_BYTES).map_err(|e| Error::io(path, e))?;
         Self::parse(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))
     }
 

@@ -565,10 +565,8 @@ impl<T: FixedMessage> MessagePublisher<T> {
     /// Sends `msg` (not validated: fault injection may send bad messages on purpose) and
     /// notifies. Returns the number of subscribers reached.
     pub fn send(&self, msg: T) -> Result<usize, BusError> {
-        let n = self
-            .publisher
-            .send_copy(msg)
-            .map_err(BusError::service(ServiceOp::Send, &self.service_name))?;
+        let n =
+            self.publisher.send_copy(msg).map_err(BusError::service(ServiceOp::Send, &self.service_name))?;
         ports::notify(&self.service_name, &self.notifier)?;
         Ok(n)
     }

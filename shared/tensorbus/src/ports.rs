@@ -70,7 +70,9 @@ pub(crate) fn open_event(bus: &Bus, topic: Topic) -> Result<EventService, BusErr
         Topic::Heartbeat(_) => builder.deadline(bus.options().heartbeat_deadline),
         _ => builder.disable_deadline(),
     };
-    builder.open_or_create().map_err(BusError::service(ServiceOp::Open, &format!("{} (event)", bus.service_name(topic))))
+    builder
+        .open_or_create()
+        .map_err(BusError::service(ServiceOp::Open, &format!("{} (event)", bus.service_name(topic))))
 }
 
 /// Opens (or creates) the publish-subscribe service of `topic` from a typed builder, with the
@@ -112,7 +114,8 @@ pub(crate) fn open_fixed_service<T: Debug + ZeroCopySend + 'static>(
 /// per-producer frame order and the count of rejected messages. A subscriber kind adds only
 /// how it reads and validates one sample.
 #[derive(Debug)]
-pub(crate) struct SubscriberPort<P: IceoryxSend + Debug + ?Sized + 'static, H: Debug + ZeroCopySend + 'static> {
+pub(crate) struct SubscriberPort<P: IceoryxSend + Debug + ?Sized + 'static, H: Debug + ZeroCopySend + 'static>
+{
     pub(crate) service_name: String,
     tracker: RefCell<FrameTracker>,
     rejected: Cell<u64>,
@@ -138,7 +141,8 @@ impl<P: IceoryxSend + Debug + ?Sized + 'static, H: Debug + ZeroCopySend + 'stati
             .buffer_size(topic.qos().buffer)
             .create()
             .map_err(BusError::port("subscriber", &service_name))?;
-        let listener = event.listener_builder().create().map_err(BusError::port("listener", &service_name))?;
+        let listener =
+            event.listener_builder().create().map_err(BusError::port("listener", &service_name))?;
         Ok(SubscriberPort {
             service_name,
             tracker: RefCell::new(FrameTracker::default()),

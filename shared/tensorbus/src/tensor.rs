@@ -155,9 +155,7 @@ impl TensorPublisher {
             h.end_ns = monotonic_ns().max(h.start_ns);
         }
         let bytes = sample.payload().len();
-        let receivers = sample
-            .send()
-            .map_err(BusError::service(ServiceOp::Send, &self.service_name))?;
+        let receivers = sample.send().map_err(BusError::service(ServiceOp::Send, &self.service_name))?;
         self.sequence.set(seq + 1);
         self.stats.sent(bytes);
         ports::notify(&self.service_name, &self.notifier)?;
@@ -274,7 +272,8 @@ impl RawTensorSample<'_> {
     /// Sends as is (sequence and `end_ns` are not touched) and notifies.
     pub fn send(self) -> Result<usize, BusError> {
         let bytes = self.sample.payload().len();
-        let receivers = self.sample.send().map_err(BusError::service(ServiceOp::Send, &self.publisher.service_name))?;
+        let receivers =
+            self.sample.send().map_err(BusError::service(ServiceOp::Send, &self.publisher.service_name))?;
         self.publisher.stats.sent(bytes);
         ports::notify(&self.publisher.service_name, &self.publisher.notifier)?;
         Ok(receivers)

@@ -29,6 +29,7 @@ impl Preprocessor {
         cfg.min_pixels = p.min_pixels.unwrap_or(cfg.min_pixels);
         cfg.max_pixels = p.max_pixels.unwrap_or(cfg.max_pixels);
         cfg.max_input_pixels = p.max_input_pixels.unwrap_or(cfg.max_input_pixels);
+        cfg.max_input_bytes = p.max_input_bytes.unwrap_or(cfg.max_input_bytes);
         cfg.validate().map_err(|e| PipelineError::Config(format!("[preprocess]: {e}")))?;
         Ok(Preprocessor { cfg })
     }

@@ -25,7 +25,6 @@
 pub mod procs;
 
 use std::collections::{BTreeMap, VecDeque};
-use std::fs::File;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
@@ -130,7 +129,7 @@ pub fn run(
     on_decision: &mut dyn FnMut(&Decision, usize),
 ) -> Result<RunSummary, PipelineError> {
     signal::install_stop_handlers()?;
-    let scenes = read_scenes(&opts.scenes)?;
+    let scenes = read_scenes(&opts.scenes, opts.images)?;
     let bin_dir = bin_dir(config)?;
     if let Some(bin) = StageId::WORKERS.map(|s| stage_binary(&bin_dir, s)).into_iter().find(|b| !b.is_file())
     {
@@ -228,7 +227,8 @@ impl Supervisor<'_, '_> {
         // the stages in order.
         std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
         if let Some(path) = self.log_path(stage, incarnation) {
-            let file = File::create(&path).map_err(PipelineError::os("cannot create", &path))?;
+            let file = dualpath_qwen3vl::file::create_output(&path)
+                .map_err(PipelineError::os("cannot create", &path))?;
             cmd.stderr(file);
         }
         let child = cmd.spawn().map_err(PipelineError::os("cannot start", &bin))?;

@@ -157,6 +157,7 @@ impl Bus {
     pub fn open(instance: &InstanceId, stage: StageId, options: BusOptions) -> Result<Bus, BusError> {
         install_log_bridge();
         let config = instance_config(instance, &options)?;
+        ensure_private_root(StdPath::new(&config.global.root_path().as_string().to_string()))?;
         let node_name = options.node_name.clone().unwrap_or_else(|| format!("dualpath-{}", stage.name()));
         let name = NodeName::new(&node_name)
             .map_err(|e| BusError::InvalidName { name: node_name.clone(), reason: format!("{e:?}") })?;
@@ -167,6 +168,9 @@ impl Bus {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| BusError::Node { name: node_name.clone(), source: BusError::boxed(e) })?;
+        // iceoryx2 creates the instance's management segment readable and writable by every
+        // user; take it back to owner-only before any other process can learn its name.
+        restrict_instance_shm(&config)?;
         tracing::debug!(instance = %instance, stage = %stage, node = %node_name, "joined pipeline bus");
         Ok(Bus { instance: instance.clone(), stage, config, options, node: Some(node) })
     }
@@ -260,9 +264,12 @@ pub fn service_name(instance: &InstanceId, topic: Topic) -> String {
     format!("dualpath/{}/{}", instance, topic.path())
 }
 
-/// Loads the base iceoryx2 config (file or embedded) without any instance prefix.
+/// Loads the base iceoryx2 config (file or embedded) without any instance prefix. The
+/// embedded config's root folder is this user's [`private_root`]; a config file keeps its own
+/// `root-path`, which [`Bus::open`] holds to the same rules.
 pub fn base_config(options: &BusOptions) -> Result<Config, BusError> {
     let path = options.iceoryx2_config.clone().or_else(|| std::env::var_os(CONFIG_ENV).map(PathBuf::from));
+    let embedded = path.is_none();
     let (origin, text) = match path {
         Some(p) => {
             let text = std::fs::read_to_string(&p)
@@ -271,7 +278,79 @@ pub fn base_config(options: &BusOptions) -> Result<Config, BusError> {
         }
         None => ("embedded configs/iceoryx2.toml".to_owned(), EMBEDDED_ICEORYX2_CONFIG.to_owned()),
     };
-    toml::from_str::<Config>(&text).map_err(|e| BusError::Config { origin, reason: e.to_string() })
+    let mut config = toml::from_str::<Config>(&text)
+        .map_err(|e| BusError::Config { origin: origin.clone(), reason: e.to_string() })?;
+    if embedded {
+        let root = format!("{}/", private_root().display());
+        let root = Path::new(root.as_bytes())
+            .map_err(|e| BusError::Config { origin, reason: format!("root folder {root:?}: {e:?}") })?;
+        config.global.set_root_path(&root);
+    }
+    Ok(config)
+}
+
+/// This user's iceoryx2 root folder: `$XDG_RUNTIME_DIR/dualpath-iox2` (a per-user, 0700
+/// tmpfs under systemd-logind), else `/tmp/dualpath-iox2-<uid>`. Every process of a run
+/// inherits the environment, so all of them agree on it.
+pub fn private_root() -> PathBuf {
+    match std::env::var_os("XDG_RUNTIME_DIR").filter(|d| !d.is_empty()) {
+        Some(dir) => PathBuf::from(dir).join("dualpath-iox2"),
+        // SAFETY: geteuid has no preconditions and cannot fail.
+        None => PathBuf::from(format!("/tmp/dualpath-iox2-{}", unsafe { libc::geteuid() })),
+    }
+}
+
+/// Creates `root` owner-only (0700) when it is absent, and refuses to use it when it is a
+/// symlink or not a directory, is owned by another user, or is open to group or others: a
+/// folder someone else created in a shared `/tmp` (squatting) is never trusted.
+pub fn ensure_private_root(root: &StdPath) -> Result<(), BusError> {
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt};
+    let unsafe_root = |reason: String| BusError::UnsafeRoot { path: root.to_path_buf(), reason };
+    match std::fs::DirBuilder::new().mode(0o700).create(root) {
+        Ok(()) => {}
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {}
+        Err(e) => return Err(BusError::Io { what: format!("creating {}", root.display()), source: e }),
+    }
+    let meta = std::fs::symlink_metadata(root)
+        .map_err(|e| BusError::Io { what: format!("reading {}", root.display()), source: e })?;
+    if meta.file_type().is_symlink() || !meta.is_dir() {
+        return Err(unsafe_root("is a symlink or not a directory".into()));
+    }
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let me = unsafe { libc::geteuid() };
+    if meta.uid() != me {
+        return Err(unsafe_root(format!("is owned by uid {}, not by this user (uid {me})", meta.uid())));
+    }
+    if meta.mode() & 0o077 != 0 {
+        return Err(unsafe_root(format!(
+            "has mode {:o}; it must be owner-only (0700)",
+            meta.mode() & 0o7777
+        )));
+    }
+    Ok(())
+}
+
+/// Sets every shared-memory file of the config's prefix that this user owns and that group
+/// or others may access to owner-only (0600). Returns how many it changed.
+fn restrict_instance_shm(config: &Config) -> Result<usize, BusError> {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let prefix = config.global.prefix.as_string().to_string();
+    let mut files = Vec::new();
+    collect_prefixed(StdPath::new(SHM_DIR), &prefix, false, &mut files)?;
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let me = unsafe { libc::geteuid() };
+    let mut changed = 0;
+    for f in files {
+        let Ok(meta) = std::fs::symlink_metadata(&f) else { continue };
+        if meta.uid() != me || meta.mode() & 0o077 == 0 || !meta.is_file() {
+            continue;
+        }
+        std::fs::set_permissions(&f, std::fs::Permissions::from_mode(0o600))
+            .map_err(|e| BusError::Io { what: format!("making {} owner-only", f.display()), source: e })?;
+        tracing::debug!(file = %f.display(), "made owner-only");
+        changed += 1;
+    }
+    Ok(changed)
 }
 
 /// The instance's config: the base config with the prefix `<base prefix><instance>_`.
@@ -408,11 +487,37 @@ mod tests {
     fn embedded_config_parses_and_sets_root_and_prefix() {
         let c = base_config(&BusOptions::default()).unwrap();
         assert_eq!(c.global.prefix.as_string().to_string(), "dp_");
-        assert_eq!(c.global.root_path().as_string().to_string(), "/tmp/dualpath-iox2/");
+        assert_eq!(c.global.root_path().as_string().to_string(), format!("{}/", private_root().display()));
         assert_eq!(
             c.defaults.publish_subscribe.publisher_allocation_strategy,
             AllocationStrategy::PowerOfTwo
         );
+    }
+
+    #[test]
+    fn a_root_folder_of_another_user_or_open_to_others_is_refused() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("dualpath-root-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        ensure_private_root(&dir).unwrap();
+        let mode = std::fs::metadata(&dir).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o700);
+        std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o777)).unwrap();
+        let e = ensure_private_root(&dir).unwrap_err();
+        assert!(e.to_string().contains("owner-only"), "{e}");
+        std::fs::remove_dir(&dir).unwrap();
+        std::os::unix::fs::symlink("/", &dir).unwrap();
+        assert!(ensure_private_root(&dir).unwrap_err().to_string().contains("symlink"));
+        std::fs::remove_file(&dir).unwrap();
+        // SAFETY: geteuid has no preconditions.
+        if unsafe { libc::geteuid() } == 0 {
+            std::fs::create_dir(&dir).unwrap();
+            std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700)).unwrap();
+            std::os::unix::fs::chown(&dir, Some(65534), None).unwrap();
+            let e = ensure_private_root(&dir).unwrap_err();
+            assert!(e.to_string().contains("owned by uid 65534"), "{e}");
+            std::fs::remove_dir(&dir).unwrap();
+        }
     }
 
     #[test]

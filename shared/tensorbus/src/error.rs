@@ -78,6 +78,14 @@ pub enum BusError {
         #[source]
         source: Box<dyn std::error::Error + Send + Sync>,
     },
+    /// The iceoryx2 root folder cannot be trusted (another user's, open to others, a link).
+    #[error("iceoryx2 root folder {path:?} {reason}; remove it or name another root in the iceoryx2 config")]
+    UnsafeRoot {
+        /// The folder.
+        path: std::path::PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
     /// A WaitSet could not be created, attached or run.
     #[error("waitset: {what}")]
     WaitSet {

@@ -279,7 +279,7 @@ impl Topic {
             // subscribers x (buffer + borrowed) + loaned.
             Topic::Pixels | Topic::Features => Qos {
                 max_subscribers: 4,
-                max_publishers: 2,
+                max_publishers: 1,
                 buffer: 2,
                 borrowed: 2,
                 loaned: 1,
@@ -289,7 +289,7 @@ impl Topic {
             // Heartbeats: only the latest one matters.
             Topic::Heartbeat(_) => Qos {
                 max_subscribers: 4,
-                max_publishers: 2,
+                max_publishers: 1,
                 buffer: 1,
                 borrowed: 1,
                 loaned: 1,
@@ -298,7 +298,7 @@ impl Topic {
             },
             _ => Qos {
                 max_subscribers: 8,
-                max_publishers: 2,
+                max_publishers: 1,
                 buffer: 16,
                 borrowed: 2,
                 loaned: 2,
@@ -320,7 +320,9 @@ impl fmt::Display for Topic {
 pub struct Qos {
     /// Maximum subscribers.
     pub max_subscribers: usize,
-    /// Maximum publishers (2: a restarted stage may overlap its dying predecessor).
+    /// Maximum publishers: 1, the topic's one producer. A second publisher is refused, so no
+    /// other process can send on a topic while its stage is up; a restarted stage gets the
+    /// place once its dead predecessor's port is cleaned up (on the new node's creation).
     pub max_publishers: usize,
     /// Subscriber queue length.
     pub buffer: usize,

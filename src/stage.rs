@@ -13,6 +13,7 @@ pub fn parse_args(args: impl IntoIterator<Item = String>) -> Result<StageArgs, S
     let mut config = None;
     let mut instance = None;
     let mut faults = Vec::new();
+    let mut key_fd = None;
     let mut it = args.into_iter();
     while let Some(a) = it.next() {
         let mut value = |name: &str| it.next().ok_or_else(|| format!("{name} needs a value"));
@@ -20,6 +21,12 @@ pub fn parse_args(args: impl IntoIterator<Item = String>) -> Result<StageArgs, S
             "--config" => config = Some(PathBuf::from(value("--config")?)),
             "--instance" => instance = Some(value("--instance")?),
             "--fault" => faults.push(value("--fault")?.parse::<FaultSpec>()?),
+            "--key-fd" => {
+                let v = value("--key-fd")?;
+                key_fd = Some(
+                    v.parse::<i32>().map_err(|_| format!("--key-fd needs a descriptor number, not `{v}`"))?,
+                );
+            }
             other => return Err(format!("unexpected argument `{other}`")),
         }
     }
@@ -27,13 +34,14 @@ pub fn parse_args(args: impl IntoIterator<Item = String>) -> Result<StageArgs, S
         config: config.ok_or("--config FILE is required")?,
         instance: instance.ok_or("--instance ID is required")?,
         faults,
+        key_fd,
     })
 }
 
 /// The usage line of a stage binary.
 pub fn usage(stage: StageId) -> String {
     format!(
-        "usage: dualpath-{} --config FILE --instance ID [--fault STAGE:KIND@FRAME[:MS]]...\n\
+        "usage: dualpath-{} --config FILE --instance ID --key-fd FD [--fault STAGE:KIND@FRAME[:MS]]...\n\
          A stage process of the dualpath pipeline, normally started by the supervisor (`dualpath run`).",
         stage.name()
     )

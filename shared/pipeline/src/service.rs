@@ -24,10 +24,10 @@ use candle_core::{Device, Tensor};
 use dualpath_qwen3vl::{Preprocessed, VisionOutput};
 use dualpath_scot::DecodePath;
 use dualpath_tensorbus::{
-    monotonic_ns, wait_any, Bus, ControlKind, ControlMessage, DType, DecoderAnswer, FrameTask, Heartbeater,
-    InstanceId, Listener, MessagePublisher, MessageSubscriber, PComplex, ReportStatus, StageId, StageReport,
-    StageState, TensorHeader, TensorPublisher, TensorSample, TensorSampleMut, TensorSpec, TensorSubscriber,
-    Topic, Wiring,
+    monotonic_ns, wait_any, Bus, BusOptions, ControlKind, ControlMessage, DType, DecoderAnswer, FrameTask,
+    Heartbeater, InstanceId, Listener, MessagePublisher, MessageSubscriber, PComplex, ReportStatus, RunKey,
+    StageId, StageReport, StageState, TensorHeader, TensorPublisher, TensorSample, TensorSampleMut,
+    TensorSpec, TensorSubscriber, Topic, Wiring,
 };
 
 use crate::config::PipelineConfig;
@@ -51,6 +51,9 @@ pub struct StageArgs {
     pub instance: String,
     /// Faults (in addition to the config's).
     pub faults: Vec<FaultSpec>,
+    /// The inherited descriptor the run key is read from (`--key-fd`; the supervisor passes
+    /// it). A stage does not start without it.
+    pub key_fd: Option<i32>,
 }
 
 /// The parts every stage process has: bus, heartbeats, control, reports, faults.
@@ -72,7 +75,14 @@ struct Runtime {
 impl Runtime {
     fn new(stage: StageId, config: &PipelineConfig, args: &StageArgs) -> Result<Runtime, PipelineError> {
         let instance = InstanceId::new(&args.instance)?;
-        let bus = Bus::open(&instance, stage, config.supervisor.bus_options())?;
+        let fd = args.key_fd.ok_or_else(|| {
+            PipelineError::Config(
+                "no run key: a stage is started by the supervisor, which passes the key with --key-fd".into(),
+            )
+        })?;
+        let key = RunKey::read_from_fd(fd)?;
+        let bus =
+            Bus::open(&instance, stage, BusOptions { key: Some(key), ..config.supervisor.bus_options() })?;
         let rt = Runtime {
             stage,
             heartbeat: Heartbeater::new(&bus)?,

@@ -89,11 +89,20 @@ pub struct BusOptions {
     pub heartbeat_deadline: Duration,
     /// The iceoryx2 node name (shown by `iox2 node list`); default `dualpath-<stage>`.
     pub node_name: Option<String>,
+    /// The run key: with one, every message sent is signed and every message received must
+    /// verify (`auth`); without, messages carry no MAC and none is checked. Every process of
+    /// an instance must agree.
+    pub key: Option<crate::RunKey>,
 }
 
 impl Default for BusOptions {
     fn default() -> Self {
-        BusOptions { iceoryx2_config: None, heartbeat_deadline: Duration::from_millis(1000), node_name: None }
+        BusOptions {
+            iceoryx2_config: None,
+            heartbeat_deadline: Duration::from_millis(1000),
+            node_name: None,
+            key: None,
+        }
     }
 }
 

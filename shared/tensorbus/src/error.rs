@@ -333,6 +333,10 @@ pub enum RejectedMessage {
         /// End, ns.
         end_ns: u64,
     },
+    /// The MAC does not verify under the run key: the message was not sent by a holder of
+    /// the key, or it was altered after it was sent.
+    #[error("bad MAC: not sent by a holder of the run key, or altered")]
+    BadMac,
     /// The producer id in the header is not the id of the iceoryx2 publisher that sent it.
     #[error("producer id {header:#x} is not the sending publisher's {origin:#x}")]
     ProducerMismatch {

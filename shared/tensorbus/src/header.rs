@@ -1,7 +1,7 @@
 //! The `#[repr(C)]` tensor header every tensor message carries as its iceoryx2 user header,
 //! and the validation every reader runs against the payload before touching it.
 //!
-//! # Layout (format version 1)
+//! # Layout (format version 2: version 1 plus the trailing `mac`)
 //!
 //! A tensor message is one iceoryx2 sample: `[u8]` payload + [`TensorHeader`] user header.
 //! The payload holds up to [`MAX_TENSORS`] tensors back to back, each starting at an offset
@@ -20,19 +20,20 @@
 //!
 //! `magic` identifies the format, `version` its revision ([`FORMAT_VERSION`]), `header_size`
 //! the `size_of::<TensorHeader>()` the producer was built with. The iceoryx2 type name of the
-//! header carries the version too (`dualpath.TensorHeader.v1`), so a process built with an
+//! header carries the version too (`dualpath.TensorHeader.v2`), so a process built with an
 //! incompatible layout cannot even open the service. A change of any field's meaning or
 //! position bumps the version and the type name.
 
 use iceoryx2::prelude::ZeroCopySend;
 
+use crate::auth::{MacFields, MacInput, RunKey, MAC_LEN};
 pub use crate::dtype::{DType, Element};
 use crate::error::RejectedMessage;
 
 /// `b"DPTB"` (dualpath tensor bus), little-endian.
 pub const TENSOR_MAGIC: u32 = u32::from_le_bytes(*b"DPTB");
 /// The header format revision this crate writes and reads.
-pub const FORMAT_VERSION: u16 = 1;
+pub const FORMAT_VERSION: u16 = 2;
 /// Capacity of the per-message tensor table (the encoder needs 4: embeddings + 3 DeepStack
 /// levels; preprocess needs 2: pixel patches + grid).
 pub const MAX_TENSORS: usize = 8;
@@ -87,7 +88,7 @@ impl TensorDesc {
 #[repr(C)]
 #[repr(align(64))]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ZeroCopySend)]
-#[type_name("dualpath.TensorHeader.v1")]
+#[type_name("dualpath.TensorHeader.v2")]
 pub struct TensorHeader {
     /// [`TENSOR_MAGIC`].
     pub magic: u32,
@@ -116,6 +117,51 @@ pub struct TensorHeader {
     pub reserved: u64,
     /// The tensor table; entries at and beyond `tensor_count` are all-zero.
     pub tensors: [TensorDesc; MAX_TENSORS],
+    /// MAC of every field above under the run key (zero on an unkeyed bus).
+    pub mac: [u8; MAC_LEN],
+}
+
+impl MacFields for TensorDesc {
+    fn feed(&self, m: &mut MacInput<'_>) {
+        self.name.feed(m);
+        self.dtype.feed(m);
+        self.rank.feed(m);
+        self.shape.feed(m);
+        self.offset.feed(m);
+        self.byte_len.feed(m);
+    }
+}
+
+impl MacFields for TensorHeader {
+    fn feed(&self, m: &mut MacInput<'_>) {
+        self.magic.feed(m);
+        self.version.feed(m);
+        self.header_size.feed(m);
+        self.frame_id.feed(m);
+        self.producer_id.feed(m);
+        self.sequence.feed(m);
+        self.stage.feed(m);
+        self.tensor_count.feed(m);
+        self.payload_len.feed(m);
+        self.start_ns.feed(m);
+        self.end_ns.feed(m);
+        self.reserved.feed(m);
+        for t in &self.tensors {
+            t.feed(m);
+        }
+    }
+}
+
+impl TensorHeader {
+    /// Sets `mac` to the MAC of the other fields under `key`.
+    pub fn sign(&mut self, key: &RunKey) {
+        self.mac = key.sign(self);
+    }
+
+    /// Checks `mac` under `key`.
+    pub fn verify(&self, key: &RunKey) -> Result<(), RejectedMessage> {
+        key.verify(self, &self.mac)
+    }
 }
 
 const _: () = assert!(core::mem::size_of::<TensorHeader>() % TENSOR_ALIGN == 0);
@@ -142,6 +188,7 @@ impl Default for TensorHeader {
             end_ns: 0,
             reserved: 0,
             tensors: [TensorDesc::default(); MAX_TENSORS],
+            mac: [0; MAC_LEN],
         }
     }
 }

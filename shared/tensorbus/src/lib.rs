@@ -92,6 +92,7 @@ macro_rules! wire_codes {
     };
 }
 
+mod auth;
 mod bus;
 mod clock;
 mod dtype;
@@ -104,6 +105,7 @@ mod stats;
 mod tensor;
 mod topic;
 
+pub use auth::{RunKey, KEY_LEN, MAC_LEN};
 pub use bus::{
     base_config, cleanup_dead_nodes, ensure_private_root, instance_config, instance_files, instance_prefix,
     private_root, purge_instance, service_name, Bus, BusOptions, CleanupReport, InstanceId, NodeInfo,

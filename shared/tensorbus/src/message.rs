@@ -9,13 +9,14 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::prelude::*;
 
+use crate::auth::{MacFields, MacInput, RunKey, MAC_LEN};
 use crate::bus::Bus;
 use crate::error::{BusError, RecvError, RejectedMessage, ServiceOp};
 use crate::ports::{self, EventService, FixedService, SubscriberPort};
 use crate::topic::{PayloadKind, StageId, Topic};
 
 /// Format revision of the fixed messages.
-pub const MESSAGE_VERSION: u32 = 1;
+pub const MESSAGE_VERSION: u32 = 2;
 
 /// A fixed-size message type that can travel on a topic.
 pub trait FixedMessage: Copy + Debug + Default + ZeroCopySend + 'static {
@@ -30,6 +31,10 @@ pub trait FixedMessage: Copy + Debug + Default + ZeroCopySend + 'static {
     fn frame_id(&self) -> Option<u64>;
     /// Kind-specific checks (codes, ranges, text) beyond magic, version and frame order.
     fn validate_fields(&self) -> Result<(), RejectedMessage>;
+    /// Sets the message's MAC (its last field) to the MAC of every other field under `key`.
+    fn sign(&mut self, key: &RunKey);
+    /// Checks the message's MAC under `key`.
+    fn verify(&self, key: &RunKey) -> Result<(), RejectedMessage>;
 
     /// All checks but frame order.
     fn validate(&self) -> Result<(), RejectedMessage> {
@@ -66,6 +71,14 @@ impl<const N: usize> Debug for BoundedText<N> {
             Ok(s) => write!(f, "{s:?}"),
             Err(e) => write!(f, "<invalid text: {e}>"),
         }
+    }
+}
+
+impl<const N: usize> MacFields for BoundedText<N> {
+    /// The length and the used bytes (the bytes past `len` carry nothing).
+    fn feed(&self, m: &mut MacInput<'_>) {
+        self.len.feed(m);
+        m.bytes(&self.bytes[..(self.len as usize).min(N)]);
     }
 }
 
@@ -142,6 +155,16 @@ macro_rules! fixed_message {
             /// [`MESSAGE_VERSION`].
             pub version: u32,
             $( $(#[$fmeta])* pub $field: $ty, )*
+            /// MAC of every field above under the run key (zero on an unkeyed bus).
+            pub mac: [u8; MAC_LEN],
+        }
+
+        impl MacFields for $name {
+            fn feed(&self, m: &mut MacInput<'_>) {
+                self.magic.feed(m);
+                self.version.feed(m);
+                $( self.$field.feed(m); )*
+            }
         }
 
         impl $name {
@@ -169,6 +192,12 @@ macro_rules! fixed_message {
             }
             fn frame_id(&self) -> Option<u64> {
                 $ordered.then_some(self.frame_id)
+            }
+            fn sign(&mut self, key: &RunKey) {
+                self.mac = key.sign(self);
+            }
+            fn verify(&self, key: &RunKey) -> Result<(), RejectedMessage> {
+                key.verify(self, &self.mac)
             }
             fn validate_fields(&self) -> Result<(), RejectedMessage> {
                 $( $( known(<$code as FromCode>::from_code(self.$field), stringify!($field), self.$field)?; )? )*
@@ -201,7 +230,7 @@ fixed_message! {
     /// Supervisor -> preprocess: one input frame. The transport does not interpret the line: it
     /// is the frame's `scenes.jsonl` line (or whatever the stages agree on).
     #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-    #[type_name("dualpath.FrameTask.v1")]
+    #[type_name("dualpath.FrameTask.v2")]
     pub struct FrameTask = b"DPFT", ordered = true {
         /// Pipeline frame id (input order).
         pub frame_id: u64,
@@ -227,7 +256,7 @@ impl FrameTask {
 fixed_message! {
     /// Arbiter -> supervisor: the complexity score of one frame.
     #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-    #[type_name("dualpath.PComplex.v1")]
+    #[type_name("dualpath.PComplex.v2")]
     pub struct PComplex = b"DPPC", ordered = true {
         /// Frame id.
         pub frame_id: u64,
@@ -268,7 +297,7 @@ pub fn path_from_code(code: u64) -> Option<DecodePath> {
 fixed_message! {
     /// Fast / slow decoder -> supervisor: the answer text of one frame.
     #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-    #[type_name("dualpath.DecoderAnswer.v1")]
+    #[type_name("dualpath.DecoderAnswer.v2")]
     pub struct DecoderAnswer = b"DPDA", ordered = true {
         /// Frame id.
         pub frame_id: u64,
@@ -345,7 +374,7 @@ fixed_message! {
     /// data path: the span for the profile, the IPC time of the input hop, bytes copied, and
     /// why a frame produced nothing.
     #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-    #[type_name("dualpath.StageReport.v1")]
+    #[type_name("dualpath.StageReport.v2")]
     pub struct StageReport = b"DPSR", ordered = true {
         /// Frame id.
         pub frame_id: u64,
@@ -413,7 +442,7 @@ wire_codes! {
 fixed_message! {
     /// Stage -> supervisor: alive signal with what the stage is doing.
     #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-    #[type_name("dualpath.Heartbeat.v1")]
+    #[type_name("dualpath.Heartbeat.v2")]
     pub struct Heartbeat = b"DPHB", ordered = false {
         /// [`StageId`] code.
         pub stage: u32 as StageId,
@@ -467,7 +496,7 @@ wire_codes! {
 fixed_message! {
     /// Supervisor -> stages.
     #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-    #[type_name("dualpath.ControlMessage.v1")]
+    #[type_name("dualpath.ControlMessage.v2")]
     pub struct ControlMessage = b"DPCM", ordered = false {
         /// [`ControlKind`] code.
         pub kind: u32 as ControlKind,
@@ -529,6 +558,7 @@ fn check_fixed_topic(topic: Topic) -> Result<(), BusError> {
 #[derive(Debug)]
 pub struct MessagePublisher<T: FixedMessage> {
     service_name: String,
+    key: Option<RunKey>,
     publisher: Publisher<ipc::Service, T, ()>,
     notifier: Notifier<ipc::Service>,
     _service: FixedService<T>,
@@ -548,7 +578,8 @@ impl<T: FixedMessage> MessagePublisher<T> {
             .create()
             .map_err(BusError::port("publisher", &service_name))?;
         let notifier = ports::notifier(bus, topic, &event)?;
-        Ok(MessagePublisher { service_name, publisher, notifier, _service: service, _event: event })
+        let key = bus.options().key.clone();
+        Ok(MessagePublisher { service_name, key, publisher, notifier, _service: service, _event: event })
     }
 
     /// The full service name.
@@ -562,9 +593,12 @@ impl<T: FixedMessage> MessagePublisher<T> {
         self.notifier.deadline()
     }
 
-    /// Sends `msg` (not validated: fault injection may send bad messages on purpose) and
-    /// notifies. Returns the number of subscribers reached.
-    pub fn send(&self, msg: T) -> Result<usize, BusError> {
+    /// Sends `msg` (not validated: fault injection may send bad messages on purpose; signed on
+    /// a keyed bus) and notifies. Returns the number of subscribers reached.
+    pub fn send(&self, mut msg: T) -> Result<usize, BusError> {
+        if let Some(key) = &self.key {
+            msg.sign(key);
+        }
         let n =
             self.publisher.send_copy(msg).map_err(BusError::service(ServiceOp::Send, &self.service_name))?;
         ports::notify(&self.service_name, &self.notifier)?;
@@ -597,10 +631,13 @@ impl<T: FixedMessage> MessageSubscriber<T> {
         let msg: T = *sample.payload();
         let producer = ports::fold_id(sample.origin().value());
         drop(sample);
-        let verdict = msg.validate().and_then(|()| match msg.frame_id() {
-            Some(f) => self.port.check_order(producer, f),
-            None => Ok(()),
-        });
+        let verdict = msg
+            .validate()
+            .and_then(|()| self.port.key().map_or(Ok(()), |key| msg.verify(key)))
+            .and_then(|()| match msg.frame_id() {
+                Some(f) => self.port.check_order(producer, f),
+                None => Ok(()),
+            });
         match verdict {
             Ok(()) => {
                 if let Some(f) = msg.frame_id() {

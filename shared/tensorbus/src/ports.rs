@@ -119,6 +119,7 @@ pub(crate) struct SubscriberPort<P: IceoryxSend + Debug + ?Sized + 'static, H: D
     pub(crate) service_name: String,
     tracker: RefCell<FrameTracker>,
     rejected: Cell<u64>,
+    key: Option<crate::RunKey>,
     // Field order = drop order: ports before their services.
     pub(crate) subscriber: Subscriber<ipc::Service, P, H>,
     listener: Listener<ipc::Service>,
@@ -147,6 +148,7 @@ impl<P: IceoryxSend + Debug + ?Sized + 'static, H: Debug + ZeroCopySend + 'stati
             service_name,
             tracker: RefCell::new(FrameTracker::default()),
             rejected: Cell::new(0),
+            key: bus.options().key.clone(),
             subscriber,
             listener,
             _service: service,
@@ -165,6 +167,11 @@ impl<P: IceoryxSend + Debug + ?Sized + 'static, H: Debug + ZeroCopySend + 'stati
     /// The error of a failed `receive` on this port.
     pub(crate) fn receive_failed<E: std::error::Error + Send + Sync + 'static>(&self, e: E) -> BusError {
         BusError::service(ServiceOp::Receive, &self.service_name)(e)
+    }
+
+    /// The run key messages must verify under (`None`: an unkeyed bus).
+    pub(crate) fn key(&self) -> Option<&crate::RunKey> {
+        self.key.as_ref()
     }
 
     /// Whether `frame_id` from `producer` keeps that producer's frame order.

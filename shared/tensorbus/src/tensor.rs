@@ -11,6 +11,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut::SampleMut;
 
+use crate::auth::RunKey;
 use crate::bus::Bus;
 use crate::clock::monotonic_ns;
 use crate::error::{BusError, RecvError, RejectedMessage, ServiceOp};
@@ -34,6 +35,7 @@ pub struct TensorPublisher {
     producer_id: u64,
     sequence: Cell<u64>,
     stats: Arc<TransportStats>,
+    key: Option<RunKey>,
     // Field order = drop order: ports before their services.
     publisher: Publisher<ipc::Service, [u8], TensorHeader>,
     notifier: Notifier<ipc::Service>,
@@ -65,6 +67,7 @@ impl TensorPublisher {
             stage: bus.stage(),
             sequence: Cell::new(0),
             stats: Arc::new(TransportStats::default()),
+            key: bus.options().key.clone(),
             publisher,
             notifier,
             _service: service,
@@ -153,6 +156,9 @@ impl TensorPublisher {
             let h = sample.user_header_mut();
             h.sequence = seq;
             h.end_ns = monotonic_ns().max(h.start_ns);
+            if let Some(key) = &self.key {
+                h.sign(key);
+            }
         }
         let bytes = sample.payload().len();
         let receivers = sample.send().map_err(BusError::service(ServiceOp::Send, &self.service_name))?;
@@ -269,8 +275,12 @@ impl RawTensorSample<'_> {
         self.sample.payload_mut()
     }
 
-    /// Sends as is (sequence and `end_ns` are not touched) and notifies.
-    pub fn send(self) -> Result<usize, BusError> {
+    /// Sends as is (sequence and `end_ns` are not touched; on a keyed bus the header is signed
+    /// as it stands) and notifies.
+    pub fn send(mut self) -> Result<usize, BusError> {
+        if let Some(key) = &self.publisher.key {
+            self.sample.user_header_mut().sign(key);
+        }
         let bytes = self.sample.payload().len();
         let receivers =
             self.sample.send().map_err(BusError::service(ServiceOp::Send, &self.publisher.service_name))?;
@@ -333,6 +343,9 @@ impl TensorSubscriber {
         let origin = ports::fold_id(sample.origin().value());
         if h.producer_id != origin {
             return Err(RejectedMessage::ProducerMismatch { header: h.producer_id, origin });
+        }
+        if let Some(key) = self.port.key() {
+            h.verify(key)?;
         }
         self.port.check_order(h.producer_id, h.frame_id)
     }

@@ -107,3 +107,46 @@ fn a_second_publisher_on_a_topic_is_refused() {
     drop((answers, features));
     assert!(MessagePublisher::<DecoderAnswer>::new(&forger, Topic::SlowAnswer).is_ok());
 }
+
+#[test]
+fn on_a_keyed_bus_only_holders_of_the_run_key_are_heard() {
+    common::init_tracing();
+    let id = common::instance("mac");
+    let key = RunKey::generate().unwrap();
+    let keyed = |name: &str, key: Option<RunKey>| BusOptions {
+        node_name: Some(name.into()),
+        key,
+        ..BusOptions::default()
+    };
+    let supervisor = Bus::open(&id, StageId::Supervisor, keyed("supervisor", Some(key.clone()))).unwrap();
+    let answers = MessageSubscriber::<DecoderAnswer>::new(&supervisor, Topic::SlowAnswer).unwrap();
+    let features = TensorSubscriber::new(&supervisor, Topic::Features).unwrap();
+    let answer = |frame: u64, text: &str| {
+        DecoderAnswer::new(frame, dualpath_scot::DecodePath::Slow, ReportStatus::Ok, text, 1, 1, 2)
+    };
+    let spec = [TensorSpec::new("embeds", DType::F32, &[2, 2])];
+    let mut frame = 0;
+    for (name, sender_key, heard) in [
+        ("decoder", Some(key.clone()), true),
+        ("forger-without-key", None, false),
+        ("forger-other-key", Some(RunKey::generate().unwrap()), false),
+    ] {
+        frame += 1;
+        let bus = Bus::open(&id, StageId::SlowDecoder, keyed(name, sender_key)).unwrap();
+        let sender = MessagePublisher::<DecoderAnswer>::new(&bus, Topic::SlowAnswer).unwrap();
+        sender.send(answer(frame, name)).unwrap();
+        let publisher = TensorPublisher::new(&bus, Topic::Features, 1 << 12).unwrap();
+        publisher.loan(frame, &spec).unwrap().send().unwrap();
+        let got = answers.receive_timeout(Duration::from_secs(2));
+        let tensor = features.receive_timeout(Duration::from_secs(2));
+        if heard {
+            assert_eq!(got.unwrap().unwrap().text.as_str().unwrap(), name);
+            assert_eq!(tensor.unwrap().unwrap().header().frame_id, frame);
+        } else {
+            assert!(matches!(got, Err(RecvError::Rejected(RejectedMessage::BadMac))), "{name}: {got:?}");
+            assert!(matches!(tensor, Err(RecvError::Rejected(RejectedMessage::BadMac))), "{name}");
+        }
+        drop((sender, publisher, bus));
+    }
+    assert_eq!((answers.rejected(), features.rejected()), (2, 2));
+}

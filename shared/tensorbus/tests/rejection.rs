@@ -75,8 +75,9 @@ fn each_corruption_class_is_rejected_with_its_reason() {
         ("magic", None, Box::new(|h| h.magic = 0xdead_beef), |r| {
             matches!(r, RejectedMessage::BadMagic { found: 0xdead_beef, .. })
         }),
-        ("version", None, Box::new(|h| h.version = 2), |r| {
-            matches!(r, RejectedMessage::UnsupportedVersion { found: 2, supported: 1 })
+        ("version", None, Box::new(|h| h.version = FORMAT_VERSION + 1), |r| {
+            matches!(r, RejectedMessage::UnsupportedVersion { found, supported }
+                if *found == FORMAT_VERSION + 1 && *supported == FORMAT_VERSION)
         }),
         ("header size", None, Box::new(|h| h.header_size = 64), |r| {
             matches!(r, RejectedMessage::HeaderSizeMismatch { found: 64, .. })
@@ -205,15 +206,18 @@ fn non_monotonic_frame_ids_are_rejected_per_producer() {
     send(4);
     assert_eq!(rig.subscriber.receive_timeout(WAIT).unwrap().unwrap().frame_id(), 4);
 
-    // A second producer (a restarted stage) starts its own sequence: frame 4 is fine there.
+    // A second producer (a restarted stage, after its predecessor is gone: one publisher per
+    // topic) starts its own sequence: frame 4 is fine there.
+    let first = rig.publisher.producer_id();
+    drop(rig.publisher);
     let bus2 = Bus::open(&rig.id, StageId::Encoder, BusOptions::default()).unwrap();
     let restarted = TensorPublisher::new(&bus2, Topic::Features, 4096).unwrap();
-    assert_ne!(restarted.producer_id(), rig.publisher.producer_id());
+    assert_ne!(restarted.producer_id(), first);
     restarted.loan(4, &spec).unwrap().send().unwrap();
     assert_eq!(rig.subscriber.receive_timeout(WAIT).unwrap().unwrap().frame_id(), 4);
     drop((restarted, bus2));
-    let id = rig.id.clone();
-    drop(rig);
+    let Rig { subscriber, _bus, id, .. } = rig;
+    drop((subscriber, _bus));
     common::assert_no_files(&id);
 }
 

@@ -25,15 +25,16 @@
 pub mod procs;
 
 use std::collections::{BTreeMap, VecDeque};
+use std::os::fd::AsRawFd;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::time::{Duration, Instant};
 
 use dualpath_scot::DecodePath;
 use dualpath_tensorbus::{
-    monotonic_ns, purge_instance, wait_any, Bus, ControlKind, ControlMessage, DecoderAnswer, FrameTask,
-    HealthEvent, HealthMonitor, InstanceId, MessagePublisher, MessageSubscriber, PComplex, ReportStatus,
-    StageId, StageReport, StageState, Topic,
+    monotonic_ns, purge_instance, wait_any, Bus, BusOptions, ControlKind, ControlMessage, DecoderAnswer,
+    FrameTask, HealthEvent, HealthMonitor, InstanceId, MessagePublisher, MessageSubscriber, PComplex,
+    ReportStatus, RunKey, StageId, StageReport, StageState, Topic,
 };
 
 use crate::config::PipelineConfig;
@@ -75,6 +76,9 @@ struct Supervisor<'a, 's> {
     children: BTreeMap<StageId, Child>,
     replay: Replay<'s>,
     copied: BTreeMap<StageId, Copied>,
+    /// The run's key: every message of the instance is signed with it, and each stage gets it
+    /// on an inherited pipe.
+    key: RunKey,
 }
 
 /// The topic a decoder answers on.
@@ -144,7 +148,8 @@ pub fn run(
         std::fs::create_dir_all(l).map_err(PipelineError::os("cannot create", l))?;
     }
     let instance = InstanceId::unique("run");
-    let options = config.supervisor.bus_options();
+    let key = RunKey::generate()?;
+    let options = BusOptions { key: Some(key.clone()), ..config.supervisor.bus_options() };
     let mut sup = Supervisor {
         config,
         config_path: std::path::absolute(config_path).unwrap_or_else(|_| config_path.to_path_buf()),
@@ -155,6 +160,7 @@ pub fn run(
         children: BTreeMap::new(),
         replay,
         copied: BTreeMap::new(),
+        key,
     };
     let (result, rejected) = {
         let bus = Bus::open(&instance, StageId::Supervisor, options.clone())?;
@@ -231,7 +237,13 @@ impl Supervisor<'_, '_> {
                 .map_err(PipelineError::os("cannot create", &path))?;
             cmd.stderr(file);
         }
-        let child = cmd.spawn().map_err(PipelineError::os("cannot start", &bin))?;
+        // The key on a pipe the child inherits (never its argv or environment); the parent's
+        // copy of the read end is closed once the child has it.
+        let key_pipe = self.key.send_to_child()?;
+        cmd.arg("--key-fd").arg(key_pipe.as_raw_fd().to_string());
+        let child = cmd.spawn().map_err(PipelineError::os("cannot start", &bin));
+        drop(key_pipe);
+        let child = child?;
         let pid = child.id();
         tracing::info!(stage = %stage, pid, incarnation, "stage started");
         self.replay.profiler.name_process(pid, &format!("{} #{incarnation}", stage.name()));

@@ -503,3 +503,91 @@ fn past_its_restart_bound_a_stage_stays_down_and_the_run_goes_on() {
     assert_eq!(r.summary["restarts"]["encoder"], 2);
     assert_eq!(r.summary["stages_down"], serde_json::json!(["encoder"]));
 }
+
+/// The instance a `dualpath run` with process id `pid` serves (its files carry the id).
+fn instance_of(pid: u32) -> Option<dualpath_tensorbus::InstanceId> {
+    let prefix = format!("dp_run-{pid}-");
+    std::fs::read_dir(dualpath_tensorbus::SHM_DIR)
+        .ok()?
+        .flatten()
+        .find_map(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let rest = name.strip_prefix("dp_")?;
+            rest.starts_with(&prefix[3..]).then(|| rest.split('_').next().map(str::to_string)).flatten()
+        })
+        .and_then(|id| dualpath_tensorbus::InstanceId::new(&id).ok())
+}
+
+#[test]
+fn a_forging_process_of_the_same_user_cannot_answer_for_a_decoder() {
+    use dualpath_tensorbus::*;
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write_config(tmp.path(), "tau = 0.0");
+    let sc = scenes(tmp.path(), 60, &[]);
+    let out = tmp.path().join("o");
+    // A crash of the slow decoder opens a window in which its publisher place is free.
+    let mut child = dualpath_run(&cfg, &sc, &out)
+        .args(["--fault", "slow-decoder:crash@20"])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = std::time::Instant::now();
+    // Once the run serves (a same-user process that takes a topic's publisher place before
+    // its stage has started keeps that stage from starting: denial of service, which a
+    // process of the same user can always do, by signals too; docs/SECURITY.md).
+    let decisions = out.join("decisions.jsonl");
+    while std::fs::read_to_string(&decisions).map(|t| t.lines().count()).unwrap_or(0) < 1 {
+        assert!(started.elapsed().as_secs() < 120, "no decision after 120 s");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let instance = instance_of(child.id()).expect("the run's instance files");
+    // What the forger of the threat model does: join the instance (its id is on every stage's
+    // command line), read the frames and answer them on the slow decoder's topic. It has no
+    // key, and the topic's one publisher place is taken.
+    let forged = "FORGED";
+    let bus = Bus::open(
+        &instance,
+        StageId::SlowDecoder,
+        BusOptions { node_name: Some("forger".into()), ..BusOptions::default() },
+    )
+    .unwrap();
+    let frames = MessageSubscriber::<FrameTask>::new(&bus, Topic::Frames).unwrap();
+    let mut refused = 0;
+    let mut sent = 0;
+    while child.try_wait().unwrap().is_none() && started.elapsed().as_secs() < 120 {
+        match MessagePublisher::<DecoderAnswer>::new(&bus, Topic::SlowAnswer) {
+            Err(_) => refused += 1,
+            Ok(p) => {
+                while let Some(task) = frames.next_valid() {
+                    let a = DecoderAnswer::new(
+                        task.frame_id,
+                        dualpath_scot::DecodePath::Slow,
+                        ReportStatus::Ok,
+                        forged,
+                        1,
+                        1,
+                        2,
+                    );
+                    sent += p.send(a).unwrap_or(0);
+                }
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    drop((frames, bus));
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{status}");
+    assert!(refused > 0, "the forger was never refused a publisher");
+    let text = std::fs::read_to_string(&decisions).unwrap();
+    let decisions: Vec<Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(decisions.len(), 60);
+    for d in &decisions {
+        check_decision(d, 0.0);
+        assert!(!d["output"].as_str().unwrap().contains(forged), "a forged answer was decided: {d}");
+    }
+    let summary: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let rejected = summary["transport"]["rejected_messages"].as_u64().unwrap();
+    eprintln!("forger: refused {refused} times, {sent} forged answers queued, {rejected} messages rejected");
+}

@@ -212,6 +212,12 @@ fn end_to_end_one_decision_per_frame_in_order() {
     assert!(trace["traceEvents"].as_array().unwrap().len() > 16 * 4);
     for d in r.decisions.iter().take(16) {
         assert!(d["stages_ms"]["encoder"].as_f64().unwrap() > 0.0, "{d}");
+        // The decoder whose answer was decided has its time, however late its report came.
+        if d["degraded"].is_null() {
+            let decoder = if d["route"] == "slow" { "slow" } else { "fast" };
+            assert!(d["stages_ms"][decoder].as_f64().is_some(), "{d}");
+            assert!(d["stages_ms"]["arbiter"].as_f64().is_some(), "{d}");
+        }
     }
 }
 
@@ -499,6 +505,8 @@ fn past_its_restart_bound_a_stage_stays_down_and_the_run_goes_on() {
     for i in 1..7 {
         assert_eq!(degraded(&r, i).as_deref(), Some("stage_down:encoder"), "{}", r.decisions[i]);
         assert_eq!(r.decisions[i]["action_source"], "minimal_risk");
+        let detail = r.decisions[i]["detail"].as_str().unwrap_or_default();
+        assert!(detail.starts_with("encoder:"), "a stage_down decision says why: {}", r.decisions[i]);
     }
     assert_eq!(r.summary["restarts"]["encoder"], 2);
     assert_eq!(r.summary["stages_down"], serde_json::json!(["encoder"]));
@@ -590,4 +598,38 @@ fn a_forging_process_of_the_same_user_cannot_answer_for_a_decoder() {
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     let rejected = summary["transport"]["rejected_messages"].as_u64().unwrap();
     eprintln!("forger: refused {refused} times, {sent} forged answers queued, {rejected} messages rejected");
+}
+
+#[test]
+fn a_stopped_supervisor_still_uses_the_answers_sent_before_the_deadline() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    // Every frame fast (tau 1): its answer needs no message from the supervisor, so the frame
+    // in flight is answered in full while the supervisor is stopped. (A slow frame waits for
+    // the supervisor's route and rightly misses its deadline.)
+    let cfg = write_config(tmp.path(), "tau = 1.0\ndeadline_ms = 1500");
+    let sc = scenes(tmp.path(), 8, &[]);
+    let out = tmp.path().join("o");
+    let mut child = dualpath_run(&cfg, &sc, &out).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let decisions = out.join("decisions.jsonl");
+    let started = std::time::Instant::now();
+    while std::fs::read_to_string(&decisions).map(|t| t.lines().count()).unwrap_or(0) < 1 {
+        assert!(started.elapsed().as_secs() < 120, "no decision after 120 s");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    // The next frame is in flight: its stages answer while the supervisor cannot read.
+    // SAFETY: kill(2) on our own child.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGSTOP) };
+    std::thread::sleep(std::time::Duration::from_millis(2500));
+    // SAFETY: as above.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGCONT) };
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{status}");
+    let text = std::fs::read_to_string(&decisions).unwrap();
+    let decided: Vec<Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(decided.len(), 8);
+    for d in &decided {
+        check_decision(d, 1.0);
+        assert_ne!(d["degraded"], "deadline", "an answer sent in time was judged by its read time: {d}");
+    }
 }

@@ -150,6 +150,20 @@ impl FrameLedger {
         }
     }
 
+    /// Whether a message about `frame_id` sent at `sent_ns` (its producer's CLOCK_MONOTONIC
+    /// timestamp) came after the frame's deadline: such a message is late and counted, however
+    /// soon it is read. Judging by the send time, not the read time, keeps a supervisor that
+    /// was slow to read (stopped, descheduled) from turning answers given in time into
+    /// deadline misses.
+    pub fn sent_late(&mut self, frame_id: u64, sent_ns: u64) -> bool {
+        let late =
+            self.entries.get(&frame_id).is_some_and(|e| e.decision.is_none() && sent_ns > e.deadline_ns);
+        if late {
+            self.counts.late_messages += 1;
+        }
+        late
+    }
+
     /// The frame's input is unusable.
     pub fn bad_input(&mut self, frame_id: u64, reason: &str) {
         if let Some(e) = self.open(frame_id) {
@@ -281,6 +295,15 @@ impl FrameLedger {
         target.upstream().into_iter().find(|&s| !e.has_output(s) && !self.can(e, s))
     }
 
+    /// The `detail` of a frame that a stage cannot serve and that has no note of its own.
+    fn down_detail(&self, stage: StageId) -> String {
+        if self.down.contains(&stage) {
+            format!("{stage}: down (past its restart bound)")
+        } else {
+            format!("{stage}: lost this frame")
+        }
+    }
+
     fn fast_text(e: &Entry) -> Option<&str> {
         e.fast.as_ref().and_then(|a| a.text.as_deref().ok())
     }
@@ -310,7 +333,8 @@ impl FrameLedger {
                     return None;
                 }
                 let o = gate.fallback(Degraded::StageDown(stage), None, Self::fast_text(e));
-                return Some((DecodePath::Slow, o, None));
+                let why = e.note.clone().unwrap_or_else(|| self.down_detail(stage));
+                return Some((DecodePath::Slow, o, Some(why)));
             }
             if now_ns >= e.deadline_ns {
                 return Some((
@@ -342,7 +366,12 @@ impl FrameLedger {
             if route == DecodePath::Slow && self.fast_may_come(e, now_ns) {
                 return None;
             }
-            return Some((route, gate.fallback(Degraded::StageDown(blocked), None, fast_fallback), None));
+            let why = e.note.clone().unwrap_or_else(|| self.down_detail(blocked));
+            return Some((
+                route,
+                gate.fallback(Degraded::StageDown(blocked), None, fast_fallback),
+                Some(why),
+            ));
         }
         if now_ns >= e.deadline_ns {
             return Some((route, gate.fallback(Degraded::Deadline, None, fast_fallback), None));
@@ -449,6 +478,25 @@ mod tests {
         let d = &l.drain_ready()[0];
         assert_eq!(d.degraded, Some(Degraded::Deadline));
         assert_eq!((d.route, d.action_source), (DecodePath::Slow, ActionSource::FastAnswer));
+    }
+
+    #[test]
+    fn a_message_counts_by_when_it_was_sent_not_when_it_is_read() {
+        let mut l = ledger(false);
+        l.admit(0, "a", 0);
+        l.admit(1, "b", 0);
+        // Both read at 5_000, long past the 1_000 deadline: frame 0's were sent in time.
+        for (fid, sent_ns) in [(0, 900), (1, 1_100)] {
+            if !l.sent_late(fid, sent_ns) {
+                l.p_complex(fid, 0.1);
+                l.answer(fid, DecodePath::Fast, ok(FAST));
+            }
+        }
+        assert_eq!(l.poll(5_000), vec![0, 1]);
+        let d = l.drain_ready();
+        assert_eq!((d[0].degraded, d[0].action_source), (None, ActionSource::Model));
+        assert_eq!(d[1].degraded, Some(Degraded::Deadline));
+        assert_eq!(l.counts().late_messages, 1);
     }
 
     #[test]

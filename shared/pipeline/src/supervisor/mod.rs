@@ -447,15 +447,20 @@ impl Supervisor<'_, '_> {
         Ok(())
     }
 
+    /// Reads every queued message into the ledger. Deadlines are applied after (`decide`): a
+    /// message counts by when it was sent, so what was sent in time is used however late it
+    /// is read, and what was sent after its frame's deadline is late.
     fn drain(&mut self, ledger: &mut FrameLedger, ports: &mut Ports) {
-        // Deadlines first: an answer arriving after its frame's deadline is late.
-        Self::decide(ledger, ports);
         let _ = ports.p_complex.drain_events();
         while let Some(m) = ports.p_complex.next_valid() {
+            if ledger.sent_late(m.frame_id, m.end_ns) {
+                continue;
+            }
             self.replay.profiler.record_hop(
                 &Topic::PComplex.hop_to(StageId::Supervisor),
                 monotonic_ns().saturating_sub(m.end_ns),
             );
+            ledger.span(m.frame_id, StageId::Arbiter, m.start_ns, m.end_ns);
             if let Some(route) = ledger.p_complex(m.frame_id, m.p_complex as f64) {
                 if let Err(e) = ports.routes.send(ControlMessage::route_to(route, m.frame_id)) {
                     tracing::warn!(error = %e, "route send failed");
@@ -465,8 +470,14 @@ impl Supervisor<'_, '_> {
         for (sub, path) in [(&ports.fast, DecodePath::Fast), (&ports.slow, DecodePath::Slow)] {
             let _ = sub.drain_events();
             while let Some(a) = sub.next_valid() {
+                if ledger.sent_late(a.frame_id, a.end_ns) {
+                    continue;
+                }
                 let hop = answer_topic(a.route().unwrap_or(path)).hop_to(StageId::Supervisor);
                 self.replay.profiler.record_hop(&hop, monotonic_ns().saturating_sub(a.end_ns));
+                // The answer carries the decoder's span: `stages_ms` has it even when the
+                // decoder's report is read after the decision is written.
+                ledger.span(a.frame_id, StageId::decoder(path), a.start_ns, a.end_ns);
                 let text = match a.status() {
                     Some(ReportStatus::Ok) => Ok(a.text.as_str().unwrap_or_default().to_string()),
                     Some(ReportStatus::Failed) => Err(a.text.as_str().unwrap_or_default().to_string()),

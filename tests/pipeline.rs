@@ -633,3 +633,180 @@ fn a_stopped_supervisor_still_uses_the_answers_sent_before_the_deadline() {
         assert_ne!(d["degraded"], "deadline", "an answer sent in time was judged by its read time: {d}");
     }
 }
+
+/// The pid of the stage process `stage` (e.g. `encoder`) that the `dualpath run` with pid
+/// `parent` started, if it runs.
+fn stage_pid(parent: u32, stage: &str) -> Option<u32> {
+    let want = format!("dualpath-{stage}");
+    std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
+        let pid: u32 = e.file_name().to_str()?.parse().ok()?;
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+        let ppid: u32 = stat.rsplit_once(") ")?.1.split_whitespace().nth(1)?.parse().ok()?;
+        let cmdline = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+        let argv0 = cmdline.split(|&b| b == 0).next()?;
+        (ppid == parent && argv0.ends_with(want.as_bytes())).then_some(pid)
+    })
+}
+
+/// A few pseudo-random milliseconds below `max` (the moment of an outside kill), printed so a
+/// failure can be replayed.
+fn random_ms(max: u64) -> u64 {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_nanos() as u64;
+    let ms = t.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407) % max;
+    eprintln!("random moment: {ms} ms");
+    ms
+}
+
+/// Waits for the first decision of a run writing to `out`.
+fn wait_first_decision(out: &Path) {
+    let started = std::time::Instant::now();
+    while std::fs::read_to_string(out.join("decisions.jsonl")).map(|t| t.lines().count()).unwrap_or(0) < 1 {
+        assert!(started.elapsed().as_secs() < 120, "no decision after 120 s");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+}
+
+/// Every stage under every fault it can have: a crash, a hang, work slow past the deadline, a
+/// corrupt message, NaN feature maps (encoder), garbage text (decoders) and a SIGKILL from
+/// outside at a random moment. In every cell: one decision per frame, in input order, each
+/// keeping `check_decision`; the faulted frame degraded for the right reason and no other
+/// frame losing a stage; a killed stage restarted once, serving again within 300 ms of the
+/// loss being seen; nothing left of the instance (`run`).
+#[test]
+fn fault_matrix_every_stage_under_every_fault() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    const FRAMES: usize = 5;
+    const RECOVERY_BOUND_MS: f64 = 300.0;
+    let stages = ["preprocess", "encoder", "arbiter", "fast-decoder", "slow-decoder"];
+    let kinds = ["crash", "hang", "slow", "corrupt", "nan", "garbage", "sigkill"];
+    let mut cells = 0;
+    for stage in stages {
+        let decoder = stage.ends_with("decoder");
+        // Route every frame to the faulted decoder, so its answer is the one needed.
+        let tau = match stage {
+            "fast-decoder" => 1.0,
+            "slow-decoder" => 0.0,
+            _ => 0.7,
+        };
+        for kind in kinds {
+            if (kind == "nan" && stage != "encoder") || (kind == "garbage" && !decoder) {
+                continue;
+            }
+            cells += 1;
+            eprintln!("cell {stage} x {kind}");
+            let tmp = tempfile::tempdir().unwrap();
+            let cfg = write_config(tmp.path(), &format!("tau = {tau}\ndeadline_ms = 1500"));
+            let sc = scenes(tmp.path(), FRAMES, &[]);
+            let (decisions, summary) = if kind == "sigkill" {
+                let out = tmp.path().join("o");
+                let mut child =
+                    dualpath_run(&cfg, &sc, &out).stderr(std::process::Stdio::null()).spawn().unwrap();
+                wait_first_decision(&out);
+                std::thread::sleep(std::time::Duration::from_millis(random_ms(150)));
+                let pid = stage_pid(child.id(), stage).unwrap_or_else(|| panic!("no {stage} process"));
+                // SAFETY: kill(2) on a process this test's run started.
+                unsafe { libc::kill(pid as libc::pid_t, libc::SIGKILL) };
+                assert!(child.wait().unwrap().success(), "{stage} x sigkill: the run failed");
+                let r = Run {
+                    decisions: std::fs::read_to_string(out.join("decisions.jsonl"))
+                        .unwrap()
+                        .lines()
+                        .map(|l| serde_json::from_str(l).unwrap())
+                        .collect(),
+                    summary: serde_json::from_str(
+                        &std::fs::read_to_string(out.join("summary.json")).unwrap(),
+                    )
+                    .unwrap(),
+                    out,
+                };
+                assert_no_leftovers(&r);
+                (r.decisions, r.summary)
+            } else {
+                let fault = match kind {
+                    "slow" => format!("{stage}:slow@2:2000"),
+                    _ => format!("{stage}:{kind}@2"),
+                };
+                let r = run(tmp.path(), &cfg, &sc, &["--fault", &fault]);
+                (r.decisions, r.summary)
+            };
+            let cell = format!("{stage} x {kind}");
+            let got: Vec<&str> = decisions.iter().map(|d| d["id"].as_str().unwrap()).collect();
+            assert_eq!(got, shipped_ids(FRAMES), "{cell}: one decision per frame, in order");
+            for d in &decisions {
+                check_decision(d, tau);
+            }
+            let reason = |i: usize| decisions[i]["degraded"].as_str().unwrap_or("none").to_string();
+            let down = format!("stage_down:{stage}");
+            let expected = match kind {
+                "crash" | "hang" => Some(down.clone()),
+                "slow" | "corrupt" => Some("deadline".to_string()),
+                // The stages that read the maps refuse them; the Arbiter is the first.
+                "nan" => Some("stage_down:arbiter".to_string()),
+                "garbage" => Some("format".to_string()),
+                _ => None,
+            };
+            match &expected {
+                Some(want) => assert_eq!(&reason(2), want, "{cell}: {}", decisions[2]),
+                // Killed at a random moment: at most the frame in hand is lost.
+                None => {
+                    assert!((0..FRAMES).filter(|&i| reason(i) == down).count() <= 1, "{cell}: {decisions:?}")
+                }
+            }
+            for i in (0..FRAMES).filter(|&i| i != 2 || expected.is_none()) {
+                let r = reason(i);
+                assert!(!r.starts_with("stage_down") || r == down, "{cell}: frame {i}: {}", decisions[i]);
+            }
+            let restarts = summary["restarts"][stage].as_u64().unwrap();
+            let lost = matches!(kind, "crash" | "hang" | "sigkill");
+            assert_eq!(restarts, u64::from(lost), "{cell}: {summary}");
+            if lost {
+                let recoveries = summary["recovery_ms"][stage].as_array().unwrap();
+                assert_eq!(recoveries.len(), 1, "{cell}: {summary}");
+                let ms = recoveries[0].as_f64().unwrap();
+                eprintln!("{cell}: serving again {ms:.0} ms after the loss was seen");
+                assert!(ms <= RECOVERY_BOUND_MS, "{cell}: recovery took {ms:.0} ms");
+            }
+        }
+    }
+    assert_eq!(cells, 28);
+}
+
+/// The supervisor itself killed (SIGKILL) at random moments, from its start to mid-run: its
+/// stages die with it (`PR_SET_PDEATHSIG`), no process of the run is left, and a new run in
+/// the same place works.
+#[test]
+fn a_supervisor_killed_at_random_leaves_no_process_and_a_new_run_works() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write_config(tmp.path(), "tau = 0.70");
+    let sc = scenes(tmp.path(), 40, &[]);
+    // Where `run` below writes, so the new run starts over the killed runs' outputs.
+    let out = tmp.path().join("out");
+    for max_ms in [50, 400, 1500] {
+        let mut child = dualpath_run(&cfg, &sc, &out).stderr(std::process::Stdio::null()).spawn().unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(random_ms(max_ms)));
+        let stages: Vec<u32> = ["preprocess", "encoder", "arbiter", "fast-decoder", "slow-decoder"]
+            .iter()
+            .filter_map(|s| stage_pid(child.id(), s))
+            .collect();
+        child.kill().unwrap();
+        child.wait().unwrap();
+        let started = std::time::Instant::now();
+        // A stage that was still starting up may take a moment to see its parent gone.
+        while stages.iter().any(|p| std::path::Path::new(&format!("/proc/{p}")).exists()) {
+            // A zombie is reaped by init; only a live process is an orphan.
+            let alive = stages.iter().any(|p| {
+                std::fs::read_to_string(format!("/proc/{p}/stat"))
+                    .map(|s| !s.rsplit_once(") ").is_some_and(|(_, r)| r.starts_with('Z')))
+                    .unwrap_or(false)
+            });
+            if !alive {
+                break;
+            }
+            assert!(started.elapsed().as_secs() < 5, "stages {stages:?} outlived their supervisor by 5 s");
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+    }
+    let r = run(tmp.path(), &cfg, &sc, &[]);
+    assert_eq!(ids(&r), shipped_ids(40), "a new run after the kills");
+}

@@ -29,12 +29,21 @@ pub enum FaultKind {
     Corrupt,
     /// A decoder emits junk text instead of its answer.
     Garbage,
+    /// The encoder's feature maps come out non-finite (NaN), as a numerically broken model's
+    /// would; the stages that read them refuse them.
+    Nan,
 }
 
 impl FaultKind {
     /// Every kind.
-    pub const ALL: [FaultKind; 5] =
-        [FaultKind::Crash, FaultKind::Hang, FaultKind::Slow, FaultKind::Corrupt, FaultKind::Garbage];
+    pub const ALL: [FaultKind; 6] = [
+        FaultKind::Crash,
+        FaultKind::Hang,
+        FaultKind::Slow,
+        FaultKind::Corrupt,
+        FaultKind::Garbage,
+        FaultKind::Nan,
+    ];
 
     /// The config / flag spelling.
     pub fn name(self) -> &'static str {
@@ -44,6 +53,7 @@ impl FaultKind {
             FaultKind::Slow => "slow",
             FaultKind::Corrupt => "corrupt",
             FaultKind::Garbage => "garbage",
+            FaultKind::Nan => "nan",
         }
     }
 }
@@ -84,6 +94,9 @@ impl FaultSpec {
         if self.kind == FaultKind::Garbage && !decoder {
             return Err(format!("`garbage` is a decoder fault; {} cannot inject it", self.stage));
         }
+        if self.kind == FaultKind::Nan && self.stage != StageId::Encoder {
+            return Err(format!("`nan` is an encoder fault; {} cannot inject it", self.stage));
+        }
         match (self.kind, self.ms) {
             (FaultKind::Slow, None) => Err("`slow` needs `ms` (milliseconds to add)".into()),
             (FaultKind::Slow, Some(_)) => Ok(()),
@@ -103,7 +116,7 @@ impl FromStr for FaultSpec {
         let (kind, at) = rest.split_once('@').ok_or_else(usage)?;
         let stage = parse_worker(stage)?;
         let kind = FaultKind::ALL.into_iter().find(|k| k.name() == kind).ok_or_else(|| {
-            format!("unknown fault kind `{kind}` (expected crash, hang, slow, corrupt or garbage)")
+            format!("unknown fault kind `{kind}` (expected crash, hang, slow, corrupt, garbage or nan)")
         })?;
         let (frame, ms) = match at.split_once(':') {
             Some((f, ms)) => (f, Some(ms.parse::<u64>().map_err(|_| usage())?)),
@@ -149,8 +162,8 @@ impl FaultPlan {
 }
 
 /// Runs `stage` on `input` under the frame's fault: `garbage` puts the stage's junk output in
-/// place of the work; the other kinds act around it (crash, hang and slow before it, in the
-/// runner; corrupt on the publisher).
+/// place of the work, `nan` poisons the work's output; the other kinds act around it (crash,
+/// hang and slow before it, in the runner; corrupt on the publisher).
 pub fn work_under<S: Stage>(
     stage: &mut S,
     fault: Option<&FaultSpec>,
@@ -163,7 +176,14 @@ pub fn work_under<S: Stage>(
             return Ok(junk);
         }
     }
-    stage.work(input, cancelled)
+    let out = stage.work(input, cancelled)?;
+    if fault.is_some_and(|f| f.kind == FaultKind::Nan) {
+        if let Some(poisoned) = stage.poisoned(&out)? {
+            tracing::warn!("fault injection: non-finite output");
+            return Ok(poisoned);
+        }
+    }
+    Ok(out)
 }
 
 /// Junk text a `garbage` decoder emits: not an S-CoT, not an action line.
@@ -180,6 +200,8 @@ mod tests {
         assert_eq!(f.to_string(), "slow-decoder:slow@2:800");
         assert!("encoder:crash@3".parse::<FaultSpec>().is_ok());
         assert!("encoder:garbage@3".parse::<FaultSpec>().unwrap_err().contains("decoder fault"));
+        assert!("encoder:nan@3".parse::<FaultSpec>().is_ok());
+        assert!("arbiter:nan@3".parse::<FaultSpec>().unwrap_err().contains("encoder fault"));
         assert!("encoder:slow@3".parse::<FaultSpec>().unwrap_err().contains("needs `ms`"));
         assert!("supervisor:crash@3".parse::<FaultSpec>().unwrap_err().contains("unknown stage"));
         assert!("encoder:melt@3".parse::<FaultSpec>().unwrap_err().contains("unknown fault kind"));

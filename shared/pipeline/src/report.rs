@@ -54,6 +54,10 @@ pub struct RunSummary {
     pub counts: DecisionCounts,
     /// Restarts per stage.
     pub restarts: BTreeMap<String, u32>,
+    /// Per stage, each restart's recovery time: from the supervisor seeing the loss (exit or
+    /// missed heartbeats) to the new process's `Ready`, milliseconds (restart backoff
+    /// included).
+    pub recovery_ms: BTreeMap<String, Vec<f64>>,
     /// Stages down past their restart bound at the end.
     pub stages_down: Vec<String>,
     /// Faults injected.

@@ -170,6 +170,7 @@ impl<'s> Replay<'s> {
             eval: None,
             counts: self.counts,
             restarts: Default::default(),
+            recovery_ms: Default::default(),
             stages_down: Vec::new(),
             faults: self.faults.iter().map(|f| f.to_string()).collect(),
             late_messages,

@@ -166,7 +166,7 @@ impl Runtime {
                     std::thread::sleep((until - Instant::now()).min(self.interval));
                 }
             }
-            FaultKind::Corrupt | FaultKind::Garbage => {}
+            FaultKind::Corrupt | FaultKind::Garbage | FaultKind::Nan => {}
         }
         Some(f)
     }

@@ -37,13 +37,8 @@ impl Stage for ArbiterStage {
     /// P_complex of one frame's maps (embeddings, then the DeepStack levels). Non-finite maps
     /// or a non-finite score are errors: a NaN must never be routed.
     fn work(&mut self, f: Features, _: Cancelled) -> Result<f32, PipelineError> {
+        f.check_finite()?;
         let maps: Vec<Tensor> = f.vision.feature_maps().into_iter().cloned().collect();
-        for (i, m) in maps.iter().enumerate() {
-            let s = m.sum_all()?.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()?;
-            if !s.is_finite() {
-                return Err(PipelineError::Stage(format!("feature map {i} has non-finite values")));
-            }
-        }
         let frame =
             FeatureMaps::new(maps).map_err(|e| PipelineError::Model(format!("Arbiter input: {e}")))?;
         let p = self.net.score(&frame).map_err(|e| PipelineError::Model(format!("Arbiter: {e}")))?;

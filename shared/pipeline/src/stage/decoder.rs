@@ -77,6 +77,7 @@ impl Stage for Decoder {
     /// Decodes the answer for the frame over its feature maps; `cancelled` is polled between
     /// tokens.
     fn work(&mut self, i: DecodeInput, cancelled: Cancelled) -> Result<DecodeResult, PipelineError> {
+        i.features.check_finite()?;
         let (frame, grid) = (&i.frame, i.features.grid);
         let image_tokens = grid.iter().product::<usize>() / self.image_tokens_per_merge;
         let prompt = self.template.render(&frame.ego, frame.command.name(), image_tokens);

@@ -51,4 +51,11 @@ impl Stage for Encoder {
         }
         Ok(Features { vision, grid: px.grid })
     }
+
+    /// The maps with the embeddings turned to NaN.
+    fn poisoned(&self, out: &Features) -> Result<Option<Features>, PipelineError> {
+        let mut vision = out.vision.clone();
+        vision.embeds = vision.embeds.affine(f64::NAN, 0.0)?;
+        Ok(Some(Features { vision, grid: out.grid }))
+    }
 }

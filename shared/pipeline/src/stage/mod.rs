@@ -39,6 +39,12 @@ pub trait Stage {
     fn garbage(&self) -> Option<Self::Output> {
         None
     }
+
+    /// What a `nan` fault makes of the output: the same with non-finite values (the encoder
+    /// only).
+    fn poisoned(&self, _output: &Self::Output) -> Result<Option<Self::Output>, PipelineError> {
+        Ok(None)
+    }
 }
 
 /// Pixel patches `[N, patch_dim]` of one image and its grid `(t, h, w)`.
@@ -57,6 +63,19 @@ pub struct Features {
     pub vision: VisionOutput,
     /// The grid in patches.
     pub grid: [usize; 3],
+}
+
+impl Features {
+    /// Refuses maps with a non-finite value: a NaN must never be routed or decoded.
+    pub fn check_finite(&self) -> Result<(), PipelineError> {
+        for (i, m) in self.vision.feature_maps().into_iter().enumerate() {
+            let s = m.sum_all()?.to_dtype(candle_core::DType::F32)?.to_scalar::<f32>()?;
+            if !s.is_finite() {
+                return Err(PipelineError::Stage(format!("feature map {i} has non-finite values")));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// What a decoder reads: the frame (ego state and command, for the prompt) and its maps.

@@ -79,6 +79,10 @@ struct Supervisor<'a, 's> {
     /// The run's key: every message of the instance is signed with it, and each stage gets it
     /// on an inherited pipe.
     key: RunKey,
+    /// When each stage now being restarted was found dead or hung.
+    lost_at: BTreeMap<StageId, Instant>,
+    /// Per stage, each restart's time from the loss seen to the new process's `Ready`, ms.
+    recoveries: BTreeMap<StageId, Vec<f64>>,
 }
 
 /// The topic a decoder answers on.
@@ -161,6 +165,8 @@ pub fn run(
         replay,
         copied: BTreeMap::new(),
         key,
+        lost_at: BTreeMap::new(),
+        recoveries: BTreeMap::new(),
     };
     let (result, rejected) = {
         let bus = Bus::open(&instance, StageId::Supervisor, options.clone())?;
@@ -177,9 +183,10 @@ pub fn run(
         tracing::warn!(error = %e, "could not purge the instance's files");
     }
     let served = result?;
-    let Supervisor { table, copied, replay, .. } = sup;
+    let Supervisor { table, copied, replay, recoveries, .. } = sup;
     Ok(RunSummary {
         instance: Some(instance.to_string()),
+        recovery_ms: recoveries.into_iter().map(|(s, v)| (s.name().to_string(), v)).collect(),
         restarts: table.rows().iter().map(|r| (r.stage.name().to_string(), r.total_restarts)).collect(),
         stages_down: table.down().iter().map(|s| s.name().to_string()).collect(),
         transport: Some(TransportSummary {
@@ -309,7 +316,14 @@ impl Supervisor<'_, '_> {
     fn on_beat(&mut self, stage: Option<StageId>, state: Option<StageState>) {
         let (Some(stage), Some(state)) = (stage, state) else { return };
         if self.table.beat(stage, state) {
-            tracing::info!(stage = %stage, "stage ready");
+            match self.lost_at.remove(&stage) {
+                Some(lost) => {
+                    let recovery_ms = lost.elapsed().as_secs_f64() * 1e3;
+                    tracing::info!(stage = %stage, recovery_ms, "stage ready again");
+                    self.recoveries.entry(stage).or_default().push(recovery_ms);
+                }
+                None => tracing::info!(stage = %stage, "stage ready"),
+            }
         }
     }
 
@@ -317,6 +331,7 @@ impl Supervisor<'_, '_> {
     /// scheduled (or it stays down past the bound).
     fn on_death(&mut self, stage: StageId, why: &str, ledger: &mut FrameLedger, ports: &mut Ports) {
         ledger.stage_lost(stage, why);
+        self.lost_at.entry(stage).or_insert_with(Instant::now);
         let pid = self.children.remove(&stage).map(|c| c.id()).unwrap_or(0);
         self.replay.profiler.instant(
             &format!("{why} {stage}"),

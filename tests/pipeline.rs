@@ -810,3 +810,29 @@ fn a_supervisor_killed_at_random_leaves_no_process_and_a_new_run_works() {
     let r = run(tmp.path(), &cfg, &sc, &[]);
     assert_eq!(ids(&r), shipped_ids(40), "a new run after the kills");
 }
+
+/// The soak's CI size: 500 frames with random faults (1 %) through `scripts/soak.py --check`,
+/// which fails on a lost or doubled decision, restarts other than the crashes and hangs that
+/// fired, or a frame whose needed stage failed decided as if it had not. The 10,000-frame soak
+/// is the same script, run by hand (docs/SECURITY.md).
+#[test]
+fn soak_500_frames_with_random_faults() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let done = Command::new("python3")
+        .arg(repo().join("scripts/soak.py"))
+        .args(["--frames", "500", "--fault-rate", "0.01", "--seed", "1", "--check", "--out"])
+        .arg(tmp.path())
+        .arg("--bin-dir")
+        .arg(bin_dir())
+        .env("DUALPATH_SOAK_MODELS", models())
+        .output()
+        .unwrap();
+    assert!(
+        done.status.success(),
+        "soak failed: {}\n{}\n{}",
+        done.status,
+        String::from_utf8_lossy(&done.stdout),
+        String::from_utf8_lossy(&done.stderr)
+    );
+}

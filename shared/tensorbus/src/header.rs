@@ -153,6 +153,18 @@ impl MacFields for TensorHeader {
 }
 
 impl TensorHeader {
+    /// The header laid out at the start of `bytes` (any bit pattern is a header; validity is
+    /// [`validate`]'s to judge), or `None` when `bytes` is shorter than [`HEADER_SIZE`]. For
+    /// readers of raw bytes: fuzzing, a C producer's buffer.
+    pub fn from_bytes(bytes: &[u8]) -> Option<TensorHeader> {
+        if bytes.len() < core::mem::size_of::<TensorHeader>() {
+            return None;
+        }
+        // SAFETY: the length was checked; the read is unaligned; every field is an integer or
+        // an array of integers, for which every bit pattern is a value.
+        Some(unsafe { core::ptr::read_unaligned(bytes.as_ptr().cast::<TensorHeader>()) })
+    }
+
     /// Sets `mac` to the MAC of the other fields under `key`.
     pub fn sign(&mut self, key: &RunKey) {
         self.mac = key.sign(self);

@@ -133,6 +133,29 @@ pub use tensor::{
 };
 pub use topic::{PayloadKind, Qos, StageId, Topic, Wiring, WIRING};
 
+/// Judges arbitrary bytes as every kind of message a reader checks: as a tensor message (the
+/// header, then the payload) and as each fixed message, under the checks a reader runs
+/// (format, then the MAC under a fixed key). Returns how many kinds accepted them. For the
+/// fuzz target and its corpus replay: whatever the bytes, no panic and no read out of bounds.
+pub fn check_raw_message(bytes: &[u8]) -> usize {
+    let key = RunKey::from_bytes([7; KEY_LEN]);
+    let mut accepted = 0;
+    if let Some(h) = TensorHeader::from_bytes(bytes) {
+        let payload = &bytes[core::mem::size_of::<TensorHeader>()..];
+        accepted += usize::from(validate(&h, payload).and_then(|()| h.verify(&key)).is_ok());
+    }
+    fn fixed<T: FixedMessage>(bytes: &[u8], key: &RunKey) -> usize {
+        T::from_bytes(bytes).map_or(0, |m| usize::from(m.validate().and_then(|()| m.verify(key)).is_ok()))
+    }
+    accepted += fixed::<FrameTask>(bytes, &key);
+    accepted += fixed::<PComplex>(bytes, &key);
+    accepted += fixed::<DecoderAnswer>(bytes, &key);
+    accepted += fixed::<StageReport>(bytes, &key);
+    accepted += fixed::<Heartbeat>(bytes, &key);
+    accepted += fixed::<ControlMessage>(bytes, &key);
+    accepted
+}
+
 /// The event listener of a topic, as subscribers hand it out (to wait on with [`wait_any`]).
 pub type Listener = iceoryx2::port::listener::Listener<iceoryx2::prelude::ipc::Service>;
 

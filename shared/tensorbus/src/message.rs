@@ -18,8 +18,14 @@ use crate::topic::{PayloadKind, StageId, Topic};
 /// Format revision of the fixed messages.
 pub const MESSAGE_VERSION: u32 = 2;
 
-/// A fixed-size message type that can travel on a topic.
-pub trait FixedMessage: Copy + Debug + Default + ZeroCopySend + 'static {
+/// Implemented by `fixed_message!` alone, so no type outside this crate is a
+/// [`FixedMessage`] (whose `from_bytes` relies on the macro's field types).
+mod sealed {
+    pub trait Sealed {}
+}
+
+/// A fixed-size message type that can travel on a topic (the types of this crate; sealed).
+pub trait FixedMessage: Copy + Debug + Default + ZeroCopySend + sealed::Sealed + 'static {
     /// The magic number of this message kind (first field).
     const MAGIC: u32;
     /// The message's magic field.
@@ -35,6 +41,18 @@ pub trait FixedMessage: Copy + Debug + Default + ZeroCopySend + 'static {
     fn sign(&mut self, key: &RunKey);
     /// Checks the message's MAC under `key`.
     fn verify(&self, key: &RunKey) -> Result<(), RejectedMessage>;
+
+    /// The message laid out at the start of `bytes`, or `None` when they are too short. Every
+    /// bit pattern is a message of a `fixed_message!` type (its fields are integers, `f32`,
+    /// byte arrays and [`BoundedText`]); [`FixedMessage::validate`] judges it.
+    fn from_bytes(bytes: &[u8]) -> Option<Self> {
+        if bytes.len() < core::mem::size_of::<Self>() {
+            return None;
+        }
+        // SAFETY: the length was checked and the read is unaligned; the trait is implemented
+        // only by `fixed_message!`, whose field types have no invalid bit patterns.
+        Some(unsafe { core::ptr::read_unaligned(bytes.as_ptr().cast::<Self>()) })
+    }
 
     /// All checks but frame order.
     fn validate(&self) -> Result<(), RejectedMessage> {
@@ -181,6 +199,8 @@ macro_rules! fixed_message {
                 }
             )? )*
         }
+
+        impl sealed::Sealed for $name {}
 
         impl FixedMessage for $name {
             const MAGIC: u32 = u32::from_le_bytes(*$magic);

@@ -22,6 +22,11 @@
 //! after the ack, so hops never queue. The parent process is the consumer; the producer is
 //! this binary re-executed with `DP_HOP_CHILD` set.
 //!
+//! The keyed row is the event-driven hop of a run with a run key (every header signed by the
+//! producer and verified by the consumer, as in `dualpath run`): its p50 against the unkeyed
+//! row's is the MAC's cost per hop. (Both processes of the bench use a fixed key compiled
+//! in; a run draws a fresh one and hands it over a pipe.)
+//!
 //! Without `--bench` (as `cargo test --all-targets` runs it) it does a quick smoke run:
 //! 4 KiB and 4 MiB, 5 messages each.
 
@@ -31,8 +36,8 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use dualpath_tensorbus::{
-    monotonic_ns, Bus, BusOptions, DType, InstanceId, MessagePublisher, MessageSubscriber, PComplex, StageId,
-    TensorPublisher, TensorSpec, TensorSubscriber, Topic,
+    monotonic_ns, Bus, BusOptions, DType, InstanceId, MessagePublisher, MessageSubscriber, PComplex, RunKey,
+    StageId, TensorPublisher, TensorSpec, TensorSubscriber, Topic,
 };
 
 const CHILD_ENV: &str = "DP_HOP_CHILD";
@@ -65,6 +70,7 @@ fn spec(size: usize) -> [TensorSpec; 1] {
 enum Mode {
     IoxEvent,
     IoxPoll,
+    IoxEventKeyed,
     Socket,
 }
 
@@ -73,6 +79,7 @@ impl Mode {
         match self {
             Mode::IoxEvent => "iceoryx2, event-driven wait",
             Mode::IoxPoll => "iceoryx2, busy polling",
+            Mode::IoxEventKeyed => "iceoryx2, event-driven, MAC signed and verified",
             Mode::Socket => "Unix domain socket (stream)",
         }
     }
@@ -113,7 +120,7 @@ fn main() {
     let mut summary = Vec::new();
     for &size in &sizes {
         let mut row = Vec::new();
-        for mode in [Mode::IoxEvent, Mode::IoxPoll, Mode::Socket] {
+        for mode in [Mode::IoxEvent, Mode::IoxPoll, Mode::IoxEventKeyed, Mode::Socket] {
             let total = WARMUP + iterations(size, quick);
             let hops = match mode {
                 Mode::Socket => run_socket(size, total),
@@ -135,10 +142,16 @@ fn main() {
         summary.push((size, row));
     }
     println!();
-    println!("| payload | socket p50 / iceoryx2 event p50 | socket p50 / iceoryx2 poll p50 |");
-    println!("|---|---|---|");
+    println!("| payload | socket p50 / iceoryx2 event p50 | socket p50 / iceoryx2 poll p50 | keyed p50 / event p50 |");
+    println!("|---|---|---|---|");
     for (size, row) in &summary {
-        println!("| {} | {:.1}x | {:.1}x |", human(*size), row[2].p50 / row[0].p50, row[2].p50 / row[1].p50);
+        println!(
+            "| {} | {:.1}x | {:.1}x | {:.2}x |",
+            human(*size),
+            row[3].p50 / row[0].p50,
+            row[3].p50 / row[1].p50,
+            row[2].p50 / row[0].p50
+        );
     }
     let polls: Vec<f64> = summary.iter().map(|(_, r)| r[1].p50).collect();
     if let (Some(lo), Some(hi)) =
@@ -167,17 +180,25 @@ fn spawn(role: &str, size: usize, total: usize, instance_or_path: &str) -> std::
         .expect("spawn the producer process")
 }
 
+/// The key of the keyed rows (the bench's own; a run draws a fresh one).
+const BENCH_KEY: [u8; 32] = [0x5a; 32];
+
+fn options(keyed: bool) -> BusOptions {
+    BusOptions { key: keyed.then(|| RunKey::from_bytes(BENCH_KEY)), ..BusOptions::default() }
+}
+
 fn run_iox(size: usize, total: usize, mode: Mode) -> Vec<u64> {
     let id = InstanceId::unique("hop");
     let mut hops = Vec::with_capacity(total);
+    let keyed = mode == Mode::IoxEventKeyed;
     {
-        let bus = Bus::open(&id, StageId::Arbiter, BusOptions::default()).expect("bus");
+        let bus = Bus::open(&id, StageId::Arbiter, options(keyed)).expect("bus");
         let features = TensorSubscriber::new(&bus, Topic::Features).expect("subscriber");
         let acks = MessagePublisher::<PComplex>::new(&bus, Topic::PComplex).expect("ack publisher");
-        let mut child = spawn("iox", size, total, id.as_str());
+        let mut child = spawn(if keyed { "iox-keyed" } else { "iox" }, size, total, id.as_str());
         for i in 0..total {
             let sample = match mode {
-                Mode::IoxEvent => features
+                Mode::IoxEvent | Mode::IoxEventKeyed => features
                     .receive_timeout(ACK_TIMEOUT)
                     .expect("receive")
                     .expect("message within the timeout"),
@@ -236,9 +257,9 @@ fn child(role: &str) {
     let target = std::env::var("DP_HOP_TARGET").unwrap();
     let total: usize = std::env::var("DP_HOP_TOTAL").unwrap().parse().unwrap();
     match role {
-        "iox" => {
+        "iox" | "iox-keyed" => {
             let id = InstanceId::new(&target).unwrap();
-            let bus = Bus::open(&id, StageId::Encoder, BusOptions::default()).unwrap();
+            let bus = Bus::open(&id, StageId::Encoder, options(role == "iox-keyed")).unwrap();
             let publisher = TensorPublisher::new(&bus, Topic::Features, size).unwrap();
             let acks = MessageSubscriber::<PComplex>::new(&bus, Topic::PComplex).unwrap();
             let spec = spec(size);

@@ -352,6 +352,15 @@ fn a_missing_model_fails_the_run_with_a_message_naming_it() {
     assert!(err.contains("arbiter") && err.contains("no-such-arbiter"), "{err}");
 }
 
+/// Waits until a run writing to `out` has written `n` decisions.
+fn wait_decisions(out: &Path, n: usize) {
+    let started = std::time::Instant::now();
+    while std::fs::read_to_string(out.join("decisions.jsonl")).map(|t| t.lines().count()).unwrap_or(0) < n {
+        assert!(started.elapsed().as_secs() < 120, "fewer than {n} decisions after 120 s");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+}
+
 #[test]
 fn sigterm_mid_run_keeps_what_was_decided_and_cleans_up() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
@@ -361,11 +370,7 @@ fn sigterm_mid_run_keeps_what_was_decided_and_cleans_up() {
     let out = tmp.path().join("o");
     let mut child = dualpath_run(&cfg, &sc, &out).stderr(std::process::Stdio::null()).spawn().unwrap();
     let decisions = out.join("decisions.jsonl");
-    let started = std::time::Instant::now();
-    while std::fs::read_to_string(&decisions).map(|t| t.lines().count()).unwrap_or(0) < 3 {
-        assert!(started.elapsed().as_secs() < 120, "no decisions after 120 s");
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
+    wait_decisions(&out, 3);
     // SAFETY: kill(2) on our own child.
     unsafe {
         libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
@@ -545,21 +550,13 @@ fn a_forging_process_of_the_same_user_cannot_answer_for_a_decoder() {
     // its stage has started keeps that stage from starting: denial of service, which a
     // process of the same user can always do, by signals too; docs/SECURITY.md).
     let decisions = out.join("decisions.jsonl");
-    while std::fs::read_to_string(&decisions).map(|t| t.lines().count()).unwrap_or(0) < 1 {
-        assert!(started.elapsed().as_secs() < 120, "no decision after 120 s");
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
+    wait_decisions(&out, 1);
     let instance = instance_of(child.id()).expect("the run's instance files");
     // What the forger of the threat model does: join the instance (its id is on every stage's
     // command line), read the frames and answer them on the slow decoder's topic. It has no
     // key, and the topic's one publisher place is taken.
     let forged = "FORGED";
-    let bus = Bus::open(
-        &instance,
-        StageId::SlowDecoder,
-        BusOptions { node_name: Some("forger".into()), ..BusOptions::default() },
-    )
-    .unwrap();
+    let bus = Bus::open(&instance, StageId::SlowDecoder, BusOptions::named("forger")).unwrap();
     let frames = MessageSubscriber::<FrameTask>::new(&bus, Topic::Frames).unwrap();
     let mut refused = 0;
     let mut sent = 0;
@@ -612,11 +609,7 @@ fn a_stopped_supervisor_still_uses_the_answers_sent_before_the_deadline() {
     let out = tmp.path().join("o");
     let mut child = dualpath_run(&cfg, &sc, &out).stderr(std::process::Stdio::null()).spawn().unwrap();
     let decisions = out.join("decisions.jsonl");
-    let started = std::time::Instant::now();
-    while std::fs::read_to_string(&decisions).map(|t| t.lines().count()).unwrap_or(0) < 1 {
-        assert!(started.elapsed().as_secs() < 120, "no decision after 120 s");
-        std::thread::sleep(std::time::Duration::from_millis(5));
-    }
+    wait_decisions(&out, 1);
     // The next frame is in flight: its stages answer while the supervisor cannot read.
     // SAFETY: kill(2) on our own child.
     unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGSTOP) };
@@ -657,15 +650,6 @@ fn random_ms(max: u64) -> u64 {
     ms
 }
 
-/// Waits for the first decision of a run writing to `out`.
-fn wait_first_decision(out: &Path) {
-    let started = std::time::Instant::now();
-    while std::fs::read_to_string(out.join("decisions.jsonl")).map(|t| t.lines().count()).unwrap_or(0) < 1 {
-        assert!(started.elapsed().as_secs() < 120, "no decision after 120 s");
-        std::thread::sleep(std::time::Duration::from_millis(5));
-    }
-}
-
 /// Every stage under every fault it can have: a crash, a hang, work slow past the deadline, a
 /// corrupt message, NaN feature maps (encoder), garbage text (decoders) and a SIGKILL from
 /// outside at a random moment. In every cell: one decision per frame, in input order, each
@@ -701,7 +685,7 @@ fn fault_matrix_every_stage_under_every_fault() {
                 let out = tmp.path().join("o");
                 let mut child =
                     dualpath_run(&cfg, &sc, &out).stderr(std::process::Stdio::null()).spawn().unwrap();
-                wait_first_decision(&out);
+                wait_decisions(&out, 1);
                 std::thread::sleep(std::time::Duration::from_millis(random_ms(150)));
                 let pid = stage_pid(child.id(), stage).unwrap_or_else(|| panic!("no {stage} process"));
                 // SAFETY: kill(2) on a process this test's run started.

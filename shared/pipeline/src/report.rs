@@ -44,9 +44,6 @@ pub struct RunSummary {
     pub frames: usize,
     /// Decisions written.
     pub decisions: usize,
-    /// The signal (`SIGTERM`, `SIGINT`) that ended the run before every frame was decided;
-    /// `null` for a run that finished. An interrupted run has no `eval`.
-    pub interrupted_by: Option<String>,
     /// Scenes lines reported and skipped: `{line, error}`.
     pub skipped_lines: Vec<SkippedScene>,
     /// How the decisions came out (routing mix, degraded, sources, validation).
@@ -75,6 +72,9 @@ pub struct RunSummary {
     /// `dualpath eval`'s metrics of `decisions.jsonl` against `labels.jsonl`, when present
     /// (filled in by the command line).
     pub eval: Option<EvalReport>,
+    /// The signal (`SIGTERM`, `SIGINT`) that ended the run before every frame was decided;
+    /// `null` for a run that finished. An interrupted run has no `eval`.
+    pub interrupted_by: Option<String>,
 }
 
 /// How a run's decisions came out, counted as they are written.

@@ -138,6 +138,18 @@ pub(crate) trait MacFields {
     fn feed(&self, m: &mut MacInput<'_>);
 }
 
+/// Implements [`MacFields`] for a struct by feeding the named fields in the order given.
+macro_rules! mac_fields {
+    ($t:ty { $($field:ident),+ $(,)? }) => {
+        impl $crate::auth::MacFields for $t {
+            fn feed(&self, m: &mut $crate::auth::MacInput<'_>) {
+                $( $crate::auth::MacFields::feed(&self.$field, m); )+
+            }
+        }
+    };
+}
+pub(crate) use mac_fields;
+
 macro_rules! mac_le_bytes {
     ($($t:ty),*) => {$(
         impl MacFields for $t {

@@ -95,6 +95,13 @@ pub struct BusOptions {
     pub key: Option<crate::RunKey>,
 }
 
+impl BusOptions {
+    /// The default options with the iceoryx2 node name `name`.
+    pub fn named(name: &str) -> BusOptions {
+        BusOptions { node_name: Some(name.to_owned()), ..BusOptions::default() }
+    }
+}
+
 impl Default for BusOptions {
     fn default() -> Self {
         BusOptions {

@@ -26,7 +26,7 @@
 
 use iceoryx2::prelude::ZeroCopySend;
 
-use crate::auth::{MacFields, MacInput, RunKey, MAC_LEN};
+use crate::auth::{mac_fields, MacFields, MacInput, RunKey, MAC_LEN};
 pub use crate::dtype::{DType, Element};
 use crate::error::RejectedMessage;
 
@@ -121,36 +121,32 @@ pub struct TensorHeader {
     pub mac: [u8; MAC_LEN],
 }
 
-impl MacFields for TensorDesc {
-    fn feed(&self, m: &mut MacInput<'_>) {
-        self.name.feed(m);
-        self.dtype.feed(m);
-        self.rank.feed(m);
-        self.shape.feed(m);
-        self.offset.feed(m);
-        self.byte_len.feed(m);
-    }
-}
+mac_fields!(TensorDesc { name, dtype, rank, shape, offset, byte_len });
 
-impl MacFields for TensorHeader {
+impl<const N: usize> MacFields for [TensorDesc; N] {
     fn feed(&self, m: &mut MacInput<'_>) {
-        self.magic.feed(m);
-        self.version.feed(m);
-        self.header_size.feed(m);
-        self.frame_id.feed(m);
-        self.producer_id.feed(m);
-        self.sequence.feed(m);
-        self.stage.feed(m);
-        self.tensor_count.feed(m);
-        self.payload_len.feed(m);
-        self.start_ns.feed(m);
-        self.end_ns.feed(m);
-        self.reserved.feed(m);
-        for t in &self.tensors {
+        for t in self {
             t.feed(m);
         }
     }
 }
+
+// Every field but `mac` itself.
+mac_fields!(TensorHeader {
+    magic,
+    version,
+    header_size,
+    frame_id,
+    producer_id,
+    sequence,
+    stage,
+    tensor_count,
+    payload_len,
+    start_ns,
+    end_ns,
+    reserved,
+    tensors
+});
 
 impl TensorHeader {
     /// The header laid out at the start of `bytes` (any bit pattern is a header; validity is

@@ -93,12 +93,7 @@ fn a_second_publisher_on_a_topic_is_refused() {
     let id = common::instance("onepub");
     let bus = Bus::open(&id, StageId::SlowDecoder, BusOptions::default()).unwrap();
     let answers = MessagePublisher::<DecoderAnswer>::new(&bus, Topic::SlowAnswer).unwrap();
-    let forger = Bus::open(
-        &id,
-        StageId::SlowDecoder,
-        BusOptions { node_name: Some("forger".into()), ..BusOptions::default() },
-    )
-    .unwrap();
+    let forger = Bus::open(&id, StageId::SlowDecoder, BusOptions::named("forger")).unwrap();
     let e = MessagePublisher::<DecoderAnswer>::new(&forger, Topic::SlowAnswer).unwrap_err();
     assert!(e.to_string().contains("publisher port"), "{e}");
     let features = TensorPublisher::new(&bus, Topic::Features, 1 << 12).unwrap();

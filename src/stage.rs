@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use dualpath_pipeline::fault::FaultSpec;
-use dualpath_pipeline::service::{run_stage, StageArgs};
+use dualpath_pipeline::service::{run_stage, RunHandle, StageArgs};
 use dualpath_tensorbus::StageId;
 
 /// Parses the arguments after the program name.
@@ -32,9 +32,8 @@ pub fn parse_args(args: impl IntoIterator<Item = String>) -> Result<StageArgs, S
     }
     Ok(StageArgs {
         config: config.ok_or("--config FILE is required")?,
-        instance: instance.ok_or("--instance ID is required")?,
+        run: RunHandle { instance: instance.ok_or("--instance ID is required")?, key_fd },
         faults,
-        key_fd,
     })
 }
 
@@ -89,7 +88,7 @@ mod tests {
     fn stage_arguments_parse_and_name_what_is_wrong() {
         let a = args(&["--config", "c.toml", "--instance", "run-1", "--fault", "encoder:crash@3"]).unwrap();
         assert_eq!(a.config, PathBuf::from("c.toml"));
-        assert_eq!(a.instance, "run-1");
+        assert_eq!(a.run.instance, "run-1");
         assert_eq!(a.faults.len(), 1);
         assert!(args(&["--instance", "x"]).unwrap_err().contains("--config"));
         assert!(args(&["--config", "c"]).unwrap_err().contains("--instance"));

@@ -110,15 +110,25 @@ fn run(dir: &Path, config: &Path, scenes: &Path, args: &[&str]) -> Run {
         done.status,
         String::from_utf8_lossy(&done.stderr)
     );
+    let r = read_outputs(&out);
+    assert_no_leftovers(&r);
+    r
+}
+
+/// The decisions and the summary a run wrote to `out`.
+fn read_outputs(out: &Path) -> Run {
     let decisions = std::fs::read_to_string(out.join("decisions.jsonl"))
         .unwrap()
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     let summary = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
-    let r = Run { decisions, summary, out };
-    assert_no_leftovers(&r);
-    r
+    Run { decisions, summary, out: out.to_path_buf() }
+}
+
+/// Starts `dualpath run` on `scenes` into `out` in the background (stderr dropped).
+fn spawn_run(config: &Path, scenes: &Path, out: &Path, args: &[&str]) -> std::process::Child {
+    dualpath_run(config, scenes, out).args(args).stderr(std::process::Stdio::null()).spawn().unwrap()
 }
 
 fn assert_no_leftovers(r: &Run) {
@@ -368,8 +378,7 @@ fn sigterm_mid_run_keeps_what_was_decided_and_cleans_up() {
     let cfg = write_config(tmp.path(), "tau = 0.70");
     let sc = scenes(tmp.path(), 300, &[]);
     let out = tmp.path().join("o");
-    let mut child = dualpath_run(&cfg, &sc, &out).stderr(std::process::Stdio::null()).spawn().unwrap();
-    let decisions = out.join("decisions.jsonl");
+    let mut child = spawn_run(&cfg, &sc, &out, &[]);
     wait_decisions(&out, 3);
     // SAFETY: kill(2) on our own child.
     unsafe {
@@ -378,19 +387,14 @@ fn sigterm_mid_run_keeps_what_was_decided_and_cleans_up() {
     let status = child.wait().unwrap();
     // An interrupted run is not a success: the shell's 128 + SIGTERM.
     assert_eq!(status.code(), Some(128 + libc::SIGTERM), "{status}");
-    let text = std::fs::read_to_string(&decisions).unwrap();
-    let got: Vec<String> = text
-        .lines()
-        .map(|l| serde_json::from_str::<Value>(l).unwrap()["id"].as_str().unwrap().to_string())
-        .collect();
+    let r = read_outputs(&out);
+    let got = ids(&r);
     assert!(got.len() >= 3 && got.len() < 300, "{} decisions", got.len());
     assert_eq!(got, shipped_ids(got.len()), "a prefix of the input, in order");
-    let summary: Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
-    assert_eq!(summary["decisions"].as_u64().unwrap() as usize, got.len());
-    assert_eq!(summary["interrupted_by"], "SIGTERM");
-    assert!(summary["eval"].is_null(), "no metrics over a partial run: {}", summary["eval"]);
-    assert_no_leftovers(&Run { decisions: Vec::new(), summary, out });
+    assert_eq!(r.summary["decisions"].as_u64().unwrap() as usize, got.len());
+    assert_eq!(r.summary["interrupted_by"], "SIGTERM");
+    assert!(r.summary["eval"].is_null(), "no metrics over a partial run: {}", r.summary["eval"]);
+    assert_no_leftovers(&r);
 }
 
 fn mkfifo(path: &Path) {
@@ -433,22 +437,22 @@ fn hostile_image_paths_are_bad_input_and_planted_output_links_are_not_followed()
     let done = dualpath_run(&cfg, &sc, &out).output().unwrap();
     assert!(done.status.success(), "{}\n{}", done.status, String::from_utf8_lossy(&done.stderr));
     assert_eq!(std::fs::read_to_string(&victim).unwrap(), "keep", "an output was written through a link");
-    let decisions: Vec<Value> = std::fs::read_to_string(out.join("decisions.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    assert_eq!(decisions.len(), 2 + hostile.len());
-    for (d, (id, _, why)) in decisions[2..].iter().zip(hostile) {
+    let r = read_outputs(&out);
+    assert_eq!(r.decisions.len(), 2 + hostile.len());
+    for (d, (id, _, why)) in r.decisions[2..].iter().zip(hostile) {
         check_decision(d, 0.70);
         assert_eq!(d["id"], id);
         assert_eq!(d["degraded"], "bad_input", "{d}");
         assert!(d["detail"].as_str().unwrap().contains(why), "{id}: {d}");
     }
-    let summary: Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
-    assert_eq!(summary["restarts"]["preprocess"], 0, "a special file took the stage down: {summary}");
-    assert_no_leftovers(&Run { decisions, summary, out });
+    let restarts = &r.summary["restarts"]["preprocess"];
+    assert_eq!(restarts, 0, "a special file took the stage down: {}", r.summary);
+    assert_no_leftovers(&r);
+    // In one process too: nothing blocks on the FIFO, every frame decides the same.
+    let mono = run(tmp.path(), &cfg, &sc, &["--monolithic"]);
+    for (p, m) in r.decisions.iter().zip(&mono.decisions) {
+        assert_eq!((&p["id"], &p["degraded"]), (&m["id"], &m["degraded"]), "{m}");
+    }
 }
 
 #[test]
@@ -540,16 +544,11 @@ fn a_forging_process_of_the_same_user_cannot_answer_for_a_decoder() {
     let sc = scenes(tmp.path(), 60, &[]);
     let out = tmp.path().join("o");
     // A crash of the slow decoder opens a window in which its publisher place is free.
-    let mut child = dualpath_run(&cfg, &sc, &out)
-        .args(["--fault", "slow-decoder:crash@20"])
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_run(&cfg, &sc, &out, &["--fault", "slow-decoder:crash@20"]);
     let started = std::time::Instant::now();
     // Once the run serves (a same-user process that takes a topic's publisher place before
     // its stage has started keeps that stage from starting: denial of service, which a
     // process of the same user can always do, by signals too; docs/SECURITY.md).
-    let decisions = out.join("decisions.jsonl");
     wait_decisions(&out, 1);
     let instance = instance_of(child.id()).expect("the run's instance files");
     // What the forger of the threat model does: join the instance (its id is on every stage's
@@ -584,16 +583,13 @@ fn a_forging_process_of_the_same_user_cannot_answer_for_a_decoder() {
     let status = child.wait().unwrap();
     assert!(status.success(), "{status}");
     assert!(refused > 0, "the forger was never refused a publisher");
-    let text = std::fs::read_to_string(&decisions).unwrap();
-    let decisions: Vec<Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
-    assert_eq!(decisions.len(), 60);
-    for d in &decisions {
+    let r = read_outputs(&out);
+    assert_eq!(r.decisions.len(), 60);
+    for d in &r.decisions {
         check_decision(d, 0.0);
         assert!(!d["output"].as_str().unwrap().contains(forged), "a forged answer was decided: {d}");
     }
-    let summary: Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
-    let rejected = summary["transport"]["rejected_messages"].as_u64().unwrap();
+    let rejected = r.summary["transport"]["rejected_messages"].as_u64().unwrap();
     eprintln!("forger: refused {refused} times, {sent} forged answers queued, {rejected} messages rejected");
 }
 
@@ -607,8 +603,7 @@ fn a_stopped_supervisor_still_uses_the_answers_sent_before_the_deadline() {
     let cfg = write_config(tmp.path(), "tau = 1.0\ndeadline_ms = 1500");
     let sc = scenes(tmp.path(), 8, &[]);
     let out = tmp.path().join("o");
-    let mut child = dualpath_run(&cfg, &sc, &out).stderr(std::process::Stdio::null()).spawn().unwrap();
-    let decisions = out.join("decisions.jsonl");
+    let mut child = spawn_run(&cfg, &sc, &out, &[]);
     wait_decisions(&out, 1);
     // The next frame is in flight: its stages answer while the supervisor cannot read.
     // SAFETY: kill(2) on our own child.
@@ -618,8 +613,7 @@ fn a_stopped_supervisor_still_uses_the_answers_sent_before_the_deadline() {
     unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGCONT) };
     let status = child.wait().unwrap();
     assert!(status.success(), "{status}");
-    let text = std::fs::read_to_string(&decisions).unwrap();
-    let decided: Vec<Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let decided = read_outputs(&out).decisions;
     assert_eq!(decided.len(), 8);
     for d in &decided {
         check_decision(d, 1.0);
@@ -683,26 +677,14 @@ fn fault_matrix_every_stage_under_every_fault() {
             let sc = scenes(tmp.path(), FRAMES, &[]);
             let (decisions, summary) = if kind == "sigkill" {
                 let out = tmp.path().join("o");
-                let mut child =
-                    dualpath_run(&cfg, &sc, &out).stderr(std::process::Stdio::null()).spawn().unwrap();
+                let mut child = spawn_run(&cfg, &sc, &out, &[]);
                 wait_decisions(&out, 1);
                 std::thread::sleep(std::time::Duration::from_millis(random_ms(150)));
                 let pid = stage_pid(child.id(), stage).unwrap_or_else(|| panic!("no {stage} process"));
                 // SAFETY: kill(2) on a process this test's run started.
                 unsafe { libc::kill(pid as libc::pid_t, libc::SIGKILL) };
                 assert!(child.wait().unwrap().success(), "{stage} x sigkill: the run failed");
-                let r = Run {
-                    decisions: std::fs::read_to_string(out.join("decisions.jsonl"))
-                        .unwrap()
-                        .lines()
-                        .map(|l| serde_json::from_str(l).unwrap())
-                        .collect(),
-                    summary: serde_json::from_str(
-                        &std::fs::read_to_string(out.join("summary.json")).unwrap(),
-                    )
-                    .unwrap(),
-                    out,
-                };
+                let r = read_outputs(&out);
                 assert_no_leftovers(&r);
                 (r.decisions, r.summary)
             } else {
@@ -767,7 +749,7 @@ fn a_supervisor_killed_at_random_leaves_no_process_and_a_new_run_works() {
     // Where `run` below writes, so the new run starts over the killed runs' outputs.
     let out = tmp.path().join("out");
     for max_ms in [50, 400, 1500] {
-        let mut child = dualpath_run(&cfg, &sc, &out).stderr(std::process::Stdio::null()).spawn().unwrap();
+        let mut child = spawn_run(&cfg, &sc, &out, &[]);
         std::thread::sleep(std::time::Duration::from_millis(random_ms(max_ms)));
         let stages: Vec<u32> = ["preprocess", "encoder", "arbiter", "fast-decoder", "slow-decoder"]
             .iter()

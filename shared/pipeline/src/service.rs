@@ -41,18 +41,26 @@ use crate::stage::preprocess::Preprocessor;
 use crate::stage::{copy_tensor_into, DecodeInput, Features, Pixels, Stage};
 use crate::PipelineError;
 
-/// A stage process's arguments: `--config FILE --instance ID [--fault SPEC]...` (parsed by the
-/// stage binaries).
+/// A stage process's arguments: `--config FILE --instance ID --key-fd FD [--fault SPEC]...`
+/// (parsed by the stage binaries).
 #[derive(Debug, Clone)]
 pub struct StageArgs {
     /// The run config.
     pub config: PathBuf,
-    /// The pipeline instance to join.
-    pub instance: String,
+    /// The run to join.
+    pub run: RunHandle,
     /// Faults (in addition to the config's).
     pub faults: Vec<FaultSpec>,
-    /// The inherited descriptor the run key is read from (`--key-fd`; the supervisor passes
-    /// it). A stage does not start without it.
+}
+
+/// What the supervisor hands a stage so it can join its run: the instance id (`--instance`)
+/// and the inherited descriptor the run key is read from (`--key-fd`; a stage does not start
+/// without it).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RunHandle {
+    /// The pipeline instance.
+    pub instance: String,
+    /// The key's descriptor.
     pub key_fd: Option<i32>,
 }
 
@@ -74,8 +82,8 @@ struct Runtime {
 
 impl Runtime {
     fn new(stage: StageId, config: &PipelineConfig, args: &StageArgs) -> Result<Runtime, PipelineError> {
-        let instance = InstanceId::new(&args.instance)?;
-        let fd = args.key_fd.ok_or_else(|| {
+        let instance = InstanceId::new(&args.run.instance)?;
+        let fd = args.run.key_fd.ok_or_else(|| {
             PipelineError::Config(
                 "no run key: a stage is started by the supervisor, which passes the key with --key-fd".into(),
             )

@@ -95,6 +95,12 @@ mod tests {
     use crate::tokenizer::Tokenizer;
 
     #[test]
+    fn a_template_that_is_not_a_regular_file_is_refused() {
+        let e = PromptTemplate::from_file(Path::new("/dev/zero")).unwrap_err();
+        assert!(e.to_string().contains("character device"), "{e}");
+    }
+
+    #[test]
     fn builtins_parse_and_render_to_the_qwen_chat_layout() {
         let tok = Tokenizer::project();
         for &kind in DecodePath::ALL {

@@ -17,9 +17,7 @@ const NOBODY: u32 = 65534;
 
 #[test]
 fn a_running_instance_is_closed_to_other_users() {
-    common::init_tracing();
-    let id = common::instance("isolation");
-    let bus = Bus::open(&id, StageId::Encoder, BusOptions::default()).unwrap();
+    let (id, bus) = common::joined("isolation", StageId::Encoder);
     let publisher = TensorPublisher::new(&bus, Topic::Features, 1 << 12).unwrap();
     let subscriber = TensorSubscriber::new(&bus, Topic::Features).unwrap();
     let beats = MessagePublisher::<Heartbeat>::new(&bus, Topic::Heartbeat(StageId::Encoder)).unwrap();
@@ -89,9 +87,7 @@ fn a_running_instance_is_closed_to_other_users() {
 
 #[test]
 fn a_second_publisher_on_a_topic_is_refused() {
-    common::init_tracing();
-    let id = common::instance("onepub");
-    let bus = Bus::open(&id, StageId::SlowDecoder, BusOptions::default()).unwrap();
+    let (id, bus) = common::joined("onepub", StageId::SlowDecoder);
     let answers = MessagePublisher::<DecoderAnswer>::new(&bus, Topic::SlowAnswer).unwrap();
     let forger = Bus::open(&id, StageId::SlowDecoder, BusOptions::named("forger")).unwrap();
     let e = MessagePublisher::<DecoderAnswer>::new(&forger, Topic::SlowAnswer).unwrap_err();

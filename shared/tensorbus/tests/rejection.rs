@@ -223,9 +223,7 @@ fn non_monotonic_frame_ids_are_rejected_per_producer() {
 
 #[test]
 fn corrupt_fixed_messages_are_rejected() {
-    common::init_tracing();
-    let id = common::instance("rej-fixed");
-    let bus = Bus::open(&id, StageId::Supervisor, BusOptions::default()).unwrap();
+    let (id, bus) = common::joined("rej-fixed", StageId::Supervisor);
     let sub = MessageSubscriber::<DecoderAnswer>::new(&bus, Topic::FastAnswer).unwrap();
     let publ = MessagePublisher::<DecoderAnswer>::new(&bus, Topic::FastAnswer).unwrap();
     let good = |f| DecoderAnswer::new(f, DecodePath::Fast, ReportStatus::Ok, "straight, keep", 3, 1, 2);

@@ -1,11 +1,19 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
-use dualpath_tensorbus::{instance_files, BusOptions, InstanceId};
+use dualpath_tensorbus::{instance_files, Bus, BusOptions, InstanceId, StageId};
 
 /// A fresh instance id per test, so parallel tests never share a service or a file.
 pub fn instance(tag: &str) -> InstanceId {
     InstanceId::unique(tag)
+}
+
+/// Logging on, a fresh instance for `tag`, and this process's bus on it as `stage`.
+pub fn joined(tag: &str, stage: StageId) -> (InstanceId, Bus) {
+    init_tracing();
+    let id = instance(tag);
+    let bus = Bus::open(&id, stage, BusOptions::default()).unwrap();
+    (id, bus)
 }
 
 /// The mapping of this process that contains `addr`: (start, end, path) from /proc/self/maps.

@@ -362,6 +362,12 @@ fn a_missing_model_fails_the_run_with_a_message_naming_it() {
     assert!(err.contains("arbiter") && err.contains("no-such-arbiter"), "{err}");
 }
 
+/// Sends `sig` to `pid`, a process this test started (or its run did).
+fn signal(pid: u32, sig: i32) {
+    // SAFETY: kill(2) has no memory-safety preconditions.
+    assert_eq!(unsafe { libc::kill(pid as libc::pid_t, sig) }, 0, "kill({pid}, {sig})");
+}
+
 /// Waits until a run writing to `out` has written `n` decisions.
 fn wait_decisions(out: &Path, n: usize) {
     let started = std::time::Instant::now();
@@ -380,10 +386,7 @@ fn sigterm_mid_run_keeps_what_was_decided_and_cleans_up() {
     let out = tmp.path().join("o");
     let mut child = spawn_run(&cfg, &sc, &out, &[]);
     wait_decisions(&out, 3);
-    // SAFETY: kill(2) on our own child.
-    unsafe {
-        libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
-    }
+    signal(child.id(), libc::SIGTERM);
     let status = child.wait().unwrap();
     // An interrupted run is not a success: the shell's 128 + SIGTERM.
     assert_eq!(status.code(), Some(128 + libc::SIGTERM), "{status}");
@@ -606,11 +609,9 @@ fn a_stopped_supervisor_still_uses_the_answers_sent_before_the_deadline() {
     let mut child = spawn_run(&cfg, &sc, &out, &[]);
     wait_decisions(&out, 1);
     // The next frame is in flight: its stages answer while the supervisor cannot read.
-    // SAFETY: kill(2) on our own child.
-    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGSTOP) };
+    signal(child.id(), libc::SIGSTOP);
     std::thread::sleep(std::time::Duration::from_millis(2500));
-    // SAFETY: as above.
-    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGCONT) };
+    signal(child.id(), libc::SIGCONT);
     let status = child.wait().unwrap();
     assert!(status.success(), "{status}");
     let decided = read_outputs(&out).decisions;
@@ -681,8 +682,7 @@ fn fault_matrix_every_stage_under_every_fault() {
                 wait_decisions(&out, 1);
                 std::thread::sleep(std::time::Duration::from_millis(random_ms(150)));
                 let pid = stage_pid(child.id(), stage).unwrap_or_else(|| panic!("no {stage} process"));
-                // SAFETY: kill(2) on a process this test's run started.
-                unsafe { libc::kill(pid as libc::pid_t, libc::SIGKILL) };
+                signal(pid, libc::SIGKILL);
                 assert!(child.wait().unwrap().success(), "{stage} x sigkill: the run failed");
                 let r = read_outputs(&out);
                 assert_no_leftovers(&r);

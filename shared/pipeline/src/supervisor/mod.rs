@@ -427,9 +427,13 @@ impl Supervisor<'_, '_> {
                 listeners.extend(ports.health.listeners().map(|(_, l)| l));
                 wait_any(&listeners, self.next_wake(&ledger, ports))?;
             }
+            // Deadlines are judged at a time taken before the messages are read: whatever
+            // arrived up to then (even while this process was stopped or descheduled) is in
+            // the ledger before any frame is decided on its deadline.
+            let now = monotonic_ns();
             self.drain(&mut ledger, ports);
             self.supervise(&mut ledger, ports)?;
-            Self::decide(&mut ledger, ports);
+            Self::decide(&mut ledger, ports, now);
             self.replay.emit(&mut ledger, on_decision)?;
             if queue.is_empty() && ledger.pending() == 0 {
                 break;
@@ -445,7 +449,7 @@ impl Supervisor<'_, '_> {
         match &frame.input {
             Err(reason) => {
                 ledger.bad_input(frame.frame_id, reason);
-                Self::decide(ledger, ports);
+                Self::decide(ledger, ports, now);
             }
             Ok(input) => {
                 let deadline = ledger.deadline_of(frame.frame_id).unwrap_or(u64::MAX);
@@ -543,8 +547,8 @@ impl Supervisor<'_, '_> {
 
     /// Applies the gates to every open frame and cancels the remaining work of those decided
     /// (nobody should spend more time on them; a late answer is dropped anyway).
-    fn decide(ledger: &mut FrameLedger, ports: &Ports) {
-        for fid in ledger.poll(monotonic_ns()) {
+    fn decide(ledger: &mut FrameLedger, ports: &Ports, now_ns: u64) {
+        for fid in ledger.poll(now_ns) {
             let _ = ports.control.send(ControlMessage::new(ControlKind::CancelFrame, None, fid, 0));
         }
     }

@@ -300,7 +300,9 @@ fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), Error> {
 
 /// Writes a random checkpoint of `preset` into `out`: `config.json`,
 /// `model.safetensors`, `generation_config.json`, `preprocessor_config.json`, and for
-/// tiny/mid the project `tokenizer.json` + `tokenizer_config.json`.
+/// tiny/mid the project `tokenizer.json`, `tokenizer_config.json` and the chat template twice:
+/// inside `tokenizer_config.json` (what transformers 4.x reads) and as `chat_template.jinja`
+/// (what 5.x reads; without it `transformers serve` 5.x refuses every chat request).
 #[tracing::instrument(level = "info", skip(out), fields(out = %out.display()))]
 pub fn init_checkpoint(preset: Preset, out: &Path, seed: u64) -> Result<Qwen3VLConfig, Error> {
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
@@ -366,6 +368,8 @@ pub fn init_checkpoint(preset: Preset, out: &Path, seed: u64) -> Result<Qwen3VLC
                 "chat_template": crate::prompts::CHAT_TEMPLATE
             }),
         )?;
+        let template = out.join("chat_template.jinja");
+        std::fs::write(&template, crate::prompts::CHAT_TEMPLATE).map_err(|e| Error::io(&template, e))?;
     }
     Ok(cfg)
 }
@@ -417,6 +421,17 @@ mod tests {
     }
 
     #[test]
+    fn the_shipped_planner_carries_its_chat_template_for_transformers_4_and_5() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/tiny-planner");
+        let tc: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("tokenizer_config.json")).unwrap())
+                .unwrap();
+        let jinja = std::fs::read_to_string(dir.join("chat_template.jinja")).unwrap();
+        assert_eq!(tc["chat_template"].as_str(), Some(jinja.as_str()));
+        assert_eq!(jinja, crate::prompts::CHAT_TEMPLATE);
+    }
+
+    #[test]
     fn init_then_load_round_trips_and_names_missing_pieces() {
         let dir = tmpdir("rt");
         let cfg = init_checkpoint(Preset::Tiny, &dir, 7).unwrap();
@@ -432,6 +447,12 @@ mod tests {
         assert!(!ck.weights.contains("lm_head.weight"), "tied preset writes no lm_head");
         let tok = ck.tokenizer().unwrap();
         assert_eq!(tok.require("<|image_pad|>").unwrap(), cfg.image_token_id);
+        // The chat template for both transformers 4.x (tokenizer_config.json) and 5.x (.jinja).
+        let tc: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("tokenizer_config.json")).unwrap())
+                .unwrap();
+        let jinja = std::fs::read_to_string(dir.join("chat_template.jinja")).unwrap();
+        assert_eq!(tc["chat_template"].as_str(), Some(jinja.as_str()));
         assert!(tok.vocab_size() <= cfg.text_config.vocab_size);
 
         let err = ck.weights.get("model.visual.nope", &[1]).unwrap_err();

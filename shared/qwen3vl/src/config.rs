@@ -1,4 +1,6 @@
-//! Qwen3-VL `config.json`, deserialized as transformers 4.57 writes it.
+//! Qwen3-VL `config.json`, deserialized as transformers 4.57 writes it, and as 5.x writes
+//! it: 5.x puts the MRoPE settings and `rope_theta` together in `rope_parameters` where 4.57
+//! had `rope_scaling` and a top-level `rope_theta`; both are read into the same fields.
 //!
 //! Field names and defaults follow `configuration_qwen3_vl.py`; unknown keys
 //! (`architectures`, `dtype`, `transformers_version`, ...) are kept in `extra` so a
@@ -72,11 +74,13 @@ pub struct TextConfig {
     /// RMSNorm epsilon.
     #[serde(default = "d_eps")]
     pub rms_norm_eps: f64,
-    /// RoPE base.
-    #[serde(default = "d_theta")]
-    pub rope_theta: f64,
-    /// MRoPE settings; absent means Qwen3-VL's defaults.
-    #[serde(default)]
+    /// RoPE base (4.57's top-level key; 5.x keeps it in `rope_parameters`): read it with
+    /// [`TextConfig::rope_theta`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rope_theta: Option<f64>,
+    /// MRoPE settings (4.57's `rope_scaling`, 5.x's `rope_parameters`); absent means
+    /// Qwen3-VL's defaults.
+    #[serde(default, alias = "rope_parameters")]
     pub rope_scaling: Option<RopeScaling>,
     /// Bias on q/k/v/o projections.
     #[serde(default)]
@@ -122,6 +126,14 @@ fn d_theta() -> f64 {
 }
 
 impl TextConfig {
+    /// The RoPE base: the top-level `rope_theta` (4.57), else the one inside
+    /// `rope_parameters` (5.x), else Qwen3-VL's 5,000,000.
+    pub fn rope_theta(&self) -> f64 {
+        self.rope_theta
+            .or_else(|| self.rope_scaling.as_ref()?.extra.get("rope_theta")?.as_f64())
+            .unwrap_or_else(d_theta)
+    }
+
     /// The MRoPE section, Qwen3-VL's default when `rope_scaling` is absent.
     pub fn mrope_section(&self) -> Vec<usize> {
         self.rope_scaling.as_ref().map(|r| r.mrope_section.clone()).unwrap_or_else(default_mrope_section)
@@ -398,7 +410,7 @@ impl Qwen3VLConfig {
                 hidden_act: "silu".into(),
                 max_position_embeddings: 262144,
                 rms_norm_eps: 1e-6,
-                rope_theta: 5_000_000.0,
+                rope_theta: Some(5_000_000.0),
                 rope_scaling: Some(RopeScaling {
                     mrope_section: s.mrope.to_vec(),
                     mrope_interleaved: true,
@@ -469,6 +481,21 @@ impl Qwen3VLConfig {
                 "text_config.rope_scaling.mrope_section {sec:?} must have 3 entries summing to head_dim / 2 = {}",
                 t.head_dim / 2
             ));
+        }
+        if !(t.rope_theta().is_finite() && t.rope_theta() > 1.0) {
+            return Err(format!(
+                "text_config.rope_theta ({}) must be a finite number above 1",
+                t.rope_theta()
+            ));
+        }
+        if let Some(rp) = v.extra.get("rope_parameters") {
+            // 5.x states the vision tower's RoPE, which this crate fixes at base 10,000.
+            let theta = rp.get("rope_theta").and_then(serde_json::Value::as_f64).unwrap_or(10_000.0);
+            if theta != 10_000.0 {
+                return Err(format!(
+                    "vision_config.rope_parameters.rope_theta ({theta}) is not supported (only 10000)"
+                ));
+            }
         }
         if let Some(rs) = &t.rope_scaling {
             if rs.rope_type != "default" {

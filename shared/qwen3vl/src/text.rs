@@ -229,7 +229,7 @@ impl TextModel {
         };
         // Default RoPE init: 1 / theta^(arange(0, hd, 2) / hd), in f32.
         let inv_freq =
-            (0..hd).step_by(2).map(|i| 1.0 / (t.rope_theta as f32).powf(i as f32 / hd as f32)).collect();
+            (0..hd).step_by(2).map(|i| 1.0 / (t.rope_theta() as f32).powf(i as f32 / hd as f32)).collect();
         Ok(Self {
             cfg: cfg.clone(),
             embed,

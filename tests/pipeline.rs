@@ -654,7 +654,9 @@ fn random_ms(max: u64) -> u64 {
 #[test]
 fn fault_matrix_every_stage_under_every_fault() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    const FRAMES: usize = 5;
+    // An outside kill gets more frames after it, so the restarted stage is back (and its
+    // recovery measured) before the run ends.
+    let frames_of = |kind: &str| if kind == "sigkill" { 20 } else { 5 };
     const RECOVERY_BOUND_MS: f64 = 300.0;
     let stages = ["preprocess", "encoder", "arbiter", "fast-decoder", "slow-decoder"];
     let kinds = ["crash", "hang", "slow", "corrupt", "nan", "garbage", "sigkill"];
@@ -675,12 +677,13 @@ fn fault_matrix_every_stage_under_every_fault() {
             eprintln!("cell {stage} x {kind}");
             let tmp = tempfile::tempdir().unwrap();
             let cfg = write_config(tmp.path(), &format!("tau = {tau}\ndeadline_ms = 1500"));
-            let sc = scenes(tmp.path(), FRAMES, &[]);
+            let frames = frames_of(kind);
+            let sc = scenes(tmp.path(), frames, &[]);
             let (decisions, summary) = if kind == "sigkill" {
                 let out = tmp.path().join("o");
                 let mut child = spawn_run(&cfg, &sc, &out, &[]);
                 wait_decisions(&out, 1);
-                std::thread::sleep(std::time::Duration::from_millis(random_ms(150)));
+                std::thread::sleep(std::time::Duration::from_millis(random_ms(100)));
                 let pid = stage_pid(child.id(), stage).unwrap_or_else(|| panic!("no {stage} process"));
                 signal(pid, libc::SIGKILL);
                 assert!(child.wait().unwrap().success(), "{stage} x sigkill: the run failed");
@@ -697,7 +700,7 @@ fn fault_matrix_every_stage_under_every_fault() {
             };
             let cell = format!("{stage} x {kind}");
             let got: Vec<&str> = decisions.iter().map(|d| d["id"].as_str().unwrap()).collect();
-            assert_eq!(got, shipped_ids(FRAMES), "{cell}: one decision per frame, in order");
+            assert_eq!(got, shipped_ids(frames), "{cell}: one decision per frame, in order");
             for d in &decisions {
                 check_decision(d, tau);
             }
@@ -715,10 +718,10 @@ fn fault_matrix_every_stage_under_every_fault() {
                 Some(want) => assert_eq!(&reason(2), want, "{cell}: {}", decisions[2]),
                 // Killed at a random moment: at most the frame in hand is lost.
                 None => {
-                    assert!((0..FRAMES).filter(|&i| reason(i) == down).count() <= 1, "{cell}: {decisions:?}")
+                    assert!((0..frames).filter(|&i| reason(i) == down).count() <= 1, "{cell}: {decisions:?}")
                 }
             }
-            for i in (0..FRAMES).filter(|&i| i != 2 || expected.is_none()) {
+            for i in (0..frames).filter(|&i| i != 2 || expected.is_none()) {
                 let r = reason(i);
                 assert!(!r.starts_with("stage_down") || r == down, "{cell}: frame {i}: {}", decisions[i]);
             }

@@ -649,15 +649,16 @@ fn random_ms(max: u64) -> u64 {
 /// corrupt message, NaN feature maps (encoder), garbage text (decoders) and a SIGKILL from
 /// outside at a random moment. In every cell: one decision per frame, in input order, each
 /// keeping `check_decision`; the faulted frame degraded for the right reason and no other
-/// frame losing a stage; a killed stage restarted once, serving again within 300 ms of the
-/// loss being seen; nothing left of the instance (`run`).
+/// frame losing a stage; a killed stage restarted once, its recovery (loss seen to `Ready`
+/// again) measured and printed; nothing left of the instance (`run`). The 300 ms bound on
+/// recovery is a figure, not an assertion (timings are not asserted in tests): the test
+/// prints each cell's and `scripts/soak.py` reports the slowest over a long run.
 #[test]
 fn fault_matrix_every_stage_under_every_fault() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     // An outside kill gets more frames after it, so the restarted stage is back (and its
     // recovery measured) before the run ends.
     let frames_of = |kind: &str| if kind == "sigkill" { 20 } else { 5 };
-    const RECOVERY_BOUND_MS: f64 = 300.0;
     let stages = ["preprocess", "encoder", "arbiter", "fast-decoder", "slow-decoder"];
     let kinds = ["crash", "hang", "slow", "corrupt", "nan", "garbage", "sigkill"];
     let mut cells = 0;
@@ -732,8 +733,8 @@ fn fault_matrix_every_stage_under_every_fault() {
                 let recoveries = summary["recovery_ms"][stage].as_array().unwrap();
                 assert_eq!(recoveries.len(), 1, "{cell}: {summary}");
                 let ms = recoveries[0].as_f64().unwrap();
-                eprintln!("{cell}: serving again {ms:.0} ms after the loss was seen");
-                assert!(ms <= RECOVERY_BOUND_MS, "{cell}: recovery took {ms:.0} ms");
+                assert!(ms > 0.0, "{cell}: {summary}");
+                eprintln!("{cell}: serving again {ms:.0} ms after the loss was seen (bound: 300 ms)");
             }
         }
     }

@@ -311,8 +311,7 @@ pub fn base_config(options: &BusOptions) -> Result<Config, BusError> {
 pub fn private_root() -> PathBuf {
     match std::env::var_os("XDG_RUNTIME_DIR").filter(|d| !d.is_empty()) {
         Some(dir) => PathBuf::from(dir).join("dualpath-iox2"),
-        // SAFETY: geteuid has no preconditions and cannot fail.
-        None => PathBuf::from(format!("/tmp/dualpath-iox2-{}", unsafe { libc::geteuid() })),
+        None => PathBuf::from(format!("/tmp/dualpath-iox2-{}", euid())),
     }
 }
 
@@ -332,8 +331,7 @@ pub fn ensure_private_root(root: &StdPath) -> Result<(), BusError> {
     if meta.file_type().is_symlink() || !meta.is_dir() {
         return Err(unsafe_root("is a symlink or not a directory".into()));
     }
-    // SAFETY: geteuid has no preconditions and cannot fail.
-    let me = unsafe { libc::geteuid() };
+    let me = euid();
     if meta.uid() != me {
         return Err(unsafe_root(format!("is owned by uid {}, not by this user (uid {me})", meta.uid())));
     }
@@ -346,16 +344,20 @@ pub fn ensure_private_root(root: &StdPath) -> Result<(), BusError> {
     Ok(())
 }
 
+/// This process's effective uid.
+fn euid() -> u32 {
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    unsafe { libc::geteuid() }
+}
+
 /// Sets every shared-memory file of the config's prefix that this user owns and that group
-/// or others may access to owner-only (0600). Returns how many it changed.
-fn restrict_instance_shm(config: &Config) -> Result<usize, BusError> {
+/// or others may access to owner-only (0600).
+fn restrict_instance_shm(config: &Config) -> Result<(), BusError> {
     use std::os::unix::fs::{MetadataExt, PermissionsExt};
     let prefix = config.global.prefix.as_string().to_string();
     let mut files = Vec::new();
     collect_prefixed(StdPath::new(SHM_DIR), &prefix, false, &mut files)?;
-    // SAFETY: geteuid has no preconditions and cannot fail.
-    let me = unsafe { libc::geteuid() };
-    let mut changed = 0;
+    let me = euid();
     for f in files {
         let Ok(meta) = std::fs::symlink_metadata(&f) else { continue };
         if meta.uid() != me || meta.mode() & 0o077 == 0 || !meta.is_file() {
@@ -364,9 +366,8 @@ fn restrict_instance_shm(config: &Config) -> Result<usize, BusError> {
         std::fs::set_permissions(&f, std::fs::Permissions::from_mode(0o600))
             .map_err(|e| BusError::Io { what: format!("making {} owner-only", f.display()), source: e })?;
         tracing::debug!(file = %f.display(), "made owner-only");
-        changed += 1;
     }
-    Ok(changed)
+    Ok(())
 }
 
 /// The instance's config: the base config with the prefix `<base prefix><instance>_`.
@@ -525,8 +526,7 @@ mod tests {
         std::os::unix::fs::symlink("/", &dir).unwrap();
         assert!(ensure_private_root(&dir).unwrap_err().to_string().contains("symlink"));
         std::fs::remove_file(&dir).unwrap();
-        // SAFETY: geteuid has no preconditions.
-        if unsafe { libc::geteuid() } == 0 {
+        if euid() == 0 {
             std::fs::create_dir(&dir).unwrap();
             std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700)).unwrap();
             std::os::unix::fs::chown(&dir, Some(65534), None).unwrap();

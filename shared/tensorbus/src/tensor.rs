@@ -323,16 +323,16 @@ impl TensorSubscriber {
             return Ok(None);
         };
         let received_ns = monotonic_ns();
-        let h = *sample.user_header();
+        let (producer, frame_id) = (sample.user_header().producer_id, sample.user_header().frame_id);
         match self.check(&sample) {
             Ok(()) => {
-                self.port.accept(h.producer_id, h.frame_id);
+                self.port.accept(producer, frame_id);
                 self.stats.received(sample.payload().len());
                 Ok(Some(TensorSample { sample, received_ns, stats: Arc::clone(&self.stats) }))
             }
             Err(reason) => {
                 self.stats.rejected();
-                Err(self.port.reject("tensor", reason, h.producer_id, Some(h.frame_id)))
+                Err(self.port.reject("tensor", reason, producer, Some(frame_id)))
             }
         }
     }

@@ -7,7 +7,7 @@
 #                train / val / test splits by scene seed (docs/dataengine.md)
 #   2. features  dualpath features dump on each split with the frozen planner: the M = 4 maps
 #                and the fast decoder's answer per frame (C_r's input), resumable
-#   3. train     dualpath arbiter train from `arbiter init --preset tiny --seed 0`:
+#   3. train     dualpath arbiter train from `arbiter init --preset $ARBITER_PRESET --seed 0`:
 #                L = BCE + w_r * mean(y * C_r * -log P), C_r = alpha [fast != ref] + gamma V,
 #                AdamW, early stopping on the val loss; once with w_r = 1 (shipped), once with
 #                w_r = 0 (plain BCE, for comparison)
@@ -26,7 +26,8 @@
 #
 # Variables: WORK, DUALPATH (the CLI; built with `cargo build --release --bin dualpath` when
 # missing), PLANNER (models/tiny-planner), OUT (models/tiny-arbiter), CONFIG
-# (configs/default.toml), FRAMES (6000), SEED (11), MAX_FNR (0.05).
+# (configs/default.toml), FRAMES (6000), SEED (11), MAX_FNR (0.05), ARBITER_PRESET (tiny; the
+# Arbiter preset whose feature_dim is the planner's out_hidden_size: small for a small planner).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -65,7 +66,7 @@ for split in train val test; do
 done
 
 # 3. train
-"$D" arbiter init --preset tiny --seed 0 --out "$WORK/init"
+"$D" arbiter init --preset "${ARBITER_PRESET:-tiny}" --seed 0 --out "$WORK/init"
 for wr in 1 0; do
     log "arbiter train: w_r = $wr"
     "$D" arbiter train --train "$WORK/feat/train" --val "$WORK/feat/val" --labels "$WORK/ann/labels.jsonl" \

@@ -296,7 +296,10 @@ def open_run(args, stage):
     work.mkdir(parents=True, exist_ok=True)
     LOG = work / "train.log"
     torch.set_num_threads(args.threads)
-    return work, read_config(args.config)[stage]
+    cfg = read_config(args.config)[stage]
+    if args.learning_rate is not None:
+        cfg["learning_rate"] = args.learning_rate
+    return work, cfg
 
 
 def train_resumable(trainer, stage, args, work, curve_keys):
@@ -770,6 +773,8 @@ def main():
         p.add_argument("--max-minutes", type=float, default=110, help="stop and save after this long (rerun resumes)")
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--threads", type=int, default=2)
+        p.add_argument("--learning-rate", type=float, default=None,
+                       help="replaces the config's learning_rate (a wider preset takes a smaller step)")
         if name == "grpo":
             p.add_argument("--rewards", default=None, help="a rewards config (default: the shipped configs/rewards.toml)")
             p.add_argument("--rewards-upto", choices=["base", "logic", "risk"], default="risk",

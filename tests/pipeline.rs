@@ -362,6 +362,35 @@ fn a_missing_model_fails_the_run_with_a_message_naming_it() {
     assert!(err.contains("arbiter") && err.contains("no-such-arbiter"), "{err}");
 }
 
+#[test]
+fn an_arbiter_narrower_than_the_planner_fails_the_run_at_startup_in_both_modes() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    // A planner of the small preset writes 128-wide maps; the tiny Arbiter reads 64.
+    let wide = tmp.path().join("small-planner");
+    let init = Command::new(env!("CARGO_BIN_EXE_dualpath"))
+        .args(["model", "init", "--preset", "small", "--out"])
+        .arg(&wide)
+        .output()
+        .unwrap();
+    assert!(init.status.success(), "{}", String::from_utf8_lossy(&init.stderr));
+    let cfg = write_config(tmp.path(), "tau = 0.70");
+    let planner = models().join("tiny-planner").display().to_string();
+    let text = std::fs::read_to_string(&cfg).unwrap().replace(&planner, &wide.display().to_string());
+    std::fs::write(&cfg, text).unwrap();
+    let sc = scenes(tmp.path(), 2, &[]);
+    for (mode, extra) in [("pipeline", None), ("monolithic", Some("--monolithic"))] {
+        let out_dir = tmp.path().join(mode);
+        let mut cmd = dualpath_run(&cfg, &sc, &out_dir);
+        cmd.args(extra);
+        let out = cmd.output().unwrap();
+        assert!(!out.status.success(), "{mode}: the run succeeded");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("reads maps of width 64") && err.contains("writes 128"), "{mode}: {err}");
+        assert!(!out_dir.join("decisions.jsonl").exists(), "{mode}: a frame was decided");
+    }
+}
+
 /// Sends `sig` to `pid`, a process this test started (or its run did).
 fn signal(pid: u32, sig: i32) {
     // SAFETY: kill(2) has no memory-safety preconditions.

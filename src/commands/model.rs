@@ -1,4 +1,4 @@
-//! `dualpath model init --preset tiny|mid|2b|4b --out DIR [--seed N]`: writes a random
+//! `dualpath model init --preset tiny|small|mid|2b|4b --out DIR [--seed N]`: writes a random
 //! Qwen3-VL checkpoint in Hugging Face's format and tensor naming.
 
 use std::path::PathBuf;
@@ -20,7 +20,7 @@ pub enum Action {
     /// Write a random checkpoint (config.json, model.safetensors, tokenizer.json, ...).
     #[command(after_help = "Example:\n  dualpath model init --preset tiny --out ckpt/")]
     Init {
-        /// tiny (tests), mid (benchmarks), 2b or 4b (real shapes; large).
+        /// tiny (tests, the shipped planner), small (tiny at 2-4x the widths), mid (benchmarks), 2b or 4b (real shapes; large).
         #[arg(long)]
         preset: String,
         /// Output folder (created).

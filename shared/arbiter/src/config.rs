@@ -55,6 +55,12 @@ impl ArbiterConfig {
         }
     }
 
+    /// The `small` preset: the tiny Arbiter reading the small Qwen3-VL preset's features
+    /// (`out_hidden_size` 128); only the input norm and projection are wider.
+    pub fn small() -> Self {
+        Self { feature_dim: 128, ..Self::tiny() }
+    }
+
     /// The `qwen3vl-4b` preset, the lightweight Arbiter for Qwen3-VL-4B: the M = 4 maps of
     /// width 2560 are normalised and projected down to d_model = 256 once, before any
     /// attention, so every block runs at width 256; K = 16 (q_cls + 15 local), 2 blocks,
@@ -92,10 +98,11 @@ impl ArbiterConfig {
         }
     }
 
-    /// A preset by name: `tiny`, `qwen3vl-4b` (alias `4b`) or `qwen3vl-4b-wide`.
+    /// A preset by name: `tiny`, `small`, `qwen3vl-4b` (alias `4b`) or `qwen3vl-4b-wide`.
     pub fn preset(name: &str) -> Result<Self> {
         match name {
             "tiny" => Ok(Self::tiny()),
+            "small" => Ok(Self::small()),
             "qwen3vl-4b" | "4b" => Ok(Self::qwen3vl_4b()),
             "qwen3vl-4b-wide" => Ok(Self::qwen3vl_4b_wide()),
             other => Err(ArbiterError::UnknownPreset(other.to_string())),

@@ -308,6 +308,27 @@ impl PipelineConfig {
     pub fn arbiter_dir(&self) -> PathBuf {
         self.resolve(&self.models.arbiter)
     }
+
+    /// Checks that the two model folders fit each other, from their `config.json` files alone
+    /// (no weights are read): the Arbiter must read maps as wide as the planner's vision
+    /// tower writes. Both run modes call it before any stage loads, so a tiny Arbiter beside
+    /// a wider planner fails the run at startup instead of every frame.
+    pub fn check_models(&self) -> Result<(), PipelineError> {
+        let (planner, arbiter) =
+            (self.planner_dir().join("config.json"), self.arbiter_dir().join("config.json"));
+        let writes = dualpath_qwen3vl::Qwen3VLConfig::from_file(&planner)?.vision_config.out_hidden_size;
+        let reads = dualpath_arbiter::ArbiterConfig::from_file(&arbiter)
+            .map_err(|e| PipelineError::Model(format!("cannot read the Arbiter's config: {e}")))?
+            .feature_dim;
+        if reads != writes {
+            return Err(PipelineError::Config(format!(
+                "the Arbiter ({}) reads maps of width {reads} but the planner's vision tower ({}) writes {writes}",
+                arbiter.display(),
+                planner.display()
+            )));
+        }
+        Ok(())
+    }
 }
 
 #[cfg(test)]

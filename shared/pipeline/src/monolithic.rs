@@ -36,15 +36,9 @@ pub struct MonolithicPlanner {
 impl MonolithicPlanner {
     /// Loads every stage's model from the config.
     pub fn load(config: &PipelineConfig) -> Result<MonolithicPlanner, PipelineError> {
+        config.check_models()?;
         let encoder = Encoder::load(config)?;
         let arbiter = ArbiterStage::load(config)?;
-        if arbiter.feature_dim() != encoder.feature_dim() {
-            return Err(PipelineError::Config(format!(
-                "the Arbiter reads maps of width {} but the planner's vision tower writes {}",
-                arbiter.feature_dim(),
-                encoder.feature_dim()
-            )));
-        }
         Ok(MonolithicPlanner {
             preprocess: Preprocessor::load(config)?,
             encoder,

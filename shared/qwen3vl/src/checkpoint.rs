@@ -270,12 +270,12 @@ fn bf16_bits(x: f32) -> u16 {
     ((b + round) >> 16) as u16
 }
 
-/// The configuration `init` writes for a preset: the tiny and mid presets use the
+/// The configuration `init` writes for a preset: the tiny, small and mid presets use the
 /// project tokenizer (vocabulary rounded up to a multiple of 64, special-token ids
 /// from it); 2B/4B keep Qwen's real vocabulary and ids.
 pub fn preset_config(preset: Preset) -> Qwen3VLConfig {
     match preset {
-        Preset::Tiny | Preset::Mid => {
+        Preset::Tiny | Preset::Small | Preset::Mid => {
             let tok = Tokenizer::project();
             let vocab = tok.vocab_size().div_ceil(64) * 64;
             let mut cfg = Qwen3VLConfig::preset(preset, Some(vocab));
@@ -300,7 +300,7 @@ fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), Error> {
 
 /// Writes a random checkpoint of `preset` into `out`: `config.json`,
 /// `model.safetensors`, `generation_config.json`, `preprocessor_config.json`, and for
-/// tiny/mid the project `tokenizer.json`, `tokenizer_config.json` and the chat template twice:
+/// tiny/small/mid the project `tokenizer.json`, `tokenizer_config.json` and the chat template twice:
 /// inside `tokenizer_config.json` (what transformers 4.x reads) and as `chat_template.jinja`
 /// (what 5.x reads; without it `transformers serve` 5.x refuses every chat request).
 #[tracing::instrument(level = "info", skip(out), fields(out = %out.display()))]
@@ -355,7 +355,7 @@ pub fn init_checkpoint(preset: Preset, out: &Path, seed: u64) -> Result<Qwen3VLC
         &out.join("generation_config.json"),
         &serde_json::json!({"eos_token_id": eos, "do_sample": false, "transformers_version": "4.57.1"}),
     )?;
-    if matches!(preset, Preset::Tiny | Preset::Mid) {
+    if matches!(preset, Preset::Tiny | Preset::Small | Preset::Mid) {
         write_json(&out.join("tokenizer.json"), &project_tokenizer_json())?;
         write_json(
             &out.join("tokenizer_config.json"),

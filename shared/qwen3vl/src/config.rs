@@ -270,6 +270,9 @@ fn d_vend_tok() -> u32 {
 pub enum Preset {
     /// A few layers, small widths, the project tokenizer's vocabulary: tests and fixtures.
     Tiny,
+    /// Tiny's depth, text width 128 and vision width 96, the project tokenizer's vocabulary:
+    /// trainable on a 2-core CPU.
+    Small,
     /// 8 text layers of width 512: CPU benchmarks.
     Mid,
     /// Qwen3-VL-2B shapes (benchmarks only; never written by tests).
@@ -283,10 +286,13 @@ impl std::str::FromStr for Preset {
     fn from_str(s: &str) -> Result<Self, Error> {
         match s {
             "tiny" => Ok(Self::Tiny),
+            "small" => Ok(Self::Small),
             "mid" => Ok(Self::Mid),
             "2b" => Ok(Self::Qwen2B),
             "4b" => Ok(Self::Qwen4B),
-            other => Err(Error::Config(format!("unknown preset `{other}` (expected tiny, mid, 2b or 4b)"))),
+            other => {
+                Err(Error::Config(format!("unknown preset `{other}` (expected tiny, small, mid, 2b or 4b)")))
+            }
         }
     }
 }
@@ -312,7 +318,7 @@ struct Shape {
 
 impl Qwen3VLConfig {
     /// The shapes of a preset with Qwen's special-token ids. `vocab_size` overrides the
-    /// preset's vocabulary; `checkpoint::preset_config` fits tiny/mid to the project
+    /// preset's vocabulary; `checkpoint::preset_config` fits tiny/small/mid to the project
     /// tokenizer (vocabulary and token ids).
     pub fn preset(preset: Preset, vocab_size: Option<usize>) -> Self {
         let s = match preset {
@@ -329,6 +335,23 @@ impl Qwen3VLConfig {
                 v_depth: 4,
                 v_hidden: 32,
                 v_inter: 64,
+                v_heads: 2,
+                v_npos: 64,
+                deepstack: [0, 1, 2],
+                tie: true,
+            },
+            Preset::Small => Shape {
+                vocab: 512,
+                hidden: 128,
+                inter: 384,
+                layers: 4,
+                heads: 4,
+                kv_heads: 2,
+                head_dim: 32,
+                mrope: [8, 4, 4],
+                v_depth: 4,
+                v_hidden: 96,
+                v_inter: 192,
                 v_heads: 2,
                 v_npos: 64,
                 deepstack: [0, 1, 2],
@@ -619,7 +642,7 @@ mod tests {
 
     #[test]
     fn every_preset_validates() {
-        for p in [Preset::Tiny, Preset::Mid, Preset::Qwen2B, Preset::Qwen4B] {
+        for p in [Preset::Tiny, Preset::Small, Preset::Mid, Preset::Qwen2B, Preset::Qwen4B] {
             crate::checkpoint::preset_config(p).validate().unwrap();
         }
     }

@@ -23,11 +23,6 @@ impl ArbiterStage {
         })?;
         Ok(ArbiterStage { net })
     }
-
-    /// Width of the maps it reads.
-    pub fn feature_dim(&self) -> usize {
-        self.net.config().feature_dim
-    }
 }
 
 impl Stage for ArbiterStage {

@@ -45,7 +45,7 @@ use crate::run::{Replay, RunOptions};
 use crate::scene::{read_scenes, Frame};
 use crate::signal;
 use crate::PipelineError;
-use procs::{Health, Lost, ProcessTable, RestartPolicy};
+use procs::{Beat, Health, Lost, ProcessTable, RestartPolicy};
 
 /// How often children are reaped when nothing else wakes the supervisor.
 const REAP_TICK: Duration = Duration::from_millis(25);
@@ -79,10 +79,6 @@ struct Supervisor<'a, 's> {
     /// The run's key: every message of the instance is signed with it, and each stage gets it
     /// on an inherited pipe.
     key: RunKey,
-    /// When each stage now being restarted was found dead or hung.
-    lost_at: BTreeMap<StageId, Instant>,
-    /// Per stage, each restart's time from the loss seen to the new process's `Ready`, ms.
-    recoveries: BTreeMap<StageId, Vec<f64>>,
 }
 
 /// The topic a decoder answers on.
@@ -138,6 +134,7 @@ pub fn run(
 ) -> Result<RunSummary, PipelineError> {
     signal::install_stop_handlers()?;
     let scenes = read_scenes(&opts.scenes, opts.images)?;
+    config.check_models()?;
     let bin_dir = bin_dir(config)?;
     if let Some(bin) = StageId::WORKERS.map(|s| stage_binary(&bin_dir, s)).into_iter().find(|b| !b.is_file())
     {
@@ -165,8 +162,6 @@ pub fn run(
         replay,
         copied: BTreeMap::new(),
         key,
-        lost_at: BTreeMap::new(),
-        recoveries: BTreeMap::new(),
     };
     let (result, rejected) = {
         let bus = Bus::open(&instance, StageId::Supervisor, options.clone())?;
@@ -183,10 +178,17 @@ pub fn run(
         tracing::warn!(error = %e, "could not purge the instance's files");
     }
     let served = result?;
-    let Supervisor { table, copied, replay, recoveries, .. } = sup;
+    let Supervisor { table, copied, replay, .. } = sup;
     Ok(RunSummary {
         instance: Some(instance.to_string()),
-        recovery_ms: recoveries.into_iter().map(|(s, v)| (s.name().to_string(), v)).collect(),
+        recovery_ms: table
+            .rows()
+            .iter()
+            .filter(|r| !r.recoveries.is_empty())
+            .map(|r| {
+                (r.stage.name().to_string(), r.recoveries.iter().map(|d| d.as_secs_f64() * 1e3).collect())
+            })
+            .collect(),
         restarts: table.rows().iter().map(|r| (r.stage.name().to_string(), r.total_restarts)).collect(),
         stages_down: table.down().iter().map(|s| s.name().to_string()).collect(),
         transport: Some(TransportSummary {
@@ -315,23 +317,21 @@ impl Supervisor<'_, '_> {
 
     fn on_beat(&mut self, stage: Option<StageId>, state: Option<StageState>) {
         let (Some(stage), Some(state)) = (stage, state) else { return };
-        if self.table.beat(stage, state) {
-            match self.lost_at.remove(&stage) {
-                Some(lost) => {
-                    let recovery_ms = lost.elapsed().as_secs_f64() * 1e3;
-                    tracing::info!(stage = %stage, recovery_ms, "stage ready again");
-                    self.recoveries.entry(stage).or_default().push(recovery_ms);
-                }
-                None => tracing::info!(stage = %stage, "stage ready"),
+        match self.table.beat(stage, state, Instant::now()) {
+            Beat::Recovered(took) => {
+                tracing::info!(stage = %stage, recovery_ms = took.as_secs_f64() * 1e3, "stage ready again")
             }
+            Beat::Ready => tracing::info!(stage = %stage, "stage ready"),
+            Beat::Unchanged => {}
         }
     }
 
     /// A stage died or was killed: the ledger loses it, its node is cleaned, and a restart is
     /// scheduled (or it stays down past the bound).
     fn on_death(&mut self, stage: StageId, why: &str, ledger: &mut FrameLedger, ports: &mut Ports) {
+        // The loss is seen now: its recovery time counts from here, not from after the cleanup.
+        let seen = Instant::now();
         ledger.stage_lost(stage, why);
-        self.lost_at.entry(stage).or_insert_with(Instant::now);
         let pid = self.children.remove(&stage).map(|c| c.id()).unwrap_or(0);
         self.replay.profiler.instant(
             &format!("{why} {stage}"),
@@ -342,7 +342,7 @@ impl Supervisor<'_, '_> {
         if let Err(e) = ports.health.cleanup_dead_nodes() {
             tracing::warn!(error = %e, "dead-node cleanup failed");
         }
-        match self.table.lost(stage, Instant::now()) {
+        match self.table.lost(stage, seen) {
             Lost::Down => {
                 let s = &self.config.supervisor;
                 let restarts = self.table.row(stage).restarts.len();

@@ -77,6 +77,22 @@ pub struct StageRow {
     pub total_restarts: u32,
     /// Processes started so far (the next one's number, for its log file).
     pub incarnation: u32,
+    /// When the stage was found dead or hung, while it is away (the first loss counts when
+    /// a restarted process is lost again before it is ready).
+    pub lost_since: Option<Instant>,
+    /// Each return so far: from the loss seen to the new process's first ready beat.
+    pub recoveries: Vec<Duration>,
+}
+
+/// What a heartbeat did to a stage's row.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Beat {
+    /// Nothing changed: the stage was up already, or is still loading.
+    Unchanged,
+    /// A first start is now up.
+    Ready,
+    /// A restarted stage is up again, this long after it was lost.
+    Recovered(Duration),
 }
 
 /// What became of a lost stage.
@@ -106,6 +122,8 @@ impl ProcessTable {
                 restarts: VecDeque::new(),
                 total_restarts: 0,
                 incarnation: 0,
+                lost_since: None,
+                recoveries: Vec::new(),
             })
             .collect();
         ProcessTable { policy, rows }
@@ -133,22 +151,30 @@ impl ProcessTable {
         r.incarnation - 1
     }
 
-    /// A heartbeat: a starting stage that is ready or busy is up. Returns whether it just
-    /// became ready.
-    pub fn beat(&mut self, stage: StageId, state: StageState) -> bool {
-        let Some(r) = self.rows.iter_mut().find(|r| r.stage == stage) else { return false };
-        let ready =
-            matches!(r.health, Health::Starting(_)) && matches!(state, StageState::Ready | StageState::Busy);
-        if ready {
-            r.health = Health::Up;
+    /// A heartbeat at `now`: a starting stage that is ready or busy is up; a restarted one
+    /// records its recovery time.
+    pub fn beat(&mut self, stage: StageId, state: StageState, now: Instant) -> Beat {
+        let Some(r) = self.rows.iter_mut().find(|r| r.stage == stage) else { return Beat::Unchanged };
+        if !matches!(r.health, Health::Starting(_)) || !matches!(state, StageState::Ready | StageState::Busy)
+        {
+            return Beat::Unchanged;
         }
-        ready
+        r.health = Health::Up;
+        match r.lost_since.take() {
+            Some(lost) => {
+                let took = now.saturating_duration_since(lost);
+                r.recoveries.push(took);
+                Beat::Recovered(took)
+            }
+            None => Beat::Ready,
+        }
     }
 
     /// `stage` died or was killed at `now`: a restart is scheduled, or it stays down.
     pub fn lost(&mut self, stage: StageId, now: Instant) -> Lost {
         let policy = self.policy;
         let r = self.row_mut(stage);
+        r.lost_since.get_or_insert(now);
         match policy.next_restart(&mut r.restarts, now) {
             Some(backoff) => {
                 r.total_restarts += 1;
@@ -247,12 +273,12 @@ mod tests {
         assert_eq!(t.started(StageId::Encoder, t0), 0);
         t.started(StageId::Arbiter, t0);
         assert!(!t.settled());
-        assert!(!t.beat(StageId::Encoder, StageState::Starting));
-        assert!(t.beat(StageId::Encoder, StageState::Ready));
-        assert!(!t.beat(StageId::Encoder, StageState::Busy), "already up");
+        assert_eq!(t.beat(StageId::Encoder, StageState::Starting, t0), Beat::Unchanged);
+        assert_eq!(t.beat(StageId::Encoder, StageState::Ready, t0), Beat::Ready);
+        assert_eq!(t.beat(StageId::Encoder, StageState::Busy, t0), Beat::Unchanged, "already up");
         assert_eq!(t.not_up(), vec![StageId::Arbiter]);
         assert_eq!(t.overdue(t0 + Duration::from_secs(2), Duration::from_secs(1)), vec![StageId::Arbiter]);
-        assert!(t.beat(StageId::Arbiter, StageState::Busy));
+        assert_eq!(t.beat(StageId::Arbiter, StageState::Busy, t0), Beat::Ready);
         assert!(t.all_up() && t.settled());
 
         assert_eq!(t.lost(StageId::Encoder, t0), Lost::RestartAfter(Duration::from_millis(100)));
@@ -264,5 +290,26 @@ mod tests {
         assert_eq!(t.row(StageId::Encoder).health, Health::Down);
         assert_eq!(t.row(StageId::Encoder).total_restarts, 1);
         assert!(t.settled());
+    }
+
+    #[test]
+    fn a_recovery_is_timed_from_the_first_loss_to_the_first_ready_beat() {
+        let t0 = Instant::now();
+        let ms = Duration::from_millis;
+        let mut t = ProcessTable::new(&[StageId::Arbiter], policy(3));
+        t.started(StageId::Arbiter, t0);
+        assert_eq!(t.beat(StageId::Arbiter, StageState::Ready, t0), Beat::Ready);
+        t.lost(StageId::Arbiter, t0 + ms(1000));
+        t.started(StageId::Arbiter, t0 + ms(1100));
+        // Lost again while loading: the recovery still counts from the first loss.
+        t.lost(StageId::Arbiter, t0 + ms(1150));
+        t.started(StageId::Arbiter, t0 + ms(1350));
+        assert_eq!(t.beat(StageId::Arbiter, StageState::Starting, t0 + ms(1400)), Beat::Unchanged);
+        assert_eq!(t.beat(StageId::Arbiter, StageState::Ready, t0 + ms(1420)), Beat::Recovered(ms(420)));
+        assert_eq!(t.beat(StageId::Arbiter, StageState::Busy, t0 + ms(1500)), Beat::Unchanged);
+        t.lost(StageId::Arbiter, t0 + ms(2000));
+        t.started(StageId::Arbiter, t0 + ms(2400));
+        assert_eq!(t.beat(StageId::Arbiter, StageState::Busy, t0 + ms(2450)), Beat::Recovered(ms(450)));
+        assert_eq!(t.row(StageId::Arbiter).recoveries, vec![ms(420), ms(450)]);
     }
 }

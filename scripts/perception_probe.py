@@ -8,10 +8,13 @@ vision tower of a checkpoint (`model.visual` of transformers' Qwen3-VL) together
 linear head per fact, on the mean- and max-pooled visual tokens, with the sum of the
 heads' cross-entropies, and reports validation accuracy next to the majority class. The
 targets are the world's truth (`truth` of the split's world.jsonl), on the frames the engine
-labels complex (those with an S-CoT). The heads exist only here; nothing trained is saved.
+labels complex (those with an S-CoT). The heads exist only here and are never saved. With
+`--out`, the checkpoint is written there with its trained vision tower (the init's layout,
+every other tensor unchanged): a perception pre-training from which SFT can start
+(`train_planner.py sft --init OUT`).
 
     python scripts/perception_probe.py --ann WORK/ann --init WORK/init-planner --steps 600 \
-        [--max-pixels 65536] [--json out.json]
+        [--max-pixels 65536] [--json out.json] [--out WORK/perception/model]
 
 Preprocessing is the training script's (Qwen2VLImageProcessor, min_pixels 16384) with
 `--max-pixels` as the budget: 65536 is the shipped 55 visual tokens, 204800 a 640 x 320
@@ -75,6 +78,7 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="write the report here")
+    ap.add_argument("--out", default=None, help="write the checkpoint with the trained vision tower here")
     args = ap.parse_args()
     torch.manual_seed(args.seed)
     rng = random.Random(args.seed)
@@ -89,7 +93,8 @@ def main():
     tp.log(f"probe: {len(train)} train, {len(val)} val complex frames, {tokens} visual tokens, "
            f"loaded in {time.time() - t0:.0f} s")
     classes = {k: sorted({f[k] for _, _, f in train + val}) for k in FACTS}
-    visual = tp.load_model(args.init).model.visual.train()
+    model = tp.load_model(args.init)
+    visual = model.model.visual.train()
     width = visual.merger.linear_fc2.out_features
     heads = nn.ModuleDict({k: nn.Linear(2 * width, len(v)) for k, v in classes.items()})
     params = list(visual.parameters()) + list(heads.parameters())
@@ -135,6 +140,9 @@ def main():
         print(f"| {k} | {100 * hits[k] / len(val):.1f} | {100 * majority:.1f} |")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    if args.out:
+        tp.save_planner(model, args.init, args.out)
+        tp.log(f"probe: the checkpoint with the trained vision tower -> {args.out}")
 
 
 if __name__ == "__main__":

@@ -565,6 +565,23 @@ fn write_tau(path: &Path, tau: f64) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::set_tau;
+    use dualpath_arbiter::ArbiterConfig;
+    use dualpath_qwen3vl::checkpoint::preset_config;
+    use dualpath_qwen3vl::Preset;
+
+    #[test]
+    fn each_small_arbiter_preset_reads_the_width_its_planner_preset_writes() {
+        // The two crates spell the width on their own sides; this keeps them in step.
+        for (arbiter, planner) in
+            [(ArbiterConfig::tiny(), Preset::Tiny), (ArbiterConfig::small(), Preset::Small)]
+        {
+            assert_eq!(
+                arbiter.feature_dim,
+                preset_config(planner).vision_config.out_hidden_size,
+                "{planner:?}"
+            );
+        }
+    }
 
     #[test]
     fn tau_line_is_replaced_in_gates_only_and_comments_survive() {

@@ -20,7 +20,8 @@ pub enum Action {
     /// Write a random checkpoint (config.json, model.safetensors, tokenizer.json, ...).
     #[command(after_help = "Example:\n  dualpath model init --preset tiny --out ckpt/")]
     Init {
-        /// tiny (tests, the shipped planner), small (tiny at 2-4x the widths), mid (benchmarks), 2b or 4b (real shapes; large).
+        /// tiny (tests, the shipped planner), small (tiny's depths, text 128 and vision 96 wide),
+        /// mid (benchmarks), 2b or 4b (real shapes; large).
         #[arg(long)]
         preset: String,
         /// Output folder (created).

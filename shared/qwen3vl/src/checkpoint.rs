@@ -274,23 +274,21 @@ fn bf16_bits(x: f32) -> u16 {
 /// project tokenizer (vocabulary rounded up to a multiple of 64, special-token ids
 /// from it); 2B/4B keep Qwen's real vocabulary and ids.
 pub fn preset_config(preset: Preset) -> Qwen3VLConfig {
-    match preset {
-        Preset::Tiny | Preset::Small | Preset::Mid => {
-            let tok = Tokenizer::project();
-            let vocab = tok.vocab_size().div_ceil(64) * 64;
-            let mut cfg = Qwen3VLConfig::preset(preset, Some(vocab));
-            let id = |s: &str| tok.token_id(s).expect("project tokenizer has its special tokens");
-            cfg.image_token_id = id("<|image_pad|>");
-            cfg.video_token_id = id("<|video_pad|>");
-            cfg.vision_start_token_id = id("<|vision_start|>");
-            cfg.vision_end_token_id = id("<|vision_end|>");
-            let t = &mut cfg.text_config.extra;
-            t.insert("bos_token_id".into(), serde_json::json!(id("<|endoftext|>")));
-            t.insert("eos_token_id".into(), serde_json::json!(id("<|im_end|>")));
-            cfg
-        }
-        _ => Qwen3VLConfig::preset(preset, None),
+    if !preset.uses_project_tokenizer() {
+        return Qwen3VLConfig::preset(preset, None);
     }
+    let tok = Tokenizer::project();
+    let vocab = tok.vocab_size().div_ceil(64) * 64;
+    let mut cfg = Qwen3VLConfig::preset(preset, Some(vocab));
+    let id = |s: &str| tok.token_id(s).expect("project tokenizer has its special tokens");
+    cfg.image_token_id = id("<|image_pad|>");
+    cfg.video_token_id = id("<|video_pad|>");
+    cfg.vision_start_token_id = id("<|vision_start|>");
+    cfg.vision_end_token_id = id("<|vision_end|>");
+    let t = &mut cfg.text_config.extra;
+    t.insert("bos_token_id".into(), serde_json::json!(id("<|endoftext|>")));
+    t.insert("eos_token_id".into(), serde_json::json!(id("<|im_end|>")));
+    cfg
 }
 
 fn write_json(path: &Path, value: &serde_json::Value) -> Result<(), Error> {
@@ -355,7 +353,7 @@ pub fn init_checkpoint(preset: Preset, out: &Path, seed: u64) -> Result<Qwen3VLC
         &out.join("generation_config.json"),
         &serde_json::json!({"eos_token_id": eos, "do_sample": false, "transformers_version": "4.57.1"}),
     )?;
-    if matches!(preset, Preset::Tiny | Preset::Small | Preset::Mid) {
+    if preset.uses_project_tokenizer() {
         write_json(&out.join("tokenizer.json"), &project_tokenizer_json())?;
         write_json(
             &out.join("tokenizer_config.json"),

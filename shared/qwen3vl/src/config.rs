@@ -281,6 +281,14 @@ pub enum Preset {
     Qwen4B,
 }
 
+impl Preset {
+    /// Whether `init` fits the preset to the project tokenizer (its vocabulary, special-token
+    /// ids and tokenizer files); the real-shape presets keep Qwen's.
+    pub fn uses_project_tokenizer(self) -> bool {
+        matches!(self, Preset::Tiny | Preset::Small | Preset::Mid)
+    }
+}
+
 impl std::str::FromStr for Preset {
     type Err = Error;
     fn from_str(s: &str) -> Result<Self, Error> {

@@ -9,15 +9,20 @@ commands that measure them.
 
     WORK/data                   datagen output (world.jsonl, priors.jsonl)
     WORK/ann/{train,val,test}   annotate splits, WORK/ann/labels.jsonl
-    WORK/previous-planner       the planner shipped before this recipe (a copy)
-    WORK/init-planner           the random init
-    WORK/sft/model              the SFT planner (first SFT run)
-    WORK/sft2/model             SFT continued from it (optional; docs/training.md)
-    WORK/grpo/model             GRPO from the last SFT planner
+    WORK/previous-planner       the planner shipped before the tiny recipe (a copy)
+    WORK/init-planner           the tiny random init
+    WORK/sft/model              the tiny SFT planner (first SFT run)
+    WORK/sft2/model             SFT continued from it (optional; models/tiny-planner)
+    WORK/grpo/model             GRPO from the last tiny SFT planner
+    WORK/sft-p/model            the shipped small recipe: the perception stage, then SFT
+                                with the tower frozen (models/small-planner)
+    WORK/grpo-p/model           GRPO from it
     WORK/grpo-{base,logic,risk} the reward ablation: GRPO from WORK/sft/model for the same
                                 steps with R_base, R_base + R_logic and the full R; and
     WORK/grpo-risk960           the full R for four times the steps (optional)
     WORK/arbiter                scripts/train_arbiter.sh's WORK (w_r ablation, tau sweep)
+    WORK/previous-default.toml  the configs/default.toml shipped before (optional; Table 2's
+                                last row)
 
 Each measurement is written under WORK/results/ and reused when it is already there (delete
 a file to measure it again). The shipped models (configs/default.toml) give Table 2 and the
@@ -33,6 +38,15 @@ import time
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 ACTION_LINE = re.compile(r"action: lateral=(\w+); longitudinal=(\w+)\s*$")
+# Table 1's planner rows: the tiny recipe's (SFT from the random init) and the shipped small
+# recipe's (the perception stage, then SFT with the tower frozen; docs/training.md).
+TINY_PLANNERS = [("tiny: shipped before the tiny recipe (plain SFT, old labels)", "previous", "previous-planner"),
+                 ("tiny: random init", "init", "init-planner"),
+                 ("tiny: SFT (1,200 steps)", "sft", "sft/model"),
+                 ("tiny: SFT (continued, 2,400 steps; the tests' planner)", "sft2", "sft2/model"),
+                 ("tiny: SFT (2,400 steps) + GRPO (240 steps)", "grpo", "grpo/model")]
+SMALL_PLANNERS = [("small: perception stage + SFT (frozen tower, 900 steps; shipped)", "sft-p", "sft-p/model"),
+                  ("small: perception stage + SFT + GRPO (240 steps)", "grpo-p", "grpo-p/model")]
 LONGTAIL = ["night", "low_visibility", "construction", "intersection", "dense_urban", "traffic_sign"]
 
 
@@ -70,14 +84,15 @@ class Results:
 
     # ------------------------------------------------------------ Table 1
 
-    def planner_outputs(self, name, planner):
-        """Greedy fast and slow answers of one planner on every test frame."""
+    def planner_outputs(self, name, planner, arbiter=None):
+        """Greedy fast and slow answers of one planner on every test frame; `arbiter` (one
+        that reads the planner's width; the tiny one by default) gives the P_complex column."""
         out = self.res / f"planner-{name}"
         if not (out / "predictions_all_slow.jsonl").is_file():
             if not (pathlib.Path(planner) / "model.safetensors").is_file():
                 return None
             run([self.a.python, ROOT / "scripts/train_planner.py", "eval", "--frames", self.test,
-                 "--labels", self.labels, "--planner", planner, "--arbiter", ROOT / "models/tiny-arbiter",
+                 "--labels", self.labels, "--planner", planner, "--arbiter", arbiter or ROOT / "models/tiny-arbiter",
                  "--dualpath", self.d, "--out", out])
         return {
             "slow": self.eval_json(out / "predictions_all_slow.jsonl", f"{name}-slow"),
@@ -100,11 +115,8 @@ class Results:
 
     def table1(self):
         base = self.baselines()
-        planners = [("shipped before this recipe (plain SFT, old labels)", "previous", self.work / "previous-planner"),
-                    ("random init", "init", self.work / "init-planner"),
-                    ("SFT (1,200 steps)", "sft", self.work / "sft/model"),
-                    ("SFT (continued, 2,400 steps; shipped)", "sft2", self.work / "sft2/model"),
-                    ("SFT (2,400 steps) + GRPO (240 steps)", "grpo", self.work / "grpo/model")]
+        planners = [(label, name, self.work / folder, None) for label, name, folder in TINY_PLANNERS]
+        planners += [(label, name, self.work / folder, ROOT / "models/small-arbiter") for label, name, folder in SMALL_PLANNERS]
         lines = [
             "| planner | Plan Acc | straight | left | right | keep | accel | decel | stop | F1_per | LCS | fast-path Plan Acc |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -124,8 +136,8 @@ class Results:
             lines.append(f"| facts ceiling (trees on the truth facts) | {pct(acc)} | | | | | | | | – | – | – |")
         row("IDM+MOBIL, privileged (exact object list)", base["idm-privileged"])
         row("IDM+MOBIL, perception-level (priors)", base["idm-perception"])
-        for label, name, path in planners:
-            o = self.planner_outputs(name, path)
+        for label, name, path, arbiter in planners:
+            o = self.planner_outputs(name, path, arbiter)
             if o is None:
                 lines.append(f"| {label} | missing: no {path} | | | | | | | | | | |")
             else:
@@ -159,8 +171,9 @@ class Results:
         """Fast against slow path per frame kind, for every trained planner."""
         lines = ["| planner | complex: fast | complex: slow | simple: fast | simple: slow |", "|---|---|---|---|---|"]
         n = None
-        for label, name in (("shipped before this recipe", "previous"), ("SFT (1,200 steps)", "sft"),
-                            ("SFT (2,400 steps; shipped)", "sft2"), ("SFT (2,400 steps) + GRPO", "grpo")):
+        for label, name in [("tiny: shipped before the tiny recipe", "previous"), ("tiny: SFT (1,200 steps)", "sft"),
+                            ("tiny: SFT (2,400 steps; the tests' planner)", "sft2"), ("tiny: SFT (2,400 steps) + GRPO", "grpo")] + \
+                           [(label, name) for label, name, _ in SMALL_PLANNERS]:
             out = self.res / f"planner-{name}"
             if not (out / "predictions_all_slow.jsonl").is_file():
                 lines.append(f"| {label} | missing | | | |")
@@ -196,16 +209,12 @@ class Results:
 
     def run_summary(self, name, scenes, tau, previous=False):
         """`dualpath run --monolithic` of the shipped config (tau replaced when given), or with
-        `previous` the config and models shipped before this recipe (WORK/previous-*)."""
+        `previous` the config shipped before (WORK/previous-default.toml, a copy of the old
+        configs/default.toml; the tiny models it names still ship in models/)."""
         out = self.res / f"run-{name}"
         if not (out / "summary.json").is_file():
-            if previous:
-                cfg = (self.work / "previous-default.toml").read_text()
-                cfg = cfg.replace('"../models/tiny-planner"', f'"{self.work}/previous-planner"')
-                cfg = cfg.replace('"../models/tiny-arbiter"', f'"{self.work}/previous-arbiter"')
-            else:
-                cfg = (ROOT / "configs/default.toml").read_text()
-                cfg = cfg.replace('"../models/', f'"{ROOT}/models/')
+            src = self.work / "previous-default.toml" if previous else ROOT / "configs/default.toml"
+            cfg = src.read_text().replace('"../models/', f'"{ROOT}/models/')
             lines = [f"tau = {tau}" if l.startswith("tau = ") and tau is not None else l for l in cfg.splitlines()]
             out.mkdir(parents=True, exist_ok=True)
             (out / "config.toml").write_text("\n".join(lines) + "\n")
@@ -216,7 +225,7 @@ class Results:
         rows = [("always-fast", "fast", 1.0), ("always-slow", "slow", 0.0), ("routed (shipped tau)", "routed", None)]
         s = {name: self.run_summary(name, self.test, tau) for _, name, tau in rows}
         if (self.work / "previous-default.toml").is_file():
-            rows.append(("routed, the models shipped before this recipe", "previous-routed", None))
+            rows.append(("routed, the models shipped before (WORK/previous-default.toml)", "previous-routed", None))
             s["previous-routed"] = self.run_summary("previous-routed", self.test, None, previous=True)
         slow_mean = s["slow"]["eval"]["latency_ms"]["all"]["mean"]
         lines = ["| mode | mean latency (ms) | x always-slow | routing F1 | FNR | slow share | Plan Acc | LCS |",

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Trains the shipped tiny Arbiter (models/tiny-arbiter) with the project's own Rust tools
+# Trains the shipped Arbiter (models/small-arbiter) with the project's own Rust tools
 # (candle; no torch, no second implementation of the network), calibrates tau on the
 # validation split, writes it into configs/default.toml and reports the test split:
 #
@@ -19,28 +19,40 @@
 # Every step skips work already done in $WORK (datagen/annotate when their outputs exist,
 # the dumps shard by shard); training and calibration always rerun. To retrain on new labels
 # use a fresh WORK (or delete $WORK/ann and $WORK/feat). Run by hand, never in CI: about
-# 25 minutes on 2 cores (dumps ~4 min, each training ~8 min).
+# 20 minutes on 2 cores for the small planner (dumps ~7 min, each training ~5 min).
 #
 #   scripts/train_arbiter.sh                  # WORK=/tmp/arbiter-train
 #   WORK=/data/arb DUALPATH=target/release/dualpath scripts/train_arbiter.sh
 #
 # Variables: WORK, DUALPATH (the CLI; built with `cargo build --release --bin dualpath` when
-# missing), PLANNER (models/tiny-planner), OUT (models/tiny-arbiter), CONFIG
-# (configs/default.toml), FRAMES (6000), SEED (11), MAX_FNR (0.05), ARBITER_PRESET (tiny; the
-# Arbiter preset whose feature_dim is the planner's out_hidden_size: small for a small planner).
+# missing), PLANNER (models/small-planner), OUT (models/small-arbiter), CONFIG
+# (configs/default.toml), FRAMES (6000), SEED (11), MAX_FNR (0.05), ARBITER_PRESET (by default the
+# Arbiter preset whose feature_dim is the planner's out_hidden_size: tiny for 64, small for 128).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 
 WORK="${WORK:-/tmp/arbiter-train}"
 D="${DUALPATH:-target/release/dualpath}"
-PLANNER="${PLANNER:-models/tiny-planner}"
-OUT="${OUT:-models/tiny-arbiter}"
+PLANNER="${PLANNER:-models/small-planner}"
+OUT="${OUT:-models/small-arbiter}"
 CONFIG="${CONFIG:-configs/default.toml}"
 FRAMES="${FRAMES:-6000}"
 SEED="${SEED:-11}"
 MAX_FNR="${MAX_FNR:-0.05}"
 log() { echo "train_arbiter: $(date -u +%H:%M:%S) $*" >&2; }
+
+# The Arbiter reads the planner's feature maps, so its preset follows the planner's width.
+if [ -z "${ARBITER_PRESET:-}" ]; then
+    width="$(python3 -c 'import json, sys; print(json.load(open(sys.argv[1]))["vision_config"]["out_hidden_size"])' \
+        "$PLANNER/config.json")"
+    case "$width" in
+        64) ARBITER_PRESET=tiny ;;
+        128) ARBITER_PRESET=small ;;
+        *) echo "train_arbiter: no Arbiter preset reads $width-wide maps ($PLANNER/config.json); set ARBITER_PRESET" >&2
+           exit 2 ;;
+    esac
+fi
 
 if [ ! -x "$D" ]; then
     log "building $D"
@@ -66,7 +78,7 @@ for split in train val test; do
 done
 
 # 3. train
-"$D" arbiter init --preset "${ARBITER_PRESET:-tiny}" --seed 0 --out "$WORK/init"
+"$D" arbiter init --preset "$ARBITER_PRESET" --seed 0 --out "$WORK/init"
 for wr in 1 0; do
     log "arbiter train: w_r = $wr"
     "$D" arbiter train --train "$WORK/feat/train" --val "$WORK/feat/val" --labels "$WORK/ann/labels.jsonl" \

@@ -3,6 +3,11 @@ r"""Trains the project's planner (Qwen3-VL, Hugging Face layout) as the paper do
 ecosystem's tools (torch, transformers 4.57.1, TRL 1.20), and evaluates it. Run by hand,
 never in CI. docs/training.md is the guide: the recipe, every setting, the 4B variant.
 
+  perception
+          pre-trains the vision tower on the world's perception facts (zone, signal,
+          lanes, the nearest critical object per region), one linear head per fact on the
+          pooled visual tokens; the planner learnt from scratch does not learn to see
+          from SFT's text loss alone (docs/training.md). SFT then starts from it.
   sft     supervised fine-tuning of both modes with TRL's SFTTrainer: fast prompt ->
           action line (plain cross-entropy), slow prompt -> the S-CoT with the paper's
           segment-wise weighted cross-entropy (one weight per S-CoT line, a global lambda;
@@ -137,6 +142,16 @@ def load_model(path, bf16=False):
 
     dtype = torch.bfloat16 if bf16 else torch.float32
     return Qwen3VLForConditionalGeneration.from_pretrained(path, dtype=dtype, attn_implementation="sdpa")
+
+
+def freeze_vision(model, frozen):
+    """Keeps the vision tower as loaded (no gradient, so no backward through it either);
+    the trainers' optimisers take only parameters that require a gradient."""
+    if frozen:
+        for p in model.model.visual.parameters():
+            p.requires_grad_(False)
+        n = sum(p.numel() for p in model.model.visual.parameters())
+        log(f"vision tower frozen: {n} parameters kept as loaded")
 
 
 def device_args(cfg):
@@ -296,7 +311,10 @@ def open_run(args, stage):
     work.mkdir(parents=True, exist_ok=True)
     LOG = work / "train.log"
     torch.set_num_threads(args.threads)
-    cfg = read_config(args.config)[stage]
+    config = read_config(args.config)
+    if stage not in config:
+        sys.exit(f"{args.config}: no [{stage}] section")
+    cfg = config[stage]
     if args.learning_rate is not None:
         cfg["learning_rate"] = args.learning_rate
     return work, cfg
@@ -335,6 +353,171 @@ class WallClock:
         return _WallClock()
 
 
+# ---------------------------------------------------------------- perception
+
+
+PERCEPTION_FACTS = ["zone", "signal", "lane_left", "lane_current", "lane_right", "any_critical_object",
+                    "ego_path_object", "left_lane_object", "right_lane_object"]
+
+
+def perception_facts(truth):
+    """The perception stage's targets from one frame's truth (world.jsonl): one class each."""
+    env, lanes, objs = truth["environment"], truth["lanes"], truth["critical_objects"]
+
+    def nearest(region):
+        # The critical-object list is ordered nearest first.
+        hits = [o["distance"] for o in objs if o["region"] == region]
+        return hits[0] if hits else "none"
+
+    return {
+        "zone": env["zone"],
+        "signal": env["signal"],
+        "lane_left": lanes["left"],
+        "lane_current": lanes["current"],
+        "lane_right": lanes["right"],
+        "any_critical_object": str(bool(objs)),
+        # How far the nearest critical object is in the ego path and in each side lane:
+        # what lane keeping, car following and a lane change are decided on.
+        "ego_path_object": nearest("ego_path"),
+        "left_lane_object": nearest("left_lane"),
+        "right_lane_object": nearest("right_lane"),
+    }
+
+
+def perception_frames(split_dir, labels, complex_only):
+    """(pixels, grid, facts) of a split's labelled frames, or of its complex ones only."""
+    split_dir = pathlib.Path(split_dir)
+    world = {w["id"]: w for w in read_jsonl(split_dir / "world.jsonl")}
+    proc = processor()
+    out = []
+    for s in read_jsonl(split_dir / "scenes.jsonl"):
+        lab = labels.get(s["id"])
+        if not lab or (complex_only and not lab.get("scot")):
+            continue
+        if s["id"] not in world:
+            sys.exit(f"{split_dir / 'world.jsonl'}: no truth for frame {s['id']}")
+        pv, grid = preprocess(proc, image_path(split_dir, s))
+        out.append((pv.half(), grid, perception_facts(world[s["id"]]["truth"])))
+    return out
+
+
+def cmd_perception(args):
+    """Pre-trains the vision tower on the world's perception facts: one linear head per fact
+    on the mean- and max-pooled visual tokens, the sum of the heads' cross-entropies. The
+    heads are dropped afterwards; --out is the init with its trained vision tower."""
+    from tqdm import tqdm
+
+    work, cfg = open_run(args, "perception")
+    torch.manual_seed(args.seed)
+    rng = random.Random(args.seed)
+    labels = {l["id"]: l for l in read_jsonl(args.labels)}
+    train = perception_frames(args.split, labels, complex_only=args.train_frames == "complex")
+    val = perception_frames(args.val, labels, complex_only=True)
+    if not train or not val:
+        sys.exit(f"perception: no frames to train on ({len(train)} in {args.split}) or to validate "
+                 f"on ({len(val)} complex in {args.val})")
+    log(f"perception: {len(train)} train frames ({args.train_frames}), {len(val)} complex val frames, "
+        f"{int(train[0][1].prod()) // 4} visual tokens, config {cfg}")
+    classes = {k: sorted({f[k] for _, _, f in train + val}) for k in PERCEPTION_FACTS}
+    model = load_model(args.init)
+    visual = model.model.visual.train()
+    width = visual.merger.linear_fc2.out_features
+    heads = torch.nn.ModuleDict({k: torch.nn.Linear(2 * width, len(v)) for k, v in classes.items()})
+    params = list(visual.parameters()) + list(heads.parameters())
+    opt = torch.optim.AdamW(params, lr=cfg["learning_rate"], weight_decay=cfg["weight_decay"])
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg["learning_rate"], total_steps=args.max_steps,
+                                                pct_start=cfg["warmup_fraction"])
+
+    def logits(batch):
+        pv = torch.cat([b[0].float() for b in batch])
+        emb, _ = visual(pv, grid_thw=torch.cat([b[1] for b in batch]))
+        e = emb.view(len(batch), -1, emb.shape[-1])
+        pooled = torch.cat([e.mean(1), e.max(1).values], -1)
+        return {k: h(pooled) for k, h in heads.items()}
+
+    def target(batch, k):
+        return torch.tensor([classes[k].index(b[2][k]) for b in batch])
+
+    def evaluate():
+        visual.eval()
+        hits = {k: 0 for k in PERCEPTION_FACTS}
+        with torch.no_grad():
+            for i in range(0, len(val), cfg["batch_size"]):
+                b = val[i : i + cfg["batch_size"]]
+                out = logits(b)
+                for k in PERCEPTION_FACTS:
+                    hits[k] += int((out[k].argmax(-1) == target(b, k)).sum())
+        visual.train()
+        return {k: hits[k] / len(val) for k in PERCEPTION_FACTS}
+
+    # Resumable: the whole training state (tower, heads, optimiser, schedule, sampler) in one
+    # file, replaced atomically, so an interrupted run continues where it stopped.
+    state_path = work / "perception_state.pt"
+    step, history = 0, []
+    if state_path.is_file():
+        st = torch.load(state_path, weights_only=False)
+        if st["max_steps"] != args.max_steps:
+            sys.exit(f"{state_path}: a run to step {st['max_steps']}, not {args.max_steps}; use another --work")
+        visual.load_state_dict(st["visual"])
+        heads.load_state_dict(st["heads"])
+        opt.load_state_dict(st["opt"])
+        sched.load_state_dict(st["sched"])
+        rng.setstate(st["rng"])
+        torch.set_rng_state(st["torch_rng"])
+        step, history = st["step"], st["history"]
+        log(f"perception: resuming {state_path} at step {step}")
+
+    def save_state():
+        tmp = state_path.with_suffix(".tmp")
+        torch.save({"max_steps": args.max_steps, "step": step, "visual": visual.state_dict(),
+                    "heads": heads.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                    "rng": rng.getstate(), "torch_rng": torch.get_rng_state(), "history": history}, tmp)
+        tmp.replace(state_path)
+        (work / "trainer_state.json").write_text(json.dumps({"log_history": history}) + "\n")
+
+    t0 = time.time()
+    bar = tqdm(total=args.max_steps, initial=step, desc="perception")
+    while step < args.max_steps:
+        batch = rng.sample(train, min(cfg["batch_size"], len(train)))
+        out = logits(batch)
+        loss = sum(F.cross_entropy(out[k], target(batch, k)) for k in PERCEPTION_FACTS)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, cfg["max_grad_norm"])
+        opt.step()
+        sched.step()
+        step += 1
+        bar.update(1)
+        if step % 10 == 0:
+            history.append({"step": step, "loss": round(loss.item(), 4)})
+            bar.set_postfix(loss=f"{loss.item():.3f}")
+        if args.eval_every and step % args.eval_every == 0 and step < args.max_steps:
+            acc = evaluate()
+            history.append({"step": step, "val_mean_accuracy": sum(acc.values()) / len(acc)})
+            log(f"perception: step {step} val " + " ".join(f"{k} {100 * v:.1f}" for k, v in acc.items()))
+        if step % args.save_steps == 0 or step == args.max_steps:
+            save_state()
+        if args.max_minutes and time.time() - t0 > args.max_minutes * 60 and step < args.max_steps:
+            save_state()
+            log(f"wall clock: {args.max_minutes} min reached at step {step}; saved, rerun to resume")
+            return
+    bar.close()
+
+    acc = evaluate()
+    history.append({"step": step, "val_mean_accuracy": sum(acc.values()) / len(acc)})
+    save_state()
+    report = {"init": args.init, "steps": step, "train_frames": len(train), "val_frames": len(val), "facts": {}}
+    print("| fact | val accuracy | majority class |\n|---|---|---|")
+    for k in PERCEPTION_FACTS:
+        majority = max(sum(1 for _, _, f in val if f[k] == c) for c in classes[k]) / len(val)
+        report["facts"][k] = {"accuracy": acc[k], "majority": majority}
+        print(f"| {k} | {100 * acc[k]:.1f} | {100 * majority:.1f} |")
+    (work / "perception_report.json").write_text(json.dumps(report, indent=2) + "\n")
+    save_planner(model, args.init, args.out)
+    log(f"perception: step {step} of {args.max_steps} -> {args.out} (report: {work / 'perception_report.json'})")
+    plot_curves(work, work / "perception_curves.png", ["loss", "val_mean_accuracy"])
+
+
 # ---------------------------------------------------------------- sft
 
 
@@ -366,6 +549,7 @@ def cmd_sft(args):
             return (loss, out) if return_outputs else loss
 
     model = load_model(args.init, device_args(cfg)["bf16"]).train()
+    freeze_vision(model, args.freeze_vision)
     hf_tok = PreTrainedTokenizerFast.from_pretrained(args.init)
     targs = SFTConfig(
         output_dir=str(work),
@@ -503,6 +687,7 @@ def cmd_grpo(args):
         log_completions=False,
     )
     model = load_model(args.init, device_args(cfg)["bf16"])
+    freeze_vision(model, args.freeze_vision)
     model.generation_config.eos_token_id = tok.token_to_id("<|im_end|>")
     model.generation_config.pad_token_id = tok.token_to_id("<|endoftext|>")
     trainer = GRPOTrainer(
@@ -760,7 +945,7 @@ def cmd_parity(args):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
-    for name in ("sft", "grpo"):
+    for name in ("perception", "sft", "grpo"):
         p = sub.add_parser(name)
         p.add_argument("--split", required=True, help="a split folder of `dualpath annotate` (e.g. ann/train)")
         p.add_argument("--labels", required=True, help="the labels.jsonl of that annotate run")
@@ -775,6 +960,16 @@ def main():
         p.add_argument("--threads", type=int, default=2)
         p.add_argument("--learning-rate", type=float, default=None,
                        help="replaces the config's learning_rate (a wider preset takes a smaller step)")
+        if name == "perception":
+            p.add_argument("--val", required=True, help="the validation split folder (e.g. ann/val)")
+            p.add_argument("--train-frames", choices=["complex", "all"], default="all",
+                           help="train on every labelled frame (default) or on the complex ones only; "
+                                "validation is always the complex frames")
+            p.add_argument("--eval-every", type=int, default=500, help="report validation every N steps (0: at the end)")
+            continue
+        p.add_argument("--freeze-vision", action="store_true",
+                       help="train the language model only, the vision tower (and so the Arbiter's "
+                            "features) kept as --init has it: after the perception stage")
         if name == "grpo":
             p.add_argument("--rewards", default=None, help="a rewards config (default: the shipped configs/rewards.toml)")
             p.add_argument("--rewards-upto", choices=["base", "logic", "risk"], default="risk",
@@ -803,7 +998,7 @@ def main():
     q.add_argument("--n", type=int, default=5)
     q.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
-    {"sft": cmd_sft, "grpo": cmd_grpo, "curves": cmd_curves, "eval": cmd_eval, "parity": cmd_parity}[args.cmd](args)
+    {"perception": cmd_perception, "sft": cmd_sft, "grpo": cmd_grpo, "curves": cmd_curves, "eval": cmd_eval, "parity": cmd_parity}[args.cmd](args)
 
 
 if __name__ == "__main__":

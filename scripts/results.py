@@ -171,9 +171,8 @@ class Results:
         """Fast against slow path per frame kind, for every trained planner."""
         lines = ["| planner | complex: fast | complex: slow | simple: fast | simple: slow |", "|---|---|---|---|---|"]
         n = None
-        for label, name in [("tiny: shipped before the tiny recipe", "previous"), ("tiny: SFT (1,200 steps)", "sft"),
-                            ("tiny: SFT (2,400 steps; the tests' planner)", "sft2"), ("tiny: SFT (2,400 steps) + GRPO", "grpo")] + \
-                           [(label, name) for label, name, _ in SMALL_PLANNERS]:
+        # Every trained planner of Table 1 (the random init has no path worth comparing).
+        for label, name, _ in [p for p in TINY_PLANNERS if p[1] != "init"] + SMALL_PLANNERS:
             out = self.res / f"planner-{name}"
             if not (out / "predictions_all_slow.jsonl").is_file():
                 lines.append(f"| {label} | missing | | | |")

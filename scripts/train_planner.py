@@ -384,20 +384,19 @@ def perception_facts(truth):
     }
 
 
-def perception_frames(split_dir, labels, complex_only):
+def perception_frames(split_dir, labels_path, complex_only):
     """(pixels, grid, facts) of a split's labelled frames, or of its complex ones only."""
     split_dir = pathlib.Path(split_dir)
     world = {w["id"]: w for w in read_jsonl(split_dir / "world.jsonl")}
     proc = processor()
     out = []
-    for s in read_jsonl(split_dir / "scenes.jsonl"):
-        lab = labels.get(s["id"])
-        if not lab or (complex_only and not lab.get("scot")):
+    for frame in split_frames(split_dir, labels_path):
+        if complex_only and not frame["label"].get("scot"):
             continue
-        if s["id"] not in world:
-            sys.exit(f"{split_dir / 'world.jsonl'}: no truth for frame {s['id']}")
-        pv, grid = preprocess(proc, image_path(split_dir, s))
-        out.append((pv.half(), grid, perception_facts(world[s["id"]]["truth"])))
+        if frame["id"] not in world:
+            sys.exit(f"{split_dir / 'world.jsonl'}: no truth for frame {frame['id']}")
+        pv, grid = preprocess(proc, image_path(split_dir, frame))
+        out.append((pv.half(), grid, perception_facts(world[frame["id"]]["truth"])))
     return out
 
 
@@ -410,9 +409,8 @@ def cmd_perception(args):
     work, cfg = open_run(args, "perception")
     torch.manual_seed(args.seed)
     rng = random.Random(args.seed)
-    labels = {l["id"]: l for l in read_jsonl(args.labels)}
-    train = perception_frames(args.split, labels, complex_only=args.train_frames == "complex")
-    val = perception_frames(args.val, labels, complex_only=True)
+    train = perception_frames(args.split, args.labels, complex_only=args.train_frames == "complex")
+    val = perception_frames(args.val, args.labels, complex_only=True)
     if not train or not val:
         sys.exit(f"perception: no frames to train on ({len(train)} in {args.split}) or to validate "
                  f"on ({len(val)} complex in {args.val})")

@@ -2,7 +2,8 @@
 # The project's test command (README, .ci/run). Works on a fresh machine: the only
 # thing the tests need beyond cargo is the ONNX Runtime library, which comes from the
 # `onnxruntime` PyPI wheel (ort loads it at run time; no prebuilt download). Then the
-# Python bindings' pytest suite (scripts/test_python.sh: maturin and pytest from PyPI),
+# Python bindings' pytest suite (scripts/test_python.sh: maturin and pytest from PyPI), the
+# Python client of `dualpath serve` (scripts/test_live_python.sh: iceoryx2 from PyPI),
 # and the OpenAI client against a real server (scripts/openai-real-server-test.sh).
 #   scripts/test.sh [extra cargo test args]
 set -euo pipefail
@@ -41,6 +42,8 @@ fi
 cargo test --workspace "$@"
 # The Python bindings (python/, not a workspace member): maturin build + pytest.
 scripts/test_python.sh
+# The Python client of `dualpath serve` (examples/python) against a running server.
+scripts/test_live_python.sh
 # The data engine's OpenAI client against a real `transformers serve` (a venv made
 # once; about 3 GB and 4 minutes cold). DUALPATH_SKIP_REAL_SERVER=1 leaves it out.
 if [ -z "${DUALPATH_SKIP_REAL_SERVER:-}" ]; then

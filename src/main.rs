@@ -47,6 +47,10 @@ enum Command {
     /// Run the planner on a replay folder: five stage processes under the supervisor (or
     /// `--monolithic`), decisions.jsonl + summary.json (shared/spec/pipeline.md).
     Run(commands::run::Args),
+    /// Serve camera frames live until SIGTERM: the same stages and supervisor as `run`, frames
+    /// in over iceoryx2 (`dualpath/<instance>/frames`), decisions out
+    /// (`dualpath/<instance>/decisions`); docs/serve.md.
+    Serve(commands::serve::Args),
 }
 
 fn main() -> ExitCode {
@@ -66,6 +70,7 @@ fn main() -> ExitCode {
         Command::Annotate(args) => commands::annotate::run(args),
         Command::Baseline(args) => commands::baseline::run(args),
         Command::Run(args) => commands::run::run(args),
+        Command::Serve(args) => commands::serve::run(args),
     };
     match result {
         Ok(code) => code,

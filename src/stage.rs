@@ -14,6 +14,8 @@ pub fn parse_args(args: impl IntoIterator<Item = String>) -> Result<StageArgs, S
     let mut instance = None;
     let mut faults = Vec::new();
     let mut key_fd = None;
+    let mut key_file = None;
+    let mut live = false;
     let mut it = args.into_iter();
     while let Some(a) = it.next() {
         let mut value = |name: &str| it.next().ok_or_else(|| format!("{name} needs a value"));
@@ -21,6 +23,8 @@ pub fn parse_args(args: impl IntoIterator<Item = String>) -> Result<StageArgs, S
             "--config" => config = Some(PathBuf::from(value("--config")?)),
             "--instance" => instance = Some(value("--instance")?),
             "--fault" => faults.push(value("--fault")?.parse::<FaultSpec>()?),
+            "--live" => live = true,
+            "--key-file" => key_file = Some(PathBuf::from(value("--key-file")?)),
             "--key-fd" => {
                 let v = value("--key-fd")?;
                 key_fd = Some(
@@ -32,16 +36,19 @@ pub fn parse_args(args: impl IntoIterator<Item = String>) -> Result<StageArgs, S
     }
     Ok(StageArgs {
         config: config.ok_or("--config FILE is required")?,
-        run: RunHandle { instance: instance.ok_or("--instance ID is required")?, key_fd },
+        run: RunHandle { instance: instance.ok_or("--instance ID is required")?, key_fd, key_file },
         faults,
+        live,
     })
 }
 
 /// The usage line of a stage binary.
 pub fn usage(stage: StageId) -> String {
     format!(
-        "usage: dualpath-{} --config FILE --instance ID --key-fd FD [--fault STAGE:KIND@FRAME[:MS]]...\n\
-         A stage process of the dualpath pipeline, normally started by the supervisor (`dualpath run`).",
+        "usage: dualpath-{} --config FILE --instance ID (--key-fd FD | --key-file FILE) [--live] [--fault STAGE:KIND@FRAME[:MS]]...\n\
+         A stage process of the dualpath pipeline, normally started by the supervisor (`dualpath run`,\n\
+         `dualpath serve`), or by a service manager with --key-file (deploy/units/).\n\
+         --live: the instance serves camera frames (`dualpath serve`).",
         stage.name()
     )
 }
@@ -90,6 +97,8 @@ mod tests {
         assert_eq!(a.config, PathBuf::from("c.toml"));
         assert_eq!(a.run.instance, "run-1");
         assert_eq!(a.faults.len(), 1);
+        assert!(!a.live);
+        assert!(args(&["--config", "c", "--instance", "x", "--live"]).unwrap().live);
         assert!(args(&["--instance", "x"]).unwrap_err().contains("--config"));
         assert!(args(&["--config", "c"]).unwrap_err().contains("--instance"));
         assert!(args(&["--config"]).unwrap_err().contains("needs a value"));

@@ -47,7 +47,11 @@ fn scene_corpus_is_parsed_line_by_line() {
         for l in &lines {
             if let SceneLine::Frame(f) = l {
                 if let Ok(input) = &f.input {
-                    assert!(input.image.starts_with("/scenes"), "{}: image left the folder", path.display());
+                    assert!(
+                        input.image.file().is_some_and(|f| f.starts_with("/scenes")),
+                        "{}: image left the folder",
+                        path.display()
+                    );
                 }
             }
         }

@@ -16,7 +16,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::Mutex;
 
-use dualpath_scot::{check_output, parse_output, Output};
+mod common;
+
+use common::check_decision;
 use serde_json::Value;
 
 static SERIAL: Mutex<()> = Mutex::new(());
@@ -37,38 +39,13 @@ fn models() -> PathBuf {
 
 /// A config over the models under test with test timings; `gates` is TOML for `[gates]`.
 fn write_config(dir: &Path, gates: &str) -> PathBuf {
-    let m = models();
-    let text = format!(
-        r#"[models]
-planner = "{planner}"
-arbiter = "{arbiter}"
-
-[preprocess]
-min_pixels = 16384
-max_pixels = 65536
-
-[gates]
-{gates}
-
-[supervisor]
-heartbeat_interval_ms = 50
-heartbeat_timeout_ms = 700
-backoff_initial_ms = 50
-backoff_max_ms = 200
-restart_intensity = 5
-bin_dir = "{bins}"
-"#,
-        planner = m.join("tiny-planner").display(),
-        arbiter = m.join("tiny-arbiter").display(),
-        bins = bin_dir().display(),
-        gates = if gates.contains("deadline_ms") {
-            gates.to_string()
-        } else {
-            format!("{gates}\ndeadline_ms = 4000")
-        },
-    );
+    let gates = if gates.contains("deadline_ms") {
+        gates.to_string()
+    } else {
+        format!("{gates}\ndeadline_ms = 4000")
+    };
     let path = dir.join("run.toml");
-    std::fs::write(&path, text).unwrap();
+    std::fs::write(&path, common::test_config(&models(), &bin_dir(), &gates, "")).unwrap();
     path
 }
 
@@ -152,31 +129,6 @@ fn shipped_ids(n: usize) -> Vec<String> {
 
 fn degraded(r: &Run, i: usize) -> Option<String> {
     r.decisions[i]["degraded"].as_str().map(String::from)
-}
-
-/// Every invariant a decision must keep, whatever happened.
-fn check_decision(d: &Value, tau: f64) {
-    let route = d["route"].as_str().unwrap();
-    if let Some(p) = d["p_complex"].as_f64() {
-        assert_eq!(route, if p >= tau { "slow" } else { "fast" }, "{d}");
-    }
-    let out = d["output"].as_str().unwrap();
-    let parsed = parse_output(out).unwrap_or_else(|e| panic!("emitted output does not parse ({e}): {d}"));
-    let action: dualpath_scot::MetaAction = serde_json::from_value(d["action"].clone()).unwrap();
-    assert_eq!(parsed.action(), action, "{d}");
-    if d["degraded"].is_null() {
-        assert_eq!(d["action_source"], "model", "{d}");
-        match parsed {
-            Output::Slow(_) => {
-                let checked = check_output(out).unwrap();
-                assert!(checked.passes(), "a failing S-CoT was emitted as validated: {d}");
-                assert_eq!(d["validation"]["pass"], true, "{d}");
-            }
-            Output::Fast(_) => assert_eq!(route, "fast", "{d}"),
-        }
-    } else {
-        assert_ne!(d["action_source"], "model", "{d}");
-    }
 }
 
 #[test]
@@ -588,7 +540,7 @@ fn a_forging_process_of_the_same_user_cannot_answer_for_a_decoder() {
     // key, and the topic's one publisher place is taken.
     let forged = "FORGED";
     let bus = Bus::open(&instance, StageId::SlowDecoder, BusOptions::named("forger")).unwrap();
-    let frames = MessageSubscriber::<FrameTask>::new(&bus, Topic::Frames).unwrap();
+    let frames = MessageSubscriber::<FrameTask>::new(&bus, Topic::Tasks).unwrap();
     let mut refused = 0;
     let mut sent = 0;
     while child.try_wait().unwrap().is_none() && started.elapsed().as_secs() < 120 {

@@ -15,7 +15,7 @@ use dualpath_arbiter::dataset::{write_shard, FeatureIndex, ShardFrame, SkippedFr
 use dualpath_pipeline::scene::{read_scenes, Frame, ImagePaths, SceneLine};
 use dualpath_pipeline::stage::decoder::Decoder;
 use dualpath_pipeline::stage::encoder::Encoder;
-use dualpath_pipeline::stage::preprocess::Preprocessor;
+use dualpath_pipeline::stage::preprocess::{ImageInput, Patches, Preprocessor};
 use dualpath_pipeline::stage::{DecodeInput, Pixels, Stage};
 use dualpath_pipeline::PipelineConfig;
 
@@ -187,7 +187,10 @@ fn dump(
                 }
             };
             let never = &mut || false;
-            let pixels = match pre.work(input.clone(), never) {
+            let pixels = match ImageInput::file_of(input)
+                .and_then(|image| pre.work(image, never))
+                .and_then(Patches::owned)
+            {
                 Ok(p) => p,
                 Err(reason) => {
                     let reason = reason.to_string();

@@ -12,6 +12,7 @@ pub mod model;
 pub mod preprocess;
 pub mod reward;
 pub mod run;
+pub mod serve;
 pub mod validate;
 
 use std::fs::File;

@@ -36,6 +36,13 @@ pub struct PipelineConfig {
     /// Process supervision.
     #[serde(default)]
     pub supervisor: SupervisorConfig,
+    /// Live serving (`dualpath serve`).
+    #[serde(default)]
+    pub serve: ServeConfig,
+    /// Per-process CPU placement and scheduling, by stage name (`[stages.encoder]`, ...;
+    /// `supervisor` included).
+    #[serde(default)]
+    pub stages: std::collections::BTreeMap<String, StagePlacement>,
     /// Fault injection (off when empty).
     #[serde(default)]
     pub faults: Vec<FaultSpec>,
@@ -176,6 +183,23 @@ pub struct SupervisorConfig {
     pub bin_dir: Option<PathBuf>,
     /// Write each stage's stderr to `<out>/logs/<stage>.<n>.log` (else inherit the terminal).
     pub stage_logs: bool,
+    /// Who starts the stage processes: `spawn` (the supervisor, and it restarts them) or
+    /// `external` (a service manager, one unit per stage: the supervisor waits for their
+    /// heartbeats, counts a silent one as lost and waits for it to come back).
+    pub stages: StageLaunch,
+    /// The run key every process reads when the stages are `external` (32 bytes, mode 600).
+    pub key_file: Option<PathBuf>,
+}
+
+/// Who starts the stage processes (`supervisor.stages`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StageLaunch {
+    /// The supervisor starts, reaps and restarts them.
+    #[default]
+    Spawn,
+    /// A service manager does (deploy/units/); the supervisor only watches.
+    External,
 }
 
 impl SupervisorConfig {
@@ -202,8 +226,69 @@ impl Default for SupervisorConfig {
             stop_grace_ms: 3000,
             bin_dir: None,
             stage_logs: true,
+            stages: StageLaunch::Spawn,
+            key_file: None,
         }
     }
+}
+
+/// What `dualpath serve` does with a frame that arrives while the pipeline is busy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StalePolicy {
+    /// One frame waits; a newer one replaces it and the replaced one is answered
+    /// `dropped_stale` (a vehicle wants the freshest view).
+    #[default]
+    Latest,
+    /// Up to `serve.queue_depth` frames wait in arrival order; past that the oldest waiting
+    /// one is answered `dropped_stale`.
+    Queue,
+}
+
+/// `[serve]`: live serving.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServeConfig {
+    /// The instance name clients join (`dualpath/<instance>/frames`); `--instance` overrides.
+    pub instance: String,
+    /// Frames waiting while the pipeline is busy.
+    pub stale: StalePolicy,
+    /// Waiting frames under `stale = "queue"`.
+    pub queue_depth: usize,
+    /// How often `summary.json` is rewritten while serving, seconds.
+    pub summary_every_s: u64,
+    /// Put the full emitted text (the S-CoT of a slow frame) in each published decision;
+    /// without it the record's `output` is left out (`decisions.jsonl` always has it).
+    pub decision_text: bool,
+    /// Largest frame a client may send, bytes (it sizes the client's shared memory).
+    pub max_frame_bytes: usize,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        ServeConfig {
+            instance: "vehicle".into(),
+            stale: StalePolicy::Latest,
+            queue_depth: 4,
+            summary_every_s: 10,
+            decision_text: false,
+            max_frame_bytes: 1920 * 1080 * 4,
+        }
+    }
+}
+
+/// `[stages.<name>]`: where a process runs and how it is scheduled, applied by the process
+/// itself at start (before its model is loaded). A setting the OS refuses fails the start
+/// with the reason.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StagePlacement {
+    /// CPUs the process may run on (`sched_setaffinity`); empty: all.
+    #[serde(default)]
+    pub cpus: Vec<usize>,
+    /// Scheduling policy and priority: `other`, `batch`, `idle`, `fifo:<1-99>` or
+    /// `rr:<1-99>` (`sched_setscheduler`; real-time needs CAP_SYS_NICE or RLIMIT_RTPRIO).
+    pub sched: Option<String>,
 }
 
 impl PipelineConfig {
@@ -283,6 +368,26 @@ impl PipelineConfig {
                 lo <= hi,
                 format!("preprocess.min_pixels ({lo}) is larger than preprocess.max_pixels ({hi})"),
             )?;
+        }
+        ensure(
+            s.stages == StageLaunch::Spawn || s.key_file.is_some(),
+            "supervisor.stages = \"external\" needs supervisor.key_file (the key the stage units read)"
+                .into(),
+        )?;
+        let v = &self.serve;
+        dualpath_tensorbus::InstanceId::new(&v.instance)
+            .map_err(|e| PipelineError::Config(format!("serve.instance: {e}")))?;
+        within("serve.queue_depth", v.queue_depth as u64, 1, dualpath_tensorbus::FRAME_BUFFER as u64 - 2)?;
+        within("serve.summary_every_s", v.summary_every_s, 1, 24 * 3600)?;
+        within("serve.max_frame_bytes", v.max_frame_bytes as u64, 1, 1 << 30)?;
+        for (name, placement) in &self.stages {
+            if dualpath_tensorbus::StageId::from_name(name).is_none() {
+                return Err(PipelineError::Config(format!(
+                    "[stages.{name}]: no such stage (preprocess, encoder, arbiter, fast-decoder, slow-decoder, supervisor)"
+                )));
+            }
+            crate::placement::Placement::parse(placement)
+                .map_err(|e| PipelineError::Config(format!("[stages.{name}]: {e}")))?;
         }
         for (i, f) in self.faults.iter().enumerate() {
             f.validate().map_err(|m| PipelineError::Config(format!("faults[{i}]: {m}")))?;

@@ -24,6 +24,20 @@ pub struct StagesMs {
     pub gate: Option<f64>,
 }
 
+/// The ids and CLOCK_MONOTONIC stamps of a live frame (`dualpath serve`), written into its
+/// decision record so a client can match it and measure capture-to-decision latency.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct LiveStamp {
+    /// The client's source id.
+    pub source_id: u64,
+    /// The client's frame id.
+    pub frame_id: u64,
+    /// The capture time from the frame header (the deadline counts from it).
+    pub capture_ns: u64,
+    /// When the decision was made.
+    pub decided_ns: u64,
+}
+
 /// The decision for one frame.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Decision {
@@ -55,6 +69,9 @@ pub struct Decision {
     /// Details of a degraded decision (bad-input reason, failing stage's message).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub detail: Option<String>,
+    /// A live frame's ids and clock stamps (`dualpath serve`; absent in a replay).
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    pub live: Option<LiveStamp>,
     /// Pipeline frame id (not written: the line's position says it).
     #[serde(skip)]
     pub frame_id: u64,

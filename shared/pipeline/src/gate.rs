@@ -45,6 +45,9 @@ pub enum Degraded {
     ValidationFailed,
     /// The answer does not parse.
     Format,
+    /// A live frame never processed: a newer frame replaced it while the pipeline was busy
+    /// (`dualpath serve`'s stale-frame policy).
+    DroppedStale,
 }
 
 impl fmt::Display for Degraded {
@@ -55,6 +58,7 @@ impl fmt::Display for Degraded {
             Degraded::StageDown(s) => write!(f, "stage_down:{}", s.name()),
             Degraded::ValidationFailed => f.write_str("validation_failed"),
             Degraded::Format => f.write_str("format"),
+            Degraded::DroppedStale => f.write_str("dropped_stale"),
         }
     }
 }

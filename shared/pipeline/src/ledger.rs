@@ -42,6 +42,7 @@ struct Entry {
     spans: BTreeMap<StageId, std::ops::Range<u64>>,
     lost: BTreeSet<StageId>,
     bad_input: Option<String>,
+    dropped: Option<String>,
     note: Option<String>,
     decision: Option<Decision>,
 }
@@ -171,6 +172,13 @@ impl FrameLedger {
         }
     }
 
+    /// A live frame is dropped unprocessed (`reason`: why), by the stale-frame policy.
+    pub fn dropped_stale(&mut self, frame_id: u64, reason: &str) {
+        if let Some(e) = self.open(frame_id) {
+            e.dropped = Some(reason.to_string());
+        }
+    }
+
     /// A stage finished the frame (its span, for `stages_ms` and progress).
     pub fn span(&mut self, frame_id: u64, stage: StageId, start_ns: u64, end_ns: u64) {
         if let Some(e) = self.entries.get_mut(&frame_id) {
@@ -224,6 +232,14 @@ impl FrameLedger {
             self.down.insert(stage);
         } else {
             self.down.remove(&stage);
+        }
+    }
+
+    /// Brings every open frame's deadline to now: the next [`FrameLedger::poll`] decides
+    /// them all with what has arrived (a stopping run answers every frame it admitted).
+    pub fn expire_all(&mut self) {
+        for e in self.entries.values_mut().filter(|e| e.decision.is_none()) {
+            e.deadline_ns = 0;
         }
     }
 
@@ -326,6 +342,13 @@ impl FrameLedger {
                 Some(reason.clone()),
             ));
         }
+        if let Some(reason) = &e.dropped {
+            return Some((
+                DecodePath::Slow,
+                gate.fallback(Degraded::DroppedStale, None, None),
+                Some(reason.clone()),
+            ));
+        }
         let Some(route) = e.route else {
             // Unrouted: an unknown scene is treated as complex (route `slow`).
             if let Some(stage) = self.blocked(e, StageId::Arbiter) {
@@ -417,6 +440,7 @@ fn build(
         action_source: o.source,
         rejected_output: o.rejected_output,
         detail,
+        live: None,
         frame_id,
         admitted_ns: e.admitted_ns,
         decided_ns: now_ns,
@@ -463,6 +487,24 @@ mod tests {
         l.answer(0, DecodePath::Slow, ok(FAST));
         assert!(l.drain_ready().is_empty());
         assert_eq!(l.counts().unknown_frames, 1);
+    }
+
+    #[test]
+    fn a_dropped_stale_frame_is_decided_at_once_with_the_minimal_risk_action_in_its_place() {
+        let mut l = ledger(true);
+        l.admit(0, "a", 0);
+        l.admit(1, "b", 0);
+        l.dropped_stale(1, "replaced by a newer frame");
+        assert_eq!(l.poll(1), vec![1]);
+        assert!(l.drain_ready().is_empty(), "frame 0 is still open: order holds");
+        l.p_complex(0, 0.1);
+        l.answer(0, DecodePath::Fast, ok(FAST));
+        l.poll(2);
+        let d = l.drain_ready();
+        assert_eq!(d[1].degraded, Some(Degraded::DroppedStale));
+        assert_eq!(d[1].action_source, ActionSource::MinimalRisk);
+        assert_eq!(d[1].detail.as_deref(), Some("replaced by a newer frame"));
+        assert_eq!(serde_json::to_value(&d[1]).unwrap()["degraded"], "dropped_stale");
     }
 
     #[test]

@@ -19,7 +19,7 @@ use crate::scene::{read_scenes, FrameInput};
 use crate::stage::arbiter::ArbiterStage;
 use crate::stage::decoder::Decoder;
 use crate::stage::encoder::Encoder;
-use crate::stage::preprocess::Preprocessor;
+use crate::stage::preprocess::{ImageInput, Patches, Preprocessor};
 use crate::stage::{DecodeInput, Pixels, Stage};
 use crate::PipelineError;
 
@@ -97,10 +97,10 @@ pub fn run(
             Ok(input) => run_frame(&mut planner, &mut ledger, &mut faults, &mut replay, fid, input, config),
         }
         ledger.poll(monotonic_ns());
-        replay.emit(&mut ledger, on_decision)?;
+        replay.emit(&mut ledger, &mut |_| {}, on_decision)?;
     }
     let wall_s = started.elapsed().as_secs_f64();
-    replay.finish(opts, ledger.counts().late_messages, wall_s)
+    replay.finish(ledger.counts().late_messages, wall_s)
 }
 
 /// `stage` worked on the frame from `start` until now.
@@ -122,7 +122,10 @@ fn run_frame(
     // 1. preprocess
     let t = monotonic_ns();
     slow_fault(&faults.take(StageId::Preprocess, fid));
-    let pre = match p.preprocess.work(input.clone(), never) {
+    let pre = match ImageInput::file_of(input)
+        .and_then(|image| p.preprocess.work(image, never))
+        .and_then(Patches::owned)
+    {
         Ok(pre) => pre,
         Err(reason) => return ledger.bad_input(fid, &reason.to_string()),
     };

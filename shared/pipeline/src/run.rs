@@ -7,7 +7,7 @@
 use std::fs::File;
 use std::io::Write;
 use std::ops::Range;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use dualpath_profile::{Profiler, Span};
 use dualpath_qwen3vl::file::create_output;
@@ -69,6 +69,10 @@ pub struct Replay<'s> {
     /// decided).
     decisions: File,
     decisions_path: PathBuf,
+    /// The output folder.
+    out: PathBuf,
+    /// Whether `trace.json` is written at the end.
+    trace: bool,
     counts: DecisionCounts,
     /// Decisions written.
     written: usize,
@@ -88,12 +92,26 @@ impl<'s> Replay<'s> {
         opts: &RunOptions,
         scenes: &'s [SceneLine],
     ) -> Result<Replay<'s>, PipelineError> {
+        Replay::open(mode, process, config, &opts.out, opts.trace, &opts.faults, scenes)
+    }
+
+    /// As [`Replay::new`], from its parts: a serving run has no scenes and never a trace
+    /// (it would grow for hours).
+    pub fn open(
+        mode: &'static str,
+        process: &str,
+        config: &PipelineConfig,
+        out: &Path,
+        trace: bool,
+        faults: &[FaultSpec],
+        scenes: &'s [SceneLine],
+    ) -> Result<Replay<'s>, PipelineError> {
         let (frames, skipped) = split_scenes(scenes);
-        std::fs::create_dir_all(&opts.out).map_err(PipelineError::os("cannot create", &opts.out))?;
-        let decisions_path = opts.out.join("decisions.jsonl");
+        std::fs::create_dir_all(out).map_err(PipelineError::os("cannot create", out))?;
+        let decisions_path = out.join("decisions.jsonl");
         let decisions =
             create_output(&decisions_path).map_err(PipelineError::os("cannot create", &decisions_path))?;
-        let mut profiler = Profiler::new(opts.trace);
+        let mut profiler = Profiler::new(trace);
         profiler.name_process(std::process::id(), process);
         Ok(Replay {
             mode,
@@ -101,22 +119,26 @@ impl<'s> Replay<'s> {
             skipped,
             decisions,
             decisions_path,
+            out: out.to_path_buf(),
+            trace,
             counts: DecisionCounts::new(config.gates.tau),
             written: 0,
             profiler,
-            faults: merged_faults(config, &opts.faults),
+            faults: merged_faults(config, faults),
         })
     }
 
     /// Writes every decision the ledger has ready to `decisions.jsonl` (flushed), the tally and
-    /// the profile's end-to-end series, in input order; `on_decision` sees each with the frame
-    /// total.
+    /// the profile's end-to-end series, in input order; `stamp` may complete each before it is
+    /// written (a live frame's ids), `on_decision` sees each with the frame total.
     pub fn emit(
         &mut self,
         ledger: &mut FrameLedger,
+        stamp: &mut dyn FnMut(&mut Decision),
         on_decision: &mut dyn FnMut(&Decision, usize),
     ) -> Result<(), PipelineError> {
-        for d in ledger.drain_ready() {
+        for mut d in ledger.drain_ready() {
+            stamp(&mut d);
             self.profiler.record_frame(d.frame_id, &d.id, d.admitted_ns, d.decided_ns);
             let line = serde_json::to_string(&d).expect("decision serializes") + "\n";
             let flushed = self.decisions.write_all(line.as_bytes()).and_then(|_| self.decisions.flush());
@@ -147,28 +169,28 @@ impl<'s> Replay<'s> {
 
     /// Writes the trace (when asked) and returns the summary; the pipeline-only parts are left
     /// for the supervisor to fill.
-    pub fn finish(
-        self,
-        opts: &RunOptions,
-        late_messages: u64,
-        wall_s: f64,
-    ) -> Result<RunSummary, PipelineError> {
-        if opts.trace {
-            let path = opts.out.join("trace.json");
+    pub fn finish(self, late_messages: u64, wall_s: f64) -> Result<RunSummary, PipelineError> {
+        if self.trace {
+            let path = self.out.join("trace.json");
             create_output(&path)
                 .and_then(|file| self.profiler.write_chrome_trace_to(file))
                 .map_err(PipelineError::os("cannot write", &path))?;
         }
+        Ok(self.summary(late_messages, wall_s))
+    }
+
+    /// The summary so far (a serving run rewrites it as it goes).
+    pub fn summary(&self, late_messages: u64, wall_s: f64) -> RunSummary {
         let decisions = self.written;
-        Ok(RunSummary {
+        RunSummary {
             mode: self.mode.to_string(),
             instance: None,
             frames: self.frames.len(),
             decisions,
             interrupted_by: crate::signal::stop_signal_name().map(str::to_string),
-            skipped_lines: self.skipped,
+            skipped_lines: self.skipped.clone(),
             eval: None,
-            counts: self.counts,
+            counts: self.counts.clone(),
             restarts: Default::default(),
             recovery_ms: Default::default(),
             stages_down: Vec::new(),
@@ -178,6 +200,6 @@ impl<'s> Replay<'s> {
             wall_s,
             throughput_fps: decisions as f64 / wall_s.max(1e-9),
             profile: self.profiler.summary(),
-        })
+        }
     }
 }

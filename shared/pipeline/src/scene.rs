@@ -50,6 +50,39 @@ impl Command {
             .into_iter()
             .find(|c| c.name() == s)
     }
+
+    /// The command of a camera frame header's code (the transport's [`DriveCommand`]).
+    ///
+    /// [`DriveCommand`]: dualpath_tensorbus::DriveCommand
+    pub fn from_code(code: u32) -> Option<Command> {
+        dualpath_tensorbus::DriveCommand::from_code(code).and_then(|c| Command::parse(c.name()))
+    }
+}
+
+/// Where a frame's image is.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageRef {
+    /// An image file of a replay folder (absolute, or as given when the folder was relative).
+    File(PathBuf),
+    /// A camera frame on the instance's `frames` service, held in shared memory by the
+    /// preprocess stage and found by the client's ids.
+    Camera {
+        /// The client's source id.
+        source_id: u64,
+        /// The client's frame id.
+        frame_id: u64,
+    },
+}
+
+impl ImageRef {
+    /// The file, for a replay frame.
+    pub fn file(&self) -> Option<&Path> {
+        match self {
+            ImageRef::File(p) => Some(p),
+            ImageRef::Camera { .. } => None,
+        }
+    }
 }
 
 /// A usable frame: what the stages read. Serialized, it is the one-line JSON the supervisor
@@ -58,8 +91,8 @@ impl Command {
 pub struct FrameInput {
     /// Scene id.
     pub id: String,
-    /// Image file (absolute, or as given when the scenes folder was relative).
-    pub image: PathBuf,
+    /// Where the image is.
+    pub image: ImageRef,
     /// Ego state.
     #[serde(flatten)]
     pub ego: EgoState,
@@ -210,23 +243,30 @@ fn frame_input(v: &serde_json::Value, id: &str, folder: &Folder) -> Result<Frame
     }
     let image = folder.image(image)?;
     let ego = v.get("ego").ok_or("no `ego`")?;
-    let num = |key: &str, (lo, hi): (f64, f64)| -> Result<f64, String> {
+    let num = |key: &str| -> Result<f64, String> {
         let x = ego.get(key).ok_or_else(|| format!("no `ego.{key}`"))?;
-        let x = x.as_f64().ok_or_else(|| format!("`ego.{key}` is not a number"))?;
-        if !x.is_finite() || x < lo || x > hi {
-            return Err(format!("`ego.{key}` = {x} is outside [{lo}, {hi}]"));
-        }
-        Ok(x)
+        x.as_f64().ok_or_else(|| format!("`ego.{key}` is not a number"))
     };
-    let ego = EgoState {
-        speed_mps: num("speed_mps", SPEED_BOUNDS_MPS)?,
-        accel_mps2: num("accel_mps2", ACCEL_BOUNDS_MPS2)?,
-        yaw_rate_rps: num("yaw_rate_rps", YAW_RATE_BOUNDS_RPS)?,
-    };
+    let ego = ego_state(num("speed_mps")?, num("accel_mps2")?, num("yaw_rate_rps")?)?;
     let command = v.get("command").and_then(|c| c.as_str()).ok_or("no string `command`")?;
     let command = Command::parse(command)
         .ok_or_else(|| format!("`command` = `{command}` is not one of straight, left, right, unknown"))?;
-    Ok(FrameInput { id: id.to_string(), image, ego, command })
+    Ok(FrameInput { id: id.to_string(), image: ImageRef::File(image), ego, command })
+}
+
+/// The ego state, when every value is finite and within its physical bounds (a replay line
+/// and a camera frame header are held to the same bounds).
+pub fn ego_state(speed_mps: f64, accel_mps2: f64, yaw_rate_rps: f64) -> Result<EgoState, String> {
+    for (key, x, (lo, hi)) in [
+        ("speed_mps", speed_mps, SPEED_BOUNDS_MPS),
+        ("accel_mps2", accel_mps2, ACCEL_BOUNDS_MPS2),
+        ("yaw_rate_rps", yaw_rate_rps, YAW_RATE_BOUNDS_RPS),
+    ] {
+        if !x.is_finite() || x < lo || x > hi {
+            return Err(format!("`ego.{key}` = {x} is outside [{lo}, {hi}]"));
+        }
+    }
+    Ok(EgoState { speed_mps, accel_mps2, yaw_rate_rps })
 }
 
 impl FrameInput {
@@ -274,7 +314,7 @@ not json
             .collect();
         assert_eq!(frames.iter().map(|f| f.frame_id).collect::<Vec<_>>(), vec![0, 1, 2, 3]);
         let a = frames[0].input.as_ref().unwrap();
-        assert_eq!(a.image, PathBuf::from("/r/i/a.png"));
+        assert_eq!(a.image, ImageRef::File(PathBuf::from("/r/i/a.png")));
         assert_eq!(a.command, Command::Left);
         assert!(frames[1].input.as_ref().unwrap_err().contains("ego.speed_mps"));
         assert!(frames[2].input.as_ref().unwrap_err().contains("north"));

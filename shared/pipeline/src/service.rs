@@ -16,7 +16,7 @@
 //! inputs of its row of the topology table are read (and joined, for the decoders) into the
 //! stage's input, and how its output is published.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -24,20 +24,21 @@ use candle_core::{Device, Tensor};
 use dualpath_qwen3vl::{Preprocessed, VisionOutput};
 use dualpath_scot::DecodePath;
 use dualpath_tensorbus::{
-    monotonic_ns, wait_any, Bus, BusOptions, ControlKind, ControlMessage, DType, DecoderAnswer, FrameTask,
-    Heartbeater, InstanceId, Listener, MessagePublisher, MessageSubscriber, PComplex, ReportStatus, RunKey,
-    StageId, StageReport, StageState, TensorHeader, TensorPublisher, TensorSample, TensorSampleMut,
-    TensorSpec, TensorSubscriber, Topic, Wiring,
+    monotonic_ns, wait_any, Bus, BusOptions, CameraSample, CameraSubscriber, ControlKind, ControlMessage,
+    DType, DecoderAnswer, DetachedTensorSample, FrameTask, Heartbeater, InstanceId, Listener,
+    MessagePublisher, MessageSubscriber, PComplex, ReportStatus, RunKey, StageId, StageReport, StageState,
+    TensorHeader, TensorPublisher, TensorSample, TensorSampleMut, TensorSpec, TensorSubscriber, Topic,
+    Wiring, FRAME_BUFFER,
 };
 
 use crate::config::PipelineConfig;
 use crate::fault::{work_under, FaultKind, FaultPlan, FaultSpec};
-use crate::scene::FrameInput;
+use crate::scene::{FrameInput, ImageRef};
 use crate::signal;
 use crate::stage::arbiter::ArbiterStage;
 use crate::stage::decoder::{DecodeResult, Decoder};
 use crate::stage::encoder::Encoder;
-use crate::stage::preprocess::Preprocessor;
+use crate::stage::preprocess::{ImageInput, Patches, Preprocessor};
 use crate::stage::{copy_tensor_into, DecodeInput, Features, Pixels, Stage};
 use crate::PipelineError;
 
@@ -51,17 +52,23 @@ pub struct StageArgs {
     pub run: RunHandle,
     /// Faults (in addition to the config's).
     pub faults: Vec<FaultSpec>,
+    /// The instance serves camera frames (`dualpath serve`): the preprocess stage reads the
+    /// `frames` service too (`--live`).
+    pub live: bool,
 }
 
-/// What the supervisor hands a stage so it can join its run: the instance id (`--instance`)
-/// and the inherited descriptor the run key is read from (`--key-fd`; a stage does not start
-/// without it).
+/// What a stage needs to join its run: the instance id (`--instance`) and where the run key
+/// is: the inherited descriptor the supervisor wrote it to (`--key-fd`), or, for a stage a
+/// service manager starts, the key file every process of the deployment shares
+/// (`--key-file`). A stage does not start without one.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct RunHandle {
     /// The pipeline instance.
     pub instance: String,
     /// The key's descriptor.
     pub key_fd: Option<i32>,
+    /// The key file.
+    pub key_file: Option<PathBuf>,
 }
 
 /// The parts every stage process has: bus, heartbeats, control, reports, faults.
@@ -76,6 +83,9 @@ struct Runtime {
     cancelled: BTreeSet<u64>,
     stopping: bool,
     parent: i32,
+    /// systemd's socket, when the stage runs as a `Type=notify` unit of its own: its
+    /// heartbeats feed the unit's watchdog.
+    notify: crate::notify::Notifier,
     // Declared last: ports are dropped before their node.
     bus: Bus,
 }
@@ -83,12 +93,15 @@ struct Runtime {
 impl Runtime {
     fn new(stage: StageId, config: &PipelineConfig, args: &StageArgs) -> Result<Runtime, PipelineError> {
         let instance = InstanceId::new(&args.run.instance)?;
-        let fd = args.run.key_fd.ok_or_else(|| {
-            PipelineError::Config(
-                "no run key: a stage is started by the supervisor, which passes the key with --key-fd".into(),
-            )
-        })?;
-        let key = RunKey::read_from_fd(fd)?;
+        let key = match (&args.run.key_fd, &args.run.key_file) {
+            (Some(fd), _) => RunKey::read_from_fd(*fd)?,
+            (None, Some(file)) => RunKey::read_from_file(file)?,
+            (None, None) => {
+                return Err(PipelineError::Config(
+                    "no run key: the supervisor passes it with --key-fd; a stage a service manager starts reads --key-file".into(),
+                ))
+            }
+        };
         let bus =
             Bus::open(&instance, stage, BusOptions { key: Some(key), ..config.supervisor.bus_options() })?;
         let rt = Runtime {
@@ -103,6 +116,7 @@ impl Runtime {
             stopping: false,
             // SAFETY: getppid has no preconditions.
             parent: unsafe { libc::getppid() },
+            notify: crate::notify::Notifier::from_env(),
             bus,
         };
         rt.heartbeat.beat(StageState::Starting, None)?;
@@ -120,6 +134,7 @@ impl Runtime {
         if let Err(e) = self.heartbeat.beat(state, frame) {
             tracing::warn!(error = %e, "heartbeat failed");
         }
+        self.notify.watchdog();
         self.last_beat = Instant::now();
     }
 
@@ -206,11 +221,12 @@ pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> 
         libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
     }
     let config = PipelineConfig::from_file(&args.config)?;
+    crate::placement::apply_for(&config, stage.name())?;
     let _span = tracing::info_span!("stage", stage = %stage, pid = std::process::id()).entered();
     match (stage, stage.decode_path()) {
         (_, Some(path)) => launch::<_, DecoderPorts>(stage, Decoder::load(&config, path)?, &config, args),
         (StageId::Preprocess, _) => {
-            launch::<_, Pipe<_, _>>(stage, Preprocessor::load(&config)?, &config, args)
+            launch::<_, PreprocessPorts>(stage, Preprocessor::load(&config)?, &config, args)
         }
         (StageId::Encoder, _) => launch::<_, Pipe<_, _>>(stage, Encoder::load(&config)?, &config, args),
         (StageId::Arbiter, _) => launch::<_, Pipe<_, _>>(stage, ArbiterStage::load(&config)?, &config, args),
@@ -227,7 +243,7 @@ fn launch<S: Stage, P: StagePorts<S>>(
 ) -> Result<(), PipelineError> {
     let mut rt = Runtime::new(id, config, args)?;
     // Declared after the runtime: dropped before its node.
-    let mut ports = P::open(&rt.bus, id.wiring(), config)?;
+    let mut ports = P::open(&rt.bus, id.wiring(), config, args)?;
     serve(&mut rt, &mut stage, &mut ports)
 }
 
@@ -270,7 +286,12 @@ impl Published {
 /// How one stage's frames arrive over the bus and how its output leaves.
 trait StagePorts<S: Stage>: Sized {
     /// Opens the topics of the stage's row of the topology table.
-    fn open(bus: &Bus, wiring: &Wiring, config: &PipelineConfig) -> Result<Self, PipelineError>;
+    fn open(
+        bus: &Bus,
+        wiring: &Wiring,
+        config: &PipelineConfig,
+        args: &StageArgs,
+    ) -> Result<Self, PipelineError>;
     /// The input listeners to wait on.
     fn listeners(&self) -> Vec<&Listener>;
     /// The next frame whose input is complete; `now` is when the stage takes it up.
@@ -301,6 +322,7 @@ fn serve<S: Stage, P: StagePorts<S>>(
     ports: &mut P,
 ) -> Result<(), PipelineError> {
     rt.beat(StageState::Ready, None);
+    rt.notify.send("READY=1");
     while !rt.should_stop() {
         for fid in rt.poll_control() {
             ports.forget(fid);
@@ -337,6 +359,7 @@ fn serve<S: Stage, P: StagePorts<S>>(
         rt.wait(&ports.listeners());
     }
     rt.beat(StageState::Stopping, None);
+    rt.notify.send("STOPPING=1");
     Ok(())
 }
 
@@ -606,7 +629,7 @@ struct Pipe<I: Decode, O: Encode> {
 }
 
 impl<I: Decode, O: Encode, S: Stage<Input = I, Output = O>> StagePorts<S> for Pipe<I, O> {
-    fn open(bus: &Bus, w: &Wiring, _: &PipelineConfig) -> Result<Self, PipelineError> {
+    fn open(bus: &Bus, w: &Wiring, _: &PipelineConfig, _: &StageArgs) -> Result<Self, PipelineError> {
         Ok(Pipe { input: Inbox::open(bus, w.inputs[0])?, output: O::open(bus, w.outputs[0])? })
     }
 
@@ -623,6 +646,142 @@ impl<I: Decode, O: Encode, S: Stage<Input = I, Output = O>> StagePorts<S> for Pi
         match done.result {
             Ok(out) => {
                 Ok(Published::ok(out.encode(&self.output, done.frame_id, done.start_ns, done.corrupt)?))
+            }
+            Err(e) => Ok(Published::failed(&e)),
+        }
+    }
+}
+
+/// The preprocess stage's ports: frame tasks in, pixels out, and, on a serving instance, the
+/// camera frames the tasks name. Every camera frame a client sends reaches this stage's
+/// subscriber; the stage holds the newest ones (in shared memory, not copied) until the
+/// supervisor dispatches one or a later frame of the same source shows it will never be.
+struct PreprocessPorts {
+    tasks: MessageSubscriber<FrameTask>,
+    camera: Option<CameraSubscriber>,
+    /// Camera frames received, oldest first.
+    held: VecDeque<CameraSample>,
+    output: TensorPublisher,
+    /// The processor's settings: a camera frame's output sample is loaned at its size.
+    image: dualpath_qwen3vl::preprocess::ImageProcessorConfig,
+}
+
+impl PreprocessPorts {
+    /// Takes every camera frame received into `held`, keeping at most `FRAME_BUFFER - 1`
+    /// (one more may be in work): the oldest goes first.
+    fn gather(&mut self) {
+        let Some(camera) = &self.camera else { return };
+        loop {
+            if self.held.len() >= FRAME_BUFFER - 1 {
+                self.held.pop_front();
+            }
+            match camera.next() {
+                Ok(Some(sample)) => self.held.push_back(sample),
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!(error = %e, "camera frame receive failed");
+                    break;
+                }
+            }
+        }
+    }
+
+    /// The `pixels` sample a camera frame's patches will be written into, sized for the frame;
+    /// `None` when the header does not describe an image (the work says why) or the loan
+    /// fails (the patches are then computed in this process and copied).
+    fn loan_for(&self, frame: &CameraSample, frame_id: u64) -> Option<DetachedTensorSample> {
+        let h = frame.header();
+        h.check_layout(frame.payload().len()).ok()?;
+        let grid =
+            dualpath_qwen3vl::preprocess::output_grid(h.width as usize, h.height as usize, &self.image)
+                .ok()?;
+        let specs = [
+            TensorSpec::new("pixel_values", DType::F32, &[grid[1] * grid[2], self.image.patch_dim()]),
+            TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]),
+        ];
+        match self.output.loan(frame_id, &specs) {
+            Ok(s) => Some(s.detach()),
+            Err(e) => {
+                tracing::warn!(frame_id, error = %e, "pixels loan failed; the patches are copied instead");
+                None
+            }
+        }
+    }
+
+    /// The held sample of `(source_id, frame_id)`. Older frames of the same source are
+    /// released: the supervisor dispatches a source's frames in the order they came.
+    fn take_camera(&mut self, source_id: u64, frame_id: u64) -> Result<CameraSample, PipelineError> {
+        self.gather();
+        let at = self.held.iter().position(|s| {
+            let h = s.header();
+            h.source_id == source_id && h.frame_id == frame_id
+        });
+        let Some(at) = at else {
+            return Err(PipelineError::Input(format!(
+                "camera frame {frame_id} of source {source_id} is not in shared memory any more \
+                 (sent before this stage started, or overwritten by {} newer frames)",
+                FRAME_BUFFER - 1
+            )));
+        };
+        let sample = self.held.remove(at).expect("position is in range");
+        let mut i = 0;
+        self.held.retain(|s| {
+            i += 1;
+            i > at || s.header().source_id != source_id
+        });
+        Ok(sample)
+    }
+}
+
+impl StagePorts<Preprocessor> for PreprocessPorts {
+    fn open(bus: &Bus, w: &Wiring, config: &PipelineConfig, args: &StageArgs) -> Result<Self, PipelineError> {
+        let camera = if args.live { Some(CameraSubscriber::new(bus.node(), bus.instance())?) } else { None };
+        Ok(PreprocessPorts {
+            tasks: Inbox::open(bus, w.inputs[0])?,
+            camera,
+            held: VecDeque::new(),
+            output: Preprocessed::open(bus, w.outputs[0])?,
+            image: Preprocessor::load(config)?.image_config().clone(),
+        })
+    }
+
+    fn listeners(&self) -> Vec<&Listener> {
+        let mut l = vec![self.tasks.events()];
+        l.extend(self.camera.as_ref().map(|c| c.listener()));
+        l
+    }
+
+    fn next(&mut self, _: &mut Runtime, now: u64) -> Option<Arrival<ImageInput>> {
+        self.gather();
+        let task = self.tasks.take()?;
+        let (frame_id, hop_ns) = <MessageSubscriber<FrameTask> as Inbox>::stamp(&task);
+        let input = FrameInput::decode(&task).and_then(|(frame, _)| match frame.image {
+            ImageRef::File(path) => Ok(ImageInput::File(path)),
+            ImageRef::Camera { source_id, frame_id: camera_id } => {
+                self.take_camera(source_id, camera_id).map(|frame| {
+                    let into = self.loan_for(&frame, frame_id);
+                    ImageInput::Camera { frame, into }
+                })
+            }
+        });
+        Some(Arrival { frame_id, start_ns: now, hop_ns, copied: 0, input })
+    }
+
+    fn publish(&mut self, done: Done<Patches>) -> Result<Published, PipelineError> {
+        match done.result {
+            Ok(Patches::Owned(out)) => {
+                Ok(Published::ok(out.encode(&self.output, done.frame_id, done.start_ns, done.corrupt)?))
+            }
+            Ok(Patches::Loaned(mut sample)) => {
+                if done.corrupt {
+                    drop(sample);
+                    send_corrupt(&self.output, done.frame_id)?;
+                } else {
+                    sample.set_start_ns(done.start_ns);
+                    self.output.send_detached(sample)?;
+                }
+                // Written in place: nothing copied.
+                Ok(Published::ok(0))
             }
             Err(e) => Ok(Published::failed(&e)),
         }
@@ -697,7 +856,7 @@ impl DecoderPorts {
 }
 
 impl StagePorts<Decoder> for DecoderPorts {
-    fn open(bus: &Bus, w: &Wiring, config: &PipelineConfig) -> Result<Self, PipelineError> {
+    fn open(bus: &Bus, w: &Wiring, config: &PipelineConfig, _: &StageArgs) -> Result<Self, PipelineError> {
         let [features, frames, routes] = w.inputs else {
             return Err(PipelineError::Config(format!("{} joins features, frames and routes", w.stage)));
         };

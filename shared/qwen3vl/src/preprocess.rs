@@ -276,11 +276,88 @@ fn clip8(v: i64) -> u8 {
     (v >> PRECISION_BITS).clamp(0, 255) as u8
 }
 
+/// 8-bit pixels as they lie in someone else's buffer (a decoded image, a camera frame in
+/// shared memory): `height` rows of `stride` bytes, `bytes_per_pixel` bytes a pixel, red,
+/// green and blue at `rgb_offsets` within a pixel. The processor reads them in place.
+#[derive(Debug, Clone, Copy)]
+pub struct PixelView<'a> {
+    /// The bytes; at least `stride * (height - 1) + width * bytes_per_pixel`.
+    pub data: &'a [u8],
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// Bytes from one row to the next.
+    pub stride: usize,
+    /// Bytes a pixel (3 or 4).
+    pub bytes_per_pixel: usize,
+    /// Offsets of red, green and blue within a pixel.
+    pub rgb_offsets: [usize; 3],
+}
+
+impl<'a> PixelView<'a> {
+    /// Packed RGB8 (`width * height * 3` bytes).
+    pub fn rgb8(data: &'a [u8], width: usize, height: usize) -> PixelView<'a> {
+        PixelView { data, width, height, stride: width * 3, bytes_per_pixel: 3, rgb_offsets: [0, 1, 2] }
+    }
+
+    /// Checks that the buffer holds every pixel the view describes.
+    pub fn check(&self) -> Result<(), String> {
+        if self.width == 0 || self.height == 0 {
+            return Err(format!("image of {} x {} pixels", self.width, self.height));
+        }
+        if self.bytes_per_pixel < 3 || self.rgb_offsets.iter().any(|&o| o >= self.bytes_per_pixel) {
+            return Err(format!(
+                "{} bytes a pixel with channels at {:?}",
+                self.bytes_per_pixel, self.rgb_offsets
+            ));
+        }
+        let row = self.width * self.bytes_per_pixel;
+        let need = self.stride.checked_mul(self.height - 1).and_then(|n| n.checked_add(row));
+        if self.stride < row || need.is_none_or(|n| self.data.len() < n) {
+            return Err(format!(
+                "buffer has {} bytes, expected {} rows of stride {} for {} x {} at {} bytes a pixel",
+                self.data.len(),
+                self.height,
+                self.stride,
+                self.width,
+                self.height,
+                self.bytes_per_pixel
+            ));
+        }
+        Ok(())
+    }
+
+    /// Channel `c` (0 red, 1 green, 2 blue) of pixel `(x, y)`.
+    #[inline(always)]
+    fn at(&self, x: usize, y: usize, c: usize) -> u8 {
+        self.data[y * self.stride + x * self.bytes_per_pixel + self.rgb_offsets[c]]
+    }
+
+    /// Packed RGB8 copy of the view.
+    fn to_rgb8(self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(self.width * self.height * 3);
+        for y in 0..self.height {
+            for x in 0..self.width {
+                out.extend((0..3).map(|c| self.at(x, y, c)));
+            }
+        }
+        out
+    }
+}
+
 /// PIL's `Image.resize(..., BICUBIC)` on an 8-bit RGB buffer (`ImagingResampleInner`):
 /// a horizontal pass over the needed rows, then a vertical pass, each rounding to u8.
 pub fn resize_bicubic_rgb8(src: &[u8], width: usize, height: usize, out_w: usize, out_h: usize) -> Vec<u8> {
+    resize_bicubic(&PixelView::rgb8(src, width, height), out_w, out_h)
+}
+
+/// [`resize_bicubic_rgb8`] reading the source in place through a [`PixelView`]; the output
+/// is packed RGB8.
+pub fn resize_bicubic(src: &PixelView, out_w: usize, out_h: usize) -> Vec<u8> {
+    let (width, height) = (src.width, src.height);
     if out_w == width && out_h == height {
-        return src.to_vec();
+        return src.to_rgb8();
     }
     let horiz = precompute_coeffs(width, out_w);
     let vert = precompute_coeffs(height, out_h);
@@ -295,15 +372,13 @@ pub fn resize_bicubic_rgb8(src: &[u8], width: usize, height: usize, out_w: usize
         let rows = if need_v { first..last } else { 0..height };
         let mut out = vec![0u8; rows.len() * out_w * 3];
         for (oy, y) in rows.clone().enumerate() {
-            let line = &src[y * width * 3..(y + 1) * width * 3];
             for xx in 0..out_w {
                 let (xmin, n) = horiz.bounds[xx];
                 let k = &horiz.taps[xx * horiz.ksize..xx * horiz.ksize + n];
                 let mut ss = [half; 3];
                 for (x, &kx) in k.iter().enumerate() {
-                    let p = &line[(xmin + x) * 3..(xmin + x) * 3 + 3];
-                    for c in 0..3 {
-                        ss[c] += p[c] as i64 * kx as i64;
+                    for (c, s) in ss.iter_mut().enumerate() {
+                        *s += src.at(xmin + x, y, c) as i64 * kx as i64;
                     }
                 }
                 for c in 0..3 {
@@ -313,7 +388,7 @@ pub fn resize_bicubic_rgb8(src: &[u8], width: usize, height: usize, out_w: usize
         }
         (out, out_w, rows.start)
     } else {
-        (src.to_vec(), width, 0)
+        (src.to_rgb8(), width, 0)
     };
     if !need_v {
         return tmp;
@@ -345,24 +420,67 @@ pub fn preprocess_rgb8(
     height: usize,
     cfg: &ImageProcessorConfig,
 ) -> Result<Preprocessed, String> {
-    cfg.validate()?;
     if rgb.len() != width * height * 3 {
         return Err(format!("buffer has {} bytes, expected {width} x {height} x 3", rgb.len()));
     }
+    preprocess_pixels(&PixelView::rgb8(rgb, width, height), cfg)
+}
+
+/// Runs the processor on pixels read in place ([`PixelView`]: any stride, RGB, BGR or RGBA
+/// order); bit-exact with [`preprocess_rgb8`] on the same image.
+pub fn preprocess_pixels(src: &PixelView, cfg: &ImageProcessorConfig) -> Result<Preprocessed, String> {
+    let grid = output_grid(src.width, src.height, cfg)?;
+    let dim = cfg.patch_dim();
+    let mut values = vec![0f32; grid[1] * grid[2] * dim];
+    preprocess_pixels_into(src, cfg, &mut values)?;
+    Ok(Preprocessed { pixel_values: values, patch_dim: dim, grid_thw: grid })
+}
+
+/// The grid `(1, h, w)` in patches that an image of `width x height` pixels is resized to;
+/// its patches are `h * w` rows of `cfg.patch_dim()` values.
+pub fn output_grid(width: usize, height: usize, cfg: &ImageProcessorConfig) -> Result<[usize; 3], String> {
+    cfg.validate()?;
     let (rh, rw) = smart_resize(height, width, cfg.factor(), cfg.min_pixels, cfg.max_pixels)?;
-    let resized = resize_bicubic_rgb8(rgb, width, height, rw, rh);
+    Ok([1, rh / cfg.patch_size, rw / cfg.patch_size])
+}
+
+/// [`preprocess_pixels`] writing the patches into `out` (exactly `h * w * patch_dim` values of
+/// [`output_grid`]), e.g. a loaned shared-memory sample; returns the grid.
+pub fn preprocess_pixels_into(
+    src: &PixelView,
+    cfg: &ImageProcessorConfig,
+    out: &mut [f32],
+) -> Result<[usize; 3], String> {
+    cfg.validate()?;
+    src.check()?;
+    let pixels = src.width as u64 * src.height as u64;
+    if pixels > cfg.max_input_pixels {
+        return Err(format!(
+            "{} x {} = {pixels} pixels is over the input limit of {}",
+            src.width, src.height, cfg.max_input_pixels
+        ));
+    }
+    let grid = output_grid(src.width, src.height, cfg)?;
+    let (p, m, t) = (cfg.patch_size, cfg.merge_size, cfg.temporal_patch_size);
+    let (gh, gw) = (grid[1], grid[2]);
+    let (rh, rw) = (gh * p, gw * p);
+    let dim = cfg.patch_dim();
+    if out.len() != gh * gw * dim {
+        return Err(format!(
+            "output holds {} values, the {gh} x {gw} patches need {}",
+            out.len(),
+            gh * gw * dim
+        ));
+    }
+    let resized = resize_bicubic(src, rw, rh);
     // numpy: `astype(float64) * (1/255)` then float32, then `(x - mean) / std` in float32.
     let mut lut = [[0f32; 256]; 3];
     for (c, row) in lut.iter_mut().enumerate() {
-        for (v, out) in row.iter_mut().enumerate() {
+        for (v, o) in row.iter_mut().enumerate() {
             let x = (v as f64 * (1.0 / 255.0)) as f32;
-            *out = (x - cfg.image_mean[c]) / cfg.image_std[c];
+            *o = (x - cfg.image_mean[c]) / cfg.image_std[c];
         }
     }
-    let (p, m, t) = (cfg.patch_size, cfg.merge_size, cfg.temporal_patch_size);
-    let (gh, gw) = (rh / p, rw / p);
-    let dim = cfg.patch_dim();
-    let mut values = vec![0f32; gh * gw * dim];
     // Row order (gh/m, gw/m, m, m); within a row (C, T, p, p): the processor's
     // transpose(0, 3, 6, 4, 7, 2, 1, 5, 8) with grid_t = 1.
     let mut row = 0;
@@ -378,7 +496,7 @@ pub fn preprocess_rgb8(
                             for py in 0..p {
                                 for px in 0..p {
                                     let v = resized[((y0 + py) * rw + x0 + px) * 3 + c];
-                                    values[base + ((c * t + ti) * p + py) * p + px] = lut[c][v as usize];
+                                    out[base + ((c * t + ti) * p + py) * p + px] = lut[c][v as usize];
                                 }
                             }
                         }
@@ -388,7 +506,7 @@ pub fn preprocess_rgb8(
             }
         }
     }
-    Ok(Preprocessed { pixel_values: values, patch_dim: dim, grid_thw: [1, gh, gw] })
+    Ok(grid)
 }
 
 /// Decodes a PNG or JPEG file and runs the processor. Only a regular file of at most
@@ -471,6 +589,38 @@ impl<T: image::ImageDecoder> ImageDecoderDyn for T {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pixels_read_in_place_in_any_order_and_stride_give_the_packed_rgb_result() {
+        let (w, h) = (37usize, 23usize);
+        let rgb: Vec<u8> = (0..w * h * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let cfg =
+            ImageProcessorConfig { min_pixels: 1024, max_pixels: 4096, ..ImageProcessorConfig::default() };
+        let want = preprocess_rgb8(&rgb, w, h, &cfg).unwrap();
+        // BGRA rows padded to a stride of 200 bytes.
+        let stride = 200;
+        let mut bgra = vec![9u8; stride * h];
+        for y in 0..h {
+            for x in 0..w {
+                let p = &rgb[(y * w + x) * 3..][..3];
+                bgra[y * stride + x * 4..][..4].copy_from_slice(&[p[2], p[1], p[0], 255]);
+            }
+        }
+        let view = PixelView {
+            data: &bgra,
+            width: w,
+            height: h,
+            stride,
+            bytes_per_pixel: 4,
+            rgb_offsets: [2, 1, 0],
+        };
+        let got = preprocess_pixels(&view, &cfg).unwrap();
+        assert_eq!(got.grid_thw, want.grid_thw);
+        assert_eq!(got.pixel_values, want.pixel_values);
+        // A buffer one byte short of the last row is refused, naming the layout.
+        let short = PixelView { data: &bgra[..stride * (h - 1) + w * 4 - 1], ..view };
+        assert!(preprocess_pixels(&short, &cfg).unwrap_err().contains("stride 200"));
+    }
 
     #[test]
     fn smart_resize_matches_hugging_face_cases() {

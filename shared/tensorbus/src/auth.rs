@@ -103,6 +103,50 @@ impl RunKey {
         Ok(RunKey(key))
     }
 
+    /// Reads a key file (the stages of a deployment whose processes are started by a service
+    /// manager share one: systemd's `LoadCredential=`): exactly [`KEY_LEN`] bytes, a regular
+    /// file of this user that nobody else can read or write.
+    pub fn read_from_file(path: &std::path::Path) -> Result<RunKey, BusError> {
+        use std::os::unix::fs::MetadataExt;
+        let bad = |why: String| BusError::Io {
+            what: format!("run key file {}", path.display()),
+            source: std::io::Error::new(std::io::ErrorKind::InvalidData, why),
+        };
+        let meta = std::fs::metadata(path)
+            .map_err(|e| BusError::Io { what: format!("run key file {}", path.display()), source: e })?;
+        if !meta.is_file() {
+            return Err(bad("not a regular file".into()));
+        }
+        // SAFETY: geteuid has no preconditions.
+        let me = unsafe { libc::geteuid() };
+        if meta.uid() != me {
+            return Err(bad(format!("owned by uid {}, not this user ({me})", meta.uid())));
+        }
+        if meta.mode() & 0o077 != 0 {
+            return Err(bad(format!("mode {:o} lets others read it; chmod 600", meta.mode() & 0o777)));
+        }
+        let bytes = std::fs::read(path)
+            .map_err(|e| BusError::Io { what: format!("run key file {}", path.display()), source: e })?;
+        let key: [u8; KEY_LEN] = bytes.as_slice().try_into().map_err(|_| {
+            bad(format!("{} bytes, a key is {KEY_LEN} (e.g. head -c {KEY_LEN} /dev/urandom)", bytes.len()))
+        })?;
+        Ok(RunKey(key))
+    }
+
+    /// Writes a fresh key to a new file, owner-only (it must not exist yet).
+    pub fn create_file(path: &std::path::Path) -> Result<RunKey, BusError> {
+        use std::os::unix::fs::OpenOptionsExt;
+        let key = RunKey::generate()?;
+        let io = |e: std::io::Error| BusError::Io {
+            what: format!("creating run key file {}", path.display()),
+            source: e,
+        };
+        let mut f =
+            std::fs::OpenOptions::new().write(true).create_new(true).mode(0o600).open(path).map_err(io)?;
+        std::io::Write::write_all(&mut f, &key.0).map_err(io)?;
+        Ok(key)
+    }
+
     fn mac(&self, fields: &dyn MacFields) -> Hmac<Sha256> {
         let mut mac = <Hmac<Sha256>>::new_from_slice(&self.0).expect("HMAC takes a key of any length");
         fields.feed(&mut MacInput(&mut mac));

@@ -143,11 +143,17 @@ impl Drop for Bus {
     /// removed.
     fn drop(&mut self) {
         drop(self.node.take());
-        match list_nodes(&self.config) {
-            Ok(nodes) if nodes.is_empty() => remove_global_mgmt(&self.config),
-            Ok(_) => {}
-            Err(e) => tracing::debug!(error = %e, "not removing the management segment"),
-        }
+        remove_global_mgmt_if_last(&self.config);
+    }
+}
+
+/// Removes the management segment of `config`'s prefix when no node of it is left (what a
+/// process does after dropping its node, so the last one out leaves no file).
+pub(crate) fn remove_global_mgmt_if_last(config: &Config) {
+    match list_nodes(config) {
+        Ok(nodes) if nodes.is_empty() => remove_global_mgmt(config),
+        Ok(_) => {}
+        Err(e) => tracing::debug!(error = %e, "not removing the management segment"),
     }
 }
 

@@ -104,6 +104,14 @@ pub enum BusError {
     /// The tensor specification given to a publisher does not fit the header format.
     #[error("tensor layout: {0}")]
     Layout(String),
+    /// A client opened a public service of an instance that nothing serves.
+    #[error("cannot open {service}: is `dualpath serve` running on this instance, as this user? ({source})")]
+    NotServed {
+        /// The service.
+        service: String,
+        /// iceoryx2's error.
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
     /// A typed view was requested with the wrong element type.
     #[error("tensor {index} has dtype {actual:?}, not {requested:?}")]
     DTypeMismatch {

@@ -21,6 +21,9 @@
 //!   [`ControlMessage`]) on [`MessagePublisher`] / [`MessageSubscriber`].
 //! * [`Heartbeater`] / [`HealthMonitor`]: heartbeat deadlines, dead-notifier events and
 //!   dead-node cleanup after every death.
+//! * [`live`]'s public services of a serving instance: [`CameraFrameHeader`] frames in
+//!   ([`LiveClient::send_frame`], [`CameraSubscriber`]) and [`DecisionMessage`]s out
+//!   ([`DecisionPublisher`]), for clients outside the run.
 //! * [`TransportStats`]: bytes sent, viewed in place and copied, per port.
 //!
 //! ## Not this crate's business
@@ -99,6 +102,7 @@ mod dtype;
 mod error;
 mod header;
 mod health;
+pub mod live;
 mod message;
 mod ports;
 mod stats;
@@ -118,6 +122,11 @@ pub use header::{
     HEADER_SIZE, MAX_RANK, MAX_TENSORS, NAME_LEN, TENSOR_ALIGN, TENSOR_MAGIC,
 };
 pub use health::{HealthEvent, HealthMonitor, Heartbeater};
+pub use live::{
+    CameraFrameHeader, CameraSample, CameraSubscriber, DecisionMessage, DecisionPublisher, DriveCommand,
+    LiveClient, LiveService, PixelFormat, CAMERA_MAGIC, CAMERA_VERSION, DECISION_MAGIC, DECISION_RECORD_CAP,
+    DECISION_VERSION, FRAME_BUFFER, MAX_CAMERA_SIDE,
+};
 pub use message::{
     path_code, path_from_code, BoundedText, ControlKind, ControlMessage, DecoderAnswer, FixedMessage,
     FrameTask, Heartbeat, MessagePublisher, MessageSubscriber, PComplex, ReportStatus, StageReport,
@@ -128,8 +137,8 @@ pub use ports::{
 };
 pub use stats::{StatsSnapshot, TransportStats};
 pub use tensor::{
-    cast_slice_mut, RawTensorSample, TensorPublisher, TensorSample, TensorSampleMut, TensorSubscriber,
-    TensorView,
+    cast_slice_mut, DetachedTensorSample, RawTensorSample, TensorPublisher, TensorSample, TensorSampleMut,
+    TensorSubscriber, TensorView,
 };
 pub use topic::{PayloadKind, Qos, StageId, Topic, Wiring, WIRING};
 

@@ -147,6 +147,17 @@ impl TensorPublisher {
         Ok(sample)
     }
 
+    /// Sends a sample this publisher loaned and [`TensorSampleMut::detach`]ed, as
+    /// [`TensorSampleMut::send`] does.
+    pub fn send_detached(&self, s: DetachedTensorSample) -> Result<usize, BusError> {
+        if s.producer_id != self.producer_id {
+            return Err(BusError::Layout(
+                "a detached sample goes back to the publisher that loaned it".into(),
+            ));
+        }
+        self.send_sample(s.sample)
+    }
+
     fn send_sample(
         &self,
         mut sample: SampleMut<ipc::Service, [u8], TensorHeader>,
@@ -194,24 +205,16 @@ impl TensorSampleMut<'_> {
         self.sample.payload().as_ptr()
     }
 
-    fn desc(&self, index: usize) -> Result<TensorDesc, BusError> {
-        let h = self.sample.user_header();
-        if index >= h.tensor_count as usize {
-            return Err(BusError::NoSuchTensor { index, count: h.tensor_count as usize });
-        }
-        Ok(h.tensors[index])
-    }
-
     /// Tensor `index` as a mutable slice of `T` in shared memory (64-byte aligned).
     pub fn tensor_mut<T: Element>(&mut self, index: usize) -> Result<&mut [T], BusError> {
-        let desc = self.desc(index)?;
-        let dtype = desc.dtype().unwrap_or(DType::U8);
-        if dtype != T::DTYPE {
-            return Err(BusError::DTypeMismatch { index, actual: dtype, requested: T::DTYPE });
-        }
-        let bytes =
-            &mut self.sample.payload_mut()[desc.offset as usize..(desc.offset + desc.byte_len) as usize];
-        Ok(cast_mut(bytes))
+        loaned_tensor_mut(&mut self.sample, index)
+    }
+
+    /// The sample without its borrow of the publisher, to travel with the work that fills it
+    /// (the preprocess stage writes patches straight into it); [`TensorPublisher::send_detached`]
+    /// sends it.
+    pub fn detach(self) -> DetachedTensorSample {
+        DetachedTensorSample { producer_id: self.publisher.producer_id, sample: self.sample }
     }
 
     /// All tensors as disjoint mutable byte slices, in table order, for producers that write
@@ -254,6 +257,51 @@ impl TensorSampleMut<'_> {
     /// Returns the number of subscribers it was delivered to.
     pub fn send(self) -> Result<usize, BusError> {
         self.publisher.send_sample(self.sample)
+    }
+}
+
+/// Tensor `index` of a loaned sample as a mutable slice of `T` (the one accessor of both loan
+/// kinds).
+fn loaned_tensor_mut<T: Element>(
+    sample: &mut SampleMut<ipc::Service, [u8], TensorHeader>,
+    index: usize,
+) -> Result<&mut [T], BusError> {
+    let h = sample.user_header();
+    if index >= h.tensor_count as usize {
+        return Err(BusError::NoSuchTensor { index, count: h.tensor_count as usize });
+    }
+    let desc = h.tensors[index];
+    let dtype = desc.dtype().unwrap_or(DType::U8);
+    if dtype != T::DTYPE {
+        return Err(BusError::DTypeMismatch { index, actual: dtype, requested: T::DTYPE });
+    }
+    let bytes = &mut sample.payload_mut()[desc.offset as usize..(desc.offset + desc.byte_len) as usize];
+    Ok(cast_mut(bytes))
+}
+
+/// A loaned tensor sample detached from its publisher ([`TensorSampleMut::detach`]): its
+/// tensors are written in place, then [`TensorPublisher::send_detached`] of the publisher
+/// that loaned it sends it. Dropping it returns the memory.
+#[derive(Debug)]
+pub struct DetachedTensorSample {
+    producer_id: u64,
+    sample: SampleMut<ipc::Service, [u8], TensorHeader>,
+}
+
+impl DetachedTensorSample {
+    /// The header as it will be sent.
+    pub fn header(&self) -> &TensorHeader {
+        self.sample.user_header()
+    }
+
+    /// Tensor `index` as a mutable slice of `T` in shared memory.
+    pub fn tensor_mut<T: Element>(&mut self, index: usize) -> Result<&mut [T], BusError> {
+        loaned_tensor_mut(&mut self.sample, index)
+    }
+
+    /// Overrides the producer start timestamp.
+    pub fn set_start_ns(&mut self, ns: u64) {
+        self.sample.user_header_mut().start_ns = ns;
     }
 }
 

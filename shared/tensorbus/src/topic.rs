@@ -88,21 +88,21 @@ pub const WIRING: [Wiring; 6] = [
     Wiring {
         stage: StageId::Supervisor,
         inputs: &[Topic::PComplex, Topic::FastAnswer, Topic::SlowAnswer],
-        outputs: &[Topic::Frames, Topic::Route, Topic::Control],
+        outputs: &[Topic::Tasks, Topic::Route, Topic::Control],
     },
-    Wiring { stage: StageId::Preprocess, inputs: &[Topic::Frames], outputs: &[Topic::Pixels] },
+    Wiring { stage: StageId::Preprocess, inputs: &[Topic::Tasks], outputs: &[Topic::Pixels] },
     Wiring { stage: StageId::Encoder, inputs: &[Topic::Pixels], outputs: &[Topic::Features] },
     Wiring { stage: StageId::Arbiter, inputs: &[Topic::Features], outputs: &[Topic::PComplex] },
     // The decoders read the frame's ego state and command for their prompts, and the route
     // (the fast decoder only when it is not speculative).
     Wiring {
         stage: StageId::FastDecoder,
-        inputs: &[Topic::Features, Topic::Frames, Topic::Route],
+        inputs: &[Topic::Features, Topic::Tasks, Topic::Route],
         outputs: &[Topic::FastAnswer],
     },
     Wiring {
         stage: StageId::SlowDecoder,
-        inputs: &[Topic::Features, Topic::Frames, Topic::Route],
+        inputs: &[Topic::Features, Topic::Tasks, Topic::Route],
         outputs: &[Topic::SlowAnswer],
     },
 ];
@@ -156,7 +156,7 @@ pub enum PayloadKind {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Topic {
     /// Supervisor -> preprocess: one [`crate::FrameTask`] per input frame.
-    Frames,
+    Tasks,
     /// Preprocess -> encoder: tensor message (pixel patches + grid t,h,w).
     Pixels,
     /// Encoder -> arbiter, fast decoder, slow decoder: tensor message with the M = 4 feature
@@ -185,7 +185,7 @@ pub enum Topic {
 impl Topic {
     /// Every topic of an instance, heartbeats included.
     pub const ALL: [Topic; 19] = [
-        Topic::Frames,
+        Topic::Tasks,
         Topic::Pixels,
         Topic::Features,
         Topic::PComplex,
@@ -209,7 +209,7 @@ impl Topic {
     /// The topic part of the service name.
     pub fn path(self) -> String {
         match self {
-            Topic::Frames => "frames".into(),
+            Topic::Tasks => "tasks".into(),
             Topic::Pixels => "pixels".into(),
             Topic::Features => "features".into(),
             Topic::PComplex => "p_complex".into(),
@@ -373,7 +373,7 @@ mod tests {
             assert_eq!(producers, expected, "{t}");
         }
         assert_eq!(
-            Topic::Frames.consumers(),
+            Topic::Tasks.consumers(),
             vec![StageId::Preprocess, StageId::FastDecoder, StageId::SlowDecoder]
         );
         assert_eq!(

@@ -161,8 +161,8 @@ fn fixed_messages_round_trip() {
         assert_eq!(ans.route(), Some(DecodePath::Slow));
         assert_eq!(ans.tokens, 42);
 
-        let f_sub = MessageSubscriber::<FrameTask>::new(&slow, Topic::Frames).unwrap();
-        let f_pub = MessagePublisher::<FrameTask>::new(&sup, Topic::Frames).unwrap();
+        let f_sub = MessageSubscriber::<FrameTask>::new(&slow, Topic::Tasks).unwrap();
+        let f_pub = MessagePublisher::<FrameTask>::new(&sup, Topic::Tasks).unwrap();
         let line = r#"{"id": "f000123", "image": "images/f000123.png", "command": "left"}"#;
         f_pub.send(FrameTask::new(0, 1, 0, line).unwrap()).unwrap();
         assert_eq!(f_sub.receive_timeout(WAIT).unwrap().unwrap().line.as_str().unwrap(), line);

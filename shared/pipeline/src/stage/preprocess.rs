@@ -1,11 +1,16 @@
-//! Stage 1: image file -> pixel patches `[N, 1536]` + grid `(t, h, w)`, as Qwen3-VL's image
-//! processor (bit-exact; `dualpath_qwen3vl::preprocess`). An image that is missing,
-//! unreadable or over the pixel limit is `bad_input` for its frame, never a stage failure.
+//! Stage 1: an image file or a camera frame -> pixel patches `[N, 1536]` + grid `(t, h, w)`,
+//! as Qwen3-VL's image processor (bit-exact; `dualpath_qwen3vl::preprocess`). An image that is
+//! missing, unreadable or over the pixel limit is `bad_input` for its frame, never a stage
+//! failure. A camera frame's pixels are read in place, in shared memory.
 
-use dualpath_qwen3vl::preprocess::{preprocess_file, ImageProcessorConfig, Preprocessed};
+use std::path::PathBuf;
+
+use dualpath_qwen3vl::preprocess::{
+    preprocess_file, preprocess_pixels, preprocess_pixels_into, ImageProcessorConfig, PixelView, Preprocessed,
+};
+use dualpath_tensorbus::{CameraSample, DetachedTensorSample};
 
 use crate::config::PipelineConfig;
-use crate::scene::FrameInput;
 use crate::stage::{Cancelled, Stage};
 use crate::PipelineError;
 
@@ -21,6 +26,11 @@ pub struct Preprocessor {
 }
 
 impl Preprocessor {
+    /// The processor settings in use.
+    pub fn image_config(&self) -> &ImageProcessorConfig {
+        &self.cfg
+    }
+
     /// The planner's `preprocessor_config.json` (Qwen3-VL's defaults when absent) with the
     /// run config's `[preprocess]` overrides.
     pub fn load(config: &PipelineConfig) -> Result<Preprocessor, PipelineError> {
@@ -45,13 +55,91 @@ impl Preprocessor {
     }
 }
 
+/// The image the preprocess stage reads for a frame.
+#[derive(Debug)]
+pub enum ImageInput {
+    /// An image file (replay).
+    File(PathBuf),
+    /// A camera frame, read in place in shared memory, and (in the stage process) the loaned
+    /// `pixels` sample its patches are written into: no copy on either side.
+    Camera {
+        /// The client's sample.
+        frame: CameraSample,
+        /// The output sample, sized for the frame.
+        into: Option<DetachedTensorSample>,
+    },
+}
+
+/// What the preprocess stage produces: patches in its own memory, or already written into
+/// the loaned shared-memory sample (a camera frame in the stage process).
+#[derive(Debug)]
+pub enum Patches {
+    /// In this process's memory (replay, monolithic, tools).
+    Owned(Preprocessed),
+    /// In the loaned `pixels` sample, ready to send.
+    Loaned(DetachedTensorSample),
+}
+
+impl Patches {
+    /// The patches as a value, for callers that compute in this process.
+    pub fn owned(self) -> Result<Preprocessed, PipelineError> {
+        match self {
+            Patches::Owned(p) => Ok(p),
+            Patches::Loaned(_) => {
+                Err(PipelineError::Stage("the patches were written into shared memory".into()))
+            }
+        }
+    }
+}
+
+impl ImageInput {
+    /// The image file of a replay frame; a camera frame has none (its sample is the preprocess
+    /// stage's ports' to find), which is bad input for a file reader.
+    pub fn file_of(frame: &crate::scene::FrameInput) -> Result<ImageInput, PipelineError> {
+        match frame.image.file() {
+            Some(p) => Ok(ImageInput::File(p.to_path_buf())),
+            None => Err(PipelineError::Input(format!(
+                "frame `{}` is a camera frame, not an image file",
+                frame.id
+            ))),
+        }
+    }
+}
+
 impl Stage for Preprocessor {
-    type Input = FrameInput;
-    type Output = Preprocessed;
+    type Input = ImageInput;
+    type Output = Patches;
 
     /// Preprocesses the frame's image; an image that cannot be used is `bad_input`.
-    fn work(&mut self, frame: FrameInput, _: Cancelled) -> Result<Preprocessed, PipelineError> {
-        preprocess_file(&frame.image, &self.cfg).map_err(|e| PipelineError::Input(e.to_string()))
+    fn work(&mut self, image: ImageInput, _: Cancelled) -> Result<Patches, PipelineError> {
+        match image {
+            ImageInput::File(path) => preprocess_file(&path, &self.cfg)
+                .map(Patches::Owned)
+                .map_err(|e| PipelineError::Input(e.to_string())),
+            ImageInput::Camera { frame, into } => {
+                let h = *frame.header();
+                let pixels = frame.pixels().map_err(PipelineError::Input)?;
+                let format = h.format().ok_or_else(|| PipelineError::Input("unknown pixel format".into()))?;
+                let view = PixelView {
+                    data: pixels,
+                    width: h.width as usize,
+                    height: h.height as usize,
+                    stride: h.stride as usize,
+                    bytes_per_pixel: format.bytes_per_pixel(),
+                    rgb_offsets: format.rgb_offsets(),
+                };
+                let bad = |e: String| PipelineError::Input(format!("camera frame {}: {e}", h.frame_id));
+                match into {
+                    Some(mut sample) => {
+                        let grid = preprocess_pixels_into(&view, &self.cfg, sample.tensor_mut::<f32>(0)?)
+                            .map_err(bad)?;
+                        sample.tensor_mut::<i64>(1)?.copy_from_slice(&grid.map(|g| g as i64));
+                        Ok(Patches::Loaned(sample))
+                    }
+                    None => preprocess_pixels(&view, &self.cfg).map(Patches::Owned).map_err(bad),
+                }
+            }
+        }
     }
 }
 
@@ -83,13 +171,7 @@ mod tests {
         // 5000 x 4000 = 20 Mpx, over 256 x 65536; black, so the file is small.
         image::RgbImage::new(5000, 4000).save(&path).unwrap();
         let mut p = Preprocessor::load(&config("")).unwrap();
-        let frame = FrameInput {
-            id: "huge".into(),
-            image: path.clone(),
-            ego: dualpath_qwen3vl::prompts::EgoState { speed_mps: 1.0, accel_mps2: 0.0, yaw_rate_rps: 0.0 },
-            command: crate::scene::Command::Straight,
-        };
-        let e = p.work(frame, &mut || false).unwrap_err();
+        let e = p.work(ImageInput::File(path.clone()), &mut || false).unwrap_err();
         assert!(matches!(e, PipelineError::Input(_)) && e.to_string().contains("5000"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -37,12 +37,15 @@ use dualpath_tensorbus::{
     ReportStatus, RunKey, StageId, StageReport, StageState, Topic,
 };
 
-use crate::config::PipelineConfig;
+use crate::config::{PipelineConfig, StageLaunch};
 use crate::decision::Decision;
+use crate::fault::FaultSpec;
 use crate::ledger::{Answer, FrameLedger};
+use crate::live::LiveInput;
+use crate::notify::Notifier;
 use crate::report::{RunSummary, TransportSummary};
 use crate::run::{Replay, RunOptions};
-use crate::scene::{read_scenes, Frame};
+use crate::scene::{read_scenes, Frame, FrameInput};
 use crate::signal;
 use crate::PipelineError;
 use procs::{Beat, Health, Lost, ProcessTable, RestartPolicy};
@@ -79,6 +82,15 @@ struct Supervisor<'a, 's> {
     /// The run's key: every message of the instance is signed with it, and each stage gets it
     /// on an inherited pipe.
     key: RunKey,
+    /// The run serves camera frames (the preprocess stage reads them too).
+    live: bool,
+    /// A service manager starts the stages: the supervisor neither spawns, kills nor stops
+    /// them, and leaves their files alone.
+    external: bool,
+    /// systemd's notification socket, when started by a `Type=notify` unit.
+    notify: Notifier,
+    /// The output folder.
+    out: PathBuf,
 }
 
 /// The topic a decoder answers on.
@@ -101,7 +113,7 @@ struct Ports {
 impl Ports {
     fn open(bus: &Bus) -> Result<Ports, PipelineError> {
         Ok(Ports {
-            frames: MessagePublisher::new(bus, Topic::Frames)?,
+            frames: MessagePublisher::new(bus, Topic::Tasks)?,
             routes: MessagePublisher::new(bus, Topic::Route)?,
             control: MessagePublisher::new(bus, Topic::Control)?,
             p_complex: MessageSubscriber::new(bus, Topic::PComplex)?,
@@ -124,6 +136,14 @@ impl Ports {
     }
 }
 
+/// Where the frames of a run come from.
+enum Input<'s> {
+    /// A replay folder's frames, in order.
+    Replay(VecDeque<&'s Frame>),
+    /// Camera frames from clients, until a stop signal.
+    Live(Box<LiveInput>),
+}
+
 /// Runs the replay through the stage processes. `config_path` is handed to the stages;
 /// `on_decision` sees each decision as it is written, with the frame total.
 pub fn run(
@@ -134,22 +154,143 @@ pub fn run(
 ) -> Result<RunSummary, PipelineError> {
     signal::install_stop_handlers()?;
     let scenes = read_scenes(&opts.scenes, opts.images)?;
+    let bin_dir = preflight(config)?;
+    let replay = Replay::new("pipeline", "supervisor", config, opts, &scenes)?;
+    let instance = InstanceId::unique("run");
+    run_instance(config, config_path, bin_dir, &opts.out, instance, replay, false, on_decision, &mut |_| {})
+}
+
+/// What `dualpath serve` was asked to do.
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    /// Output folder: `decisions.jsonl`, `summary.json` (rewritten as it goes), `serve.json`
+    /// (the connection file), `logs/`.
+    pub out: PathBuf,
+    /// The instance to serve (`serve.instance` of the config unless given).
+    pub instance: Option<String>,
+    /// Faults added to the config's; a fault's frame is the pipeline frame id, frames counted
+    /// from 0 in the order they are admitted.
+    pub faults: Vec<FaultSpec>,
+}
+
+/// What a serving supervisor tells its caller as it starts.
+#[derive(Debug, Clone)]
+pub struct Ready {
+    /// The instance served.
+    pub instance: String,
+    /// `dualpath/<instance>/frames`.
+    pub frames: String,
+    /// `dualpath/<instance>/decisions`.
+    pub decisions: String,
+    /// The connection file written for clients.
+    pub connection_file: PathBuf,
+}
+
+/// Serves camera frames from the instance's `frames` service through the stage processes
+/// until SIGTERM or SIGINT: the same supervisor, gates, deadline, faults and profile as
+/// [`run`], fed by clients instead of a folder. `on_ready` is called once every stage is up
+/// and the services exist; `on_decision` sees each decision.
+pub fn serve(
+    config: &PipelineConfig,
+    config_path: &Path,
+    opts: &ServeOptions,
+    on_ready: &mut dyn FnMut(&Ready),
+    on_decision: &mut dyn FnMut(&Decision, usize),
+) -> Result<RunSummary, PipelineError> {
+    signal::install_stop_handlers()?;
+    // The preprocess stage holds every frame the supervisor may still dispatch: those in
+    // flight and those waiting.
+    let waiting = match config.serve.stale {
+        crate::config::StalePolicy::Latest => 1,
+        crate::config::StalePolicy::Queue => config.serve.queue_depth,
+    };
+    let held = dualpath_tensorbus::FRAME_BUFFER - 1;
+    if config.gates.frames_in_flight + waiting > held {
+        return Err(PipelineError::Config(format!(
+            "gates.frames_in_flight ({}) + waiting frames ({waiting}, serve.stale/queue_depth) is over the {held} frames the preprocess stage holds",
+            config.gates.frames_in_flight
+        )));
+    }
+    let bin_dir = preflight(config)?;
+    let name = opts.instance.clone().unwrap_or_else(|| config.serve.instance.clone());
+    let instance = InstanceId::new(&name)?;
+    let options = config.supervisor.bus_options();
+    // A fixed instance name outlives a crashed server: refuse one that is still served, and
+    // clear what a dead one left (all of it, unless stages started by a service manager are
+    // up: their nodes are the instance's too).
+    let alive = alive_nodes(&instance, &options)?;
+    if let Some(sup) = alive.iter().find(|n| n.starts_with("dualpath-supervisor ")) {
+        return Err(PipelineError::Input(format!(
+            "instance `{instance}` is already served ({sup}); stop it first or serve another --instance"
+        )));
+    }
+    if alive.is_empty() {
+        purge_instance(&instance, &options)?;
+    }
+    let replay = Replay::open("serve", "supervisor", config, &opts.out, false, &opts.faults, &[])?;
+    run_instance(config, config_path, bin_dir, &opts.out, instance, replay, true, on_decision, on_ready)
+}
+
+/// The alive nodes of an instance but this process's, as `<name> pid <pid>`; dead ones are
+/// cleaned.
+fn alive_nodes(instance: &InstanceId, options: &BusOptions) -> Result<Vec<String>, PipelineError> {
+    let probe = Bus::open(
+        instance,
+        StageId::Supervisor,
+        BusOptions { node_name: Some("dualpath-probe".into()), ..options.clone() },
+    )?;
+    let me = std::process::id() as i32;
+    let alive: Vec<String> = probe
+        .list_nodes()?
+        .into_iter()
+        .filter(|n| n.alive && n.pid != Some(me))
+        .map(|n| format!("{} pid {}", n.name.unwrap_or_default(), n.pid.unwrap_or(0)))
+        .collect();
+    probe.cleanup_dead_nodes();
+    Ok(alive)
+}
+
+/// What must hold before any output is written: the supervisor's own placement applies, the
+/// models load and the stage binaries exist (unless a service manager starts the stages).
+/// Returns the binaries' folder.
+fn preflight(config: &PipelineConfig) -> Result<PathBuf, PipelineError> {
+    crate::placement::apply_for(config, StageId::Supervisor.name())?;
     config.check_models()?;
     let bin_dir = bin_dir(config)?;
-    if let Some(bin) = StageId::WORKERS.map(|s| stage_binary(&bin_dir, s)).into_iter().find(|b| !b.is_file())
+    let external = config.supervisor.stages == StageLaunch::External;
+    if let Some(bin) =
+        StageId::WORKERS.map(|s| stage_binary(&bin_dir, s)).into_iter().find(|b| !external && !b.is_file())
     {
         return Err(PipelineError::Input(format!(
             "stage binary {} is missing: build the stages with `cargo build --release` (or set supervisor.bin_dir)",
             bin.display()
         )));
     }
-    let replay = Replay::new("pipeline", "supervisor", config, opts, &scenes)?;
-    let logs = config.supervisor.stage_logs.then(|| opts.out.join("logs"));
+    Ok(bin_dir)
+}
+
+/// One run of the instance: start the stages, serve the input, stop, clean up, summarise.
+#[allow(clippy::too_many_arguments)]
+fn run_instance(
+    config: &PipelineConfig,
+    config_path: &Path,
+    bin_dir: PathBuf,
+    out: &Path,
+    instance: InstanceId,
+    replay: Replay<'_>,
+    live: bool,
+    on_decision: &mut dyn FnMut(&Decision, usize),
+    on_ready: &mut dyn FnMut(&Ready),
+) -> Result<RunSummary, PipelineError> {
+    let logs = config.supervisor.stage_logs.then(|| out.join("logs"));
     if let Some(l) = &logs {
         std::fs::create_dir_all(l).map_err(PipelineError::os("cannot create", l))?;
     }
-    let instance = InstanceId::unique("run");
-    let key = RunKey::generate()?;
+    let external = config.supervisor.stages == StageLaunch::External;
+    let key = match (&config.supervisor.key_file, external) {
+        (Some(file), true) => RunKey::read_from_file(&config.resolve(file))?,
+        _ => RunKey::generate()?,
+    };
     let options = BusOptions { key: Some(key.clone()), ..config.supervisor.bus_options() };
     let mut sup = Supervisor {
         config,
@@ -162,52 +303,52 @@ pub fn run(
         replay,
         copied: BTreeMap::new(),
         key,
+        live,
+        external,
+        notify: Notifier::from_env(),
+        out: out.to_path_buf(),
     };
     let (result, rejected) = {
         let bus = Bus::open(&instance, StageId::Supervisor, options.clone())?;
         let mut ports = Ports::open(&bus)?;
-        let outcome = sup.serve(&mut ports, on_decision);
+        let outcome = (|| {
+            let input = if live {
+                let l = LiveInput::open(bus.node(), &instance, &config.serve, config.gates.deadline_ms)?;
+                Input::Live(Box::new(l))
+            } else {
+                Input::Replay(sup.replay.frames.iter().copied().collect())
+            };
+            sup.serve(&mut ports, input, on_decision, on_ready)
+        })();
+        sup.notify.send("STOPPING=1");
         sup.shutdown(&bus, &ports);
         let rejected = ports.rejected();
         // Ports before their node.
         drop(ports);
         (outcome, rejected)
     };
-    // Every node of the instance is gone: remove whatever file is left.
-    if let Err(e) = purge_instance(&instance, &options) {
-        tracing::warn!(error = %e, "could not purge the instance's files");
+    // Every node of the instance is gone: remove whatever file is left (external stages
+    // live on, and their files with them).
+    if !external {
+        if let Err(e) = purge_instance(&instance, &options) {
+            tracing::warn!(error = %e, "could not purge the instance's files");
+        }
     }
     let served = result?;
-    let Supervisor { table, copied, replay, .. } = sup;
-    Ok(RunSummary {
-        instance: Some(instance.to_string()),
-        recovery_ms: table
-            .rows()
-            .iter()
-            .filter(|r| !r.recoveries.is_empty())
-            .map(|r| {
-                (r.stage.name().to_string(), r.recoveries.iter().map(|d| d.as_secs_f64() * 1e3).collect())
-            })
-            .collect(),
-        restarts: table.rows().iter().map(|r| (r.stage.name().to_string(), r.total_restarts)).collect(),
-        stages_down: table.down().iter().map(|s| s.name().to_string()).collect(),
-        transport: Some(TransportSummary {
-            bytes_copied_per_frame: copied
-                .iter()
-                .map(|(s, c)| (s.name().to_string(), c.bytes as f64 / c.frames.max(1) as f64))
-                .collect(),
-            rejected_messages: rejected,
-        }),
-        ..replay.finish(opts, served.late_messages, served.wall_s)?
-    })
+    let summary = sup.summary(&served, rejected);
+    let Supervisor { replay, .. } = sup;
+    let finished = replay.finish(served.late_messages, served.wall_s)?;
+    Ok(RunSummary { profile: finished.profile, ..summary })
 }
 
-/// What the event loop reports at its end.
+/// What the event loop reports at its end (or so far).
 struct Served {
     /// Wall time of the frames, seconds.
     wall_s: f64,
     /// Messages for frames already decided, dropped.
     late_messages: u64,
+    /// Live frames received (a serving run; a replay counts its scenes' frames).
+    received: Option<u64>,
 }
 
 /// Bytes a stage copied, over the frames it reported.
@@ -222,11 +363,56 @@ fn ms(d: Duration) -> u64 {
 }
 
 impl Supervisor<'_, '_> {
+    /// The run's summary so far: the replay's, with the supervisor's restarts and transport
+    /// figures.
+    fn summary(&self, served: &Served, rejected: u64) -> RunSummary {
+        let table = &self.table;
+        RunSummary {
+            instance: Some(self.instance.to_string()),
+            recovery_ms: table
+                .rows()
+                .iter()
+                .filter(|r| !r.recoveries.is_empty())
+                .map(|r| {
+                    (r.stage.name().to_string(), r.recoveries.iter().map(|d| d.as_secs_f64() * 1e3).collect())
+                })
+                .collect(),
+            restarts: table.rows().iter().map(|r| (r.stage.name().to_string(), r.total_restarts)).collect(),
+            stages_down: table.down().iter().map(|s| s.name().to_string()).collect(),
+            transport: Some(TransportSummary {
+                bytes_copied_per_frame: self
+                    .copied
+                    .iter()
+                    .map(|(s, c)| (s.name().to_string(), c.bytes as f64 / c.frames.max(1) as f64))
+                    .collect(),
+                rejected_messages: rejected,
+            }),
+            frames: served.received.map_or(self.replay.frames.len(), |n| n as usize),
+            ..self.replay.summary(served.late_messages, served.wall_s)
+        }
+    }
+
+    /// Rewrites `<out>/summary.json` (atomically: a reader never sees half a file).
+    fn write_summary(&self, summary: &RunSummary) {
+        let path = self.out.join("summary.json");
+        let tmp = self.out.join(".summary.json.tmp");
+        let text = serde_json::to_string_pretty(summary).expect("summary serializes");
+        if let Err(e) = std::fs::write(&tmp, text).and_then(|()| std::fs::rename(&tmp, &path)) {
+            tracing::warn!(error = %e, path = %path.display(), "cannot write the rolling summary");
+        }
+    }
+
     fn log_path(&self, stage: StageId, incarnation: u32) -> Option<PathBuf> {
         self.logs.as_ref().map(|d| d.join(format!("{}.{incarnation}.log", stage.name())))
     }
 
     fn spawn(&mut self, stage: StageId) -> Result<(), PipelineError> {
+        if self.external {
+            // Its unit starts (and restarts) it; what is awaited is its `Ready` beat.
+            tracing::info!(stage = %stage, "waiting for the stage (started by its service manager)");
+            self.table.started(stage, Instant::now());
+            return Ok(());
+        }
         let bin = stage_binary(&self.bin_dir, stage);
         let incarnation = self.table.row(stage).incarnation;
         let mut cmd = Command::new(&bin);
@@ -234,10 +420,17 @@ impl Supervisor<'_, '_> {
         for f in self.replay.faults.iter().filter(|f| f.stage == stage) {
             cmd.arg("--fault").arg(f.to_string());
         }
+        if self.live {
+            cmd.arg("--live");
+        }
         if self.config.compute.threads > 0 {
             cmd.env(crate::config::ComputeConfig::ENV, self.config.compute.threads.to_string());
         }
         cmd.stdin(Stdio::null()).stdout(Stdio::null());
+        // systemd's socket is the supervisor's: its children are watched through heartbeats.
+        for var in ["NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"] {
+            cmd.env_remove(var);
+        }
         // Own process group: a terminal's Ctrl-C reaches the supervisor alone, which then stops
         // the stages in order.
         std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
@@ -403,28 +596,50 @@ impl Supervisor<'_, '_> {
     fn serve(
         &mut self,
         ports: &mut Ports,
+        mut input: Input<'_>,
         on_decision: &mut dyn FnMut(&Decision, usize),
+        on_ready: &mut dyn FnMut(&Ready),
     ) -> Result<Served, PipelineError> {
         self.start_all(ports)?;
+        if let Input::Live(live) = &input {
+            let conn = self.out.join("serve.json");
+            let info = dualpath_tensorbus::live::connection_info(
+                &self.instance,
+                &self.config.supervisor.bus_options(),
+            )?;
+            let text = serde_json::to_string_pretty(&info).expect("connection info serializes");
+            std::fs::write(&conn, text).map_err(PipelineError::os("cannot write", &conn))?;
+            let (frames, decisions) = live.service_names();
+            on_ready(&Ready {
+                instance: self.instance.to_string(),
+                frames: frames.to_string(),
+                decisions: decisions.to_string(),
+                connection_file: conn,
+            });
+        }
+        self.notify.send(&format!(
+            "READY=1\nSTATUS=serving instance {}\nMAINPID={}",
+            self.instance,
+            std::process::id()
+        ));
         let g = &self.config.gates;
         let mut ledger = FrameLedger::from_config(g);
-        let mut queue: VecDeque<&Frame> = self.replay.frames.iter().copied().collect();
         let started = Instant::now();
+        let summary_every = Duration::from_secs(self.config.serve.summary_every_s);
+        let mut last_summary = Instant::now();
         loop {
             if signal::stop_requested() {
                 tracing::warn!(signal = signal::stop_signal(), "stop requested; ending the run");
                 break;
-            }
-            // Dispatch while there is room and no stage is (re)starting.
-            while ledger.open_frames() < g.frames_in_flight && self.table.settled() {
-                let Some(frame) = queue.pop_front() else { break };
-                Self::dispatch(frame, &mut ledger, ports)?;
             }
             {
                 let mut listeners =
                     vec![ports.p_complex.listener(), ports.fast.listener(), ports.slow.listener()];
                 listeners.extend(ports.reports.iter().map(|r| r.listener()));
                 listeners.extend(ports.health.listeners().map(|(_, l)| l));
+                if let Input::Live(live) = &input {
+                    listeners.push(live.listener());
+                }
                 wait_any(&listeners, self.next_wake(&ledger, ports))?;
             }
             // Deadlines are judged at a time taken before the messages are read: whatever
@@ -433,33 +648,118 @@ impl Supervisor<'_, '_> {
             let now = monotonic_ns();
             self.drain(&mut ledger, ports);
             self.supervise(&mut ledger, ports)?;
-            Self::decide(&mut ledger, ports, now);
-            self.replay.emit(&mut ledger, on_decision)?;
-            if queue.is_empty() && ledger.pending() == 0 {
-                break;
+            if let Input::Live(live) = &mut input {
+                live.receive(&mut ledger, now)?;
+            }
+            // Dispatch while there is room and no stage is (re)starting.
+            while ledger.open_frames() < g.frames_in_flight && self.table.settled() {
+                let dispatched = match &mut input {
+                    Input::Replay(queue) => queue.pop_front().map(|frame| {
+                        ledger.admit(frame.frame_id, &frame.id, monotonic_ns());
+                        (frame.frame_id, frame.input.clone())
+                    }),
+                    Input::Live(live) => live.next(&mut ledger).map(|a| (a.frame_id, Ok(a.input))),
+                };
+                let Some((frame_id, frame_input)) = dispatched else { break };
+                Self::dispatch(frame_id, &frame_input, &mut ledger, ports)?;
+            }
+            if let Input::Live(live) = &mut input {
+                live.enforce(&mut ledger, monotonic_ns());
+            }
+            Self::decide(&mut ledger, ports, now.max(monotonic_ns()));
+            match &mut input {
+                Input::Live(live) => self.replay.emit(&mut ledger, &mut |d| live.publish(d), on_decision)?,
+                Input::Replay(_) => self.replay.emit(&mut ledger, &mut |_| {}, on_decision)?,
+            }
+            self.notify.watchdog();
+            if let Input::Live(live) = &input {
+                if last_summary.elapsed() >= summary_every {
+                    last_summary = Instant::now();
+                    let served = Served {
+                        wall_s: started.elapsed().as_secs_f64(),
+                        late_messages: ledger.counts().late_messages,
+                        received: Some(live.received),
+                    };
+                    self.write_summary(&self.summary(&served, ports.rejected()));
+                }
+            }
+            if let Input::Replay(queue) = &input {
+                if queue.is_empty() && ledger.pending() == 0 {
+                    break;
+                }
             }
         }
-        Ok(Served { wall_s: started.elapsed().as_secs_f64(), late_messages: ledger.counts().late_messages })
+        if let Input::Live(live) = &mut input {
+            self.finish_live(live, &mut ledger, ports, on_decision)?;
+        }
+        let served = Served {
+            wall_s: started.elapsed().as_secs_f64(),
+            late_messages: ledger.counts().late_messages,
+            received: match &input {
+                Input::Live(live) => Some(live.received),
+                Input::Replay(_) => None,
+            },
+        };
+        if served.received.is_some() {
+            self.write_summary(&self.summary(&served, ports.rejected()));
+        }
+        Ok(served)
     }
 
-    /// Admits a frame and sends its task (a bad input is decided at once and holds no slot).
-    fn dispatch(frame: &Frame, ledger: &mut FrameLedger, ports: &Ports) -> Result<(), PipelineError> {
+    /// A serving run was told to stop: frames in flight get until their deadline (at most
+    /// `stop_grace_ms`) to be decided as usual; what is left, and every frame still waiting or
+    /// sent since, is decided now (`deadline` with the fallback chain, or `dropped_stale`),
+    /// so every frame a client sent is answered before the services go away.
+    fn finish_live(
+        &mut self,
+        live: &mut LiveInput,
+        ledger: &mut FrameLedger,
+        ports: &mut Ports,
+        on_decision: &mut dyn FnMut(&Decision, usize),
+    ) -> Result<(), PipelineError> {
+        let grace = Instant::now() + Duration::from_millis(self.config.supervisor.stop_grace_ms);
+        while ledger.open_frames() > 0 && Instant::now() < grace {
+            {
+                let mut listeners =
+                    vec![ports.p_complex.listener(), ports.fast.listener(), ports.slow.listener()];
+                listeners.extend(ports.reports.iter().map(|r| r.listener()));
+                wait_any(&listeners, self.next_wake(ledger, ports))?;
+            }
+            let now = monotonic_ns();
+            self.drain(ledger, ports);
+            self.supervise(ledger, ports)?;
+            Self::decide(ledger, ports, now);
+            self.replay.emit(ledger, &mut |d| live.publish(d), on_decision)?;
+        }
         let now = monotonic_ns();
-        ledger.admit(frame.frame_id, &frame.id, now);
-        match &frame.input {
+        live.receive(ledger, now)?;
+        live.drop_all(ledger, "the server is stopping");
+        ledger.expire_all();
+        Self::decide(ledger, ports, now);
+        self.replay.emit(ledger, &mut |d| live.publish(d), on_decision)?;
+        Ok(())
+    }
+
+    /// Sends a frame's task (a bad input is decided at once and holds no slot).
+    fn dispatch(
+        frame_id: u64,
+        input: &Result<FrameInput, String>,
+        ledger: &mut FrameLedger,
+        ports: &Ports,
+    ) -> Result<(), PipelineError> {
+        let now = monotonic_ns();
+        match input {
             Err(reason) => {
-                ledger.bad_input(frame.frame_id, reason);
+                ledger.bad_input(frame_id, reason);
                 Self::decide(ledger, ports, now);
             }
             Ok(input) => {
-                let deadline = ledger.deadline_of(frame.frame_id).unwrap_or(u64::MAX);
-                match FrameTask::new(frame.frame_id, now, deadline, &input.to_task_line()) {
+                let deadline = ledger.deadline_of(frame_id).unwrap_or(u64::MAX);
+                match FrameTask::new(frame_id, now, deadline, &input.to_task_line()) {
                     Some(task) => {
                         ports.frames.send(task)?;
                     }
-                    None => {
-                        ledger.bad_input(frame.frame_id, "frame line longer than the transport's 2048 bytes")
-                    }
+                    None => ledger.bad_input(frame_id, "frame line longer than the transport's 2048 bytes"),
                 }
             }
         }
@@ -534,7 +834,9 @@ impl Supervisor<'_, '_> {
             match ev {
                 HealthEvent::Beat(hb) => self.on_beat(hb.stage(), hb.state()),
                 HealthEvent::MissedDeadline { stage, silent_for } => {
-                    if self.table.row(stage).health == Health::Up && self.children.contains_key(&stage) {
+                    if self.table.row(stage).health == Health::Up
+                        && (self.external || self.children.contains_key(&stage))
+                    {
                         tracing::error!(stage = %stage, silent_ms = ms(silent_for), "stage hung (missed heartbeats); killing it");
                         self.kill(stage);
                         self.on_death(stage, "hung (missed heartbeats), killed", ledger, ports);
@@ -556,6 +858,10 @@ impl Supervisor<'_, '_> {
     /// Asks every stage to stop (control message + SIGTERM), waits `stop_grace_ms`, kills what
     /// is left, reaps everything and cleans dead nodes.
     fn shutdown(&mut self, bus: &Bus, ports: &Ports) {
+        if self.external {
+            // The stages are their units'; they keep running for the next supervisor.
+            return;
+        }
         let _ = ports.control.send(ControlMessage::new(ControlKind::Shutdown, None, 0, 0));
         for c in self.children.values() {
             // SAFETY: kill(2) on our own child's pid.

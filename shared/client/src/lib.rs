@@ -1,0 +1,304 @@
+//! # dualpath-client: a client of `dualpath serve`
+//!
+//! A serving pipeline instance reads camera frames from `dualpath/<instance>/frames` and
+//! answers each on `dualpath/<instance>/decisions` (docs/serve.md). This crate is the Rust
+//! side of that contract: [`Client::send`] loans shared memory for one frame, writes the
+//! header and the pixels there once and sends it (the pipeline reads the pixels in place);
+//! [`Client::decision_timeout`] returns this client's decisions, parsed.
+//!
+//! ```no_run
+//! use std::time::Duration;
+//! use dualpath_client::{Client, Command, Ego, FrameMeta, PixelFormat};
+//!
+//! # fn main() -> Result<(), dualpath_client::ClientError> {
+//! let client = Client::from_connection_file("out/serve/serve.json".as_ref())?;
+//! let pixels = vec![128u8; 640 * 320 * 3];
+//! let meta = FrameMeta::packed(7, PixelFormat::Rgb8, 640, 320)
+//!     .with_ego(Ego { speed_mps: 8.0, accel_mps2: 0.0, yaw_rate_rps: 0.0 }, Command::Straight);
+//! client.send(&meta, &pixels)?;
+//! if let Some(d) = client.decision_timeout(Duration::from_secs(5))? {
+//!     println!("frame {}: {:?} in {:.1} ms", d.frame_id, d.action(), d.latency_ms());
+//! }
+//! # Ok(())
+//! # }
+//! ```
+
+use std::path::Path;
+use std::time::Duration;
+
+/// The navigation command of a frame.
+pub use dualpath_tensorbus::DriveCommand as Command;
+use dualpath_tensorbus::{base_config, BusError, BusOptions, CameraFrameHeader, InstanceId, LiveClient};
+pub use dualpath_tensorbus::{monotonic_ns, PixelFormat};
+
+/// What can go wrong for a client.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// The transport failed (no server on the instance, a refused header, ...).
+    #[error("{0}")]
+    Bus(#[from] BusError),
+    /// The connection file cannot be used.
+    #[error("connection file {path}: {reason}")]
+    Connection {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// A decision's record is not what the server writes.
+    #[error("decision record of frame {frame_id}: {reason}")]
+    Record {
+        /// The frame.
+        frame_id: u64,
+        /// What is wrong.
+        reason: String,
+    },
+    /// The pixels do not fit the frame's layout.
+    #[error("frame {frame_id}: {reason}")]
+    Pixels {
+        /// The frame.
+        frame_id: u64,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// The ego state at capture.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Ego {
+    /// Speed, m/s (0 to 70).
+    pub speed_mps: f64,
+    /// Longitudinal acceleration, m/s² (-20 to 20).
+    pub accel_mps2: f64,
+    /// Yaw rate, rad/s (-3 to 3).
+    pub yaw_rate_rps: f64,
+}
+
+/// Everything about a frame but its pixels.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameMeta {
+    /// This client's id of the frame (each once while it is in the pipeline).
+    pub frame_id: u64,
+    /// Capture time, CLOCK_MONOTONIC ns ([`monotonic_ns`]); the deadline counts from it.
+    pub capture_ns: u64,
+    /// Ego state.
+    pub ego: Ego,
+    /// Navigation command.
+    pub command: Command,
+    /// Pixel layout.
+    pub format: PixelFormat,
+    /// Width, pixels.
+    pub width: u32,
+    /// Height, pixels.
+    pub height: u32,
+    /// Bytes from one row to the next.
+    pub stride: u32,
+}
+
+impl FrameMeta {
+    /// A frame of packed rows (stride = width x bytes per pixel), captured now, ego at rest,
+    /// command `straight`.
+    pub fn packed(frame_id: u64, format: PixelFormat, width: u32, height: u32) -> FrameMeta {
+        FrameMeta {
+            frame_id,
+            capture_ns: monotonic_ns(),
+            ego: Ego::default(),
+            command: Command::Straight,
+            format,
+            width,
+            height,
+            stride: width * format.bytes_per_pixel() as u32,
+        }
+    }
+
+    /// The same frame with this ego state and command.
+    pub fn with_ego(self, ego: Ego, command: Command) -> FrameMeta {
+        FrameMeta { ego, command, ..self }
+    }
+
+    /// The same frame captured at `capture_ns`.
+    pub fn captured_at(self, capture_ns: u64) -> FrameMeta {
+        FrameMeta { capture_ns, ..self }
+    }
+
+    fn header(&self, source_id: u64) -> CameraFrameHeader {
+        CameraFrameHeader {
+            source_id,
+            frame_id: self.frame_id,
+            capture_ns: self.capture_ns,
+            speed_mps: self.ego.speed_mps,
+            accel_mps2: self.ego.accel_mps2,
+            yaw_rate_rps: self.ego.yaw_rate_rps,
+            command: self.command.code(),
+            pixel_format: self.format.code(),
+            width: self.width,
+            height: self.height,
+            stride: self.stride,
+            ..CameraFrameHeader::new()
+        }
+    }
+}
+
+/// One decision for this client's frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Decision {
+    /// The frame id the client sent.
+    pub frame_id: u64,
+    /// Its capture time, CLOCK_MONOTONIC ns.
+    pub capture_ns: u64,
+    /// When the pipeline decided it, CLOCK_MONOTONIC ns.
+    pub decided_ns: u64,
+    /// The decision record (`decisions.jsonl`'s line for the frame).
+    pub record: serde_json::Value,
+}
+
+impl Decision {
+    /// Capture to decision, milliseconds.
+    pub fn latency_ms(&self) -> f64 {
+        self.decided_ns.saturating_sub(self.capture_ns) as f64 / 1e6
+    }
+
+    /// `(lateral, longitudinal)` of the decided meta-action.
+    pub fn action(&self) -> Option<(&str, &str)> {
+        let a = self.record.get("action")?;
+        Some((a.get("lateral")?.as_str()?, a.get("longitudinal")?.as_str()?))
+    }
+
+    /// Why the action is not a validated model answer (`dropped_stale`, `deadline`, ...), or
+    /// `None`.
+    pub fn degraded(&self) -> Option<&str> {
+        self.record.get("degraded").and_then(|d| d.as_str())
+    }
+}
+
+/// A connection to a serving instance (its own iceoryx2 node).
+#[derive(Debug)]
+pub struct Client {
+    live: LiveClient,
+    source_id: u64,
+}
+
+/// The largest frame a client loans shared memory for before the first frame grows it.
+const FIRST_FRAME_BYTES: usize = 1920 * 1080 * 4;
+
+impl Client {
+    /// Joins `instance` with this process's iceoryx2 settings (the server's, when both run as
+    /// the same user with the same environment). The source id is derived from the pid and
+    /// the time, so two clients of one server tell their decisions apart.
+    pub fn connect(instance: &str) -> Result<Client, ClientError> {
+        let instance = InstanceId::new(instance)?;
+        let live = LiveClient::connect(&instance, &BusOptions::default(), FIRST_FRAME_BYTES)?;
+        Ok(Client { live, source_id: fresh_source_id() })
+    }
+
+    /// Joins the instance a server's connection file (`<out>/serve.json`) names, with its
+    /// iceoryx2 root folder and file prefix.
+    pub fn from_connection_file(path: &Path) -> Result<Client, ClientError> {
+        let bad = |reason: String| ClientError::Connection { path: path.display().to_string(), reason };
+        let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+        let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        let field = |keys: &[&str]| -> Result<String, ClientError> {
+            let mut at = &v;
+            for k in keys {
+                at = at.get(k).ok_or_else(|| bad(format!("no `{}`", keys.join("."))))?;
+            }
+            at.as_str()
+                .map(str::to_string)
+                .ok_or_else(|| bad(format!("`{}` is not a string", keys.join("."))))
+        };
+        let instance = InstanceId::new(&field(&["instance"])?)?;
+        let mut config = base_config(&BusOptions::default())?;
+        let root = field(&["iceoryx2", "root_path"])?;
+        let prefix = field(&["iceoryx2", "prefix"])?;
+        set_root_and_prefix(&mut config, &root, &prefix).map_err(bad)?;
+        let live = LiveClient::connect_with(&instance, &config, FIRST_FRAME_BYTES)?;
+        Ok(Client { live, source_id: fresh_source_id() })
+    }
+
+    /// The same client sending as `source_id`.
+    pub fn with_source_id(self, source_id: u64) -> Client {
+        Client { source_id, ..self }
+    }
+
+    /// The id this client's frames carry.
+    pub fn source_id(&self) -> u64 {
+        self.source_id
+    }
+
+    /// Sends a frame whose pixels the caller holds: they are copied once, into the loaned
+    /// shared memory. `pixels` must hold the rows `meta` describes.
+    pub fn send(&self, meta: &FrameMeta, pixels: &[u8]) -> Result<(), ClientError> {
+        let header = meta.header(self.source_id);
+        let need = header.pixel_bytes().unwrap_or(usize::MAX);
+        if pixels.len() < need {
+            return Err(ClientError::Pixels {
+                frame_id: meta.frame_id,
+                reason: format!("{} bytes given, the layout needs {need}", pixels.len()),
+            });
+        }
+        Ok(self.live.send_frame(header, |buf| buf.copy_from_slice(&pixels[..need]))?)
+    }
+
+    /// Sends a frame whose pixels `fill` writes straight into shared memory (a camera driver
+    /// that can capture or convert into a given buffer avoids even the one copy).
+    pub fn send_with(&self, meta: &FrameMeta, fill: impl FnOnce(&mut [u8])) -> Result<(), ClientError> {
+        Ok(self.live.send_frame(meta.header(self.source_id), fill)?)
+    }
+
+    /// The transport client (raw headers, for tests of the server's checks).
+    pub fn transport(&self) -> &LiveClient {
+        &self.live
+    }
+
+    /// This client's next decision, without waiting (other clients' are skipped).
+    pub fn try_decision(&self) -> Result<Option<Decision>, ClientError> {
+        while let Some(m) = self.live.try_decision()? {
+            if m.source_id == self.source_id {
+                return parse(&m).map(Some);
+            }
+        }
+        Ok(None)
+    }
+
+    /// Waits up to `timeout` for this client's next decision.
+    pub fn decision_timeout(&self, timeout: Duration) -> Result<Option<Decision>, ClientError> {
+        let until = std::time::Instant::now() + timeout;
+        loop {
+            let left = until.saturating_duration_since(std::time::Instant::now());
+            match self.live.decision_timeout(left)? {
+                Some(m) if m.source_id == self.source_id => return parse(&m).map(Some),
+                Some(_) => continue,
+                None => return Ok(None),
+            }
+        }
+    }
+}
+
+/// Points `config` at a server's iceoryx2 root folder and file prefix.
+fn set_root_and_prefix(
+    config: &mut dualpath_tensorbus::iceoryx2::config::Config,
+    root: &str,
+    prefix: &str,
+) -> Result<(), String> {
+    use dualpath_tensorbus::iceoryx2::prelude::*;
+    let root_path = Path::new(root.as_bytes()).map_err(|e| format!("iceoryx2.root_path {root:?}: {e:?}"))?;
+    config.global.set_root_path(&root_path);
+    config.global.prefix =
+        FileName::new(prefix.as_bytes()).map_err(|e| format!("iceoryx2.prefix {prefix:?}: {e:?}"))?;
+    Ok(())
+}
+
+fn parse(m: &dualpath_tensorbus::DecisionMessage) -> Result<Decision, ClientError> {
+    let bad = |reason: String| ClientError::Record { frame_id: m.frame_id, reason };
+    let text = m.record().map_err(bad)?;
+    let record = serde_json::from_str(text).map_err(|e| bad(e.to_string()))?;
+    Ok(Decision { frame_id: m.frame_id, capture_ns: m.capture_ns, decided_ns: m.decided_ns, record })
+}
+
+/// A source id unlikely to repeat between clients: pid and clock mixed (splitmix64).
+fn fresh_source_id() -> u64 {
+    let mut z = (u64::from(std::process::id()) << 32) ^ monotonic_ns();
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
+    z ^ (z >> 31)
+}

@@ -1,0 +1,74 @@
+//! `dualpath serve --config configs/default.toml --out DIR [--instance NAME]
+//! [--fault STAGE:KIND@FRAME[:MS]]...`: live serving. The supervisor starts the five stage
+//! processes and serves camera frames that clients publish on `dualpath/<instance>/frames`
+//! until SIGTERM or SIGINT, publishing every decision on `dualpath/<instance>/decisions`. It
+//! prints one ready line on stdout once every stage is up (with the service names and the
+//! connection file clients read), rewrites `<out>/summary.json` every `serve.summary_every_s`
+//! and at exit, and appends each decision to `<out>/decisions.jsonl`.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use dualpath_pipeline::fault::FaultSpec;
+use dualpath_pipeline::supervisor::{self, Ready, ServeOptions};
+use dualpath_pipeline::PipelineConfig;
+
+/// Arguments of `dualpath serve`.
+#[derive(Debug, clap::Args)]
+#[command(
+    after_help = "Examples:\n  dualpath serve --config configs/default.toml --out out/serve\n  cargo run --release --example live_replay -- --connection out/serve/serve.json --scenes examples/replay --hz 10"
+)]
+pub struct Args {
+    /// Run configuration (TOML; `[serve]` holds the live settings).
+    #[arg(long, default_value = "configs/default.toml")]
+    pub config: PathBuf,
+    /// Output folder: `decisions.jsonl`, `summary.json`, `serve.json`, `logs/`.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The instance to serve (default: the config's `serve.instance`).
+    #[arg(long)]
+    pub instance: Option<String>,
+    /// Put the full S-CoT text in every published decision (`serve.decision_text`).
+    #[arg(long)]
+    pub decision_text: bool,
+    /// Inject a fault, `STAGE:KIND@FRAME[:MS]`, FRAME counted in admission order from 0;
+    /// repeatable.
+    #[arg(long = "fault", value_parser = parse_fault)]
+    pub faults: Vec<FaultSpec>,
+}
+
+fn parse_fault(s: &str) -> Result<FaultSpec, String> {
+    s.parse()
+}
+
+/// Runs the command: exit 0 after a SIGTERM or SIGINT that stopped it cleanly.
+pub fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let mut config = PipelineConfig::from_file(&args.config)?;
+    config.serve.decision_text |= args.decision_text;
+    for (i, f) in args.faults.iter().enumerate() {
+        f.validate().map_err(|e| anyhow::anyhow!("--fault #{}: {e}", i + 1))?;
+    }
+    let opts =
+        ServeOptions { out: args.out.clone(), instance: args.instance.clone(), faults: args.faults.clone() };
+    let mut on_ready = |r: &Ready| {
+        // One line a script or a unit can wait for.
+        println!(
+            "dualpath serve: ready instance={} frames={} decisions={} connection={}",
+            r.instance,
+            r.frames,
+            r.decisions,
+            r.connection_file.display()
+        );
+    };
+    let summary = supervisor::serve(&config, &args.config, &opts, &mut on_ready, &mut |_, _| {})
+        .with_context(|| format!("serve (config {})", args.config.display()))?;
+    eprintln!(
+        "dualpath serve: stopped by {} after {} frames, {} decisions ({})",
+        summary.interrupted_by.as_deref().unwrap_or("the end of input"),
+        summary.frames,
+        summary.decisions,
+        summary.counts.degraded.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
+    );
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,547 @@
+//! Live serving end to end (`dualpath serve`, docs/serve.md): the shipped tiny checkpoints
+//! behind the five stage binaries, Rust clients (`dualpath-client`) sending camera frames over
+//! iceoryx2 and reading decisions.
+//!
+//! * start, a ready line, a connection file, a clean stop on SIGTERM with exit 0;
+//! * every frame id a client sends is answered exactly once (decided, degraded or
+//!   `dropped_stale`), for two clients at once, each seeing only its own;
+//! * a malformed header is answered `bad_input` naming what is wrong, and serving goes on;
+//! * SIGTERM with frames in flight answers them before the services go away;
+//! * a client that dies mid-stream does not disturb the server or another client;
+//! * a stage crash and a hang under serve: still one answer per frame, both restarted;
+//! * systemd's `READY=1` and `WATCHDOG=1` reach `$NOTIFY_SOCKET`;
+//! * stages started by a service manager (one unit each, `supervisor.stages = "external"`):
+//!   watched by heartbeats, a hung one stops feeding its own watchdog and is decided around,
+//!   and its restart (by the manager) is picked up;
+//! * no shared-memory or iceoryx2 file of the instance is left.
+//!
+//! Every decision in `decisions.jsonl` keeps the invariants of `common::check_decision`.
+//! Servers run one at a time (one lock), as in `tests/pipeline.rs`.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use common::check_decision;
+use dualpath_client::{monotonic_ns, Client, Command as Nav, Decision, Ego, FrameMeta, PixelFormat};
+use dualpath_tensorbus::{CameraFrameHeader, InstanceId};
+use serde_json::Value;
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn bin_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_dualpath-encoder")).parent().unwrap().to_path_buf()
+}
+
+/// A serving config over the tiny checkpoints with test timings; `extra` is appended to
+/// `[serve]`.
+fn write_config(dir: &Path, instance: &str, extra: &str) -> PathBuf {
+    let serve =
+        format!("\n[serve]\ninstance = \"{instance}\"\nsummary_every_s = 1\ndecision_text = true\n{extra}\n");
+    let text =
+        common::test_config(&repo().join("models"), &bin_dir(), "tau = 0.70\ndeadline_ms = 4000", &serve);
+    let path = dir.join("serve.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// A unique instance name for a test.
+fn instance(tag: &str) -> String {
+    format!("t{}-{tag}", std::process::id())
+}
+
+/// A running `dualpath serve`.
+struct Server {
+    child: Child,
+    out: PathBuf,
+    instance: String,
+}
+
+impl Server {
+    /// Starts `dualpath serve` and waits for its ready line.
+    fn start(dir: &Path, tag: &str, extra_toml: &str, args: &[&str], env: &[(&str, &str)]) -> Server {
+        let instance = instance(tag);
+        let cfg = write_config(dir, &instance, extra_toml);
+        let out = dir.join(format!("out-{tag}"));
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_dualpath"));
+        cmd.args(["serve", "--config"]).arg(&cfg).arg("--out").arg(&out).args(args);
+        std::fs::create_dir_all(&out).unwrap();
+        let log = std::fs::File::create(out.join("serve.stderr")).unwrap();
+        cmd.envs(env.iter().copied()).stdout(Stdio::piped()).stderr(log);
+        let mut child = cmd.spawn().unwrap();
+        let stdout = child.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        let line = rx.recv_timeout(Duration::from_secs(180)).expect("no ready line from dualpath serve");
+        assert!(line.starts_with("dualpath serve: ready"), "{line}");
+        assert!(line.contains(&format!("frames=dualpath/{instance}/frames")), "{line}");
+        assert!(out.join("serve.json").is_file());
+        Server { child, out, instance }
+    }
+
+    fn client(&self) -> Client {
+        Client::from_connection_file(&self.out.join("serve.json")).unwrap()
+    }
+
+    /// SIGTERM, wait, and the outputs; asserts a clean exit and no files left.
+    fn stop(mut self) -> (Value, Vec<Value>) {
+        // SAFETY: kill(2) on our own child.
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        let until = Instant::now() + Duration::from_secs(60);
+        let status = loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                break s;
+            }
+            assert!(Instant::now() < until, "dualpath serve did not stop after SIGTERM");
+            std::thread::sleep(Duration::from_millis(20));
+        };
+        assert!(status.success(), "dualpath serve exited with {status}");
+        let summary: Value =
+            serde_json::from_str(&std::fs::read_to_string(self.out.join("summary.json")).unwrap()).unwrap();
+        let decisions: Vec<Value> = std::fs::read_to_string(self.out.join("decisions.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        for d in &decisions {
+            check_decision(d, 0.70);
+        }
+        let id = InstanceId::new(&self.instance).unwrap();
+        let files =
+            dualpath_tensorbus::instance_files(&id, &dualpath_tensorbus::BusOptions::default()).unwrap();
+        assert!(files.is_empty(), "instance {} left files: {files:?}", self.instance);
+        assert_eq!(summary["interrupted_by"], "SIGTERM");
+        (summary, decisions)
+    }
+}
+
+/// A malformed-header case: frame id, what is broken, payload bytes, what the reason names.
+type BadHeader<'a> = (u64, &'a dyn Fn(&mut CameraFrameHeader), usize, &'a str);
+
+/// Decoded shipped frames: (width, height, rgb, ego, command).
+fn frames(n: usize) -> Vec<(u32, u32, Vec<u8>, Ego, Nav)> {
+    let src = repo().join("examples/replay");
+    let text = std::fs::read_to_string(src.join("scenes.jsonl")).unwrap();
+    text.lines()
+        .take(n)
+        .map(|l| {
+            let v: Value = serde_json::from_str(l).unwrap();
+            let img = image::open(src.join(v["image"].as_str().unwrap())).unwrap().to_rgb8();
+            let ego = Ego {
+                speed_mps: v["ego"]["speed_mps"].as_f64().unwrap(),
+                accel_mps2: v["ego"]["accel_mps2"].as_f64().unwrap(),
+                yaw_rate_rps: v["ego"]["yaw_rate_rps"].as_f64().unwrap(),
+            };
+            let nav = Nav::from_name(v["command"].as_str().unwrap()).unwrap();
+            (img.width(), img.height(), img.into_raw(), ego, nav)
+        })
+        .collect()
+}
+
+/// Sends frame `id` (shipped frame `id % n`) now.
+fn send(client: &Client, id: u64, f: &[(u32, u32, Vec<u8>, Ego, Nav)]) {
+    let (w, h, rgb, ego, nav) = &f[id as usize % f.len()];
+    let meta = FrameMeta::packed(id, PixelFormat::Rgb8, *w, *h).with_ego(*ego, *nav);
+    client.send(&meta, rgb).unwrap();
+}
+
+/// Decisions for `ids` (each must come once) within `timeout`.
+fn collect(client: &Client, ids: &[u64], timeout: Duration) -> Vec<Decision> {
+    collect_from(client, ids, timeout, None)
+}
+
+/// As [`collect`]; a failure shows the tail of `server`'s log.
+fn collect_from(client: &Client, ids: &[u64], timeout: Duration, server: Option<&Server>) -> Vec<Decision> {
+    let until = Instant::now() + timeout;
+    let mut got: Vec<Decision> = Vec::new();
+    while got.len() < ids.len() {
+        let left = until.saturating_duration_since(Instant::now());
+        let log = || {
+            let text = server
+                .and_then(|s| std::fs::read_to_string(s.out.join("serve.stderr")).ok())
+                .unwrap_or_default();
+            text.lines().rev().take(30).collect::<Vec<_>>().into_iter().rev().collect::<Vec<_>>().join("\n")
+        };
+        assert!(
+            !left.is_zero(),
+            "only {} of {} decisions arrived: {:?}\nserver log:\n{}",
+            got.len(),
+            ids.len(),
+            got.iter().map(|d| d.frame_id).collect::<Vec<_>>(),
+            log()
+        );
+        if let Some(d) = client.decision_timeout(left).unwrap() {
+            got.push(d);
+        }
+    }
+    // Nothing more for this client: each frame once.
+    assert!(client.decision_timeout(Duration::from_millis(300)).unwrap().is_none());
+    let mut seen: Vec<u64> = got.iter().map(|d| d.frame_id).collect();
+    seen.sort_unstable();
+    let mut want = ids.to_vec();
+    want.sort_unstable();
+    assert_eq!(seen, want, "each frame id answered exactly once");
+    got
+}
+
+#[test]
+fn two_clients_each_get_one_answer_per_frame_and_bad_headers_are_bad_input() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(tmp.path(), "two", "", &[], &[]);
+    let f = frames(4);
+    let (a, b) = (server.client(), server.client());
+    assert_ne!(a.source_id(), b.source_id());
+    // Faster than the debug-built pipeline decides: some frames are dropped as stale.
+    let ids: Vec<u64> = (0..8).collect();
+    for &i in &ids {
+        send(&a, i, &f);
+        send(&b, 100 + i, &f);
+        std::thread::sleep(Duration::from_millis(40));
+    }
+    let got_a = collect(&a, &ids, Duration::from_secs(120));
+    let got_b = collect(&b, &ids.iter().map(|i| 100 + i).collect::<Vec<_>>(), Duration::from_secs(120));
+    for d in got_a.iter().chain(&got_b) {
+        assert!(d.decided_ns >= d.capture_ns && d.latency_ms() < 60_000.0, "{:?}", d);
+        let reason = d.degraded();
+        assert!(
+            matches!(reason, None | Some("dropped_stale" | "deadline" | "validation_failed" | "format")),
+            "{:?}",
+            d.record
+        );
+        assert_eq!(d.record["frame_id"].as_u64(), Some(d.frame_id));
+        assert!(d.record["output"].is_string(), "decision_text = true puts the text in: {:?}", d.record);
+    }
+    assert!(
+        got_a.iter().chain(&got_b).any(|d| d.degraded().is_none()),
+        "some frames were decided by the model"
+    );
+
+    // Malformed headers, each answered `bad_input` with its reason.
+    let good = || FrameMeta::packed(0, PixelFormat::Rgb8, f[0].0, f[0].1);
+    let raw = |frame_id: u64, edit: &dyn Fn(&mut CameraFrameHeader), len: usize| {
+        let m = good();
+        let mut h = CameraFrameHeader {
+            source_id: a.source_id(),
+            frame_id,
+            capture_ns: monotonic_ns(),
+            pixel_format: PixelFormat::Rgb8.code(),
+            width: m.width,
+            height: m.height,
+            stride: m.stride,
+            ..CameraFrameHeader::new()
+        };
+        edit(&mut h);
+        a.transport().send_raw(h, len, |buf| buf.fill(7)).unwrap();
+    };
+    let full = (f[0].0 * f[0].1 * 3) as usize;
+    let cases: [BadHeader; 6] = [
+        (50, &|h| h.magic = 0xdead_beef, full, "magic"),
+        (51, &|h| h.pixel_format = 9, full, "pixel_format 9"),
+        (52, &|h| h.width = 0, full, "width 0"),
+        (53, &|_| {}, full - 1, "needs"),
+        (54, &|h| h.speed_mps = f64::NAN, full, "ego.speed_mps"),
+        (55, &|h| h.capture_ns = monotonic_ns() + 10_000_000_000, full, "capture_ns"),
+    ];
+    for (id, edit, len, _) in &cases {
+        raw(*id, *edit, *len);
+    }
+    let bad = collect(&a, &cases.map(|c| c.0), Duration::from_secs(60));
+    for (id, _, _, needle) in cases {
+        let d = bad.iter().find(|d| d.frame_id == id).unwrap();
+        assert_eq!(d.degraded(), Some("bad_input"), "{:?}", d.record);
+        assert_eq!(d.action(), Some(("straight", "decelerate")), "the minimal-risk action");
+        let detail = d.record["detail"].as_str().unwrap();
+        assert!(detail.contains(needle), "frame {id}: `{detail}` should name `{needle}`");
+    }
+    // Still serving after them.
+    send(&a, 60, &f);
+    let after = collect(&a, &[60], Duration::from_secs(60));
+    assert_ne!(after[0].degraded(), Some("bad_input"));
+
+    drop((a, b));
+    let (summary, decisions) = server.stop();
+    assert_eq!(summary["mode"], "serve");
+    assert_eq!(summary["frames"].as_u64(), Some(8 + 8 + 6 + 1));
+    assert_eq!(decisions.len(), 8 + 8 + 6 + 1, "decisions.jsonl has every answer");
+    assert!(decisions
+        .iter()
+        .all(|d| d["capture_ns"].is_u64() && d["decided_ns"].is_u64() && d["source_id"].is_u64()));
+}
+
+#[test]
+fn sigterm_with_frames_in_flight_answers_them_before_stopping() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(tmp.path(), "term", "stale = \"queue\"\nqueue_depth = 4", &[], &[]);
+    let f = frames(2);
+    let c = server.client();
+    for i in 0..5 {
+        send(&c, i, &f);
+    }
+    // The frames are in the pipeline or waiting: stop now.
+    std::thread::sleep(Duration::from_millis(50));
+    let pid = server.child.id();
+    // SAFETY: kill(2) on our own child.
+    unsafe { libc::kill(pid as i32, libc::SIGTERM) };
+    let got = collect_from(&c, &[0, 1, 2, 3, 4], Duration::from_secs(60), Some(&server));
+    assert!(got.iter().all(|d| d.action().is_some()));
+    drop(c);
+    let (summary, decisions) = server.stop();
+    assert_eq!(summary["frames"].as_u64(), Some(5));
+    assert_eq!(decisions.len(), 5);
+}
+
+/// The body of the client that dies (run as a child process of the test binary).
+#[test]
+fn client_that_dies_mid_stream_child() {
+    let Ok(conn) = std::env::var("DUALPATH_TEST_DYING_CLIENT") else { return };
+    let c = Client::from_connection_file(Path::new(&conn)).unwrap();
+    let f = frames(2);
+    for i in 0..3 {
+        send(&c, i, &f);
+        std::thread::sleep(Duration::from_millis(30));
+    }
+    // Gone without dropping anything: its node, ports and loaned memory stay behind.
+    std::process::abort();
+}
+
+#[test]
+fn a_client_that_dies_mid_stream_disturbs_no_one() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(tmp.path(), "dies", "", &[], &[]);
+    let f = frames(2);
+    let survivor = server.client();
+    send(&survivor, 0, &f);
+    let dying = Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", "client_that_dies_mid_stream_child", "--nocapture", "--test-threads", "1"])
+        .env("DUALPATH_TEST_DYING_CLIENT", server.out.join("serve.json"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(!dying.success(), "the child client aborts");
+    for i in 1..4 {
+        send(&survivor, i, &f);
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    collect(&survivor, &[0, 1, 2, 3], Duration::from_secs(120));
+    drop(survivor);
+    let (summary, decisions) = server.stop();
+    // The dead client's frames were answered too (to nobody): 4 + 3.
+    assert_eq!(summary["frames"].as_u64(), Some(7));
+    assert_eq!(decisions.len(), 7);
+}
+
+#[test]
+fn a_stage_crash_and_a_hang_under_serve_still_answer_every_frame_once() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(
+        tmp.path(),
+        "crash",
+        "",
+        &["--fault", "encoder:crash@2", "--fault", "fast-decoder:hang@4"],
+        &[],
+    );
+    let f = frames(3);
+    let c = server.client();
+    let mut got = Vec::new();
+    // One frame at a time, so the crash hits frame 2 and later frames meet the restart.
+    for i in 0..6 {
+        send(&c, i, &f);
+        got.extend(collect(&c, &[i], Duration::from_secs(120)));
+    }
+    assert_eq!(got[2].degraded(), Some("stage_down:encoder"), "{:?}", got[2].record);
+    assert!(got[3..].iter().any(|d| d.degraded().is_none()), "frames after the restart are decided");
+    drop(c);
+    let (summary, _) = server.stop();
+    assert_eq!(summary["restarts"]["encoder"], 1);
+    // The hung fast decoder was killed on its missed heartbeats and restarted.
+    assert_eq!(summary["restarts"]["fast-decoder"], 1);
+}
+
+#[test]
+fn systemd_hears_ready_and_the_watchdog() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let sock_path = tmp.path().join("notify.sock");
+    let sock = std::os::unix::net::UnixDatagram::bind(&sock_path).unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let server = Server::start(
+        tmp.path(),
+        "notify",
+        "",
+        &[],
+        &[("NOTIFY_SOCKET", sock_path.to_str().unwrap()), ("WATCHDOG_USEC", "400000")],
+    );
+    let mut buf = [0u8; 512];
+    let mut heard = Vec::new();
+    let until = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < until && heard.iter().filter(|m: &&String| m.as_str() == "WATCHDOG=1").count() < 3
+    {
+        if let Ok(n) = sock.recv(&mut buf) {
+            heard.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+        }
+    }
+    assert!(heard[0].starts_with("READY=1"), "{heard:?}");
+    assert!(heard.iter().filter(|m| m.as_str() == "WATCHDOG=1").count() >= 3, "{heard:?}");
+    // Only the supervisor talks to systemd: the stages do not inherit the socket.
+    assert!(heard.iter().all(|m| m.starts_with("READY=1\nSTATUS=") || m == "WATCHDOG=1"), "{heard:?}");
+    server.stop();
+    let mut stopping = false;
+    while let Ok(n) = sock.recv(&mut buf) {
+        stopping |= &buf[..n] == b"STOPPING=1";
+    }
+    assert!(stopping, "STOPPING=1 on shutdown");
+}
+
+/// A stage process started the way its systemd unit starts it (deploy/units/).
+fn start_stage(
+    stage: &str,
+    cfg: &Path,
+    instance: &str,
+    key: &Path,
+    env: &[(&str, &str)],
+    args: &[&str],
+) -> Child {
+    Command::new(bin_dir().join(format!("dualpath-{stage}")))
+        .args(["--config"])
+        .arg(cfg)
+        .args(["--instance", instance, "--key-file"])
+        .arg(key)
+        .arg("--live")
+        .args(args)
+        .envs(env.iter().copied())
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+fn kill(child: &mut Child, sig: i32) {
+    // SAFETY: kill(2) on our own child.
+    unsafe { libc::kill(child.id() as i32, sig) };
+    let _ = child.wait();
+}
+
+#[test]
+fn stages_started_by_a_service_manager_are_watched_and_a_hung_one_stops_feeding_its_watchdog() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let key = tmp.path().join("run.key");
+    dualpath_tensorbus::RunKey::create_file(&key).unwrap();
+    // The [supervisor] table is written once: put the two keys into it.
+    let name = instance("units");
+    let cfg = write_config(tmp.path(), &name, "");
+    let text = std::fs::read_to_string(&cfg).unwrap().replace(
+        "[supervisor]\n",
+        &format!("[supervisor]\nstages = \"external\"\nkey_file = \"{}\"\n", key.display()),
+    );
+    std::fs::write(&cfg, text).unwrap();
+    // The encoder runs as a `Type=notify` unit with `WatchdogSec=`, and hangs at frame 1.
+    let sock_path = tmp.path().join("encoder-notify.sock");
+    let sock = std::os::unix::net::UnixDatagram::bind(&sock_path).unwrap();
+    sock.set_read_timeout(Some(Duration::from_millis(100))).unwrap();
+    let watchdog_env = [("NOTIFY_SOCKET", sock_path.to_str().unwrap()), ("WATCHDOG_USEC", "300000")];
+    let mut stages: Vec<(&str, Child)> = ["preprocess", "arbiter", "fast-decoder", "slow-decoder"]
+        .into_iter()
+        .map(|s| (s, start_stage(s, &cfg, &name, &key, &[], &[])))
+        .collect();
+    let mut encoder =
+        start_stage("encoder", &cfg, &name, &key, &watchdog_env, &["--fault", "encoder:hang@1"]);
+
+    // The supervisor, with the same config: it starts nothing.
+    let out = tmp.path().join("out-units");
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_dualpath"));
+    cmd.args(["serve", "--config"]).arg(&cfg).arg("--out").arg(&out);
+    let mut serve = cmd.stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+    let stdout = serve.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+            let _ = tx.send(line);
+        }
+    });
+    let line = rx.recv_timeout(Duration::from_secs(180)).expect("no ready line");
+    assert!(line.starts_with("dualpath serve: ready"), "{line}");
+    let c = Client::from_connection_file(&out.join("serve.json")).unwrap();
+    let f = frames(2);
+
+    let mut beats = Vec::new();
+    let listen = |beats: &mut Vec<(Instant, String)>, for_: Duration| {
+        let until = Instant::now() + for_;
+        let mut buf = [0u8; 256];
+        while Instant::now() < until {
+            if let Ok(n) = sock.recv(&mut buf) {
+                beats.push((Instant::now(), String::from_utf8_lossy(&buf[..n]).into_owned()));
+            }
+        }
+    };
+    send(&c, 0, &f);
+    let first = collect(&c, &[0], Duration::from_secs(60));
+    assert_eq!(first[0].degraded(), None, "{:?}", first[0].record);
+    listen(&mut beats, Duration::from_millis(600));
+    assert!(beats.iter().any(|(_, m)| m == "READY=1"), "{beats:?}");
+    let fed = beats.iter().filter(|(_, m)| m == "WATCHDOG=1").count();
+    assert!(fed >= 2, "a working stage feeds its watchdog: {beats:?}");
+
+    // Frame 1 hangs the encoder: no more heartbeats, so no more WATCHDOG=1 (systemd would
+    // kill it after WatchdogSec), and the supervisor decides the frame without it.
+    send(&c, 1, &f);
+    let hung = collect(&c, &[1], Duration::from_secs(60));
+    assert_eq!(hung[0].degraded(), Some("stage_down:encoder"), "{:?}", hung[0].record);
+    let before = beats.len();
+    listen(&mut beats, Duration::from_millis(900));
+    assert!(
+        beats[before..].iter().all(|(_, m)| m != "WATCHDOG=1"),
+        "a hung stage must stop feeding its watchdog: {:?}",
+        &beats[before..]
+    );
+    // What systemd does then: kill it and start it again.
+    kill(&mut encoder, libc::SIGKILL);
+    let mut encoder = start_stage("encoder", &cfg, &name, &key, &[], &[]);
+    let until = Instant::now() + Duration::from_secs(60);
+    let mut id = 2;
+    loop {
+        send(&c, id, &f);
+        let d = collect(&c, &[id], Duration::from_secs(60));
+        if d[0].degraded().is_none() {
+            break;
+        }
+        assert!(Instant::now() < until, "frames after the restart are never decided: {:?}", d[0].record);
+        id += 1;
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    drop(c);
+    kill(&mut serve, libc::SIGTERM);
+    let summary: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["frames"].as_u64(), Some(id + 1));
+    // The supervisor left its stages running (they are the units'): stop them as systemd would.
+    assert!(encoder.try_wait().unwrap().is_none(), "an external stage outlives the supervisor");
+    kill(&mut encoder, libc::SIGTERM);
+    for (_, s) in &mut stages {
+        kill(s, libc::SIGTERM);
+    }
+    let files = dualpath_tensorbus::instance_files(
+        &InstanceId::new(&name).unwrap(),
+        &dualpath_tensorbus::BusOptions::default(),
+    )
+    .unwrap();
+    assert!(files.is_empty(), "instance {name} left files: {files:?}");
+}

@@ -271,6 +271,26 @@ fn two_clients_each_get_one_answer_per_frame_and_bad_headers_are_bad_input() {
     let after = collect(&a, &[60], Duration::from_secs(60));
     assert_ne!(after[0].degraded(), Some("bad_input"));
 
+    // The rolling summary is there while serving (rewritten every second here).
+    std::thread::sleep(Duration::from_millis(1200));
+    let rolling: Value =
+        serde_json::from_str(&std::fs::read_to_string(server.out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(rolling["frames"].as_u64(), Some(8 + 8 + 6 + 1), "{rolling}");
+    assert!(rolling["profile"]["stages"]["preprocess"]["count"].as_u64().unwrap() > 0, "{rolling}");
+    // A second server on the same instance is refused, naming the one serving.
+    let second = Command::new(env!("CARGO_BIN_EXE_dualpath"))
+        .args(["serve", "--config"])
+        .arg(tmp.path().join("serve.toml"))
+        .arg("--out")
+        .arg(tmp.path().join("second"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(
+        !second.status.success() && err.contains("already served") && err.contains("dualpath-supervisor"),
+        "{err}"
+    );
+
     drop((a, b));
     let (summary, decisions) = server.stop();
     assert_eq!(summary["mode"], "serve");

@@ -218,7 +218,7 @@ def _is_does_not_exist(e: BaseException) -> bool:
 class LiveClient:
     """A client of one serving instance: publishes camera frames, receives decisions.
 
-    ``LiveClient(connection_file, source_id=None, max_frame_bytes=1920*1080*4)`` reads the
+    ``LiveClient(connection_file, source_id=None, max_frame_bytes=None)`` reads the
     connection file ``dualpath serve`` (or ``live_echo``) wrote, checks the type names and
     sizes it lists against this module's ctypes layouts, creates an iceoryx2 node on the
     instance's root path and prefix and *opens* (never creates) the two services and their
@@ -228,7 +228,8 @@ class LiveClient:
     ``source_id`` tags every frame; the pipeline echoes it in the decisions, and
     :meth:`decisions` returns only this client's. Default: a random 63-bit id.
     ``max_frame_bytes`` sizes the shared memory of the first frames (it grows, power of
-    two, when a larger frame comes).
+    two, when a larger frame comes); by default the server's ``max_frame_bytes`` from the
+    connection file (1920*1080*4 when the file has none).
 
     Use it as a context manager or call :meth:`close`.
     """
@@ -237,7 +238,7 @@ class LiveClient:
         self,
         connection_file: "str | os.PathLike[str]",
         source_id: Optional[int] = None,
-        max_frame_bytes: int = 1920 * 1080 * 4,
+        max_frame_bytes: Optional[int] = None,
     ) -> None:
         self.connection_file = os.fspath(connection_file)
         try:
@@ -256,6 +257,13 @@ class LiveClient:
         self.frames_service: str = self._field(info, "services", "frames")
         self.decisions_service: str = self._field(info, "services", "decisions")
         self._check_types(info)
+        served_max = info.get("max_frame_bytes")
+        if max_frame_bytes is not None:
+            first_frame_bytes = int(max_frame_bytes)
+        elif isinstance(served_max, int) and served_max > 0:
+            first_frame_bytes = served_max
+        else:
+            first_frame_bytes = 1920 * 1080 * 4
 
         if source_id is None:
             source_id = secrets.randbits(63)
@@ -313,7 +321,7 @@ class LiveClient:
             try:
                 self._publisher = (
                     self._frames.publisher_builder()
-                    .initial_max_slice_len(max(1, int(max_frame_bytes)))
+                    .initial_max_slice_len(max(1, int(first_frame_bytes)))
                     .allocation_strategy(iox2.AllocationStrategy.PowerOfTwo)
                     .max_loaned_samples(1)
                     .create()

@@ -211,7 +211,10 @@ impl Client {
         let root = field(&["iceoryx2", "root_path"])?;
         let prefix = field(&["iceoryx2", "prefix"])?;
         set_root_and_prefix(&mut config, &root, &prefix).map_err(bad)?;
-        let live = LiveClient::connect_with(&instance, &config, FIRST_FRAME_BYTES)?;
+        // The server says how large its frames may be; an older file does not.
+        let first =
+            v.get("max_frame_bytes").and_then(|b| b.as_u64()).map_or(FIRST_FRAME_BYTES, |b| b as usize);
+        let live = LiveClient::connect_with(&instance, &config, first)?;
         Ok(Client { live, source_id: fresh_source_id() })
     }
 

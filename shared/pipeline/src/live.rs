@@ -62,8 +62,9 @@ pub struct LiveInput {
     waiting: VecDeque<Waiting>,
     /// Pipeline frame id of the next admission.
     next_id: u64,
-    /// Admitted frames not yet published: their stamps.
-    admitted: BTreeMap<u64, LiveStamp>,
+    /// Admitted frames not yet published: their stamps, and whether the frame holds its
+    /// `(source_id, frame_id)` in `open` (a repeated id's answer must not release it).
+    admitted: BTreeMap<u64, (LiveStamp, bool)>,
     /// `(source_id, frame_id)` of frames received and not yet answered.
     open: HashSet<(u64, u64)>,
     /// Frames received.
@@ -124,7 +125,7 @@ impl LiveInput {
         let fid = self.next_id;
         self.next_id += 1;
         ledger.admit(fid, id, stamp.capture_ns);
-        self.admitted.insert(fid, stamp);
+        self.admitted.insert(fid, (stamp, true));
         fid
     }
 
@@ -165,8 +166,9 @@ impl LiveInput {
                     };
                     let fid =
                         self.admit(ledger, LiveStamp { capture_ns: at, ..stamp }, &h.frame_id.to_string());
-                    // Keep the client's capture stamp in the record.
-                    self.admitted.insert(fid, stamp);
+                    // Keep the client's capture stamp in the record; a repeated id leaves the
+                    // frame that holds it holding it.
+                    self.admitted.insert(fid, (stamp, !repeated));
                     ledger.bad_input(fid, &reason);
                 }
             }
@@ -239,8 +241,10 @@ impl LiveInput {
     /// Stamps a decision being emitted with its live ids and publishes it (step 4). A
     /// decision that is not a live frame's (none are) is left as is.
     pub fn publish(&mut self, d: &mut Decision) {
-        let Some(mut stamp) = self.admitted.remove(&d.frame_id) else { return };
-        self.open.remove(&(stamp.source_id, stamp.frame_id));
+        let Some((mut stamp, holds_key)) = self.admitted.remove(&d.frame_id) else { return };
+        if holds_key {
+            self.open.remove(&(stamp.source_id, stamp.frame_id));
+        }
         stamp.decided_ns = d.decided_ns;
         d.live = Some(stamp);
         let mut record = serde_json::to_value(&*d).expect("decision serializes");

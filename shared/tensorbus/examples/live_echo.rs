@@ -25,7 +25,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let bus = Bus::open(&instance, StageId::Supervisor, options.clone())?;
     let frames = CameraSubscriber::new(bus.node(), &instance)?;
     let decisions = DecisionPublisher::new(bus.node(), &instance)?;
-    std::fs::write(conn, serde_json::to_string_pretty(&connection_info(&instance, &options)?)?)?;
+    std::fs::write(
+        conn,
+        serde_json::to_string_pretty(&connection_info(&instance, &options, 1920 * 1080 * 4)?)?,
+    )?;
     println!("live_echo: ready on {} and {}", frames.service_name(), decisions.service_name());
     let mut seen = 0u64;
     while limit.is_none_or(|n| seen < n) {

@@ -337,12 +337,18 @@ impl DecisionMessage {
 
 /// What a client needs to join a serving instance, as the JSON `dualpath serve` writes to
 /// `<out>/serve.json` (a client in another language reads it to configure its iceoryx2 node):
-/// the instance, the iceoryx2 root folder and file prefix, the two service names and the
-/// type names of their messages.
-pub fn connection_info(instance: &InstanceId, options: &BusOptions) -> Result<serde_json::Value, BusError> {
+/// the instance, the iceoryx2 root folder and file prefix, the two service names, the type
+/// names of their messages, and the largest frame the server expects (a client sizes its
+/// first shared-memory loan by it, so its segment never has to grow).
+pub fn connection_info(
+    instance: &InstanceId,
+    options: &BusOptions,
+    max_frame_bytes: usize,
+) -> Result<serde_json::Value, BusError> {
     let config = instance_config(instance, options)?;
     Ok(serde_json::json!({
         "instance": instance.as_str(),
+        "max_frame_bytes": max_frame_bytes,
         "iceoryx2": {
             "root_path": config.global.root_path().as_string().to_string(),
             "prefix": config.global.prefix.as_string().to_string(),

@@ -606,6 +606,7 @@ impl Supervisor<'_, '_> {
             let info = dualpath_tensorbus::live::connection_info(
                 &self.instance,
                 &self.config.supervisor.bus_options(),
+                self.config.serve.max_frame_bytes,
             )?;
             let text = serde_json::to_string_pretty(&info).expect("connection info serializes");
             std::fs::write(&conn, text).map_err(PipelineError::os("cannot write", &conn))?;

@@ -1,0 +1,180 @@
+//! The live side of a serving supervisor, alone: `LiveInput` over real iceoryx2 services of
+//! a private instance, fed by a `LiveClient`, driving a `FrameLedger`, with no stage process.
+//! The stale-frame policies, the checks of a frame header, a repeated frame id, the deadline
+//! of a waiting frame, and the stop that answers everything.
+
+use dualpath_pipeline::config::{GateConfig, ServeConfig, StalePolicy};
+use dualpath_pipeline::gate::Degraded;
+use dualpath_pipeline::ledger::FrameLedger;
+use dualpath_pipeline::live::LiveInput;
+use dualpath_pipeline::Decision;
+use dualpath_tensorbus::{
+    monotonic_ns, Bus, BusOptions, CameraFrameHeader, InstanceId, LiveClient, PixelFormat, StageId,
+};
+
+/// A private instance: the server's bus and live input, and a client.
+struct Rig {
+    instance: InstanceId,
+    live: LiveInput,
+    ledger: FrameLedger,
+    client: LiveClient,
+    // Declared last: dropped after the ports.
+    _bus: Bus,
+}
+
+fn rig(stale: StalePolicy, queue_depth: usize, deadline_ms: u64) -> Rig {
+    let instance = InstanceId::unique("live");
+    let bus = Bus::open(&instance, StageId::Supervisor, BusOptions::default()).unwrap();
+    let serve = ServeConfig { stale, queue_depth, ..ServeConfig::default() };
+    let live = LiveInput::open(bus.node(), &instance, &serve, deadline_ms).unwrap();
+    let client = LiveClient::connect(&instance, &BusOptions::default(), 4096).unwrap();
+    let gates = GateConfig { deadline_ms, ..GateConfig::default() };
+    Rig { instance, live, ledger: FrameLedger::from_config(&gates), client, _bus: bus }
+}
+
+/// A valid 8 x 4 RGB frame header.
+fn header(source_id: u64, frame_id: u64) -> CameraFrameHeader {
+    CameraFrameHeader {
+        source_id,
+        frame_id,
+        capture_ns: monotonic_ns(),
+        speed_mps: 5.0,
+        pixel_format: PixelFormat::Rgb8.code(),
+        width: 8,
+        height: 4,
+        stride: 24,
+        ..CameraFrameHeader::new()
+    }
+}
+
+impl Rig {
+    /// Closes everything; the instance leaves no file.
+    fn finish(self) {
+        let instance = self.instance.clone();
+        drop(self);
+        let files = dualpath_tensorbus::instance_files(&instance, &BusOptions::default()).unwrap();
+        assert!(files.is_empty(), "{files:?}");
+    }
+
+    fn send(&self, h: CameraFrameHeader) {
+        self.client.send_frame(h, |px| px.fill(1)).unwrap();
+    }
+
+    fn receive(&mut self) {
+        // The frames are in the subscriber's queue as soon as `send` returned.
+        self.live.receive(&mut self.ledger, monotonic_ns()).unwrap();
+    }
+
+    /// Decides what can be decided at `now` and emits it, stamped, in order.
+    fn emit(&mut self, now_ns: u64) -> Vec<Decision> {
+        self.ledger.poll(now_ns);
+        let mut out = self.ledger.drain_ready();
+        for d in &mut out {
+            self.live.publish(d);
+        }
+        out
+    }
+}
+
+#[test]
+fn latest_keeps_one_waiting_frame_and_answers_each_replaced_one_dropped_stale() {
+    let mut r = rig(StalePolicy::Latest, 4, 5000);
+    for id in 0..4 {
+        r.send(header(7, id));
+    }
+    r.receive();
+    // One slot: frame 0 is dispatched, 3 wait, the policy keeps the newest.
+    let first = r.live.next(&mut r.ledger).unwrap();
+    assert_eq!(first.input.id, "0");
+    r.live.enforce(&mut r.ledger, monotonic_ns());
+    assert_eq!(r.live.waiting(), 1);
+    // Frame 0 is still open, so nothing is emitted yet: answers keep their order.
+    assert!(r.emit(monotonic_ns()).is_empty());
+    r.ledger.bad_input(first.frame_id, "stands in for a decided frame");
+    let d = r.emit(monotonic_ns());
+    let ids: Vec<u64> = d.iter().map(|d| d.live.unwrap().frame_id).collect();
+    assert_eq!(ids, [0, 1, 2]);
+    assert!(d[1..].iter().all(|d| d.degraded == Some(Degraded::DroppedStale)));
+    assert!(d.iter().all(|d| d.live.unwrap().source_id == 7 && d.live.unwrap().decided_ns > 0));
+    // The survivor is the newest.
+    assert_eq!(r.live.next(&mut r.ledger).unwrap().input.id, "3");
+    assert_eq!(r.live.dropped, 2);
+    r.finish();
+}
+
+#[test]
+fn queue_keeps_its_depth_in_order_and_drops_the_oldest() {
+    let mut r = rig(StalePolicy::Queue, 2, 5000);
+    for id in 0..5 {
+        r.send(header(1, id));
+    }
+    r.receive();
+    r.live.enforce(&mut r.ledger, monotonic_ns());
+    assert_eq!(r.live.waiting(), 2);
+    let d = r.emit(monotonic_ns());
+    assert_eq!(d.iter().map(|d| d.live.unwrap().frame_id).collect::<Vec<_>>(), [0, 1, 2]);
+    assert!(d.iter().all(|d| d.detail.as_deref() == Some("the queue of 2 waiting frames was full")));
+    assert_eq!(r.live.next(&mut r.ledger).unwrap().input.id, "3");
+    assert_eq!(r.live.next(&mut r.ledger).unwrap().input.id, "4");
+    r.finish();
+}
+
+#[test]
+fn a_bad_header_or_a_repeated_id_is_bad_input_and_the_held_id_stays_held() {
+    let mut r = rig(StalePolicy::Queue, 4, 5000);
+    r.send(header(2, 10));
+    let mut bad = header(2, 11);
+    bad.command = 9;
+    r.send(bad);
+    let mut future = header(2, 12);
+    future.capture_ns += 60_000_000_000;
+    r.send(future);
+    r.send(header(2, 10));
+    r.receive();
+    let d = r.emit(monotonic_ns());
+    let why: Vec<(u64, String)> =
+        d.iter().map(|d| (d.live.unwrap().frame_id, d.detail.clone().unwrap())).collect();
+    assert_eq!(why.len(), 3, "{why:?}");
+    assert!(why[0].0 == 11 && why[0].1.contains("command 9"), "{why:?}");
+    assert!(why[1].0 == 12 && why[1].1.contains("capture_ns"), "{why:?}");
+    assert!(why[2].0 == 10 && why[2].1.contains("already in the pipeline"), "{why:?}");
+    assert!(d.iter().all(|d| d.degraded == Some(Degraded::BadInput)));
+    // The client's own capture time is in the record, even when it did not set the deadline.
+    assert_eq!(d[1].live.unwrap().capture_ns, future.capture_ns);
+    // The first frame 10 still holds its id: a third copy is refused too.
+    r.send(header(2, 10));
+    r.receive();
+    let d = r.emit(monotonic_ns());
+    assert!(d[0].detail.as_deref().unwrap().contains("already in the pipeline"));
+    // Once frame 10 is answered its id may come again.
+    let ten = r.live.next(&mut r.ledger).unwrap();
+    r.ledger.bad_input(ten.frame_id, "answered");
+    assert_eq!(r.emit(monotonic_ns()).len(), 1);
+    r.send(header(2, 10));
+    r.receive();
+    assert_eq!(r.live.waiting(), 1);
+    r.finish();
+}
+
+#[test]
+fn a_frame_that_waits_past_its_deadline_is_answered_deadline_and_a_stop_answers_the_rest() {
+    let mut r = rig(StalePolicy::Queue, 4, 2000);
+    let mut old = header(3, 0);
+    old.capture_ns = monotonic_ns().saturating_sub(10_000_000_000);
+    r.send(old);
+    r.send(header(3, 1));
+    r.receive();
+    r.live.enforce(&mut r.ledger, monotonic_ns());
+    let d = r.emit(monotonic_ns());
+    assert_eq!(d.len(), 1);
+    assert_eq!(d[0].degraded, Some(Degraded::Deadline));
+    assert_eq!(d[0].live.unwrap().frame_id, 0);
+    // The server stops: what waits is dropped, and every admitted frame is decided.
+    r.live.drop_all(&mut r.ledger, "the server is stopping");
+    r.ledger.expire_all();
+    let d = r.emit(monotonic_ns());
+    assert_eq!(d.len(), 1);
+    assert_eq!(d[0].detail.as_deref(), Some("the server is stopping"));
+    assert_eq!(r.live.received, 2);
+    r.finish();
+}

@@ -28,7 +28,7 @@ use std::time::Duration;
 
 /// The navigation command of a frame.
 pub use dualpath_tensorbus::DriveCommand as Command;
-use dualpath_tensorbus::{base_config, BusError, BusOptions, CameraFrameHeader, InstanceId, LiveClient};
+use dualpath_tensorbus::{config_at, BusError, BusOptions, CameraFrameHeader, InstanceId, LiveClient};
 pub use dualpath_tensorbus::{monotonic_ns, PixelFormat};
 
 /// What can go wrong for a client.
@@ -207,10 +207,9 @@ impl Client {
                 .ok_or_else(|| bad(format!("`{}` is not a string", keys.join("."))))
         };
         let instance = InstanceId::new(&field(&["instance"])?)?;
-        let mut config = base_config(&BusOptions::default())?;
         let root = field(&["iceoryx2", "root_path"])?;
         let prefix = field(&["iceoryx2", "prefix"])?;
-        set_root_and_prefix(&mut config, &root, &prefix).map_err(bad)?;
+        let config = config_at(&BusOptions::default(), &root, &prefix)?;
         // The server says how large its frames may be; an older file does not.
         let first =
             v.get("max_frame_bytes").and_then(|b| b.as_u64()).map_or(FIRST_FRAME_BYTES, |b| b as usize);
@@ -275,20 +274,6 @@ impl Client {
             }
         }
     }
-}
-
-/// Points `config` at a server's iceoryx2 root folder and file prefix.
-fn set_root_and_prefix(
-    config: &mut dualpath_tensorbus::iceoryx2::config::Config,
-    root: &str,
-    prefix: &str,
-) -> Result<(), String> {
-    use dualpath_tensorbus::iceoryx2::prelude::*;
-    let root_path = Path::new(root.as_bytes()).map_err(|e| format!("iceoryx2.root_path {root:?}: {e:?}"))?;
-    config.global.set_root_path(&root_path);
-    config.global.prefix =
-        FileName::new(prefix.as_bytes()).map_err(|e| format!("iceoryx2.prefix {prefix:?}: {e:?}"))?;
-    Ok(())
 }
 
 fn parse(m: &dualpath_tensorbus::DecisionMessage) -> Result<Decision, ClientError> {

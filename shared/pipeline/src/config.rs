@@ -386,8 +386,7 @@ impl PipelineConfig {
                     "[stages.{name}]: no such stage (preprocess, encoder, arbiter, fast-decoder, slow-decoder, supervisor)"
                 )));
             }
-            crate::placement::Placement::parse(placement)
-                .map_err(|e| PipelineError::Config(format!("[stages.{name}]: {e}")))?;
+            crate::placement::checked(name, placement)?;
         }
         for (i, f) in self.faults.iter().enumerate() {
             f.validate().map_err(|m| PipelineError::Config(format!("faults[{i}]: {m}")))?;

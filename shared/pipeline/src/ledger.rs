@@ -41,8 +41,8 @@ struct Entry {
     /// Each stage's span of the frame, CLOCK_MONOTONIC ns.
     spans: BTreeMap<StageId, std::ops::Range<u64>>,
     lost: BTreeSet<StageId>,
-    bad_input: Option<String>,
-    dropped: Option<String>,
+    /// Decided without any stage's work: `bad_input` or `dropped_stale`, with the reason.
+    refused: Option<(Degraded, String)>,
     note: Option<String>,
     decision: Option<Decision>,
 }
@@ -167,15 +167,17 @@ impl FrameLedger {
 
     /// The frame's input is unusable.
     pub fn bad_input(&mut self, frame_id: u64, reason: &str) {
-        if let Some(e) = self.open(frame_id) {
-            e.bad_input = Some(reason.to_string());
-        }
+        self.refuse(frame_id, Degraded::BadInput, reason);
     }
 
     /// A live frame is dropped unprocessed (`reason`: why), by the stale-frame policy.
     pub fn dropped_stale(&mut self, frame_id: u64, reason: &str) {
+        self.refuse(frame_id, Degraded::DroppedStale, reason);
+    }
+
+    fn refuse(&mut self, frame_id: u64, why: Degraded, reason: &str) {
         if let Some(e) = self.open(frame_id) {
-            e.dropped = Some(reason.to_string());
+            e.refused = Some((why, reason.to_string()));
         }
     }
 
@@ -335,19 +337,8 @@ impl FrameLedger {
     fn judge(&self, id: u64, now_ns: u64) -> Option<(DecodePath, GateOutcome, Option<String>)> {
         let e = &self.entries[&id];
         let gate = &self.validation;
-        if let Some(reason) = &e.bad_input {
-            return Some((
-                DecodePath::Slow,
-                gate.fallback(Degraded::BadInput, None, None),
-                Some(reason.clone()),
-            ));
-        }
-        if let Some(reason) = &e.dropped {
-            return Some((
-                DecodePath::Slow,
-                gate.fallback(Degraded::DroppedStale, None, None),
-                Some(reason.clone()),
-            ));
+        if let Some((why, reason)) = &e.refused {
+            return Some((DecodePath::Slow, gate.fallback(*why, None, None), Some(reason.clone())));
         }
         let Some(route) = e.route else {
             // Unrouted: an unknown scene is treated as complex (route `slow`).

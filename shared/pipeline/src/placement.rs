@@ -127,12 +127,15 @@ impl Placement {
     }
 }
 
+/// The placement of `[stages.<name>]`, checked (the error names the table).
+pub fn checked(name: &str, p: &StagePlacement) -> Result<Placement, PipelineError> {
+    Placement::parse(p).map_err(|e| PipelineError::Config(format!("[stages.{name}]: {e}")))
+}
+
 /// Applies `[stages.<name>]` of `config` to the calling process, when the table is there.
 pub fn apply_for(config: &PipelineConfig, name: &str) -> Result<(), PipelineError> {
     match config.stages.get(name) {
-        Some(p) => Placement::parse(p)
-            .map_err(|e| PipelineError::Config(format!("[stages.{name}]: {e}")))?
-            .apply(name),
+        Some(p) => checked(name, p)?.apply(name),
         None => Ok(()),
     }
 }

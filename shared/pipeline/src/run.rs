@@ -170,13 +170,19 @@ impl<'s> Replay<'s> {
     /// Writes the trace (when asked) and returns the summary; the pipeline-only parts are left
     /// for the supervisor to fill.
     pub fn finish(self, late_messages: u64, wall_s: f64) -> Result<RunSummary, PipelineError> {
+        self.write_trace()?;
+        Ok(self.summary(late_messages, wall_s))
+    }
+
+    /// Writes `trace.json` when the run keeps a trace.
+    pub fn write_trace(&self) -> Result<(), PipelineError> {
         if self.trace {
             let path = self.out.join("trace.json");
             create_output(&path)
                 .and_then(|file| self.profiler.write_chrome_trace_to(file))
                 .map_err(PipelineError::os("cannot write", &path))?;
         }
-        Ok(self.summary(late_messages, wall_s))
+        Ok(())
     }
 
     /// The summary so far (a serving run rewrites it as it goes).

@@ -243,7 +243,7 @@ fn launch<S: Stage, P: StagePorts<S>>(
 ) -> Result<(), PipelineError> {
     let mut rt = Runtime::new(id, config, args)?;
     // Declared after the runtime: dropped before its node.
-    let mut ports = P::open(&rt.bus, id.wiring(), config, args)?;
+    let mut ports = P::open(&rt.bus, id.wiring(), config, args, &stage)?;
     serve(&mut rt, &mut stage, &mut ports)
 }
 
@@ -285,12 +285,14 @@ impl Published {
 
 /// How one stage's frames arrive over the bus and how its output leaves.
 trait StagePorts<S: Stage>: Sized {
-    /// Opens the topics of the stage's row of the topology table.
+    /// Opens the topics of the stage's row of the topology table (`stage`: the loaded stage,
+    /// for ports that size their messages by its settings).
     fn open(
         bus: &Bus,
         wiring: &Wiring,
         config: &PipelineConfig,
         args: &StageArgs,
+        stage: &S,
     ) -> Result<Self, PipelineError>;
     /// The input listeners to wait on.
     fn listeners(&self) -> Vec<&Listener>;
@@ -564,14 +566,19 @@ fn grid_tensor(g: [usize; 3]) -> [i64; 3] {
     [g[0] as i64, g[1] as i64, g[2] as i64]
 }
 
+/// The tensors of a `pixels` message: the patches `[patches, patch_dim]` and the grid.
+fn pixels_specs(patches: usize, patch_dim: usize) -> [TensorSpec; 2] {
+    [
+        TensorSpec::new("pixel_values", DType::F32, &[patches, patch_dim]),
+        TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]),
+    ]
+}
+
 impl TensorOutput for Preprocessed {
     const BYTES: usize = 4 << 20;
 
     fn specs(&self) -> Result<Vec<TensorSpec>, PipelineError> {
-        Ok(vec![
-            TensorSpec::new("pixel_values", DType::F32, &[self.num_patches(), self.patch_dim]),
-            TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]),
-        ])
+        Ok(pixels_specs(self.num_patches(), self.patch_dim).to_vec())
     }
 
     fn write(&self, s: &mut TensorSampleMut) -> Result<u64, PipelineError> {
@@ -629,7 +636,7 @@ struct Pipe<I: Decode, O: Encode> {
 }
 
 impl<I: Decode, O: Encode, S: Stage<Input = I, Output = O>> StagePorts<S> for Pipe<I, O> {
-    fn open(bus: &Bus, w: &Wiring, _: &PipelineConfig, _: &StageArgs) -> Result<Self, PipelineError> {
+    fn open(bus: &Bus, w: &Wiring, _: &PipelineConfig, _: &StageArgs, _: &S) -> Result<Self, PipelineError> {
         Ok(Pipe { input: Inbox::open(bus, w.inputs[0])?, output: O::open(bus, w.outputs[0])? })
     }
 
@@ -668,10 +675,18 @@ struct PreprocessPorts {
 
 impl PreprocessPorts {
     /// Takes every camera frame received into `held`, keeping at most `FRAME_BUFFER - 1`
-    /// (one more may be in work): the oldest goes first.
+    /// (one more may be in work): to make room for a new one, the oldest goes first.
     fn gather(&mut self) {
         let Some(camera) = &self.camera else { return };
         loop {
+            match camera.has_samples() {
+                Ok(true) => {}
+                Ok(false) => break,
+                Err(e) => {
+                    tracing::warn!(error = %e, "camera frame receive failed");
+                    break;
+                }
+            }
             if self.held.len() >= FRAME_BUFFER - 1 {
                 self.held.pop_front();
             }
@@ -695,11 +710,7 @@ impl PreprocessPorts {
         let grid =
             dualpath_qwen3vl::preprocess::output_grid(h.width as usize, h.height as usize, &self.image)
                 .ok()?;
-        let specs = [
-            TensorSpec::new("pixel_values", DType::F32, &[grid[1] * grid[2], self.image.patch_dim()]),
-            TensorSpec::new("image_grid_thw", DType::I64, &[1, 3]),
-        ];
-        match self.output.loan(frame_id, &specs) {
+        match self.output.loan(frame_id, &pixels_specs(grid[1] * grid[2], self.image.patch_dim())) {
             Ok(s) => Some(s.detach()),
             Err(e) => {
                 tracing::warn!(frame_id, error = %e, "pixels loan failed; the patches are copied instead");
@@ -708,10 +719,9 @@ impl PreprocessPorts {
         }
     }
 
-    /// The held sample of `(source_id, frame_id)`. Older frames of the same source are
-    /// released: the supervisor dispatches a source's frames in the order they came.
+    /// The held sample of `(source_id, frame_id)` (gathered first). Older frames of the same
+    /// source are released: the supervisor dispatches a source's frames in the order they came.
     fn take_camera(&mut self, source_id: u64, frame_id: u64) -> Result<CameraSample, PipelineError> {
-        self.gather();
         let at = self.held.iter().position(|s| {
             let h = s.header();
             h.source_id == source_id && h.frame_id == frame_id
@@ -734,14 +744,20 @@ impl PreprocessPorts {
 }
 
 impl StagePorts<Preprocessor> for PreprocessPorts {
-    fn open(bus: &Bus, w: &Wiring, config: &PipelineConfig, args: &StageArgs) -> Result<Self, PipelineError> {
+    fn open(
+        bus: &Bus,
+        w: &Wiring,
+        _: &PipelineConfig,
+        args: &StageArgs,
+        stage: &Preprocessor,
+    ) -> Result<Self, PipelineError> {
         let camera = if args.live { Some(CameraSubscriber::new(bus.node(), bus.instance())?) } else { None };
         Ok(PreprocessPorts {
             tasks: Inbox::open(bus, w.inputs[0])?,
             camera,
             held: VecDeque::new(),
             output: Preprocessed::open(bus, w.outputs[0])?,
-            image: Preprocessor::load(config)?.image_config().clone(),
+            image: stage.image_config().clone(),
         })
     }
 
@@ -856,7 +872,13 @@ impl DecoderPorts {
 }
 
 impl StagePorts<Decoder> for DecoderPorts {
-    fn open(bus: &Bus, w: &Wiring, config: &PipelineConfig, _: &StageArgs) -> Result<Self, PipelineError> {
+    fn open(
+        bus: &Bus,
+        w: &Wiring,
+        config: &PipelineConfig,
+        _: &StageArgs,
+        _: &Decoder,
+    ) -> Result<Self, PipelineError> {
         let [features, frames, routes] = w.inputs else {
             return Err(PipelineError::Config(format!("{} joins features, frames and routes", w.stage)));
         };

@@ -177,22 +177,9 @@ impl Bus {
     /// prefix, installs the iceoryx2 -> tracing log bridge (once per process) and creates the
     /// node (which cleans up dead nodes of the instance, iceoryx2's default).
     pub fn open(instance: &InstanceId, stage: StageId, options: BusOptions) -> Result<Bus, BusError> {
-        install_log_bridge();
         let config = instance_config(instance, &options)?;
-        ensure_private_root(StdPath::new(&config.global.root_path().as_string().to_string()))?;
         let node_name = options.node_name.clone().unwrap_or_else(|| format!("dualpath-{}", stage.name()));
-        let name = NodeName::new(&node_name)
-            .map_err(|e| BusError::InvalidName { name: node_name.clone(), reason: format!("{e:?}") })?;
-        let node = NodeBuilder::new()
-            .name(&name)
-            .config(&config)
-            // The stage binaries handle SIGTERM themselves (finish the frame, then exit).
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .map_err(|e| BusError::Node { name: node_name.clone(), source: BusError::boxed(e) })?;
-        // iceoryx2 creates the instance's management segment readable and writable by every
-        // user; take it back to owner-only before any other process can learn its name.
-        restrict_instance_shm(&config)?;
+        let node = create_node(&node_name, &config)?;
         tracing::debug!(instance = %instance, stage = %stage, node = %node_name, "joined pipeline bus");
         Ok(Bus { instance: instance.clone(), stage, config, options, node: Some(node) })
     }
@@ -228,8 +215,7 @@ impl Bus {
     }
 
     pub(crate) fn iox_service_name(&self, topic: Topic) -> Result<ServiceName, BusError> {
-        let name = self.service_name(topic);
-        ServiceName::new(&name).map_err(|e| BusError::InvalidName { name, reason: format!("{e:?}") })
+        iox_service_name(&self.service_name(topic))
     }
 
     /// Removes the resources of every dead node of this instance (iceoryx2's
@@ -281,6 +267,61 @@ fn list_nodes(config: &Config) -> Result<Vec<NodeInfo>, BusError> {
     Ok(out)
 }
 
+/// A service name as iceoryx2 takes it.
+pub(crate) fn iox_service_name(name: &str) -> Result<ServiceName, BusError> {
+    ServiceName::new(name)
+        .map_err(|e| BusError::InvalidName { name: name.to_string(), reason: format!("{e:?}") })
+}
+
+/// Creates this process's node on an instance's config, as every process of an instance
+/// does (a stage, the supervisor, a client): the iceoryx2 -> tracing log bridge installed
+/// (once per process), the root folder created owner-only or refused when unsafe (iceoryx2
+/// would create a missing one open to the group, which every later process then refuses),
+/// no iceoryx2 signal handling (each binary handles SIGTERM itself), and the instance's
+/// management segment taken back to owner-only.
+pub(crate) fn create_node(node_name: &str, config: &Config) -> Result<Node<ipc::Service>, BusError> {
+    install_log_bridge();
+    ensure_private_root(StdPath::new(&config.global.root_path().as_string().to_string()))?;
+    let name = NodeName::new(node_name)
+        .map_err(|e| BusError::InvalidName { name: node_name.to_string(), reason: format!("{e:?}") })?;
+    let node = NodeBuilder::new()
+        .name(&name)
+        .config(config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| BusError::Node { name: node_name.to_string(), source: BusError::boxed(e) })?;
+    // iceoryx2 creates the instance's management segment readable and writable by every
+    // user; take it back to owner-only before any other process can learn its name.
+    restrict_instance_shm(config)?;
+    Ok(node)
+}
+
+/// Points `config` at the root folder `root` (`origin` names where it came from, in errors).
+fn set_root(config: &mut Config, root: &str, origin: &str) -> Result<(), BusError> {
+    let path = Path::new(root.as_bytes()).map_err(|e| BusError::Config {
+        origin: origin.to_string(),
+        reason: format!("root folder {root:?}: {e:?}"),
+    })?;
+    config.global.set_root_path(&path);
+    Ok(())
+}
+
+/// Sets `config`'s file prefix.
+fn set_prefix(config: &mut Config, prefix: &str) -> Result<(), BusError> {
+    config.global.prefix = FileName::new(prefix.as_bytes())
+        .map_err(|e| BusError::InvalidName { name: prefix.to_string(), reason: format!("{e:?}") })?;
+    Ok(())
+}
+
+/// The base config pointed at another process's root folder and file prefix, as a serving
+/// instance's connection file gives them (`live::connection_info`).
+pub fn config_at(options: &BusOptions, root: &str, prefix: &str) -> Result<Config, BusError> {
+    let mut config = base_config(options)?;
+    set_root(&mut config, root, "the connection file")?;
+    set_prefix(&mut config, prefix)?;
+    Ok(config)
+}
+
 /// `dualpath/<instance>/<topic>`.
 pub fn service_name(instance: &InstanceId, topic: Topic) -> String {
     format!("dualpath/{}/{}", instance, topic.path())
@@ -303,10 +344,7 @@ pub fn base_config(options: &BusOptions) -> Result<Config, BusError> {
     let mut config = toml::from_str::<Config>(&text)
         .map_err(|e| BusError::Config { origin: origin.clone(), reason: e.to_string() })?;
     if embedded {
-        let root = format!("{}/", private_root().display());
-        let root = Path::new(root.as_bytes())
-            .map_err(|e| BusError::Config { origin, reason: format!("root folder {root:?}: {e:?}") })?;
-        config.global.set_root_path(&root);
+        set_root(&mut config, &format!("{}/", private_root().display()), &origin)?;
     }
     Ok(config)
 }
@@ -380,8 +418,7 @@ fn restrict_instance_shm(config: &Config) -> Result<(), BusError> {
 pub fn instance_config(instance: &InstanceId, options: &BusOptions) -> Result<Config, BusError> {
     let mut config = base_config(options)?;
     let prefix = format!("{}{}_", config.global.prefix.as_string(), instance);
-    config.global.prefix = FileName::new(prefix.as_bytes())
-        .map_err(|e| BusError::InvalidName { name: prefix.clone(), reason: format!("{e:?}") })?;
+    set_prefix(&mut config, &prefix)?;
     Ok(config)
 }
 

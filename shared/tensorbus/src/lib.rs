@@ -111,9 +111,9 @@ mod topic;
 
 pub use auth::{RunKey, KEY_LEN, MAC_LEN};
 pub use bus::{
-    base_config, cleanup_dead_nodes, ensure_private_root, instance_config, instance_files, instance_prefix,
-    private_root, purge_instance, service_name, Bus, BusOptions, CleanupReport, InstanceId, NodeInfo,
-    CONFIG_ENV, EMBEDDED_ICEORYX2_CONFIG, MAX_INSTANCE_LEN, SHM_DIR,
+    base_config, cleanup_dead_nodes, config_at, ensure_private_root, instance_config, instance_files,
+    instance_prefix, private_root, purge_instance, service_name, Bus, BusOptions, CleanupReport, InstanceId,
+    NodeInfo, CONFIG_ENV, EMBEDDED_ICEORYX2_CONFIG, MAX_INSTANCE_LEN, SHM_DIR,
 };
 pub use clock::monotonic_ns;
 pub use error::{BusError, RecvError, RejectedMessage, ServiceOp};

@@ -28,7 +28,7 @@ use iceoryx2::service::port_factory::{event, publish_subscribe};
 use crate::bus::{instance_config, BusOptions, InstanceId};
 use crate::error::{BusError, ServiceOp};
 use crate::message::BoundedText;
-use crate::ports::{EVENT_PRODUCER_CREATED, EVENT_PRODUCER_DEAD, EVENT_PRODUCER_DROPPED, EVENT_SAMPLE};
+use crate::ports::{self, EVENT_PRODUCER_CREATED, EVENT_PRODUCER_DEAD, EVENT_PRODUCER_DROPPED};
 
 /// Magic of a camera frame header: `DPCF` read as a little-endian `u32`.
 pub const CAMERA_MAGIC: u32 = u32::from_le_bytes(*b"DPCF");
@@ -384,8 +384,7 @@ enum Open {
 
 fn iox_name(instance: &InstanceId, service: LiveService) -> Result<(String, ServiceName), BusError> {
     let name = service.service_name(instance);
-    let iox = ServiceName::new(&name)
-        .map_err(|e| BusError::InvalidName { name: name.clone(), reason: format!("{e:?}") })?;
+    let iox = crate::bus::iox_service_name(&name)?;
     Ok((name, iox))
 }
 
@@ -460,11 +459,6 @@ fn event_service(
     }
 }
 
-fn drain(listener: &Listener<ipc::Service>) {
-    // A failed drain only means a later wake-up may be spurious.
-    let _ = listener.try_wait(|_| {});
-}
-
 impl ClientPorts {
     fn open(
         node: &Node<ipc::Service>,
@@ -484,11 +478,7 @@ impl ClientPorts {
             .max_loaned_samples(1)
             .create()
             .map_err(BusError::port("publisher", frames_name))?;
-        let frames_notifier = frames_event
-            .notifier_builder()
-            .default_event_id(EVENT_SAMPLE)
-            .create()
-            .map_err(BusError::port("notifier", frames_name))?;
+        let frames_notifier = ports::notifier(frames_name, &frames_event)?;
         let subscriber = decisions
             .subscriber_builder()
             .buffer_size(DECISION_BUFFER)
@@ -575,10 +565,16 @@ impl CameraSubscriber {
         &self.service_name
     }
 
+    /// Whether a frame is waiting to be taken with [`CameraSubscriber::next`].
+    pub fn has_samples(&self) -> Result<bool, BusError> {
+        self.subscriber.has_samples().map_err(BusError::service(ServiceOp::Receive, &self.service_name))
+    }
+
     /// The next frame received (pending wake-ups are drained first), valid or not: the
     /// caller judges the header.
     pub fn next(&self) -> Result<Option<CameraSample>, BusError> {
-        drain(&self.listener);
+        // A failed drain only means a later wake-up may be spurious.
+        let _ = ports::drain(&self.service_name, &self.listener);
         let sample =
             self.subscriber.receive().map_err(BusError::service(ServiceOp::Receive, &self.service_name))?;
         Ok(sample.map(|sample| CameraSample { sample }))
@@ -606,11 +602,7 @@ impl DecisionPublisher {
             .max_loaned_samples(2)
             .create()
             .map_err(BusError::port("publisher", &service_name))?;
-        let notifier = event
-            .notifier_builder()
-            .default_event_id(EVENT_SAMPLE)
-            .create()
-            .map_err(BusError::port("notifier", &service_name))?;
+        let notifier = ports::notifier(&service_name, &event)?;
         Ok(DecisionPublisher { service_name, publisher, notifier, _service: service, _event: event })
     }
 
@@ -630,8 +622,7 @@ impl DecisionPublisher {
             .write_payload(message)
             .send()
             .map_err(BusError::service(ServiceOp::Send, &self.service_name))?;
-        self.notifier.notify().map_err(BusError::service(ServiceOp::Send, &self.service_name))?;
-        Ok(())
+        ports::notify(&self.service_name, &self.notifier)
     }
 }
 
@@ -689,14 +680,7 @@ impl LiveClient {
         config: &iceoryx2::config::Config,
         max_frame_bytes: usize,
     ) -> Result<LiveClient, BusError> {
-        let node_name = format!("dualpath-client-{}", std::process::id());
-        let name = NodeName::new(&node_name)
-            .map_err(|e| BusError::InvalidName { name: node_name.clone(), reason: format!("{e:?}") })?;
-        let node = NodeBuilder::new()
-            .name(&name)
-            .config(config)
-            .create::<ipc::Service>()
-            .map_err(|e| BusError::Node { name: node_name.clone(), source: BusError::boxed(e) })?;
+        let node = crate::bus::create_node(&format!("dualpath-client-{}", std::process::id()), config)?;
         let frames_name = LiveService::Frames.service_name(instance);
         let decisions_name = LiveService::Decisions.service_name(instance);
         let ports = ClientPorts::open(&node, instance, &frames_name, &decisions_name, max_frame_bytes);
@@ -772,7 +756,8 @@ impl LiveClient {
 
     /// The next decision queued for this client, without waiting.
     pub fn try_decision(&self) -> Result<Option<DecisionMessage>, BusError> {
-        drain(&self.ports().decisions_listener);
+        // A failed drain only means a later wake-up may be spurious.
+        let _ = ports::drain(&self.decisions_name, &self.ports().decisions_listener);
         let s = self
             .ports()
             .subscriber

@@ -597,7 +597,7 @@ impl<T: FixedMessage> MessagePublisher<T> {
             .max_loaned_samples(topic.qos().loaned)
             .create()
             .map_err(BusError::port("publisher", &service_name))?;
-        let notifier = ports::notifier(bus, topic, &event)?;
+        let notifier = ports::notifier(&bus.service_name(topic), &event)?;
         let key = bus.options().key.clone();
         Ok(MessagePublisher { service_name, key, publisher, notifier, _service: service, _event: event })
     }

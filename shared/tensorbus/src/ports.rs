@@ -260,15 +260,8 @@ macro_rules! subscriber_port_methods {
 }
 pub(crate) use subscriber_port_methods;
 
-pub(crate) fn notifier(
-    bus: &Bus,
-    topic: Topic,
-    ev: &EventService,
-) -> Result<Notifier<ipc::Service>, BusError> {
-    ev.notifier_builder()
-        .default_event_id(EVENT_SAMPLE)
-        .create()
-        .map_err(BusError::port("notifier", &bus.service_name(topic)))
+pub(crate) fn notifier(service: &str, ev: &EventService) -> Result<Notifier<ipc::Service>, BusError> {
+    ev.notifier_builder().default_event_id(EVENT_SAMPLE).create().map_err(BusError::port("notifier", service))
 }
 
 /// Sends the "data ready" event; a missed deadline is logged, not an error (the sample and

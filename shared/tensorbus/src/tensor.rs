@@ -60,7 +60,7 @@ impl TensorPublisher {
             .max_loaned_samples(topic.qos().loaned)
             .create()
             .map_err(BusError::port("publisher", &service_name))?;
-        let notifier = ports::notifier(bus, topic, &event)?;
+        let notifier = ports::notifier(&bus.service_name(topic), &event)?;
         Ok(TensorPublisher {
             producer_id: ports::fold_id(publisher.id().value()),
             service_name,

@@ -127,6 +127,14 @@ impl Ports {
         })
     }
 
+    /// What the event loop sleeps on: every answer, report and heartbeat topic.
+    fn listeners(&self) -> Vec<&dualpath_tensorbus::Listener> {
+        let mut l = vec![self.p_complex.listener(), self.fast.listener(), self.slow.listener()];
+        l.extend(self.reports.iter().map(|r| r.listener()));
+        l.extend(self.health.listeners().map(|(_, l)| l));
+        l
+    }
+
     /// Messages rejected by the supervisor's readers (bad header or fields).
     fn rejected(&self) -> u64 {
         self.p_complex.rejected()
@@ -142,6 +150,23 @@ enum Input<'s> {
     Replay(VecDeque<&'s Frame>),
     /// Camera frames from clients, until a stop signal.
     Live(Box<LiveInput>),
+}
+
+impl Input<'_> {
+    /// Completes a decision being emitted: a live frame's is stamped and published.
+    fn publish(&mut self, d: &mut Decision) {
+        if let Input::Live(live) = self {
+            live.publish(d);
+        }
+    }
+
+    /// Live frames received so far (`None` for a replay).
+    fn received(&self) -> Option<u64> {
+        match self {
+            Input::Live(live) => Some(live.received),
+            Input::Replay(_) => None,
+        }
+    }
 }
 
 /// Runs the replay through the stage processes. `config_path` is handed to the stages;
@@ -335,10 +360,8 @@ fn run_instance(
         }
     }
     let served = result?;
-    let summary = sup.summary(&served, rejected);
-    let Supervisor { replay, .. } = sup;
-    let finished = replay.finish(served.late_messages, served.wall_s)?;
-    Ok(RunSummary { profile: finished.profile, ..summary })
+    sup.replay.write_trace()?;
+    Ok(sup.summary(&served, rejected))
 }
 
 /// What the event loop reports at its end (or so far).
@@ -349,6 +372,17 @@ struct Served {
     late_messages: u64,
     /// Live frames received (a serving run; a replay counts its scenes' frames).
     received: Option<u64>,
+}
+
+impl Served {
+    /// The figures of a loop that started at `started`, as they are now.
+    fn now(started: Instant, ledger: &FrameLedger, input: &Input) -> Served {
+        Served {
+            wall_s: started.elapsed().as_secs_f64(),
+            late_messages: ledger.counts().late_messages,
+            received: input.received(),
+        }
+    }
 }
 
 /// Bytes a stage copied, over the frames it reported.
@@ -634,10 +668,7 @@ impl Supervisor<'_, '_> {
                 break;
             }
             {
-                let mut listeners =
-                    vec![ports.p_complex.listener(), ports.fast.listener(), ports.slow.listener()];
-                listeners.extend(ports.reports.iter().map(|r| r.listener()));
-                listeners.extend(ports.health.listeners().map(|(_, l)| l));
+                let mut listeners = ports.listeners();
                 if let Input::Live(live) = &input {
                     listeners.push(live.listener());
                 }
@@ -668,21 +699,11 @@ impl Supervisor<'_, '_> {
                 live.enforce(&mut ledger, monotonic_ns());
             }
             Self::decide(&mut ledger, ports, now.max(monotonic_ns()));
-            match &mut input {
-                Input::Live(live) => self.replay.emit(&mut ledger, &mut |d| live.publish(d), on_decision)?,
-                Input::Replay(_) => self.replay.emit(&mut ledger, &mut |_| {}, on_decision)?,
-            }
+            self.replay.emit(&mut ledger, &mut |d| input.publish(d), on_decision)?;
             self.notify.watchdog();
-            if let Input::Live(live) = &input {
-                if last_summary.elapsed() >= summary_every {
-                    last_summary = Instant::now();
-                    let served = Served {
-                        wall_s: started.elapsed().as_secs_f64(),
-                        late_messages: ledger.counts().late_messages,
-                        received: Some(live.received),
-                    };
-                    self.write_summary(&self.summary(&served, ports.rejected()));
-                }
+            if input.received().is_some() && last_summary.elapsed() >= summary_every {
+                last_summary = Instant::now();
+                self.write_summary(&self.summary(&Served::now(started, &ledger, &input), ports.rejected()));
             }
             if let Input::Replay(queue) = &input {
                 if queue.is_empty() && ledger.pending() == 0 {
@@ -693,14 +714,7 @@ impl Supervisor<'_, '_> {
         if let Input::Live(live) = &mut input {
             self.finish_live(live, &mut ledger, ports, on_decision)?;
         }
-        let served = Served {
-            wall_s: started.elapsed().as_secs_f64(),
-            late_messages: ledger.counts().late_messages,
-            received: match &input {
-                Input::Live(live) => Some(live.received),
-                Input::Replay(_) => None,
-            },
-        };
+        let served = Served::now(started, &ledger, &input);
         if served.received.is_some() {
             self.write_summary(&self.summary(&served, ports.rejected()));
         }
@@ -720,12 +734,7 @@ impl Supervisor<'_, '_> {
     ) -> Result<(), PipelineError> {
         let grace = Instant::now() + Duration::from_millis(self.config.supervisor.stop_grace_ms);
         while ledger.open_frames() > 0 && Instant::now() < grace {
-            {
-                let mut listeners =
-                    vec![ports.p_complex.listener(), ports.fast.listener(), ports.slow.listener()];
-                listeners.extend(ports.reports.iter().map(|r| r.listener()));
-                wait_any(&listeners, self.next_wake(ledger, ports))?;
-            }
+            wait_any(&ports.listeners(), self.next_wake(ledger, ports))?;
             let now = monotonic_ns();
             self.drain(ledger, ports);
             self.supervise(ledger, ports)?;

@@ -40,7 +40,7 @@ fn rust_side(dir: &Path, ids: &[u32], pixels: &Tensor, grid: [usize; 3]) -> Figu
     let dev = Device::Cpu;
     let ck = Checkpoint::load(dir, &dev, DType::F32).unwrap();
     let vision = VisionModel::load(&ck.weights, &ck.config.vision_config, &dev).unwrap();
-    let mut text = TextModel::load(&ck.weights, &ck.config, &dev).unwrap();
+    let mut text = TextModel::load(&ck.weights, &ck.config, &dev, ids.len() + DECODE_TOKENS).unwrap();
     let grids = [grid];
     let out = vision.forward(pixels, &grids).unwrap(); // warm-up
     let (mut enc, mut pre, mut dec) = (Vec::new(), Vec::new(), Vec::new());

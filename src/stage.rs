@@ -1,11 +1,12 @@
-//! The `main` of the five stage binaries (`services/<stage>/main.rs`): the command line of a
-//! stage process, then [`dualpath_pipeline::service::run_stage`].
+//! The `main` of the stage binaries (`services/<stage>/main.rs`): the command line of a
+//! stage process, then [`dualpath_pipeline::service::run_stage`] (or, for the shared decoder
+//! process, [`dualpath_pipeline::service::run_shared_decoder`]).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use dualpath_pipeline::fault::FaultSpec;
-use dualpath_pipeline::service::{run_stage, RunHandle, StageArgs};
+use dualpath_pipeline::service::{run_shared_decoder, run_stage, RunHandle, StageArgs};
 use dualpath_tensorbus::StageId;
 
 /// Parses the arguments after the program name.
@@ -44,12 +45,16 @@ pub fn parse_args(args: impl IntoIterator<Item = String>) -> Result<StageArgs, S
 
 /// The usage line of a stage binary.
 pub fn usage(stage: StageId) -> String {
+    usage_of(stage.name())
+}
+
+fn usage_of(name: &str) -> String {
     format!(
         "usage: dualpath-{} --config FILE --instance ID (--key-fd FD | --key-file FILE) [--live] [--fault STAGE:KIND@FRAME[:MS]]...\n\
          A stage process of the dualpath pipeline, normally started by the supervisor (`dualpath run`,\n\
          `dualpath serve`), or by a service manager with --key-file (deploy/units/).\n\
          --live: the instance serves camera frames (`dualpath serve`).",
-        stage.name()
+        name
     )
 }
 
@@ -57,27 +62,40 @@ pub fn usage(stage: StageId) -> String {
 /// arguments, runs [`run_stage`]; exit 0 on a requested stop, 1 on an error before or while
 /// serving (printed), 2 on bad arguments.
 pub fn main(stage: StageId) -> ExitCode {
+    main_of(stage.name(), |args| run_stage(stage, args))
+}
+
+/// The `main` of `dualpath-decoder`, the shared decoder process (`[decoder] layout =
+/// "shared"`): as [`main`], running [`run_shared_decoder`].
+pub fn main_shared_decoder() -> ExitCode {
+    main_of(dualpath_pipeline::supervisor::SHARED_DECODER, run_shared_decoder)
+}
+
+fn main_of(
+    name: &str,
+    run: impl FnOnce(&StageArgs) -> Result<(), dualpath_pipeline::PipelineError>,
+) -> ExitCode {
     crate::init_logging("info");
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.iter().any(|a| a == "--help" || a == "-h") {
-        println!("{}", usage(stage));
+        println!("{}", usage_of(name));
         return ExitCode::SUCCESS;
     }
     let args = match parse_args(args) {
         Ok(a) => a,
         Err(e) => {
-            eprintln!("dualpath-{}: {e}\n{}", stage.name(), usage(stage));
+            eprintln!("dualpath-{name}: {e}\n{}", usage_of(name));
             return ExitCode::from(2);
         }
     };
-    match run_stage(stage, &args) {
+    match run(&args) {
         Ok(()) => {
             tracing::info!("stopped");
             ExitCode::SUCCESS
         }
         Err(e) => {
             tracing::error!(error = %e, "stage failed");
-            eprintln!("dualpath-{}: error: {e}", stage.name());
+            eprintln!("dualpath-{name}: error: {e}");
             ExitCode::from(1)
         }
     }

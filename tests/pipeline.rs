@@ -39,13 +39,19 @@ fn models() -> PathBuf {
 
 /// A config over the models under test with test timings; `gates` is TOML for `[gates]`.
 fn write_config(dir: &Path, gates: &str) -> PathBuf {
+    write_config_with(dir, gates, "")
+}
+
+/// As [`write_config`], with `extra` TOML after `[supervisor]` (a table header in it starts
+/// another table).
+fn write_config_with(dir: &Path, gates: &str, extra: &str) -> PathBuf {
     let gates = if gates.contains("deadline_ms") {
         gates.to_string()
     } else {
         format!("{gates}\ndeadline_ms = 4000")
     };
     let path = dir.join("run.toml");
-    std::fs::write(&path, common::test_config(&models(), &bin_dir(), &gates, "")).unwrap();
+    std::fs::write(&path, common::test_config(&models(), &bin_dir(), &gates, extra)).unwrap();
     path
 }
 
@@ -186,9 +192,14 @@ fn end_to_end_one_decision_per_frame_in_order() {
 /// A crash at frame 2 and a hang at frame 6 of one stage (the restarted process has the same
 /// fault list, so its frame 6 hangs).
 fn crash_and_hang(stage: &str, tau: &str) {
+    crash_and_hang_with(stage, tau, "");
+}
+
+/// As [`crash_and_hang`] under the config's `extra` TOML; returns the run.
+fn crash_and_hang_with(stage: &str, tau: &str, extra: &str) -> Run {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::tempdir().unwrap();
-    let cfg = write_config(tmp.path(), tau);
+    let cfg = write_config_with(tmp.path(), tau, extra);
     let sc = scenes(tmp.path(), 10, &[]);
     let crash = format!("{stage}:crash@2");
     let hang = format!("{stage}:hang@6");
@@ -209,6 +220,7 @@ fn crash_and_hang(stage: &str, tau: &str) {
     }
     assert_eq!(r.summary["restarts"][stage], 2, "{}", r.summary);
     assert!(r.summary["stages_down"].as_array().unwrap().is_empty());
+    r
 }
 
 #[test]
@@ -236,6 +248,42 @@ fn fast_decoder_crash_and_hang() {
 fn slow_decoder_crash_and_hang() {
     // Every frame routed slow.
     crash_and_hang("slow-decoder", "tau = 0.0");
+}
+
+const SHARED_DECODER: &str = "\n[decoder]\nlayout = \"shared\"\n";
+
+#[test]
+fn shared_decoder_layout_slow_role_crash_and_hang_restart_the_process_with_both_roles() {
+    // One process serves both decoders: losing it loses both roles, and both come back.
+    let r = crash_and_hang_with("slow-decoder", "tau = 0.0", SHARED_DECODER);
+    assert_eq!(r.summary["restarts"]["fast-decoder"], 2, "{}", r.summary);
+    for stage in ["preprocess", "encoder", "arbiter"] {
+        assert_eq!(r.summary["restarts"][stage], 0, "{stage}: {}", r.summary);
+    }
+}
+
+#[test]
+fn shared_decoder_layout_fast_role_crash_and_hang() {
+    let r = crash_and_hang_with("fast-decoder", "tau = 1.0", SHARED_DECODER);
+    assert_eq!(r.summary["restarts"]["slow-decoder"], 2, "{}", r.summary);
+}
+
+#[test]
+fn shared_decoder_layout_decides_what_one_process_per_decoder_decides() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let sc = scenes(tmp.path(), 12, &[]);
+    let separate = run(tmp.path(), &write_config(tmp.path(), "tau = 0.5"), &sc, &[]);
+    let shared_dir = tmp.path().join("shared");
+    std::fs::create_dir_all(&shared_dir).unwrap();
+    let shared = run(&shared_dir, &write_config_with(&shared_dir, "tau = 0.5", SHARED_DECODER), &sc, &[]);
+    let key = |r: &Run| -> Vec<(Value, Value, Value)> {
+        r.decisions.iter().map(|d| (d["id"].clone(), d["output"].clone(), d["action"].clone())).collect()
+    };
+    assert_eq!(key(&separate), key(&shared));
+    for d in &shared.decisions {
+        check_decision(d, 0.5);
+    }
 }
 
 #[test]

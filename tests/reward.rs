@@ -71,7 +71,8 @@ fn the_reference_outscores_a_wrong_action_and_unparseable_text() {
     assert_eq!(lines.len(), 6, "{lines:?}");
     for (line, c) in lines.iter().zip(&completions) {
         assert_eq!(line["id"], c["id"]);
-        let keys: Vec<&str> = line.as_object().unwrap().keys().map(String::as_str).collect();
+        let mut keys: Vec<&str> = line.as_object().unwrap().keys().map(String::as_str).collect();
+        keys.sort_unstable();
         assert_eq!(keys, ["facts", "id", "mode", "parts", "terms", "total"], "{line}");
         let t = &line["terms"];
         let sum = t["base"].as_f64().unwrap() + t["logic"].as_f64().unwrap() + t["risk"].as_f64().unwrap();

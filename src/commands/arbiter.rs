@@ -40,8 +40,9 @@ pub enum Action {
     #[command(after_help = "Example:\n  dualpath arbiter init --preset tiny --out arbiter/")]
     Init {
         /// tiny (reads the tiny Qwen3-VL's 64-wide features), small (the small Qwen3-VL's
-        /// 128-wide ones), qwen3vl-4b (2560-wide maps
-        /// projected to 256; 2.8 M parameters) or qwen3vl-4b-wide (the paper's d_model 2560).
+        /// 128-wide ones), qwen3vl-2b (Qwen3-VL-2B's 2048-wide maps projected to 256),
+        /// qwen3vl-4b (2560-wide maps projected to 256; 2.8 M parameters) or qwen3vl-4b-wide
+        /// (the paper's d_model 2560).
         #[arg(long)]
         preset: String,
         /// Output folder (created).

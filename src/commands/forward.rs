@@ -40,7 +40,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
         None => None,
     };
-    let mut text = TextModel::load(&ck.weights, &ck.config, &device)?;
+    // One prefill, no generated token: the cache holds exactly the prompt.
+    let mut text = TextModel::load(&ck.weights, &ck.config, &device, args.input_ids.len().max(1))?;
     let logits = text
         .prefill(&args.input_ids, vision_out.as_ref().map(|(v, g)| (v, g.as_slice())))
         .context("prefill")?;

@@ -74,7 +74,7 @@ fn prefill_ms(layers: usize, runs: usize) -> f64 {
         tensors.insert(name, t);
     }
     let weights = Weights::new(tensors, "random 4B-shaped text model".into(), DType::F32);
-    let mut text = TextModel::load(&weights, &cfg, &dev).unwrap();
+    let mut text = TextModel::load(&weights, &cfg, &dev, TOKENS + 128).unwrap();
     let vision = VisionOutput {
         embeds: Tensor::randn(0f32, 1.0, (TOKENS, d), &dev).unwrap(),
         deepstack: (0..3).map(|_| Tensor::randn(0f32, 1.0, (TOKENS, d), &dev).unwrap()).collect(),

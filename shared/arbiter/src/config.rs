@@ -80,6 +80,11 @@ impl ArbiterConfig {
         }
     }
 
+    /// The `qwen3vl-2b` preset: `qwen3vl-4b` reading Qwen3-VL-2B's 2048-wide maps.
+    pub fn qwen3vl_2b() -> Self {
+        Self { feature_dim: 2048, ..Self::qwen3vl_4b() }
+    }
+
     /// The `qwen3vl-4b-wide` preset: the paper's literal shape, queries and blocks at
     /// d_model = 2560 (218 M parameters, seconds per frame on a CPU). Kept as the reference
     /// the lightweight `qwen3vl-4b` is measured against.
@@ -98,11 +103,13 @@ impl ArbiterConfig {
         }
     }
 
-    /// A preset by name: `tiny`, `small`, `qwen3vl-4b` (alias `4b`) or `qwen3vl-4b-wide`.
+    /// A preset by name: `tiny`, `small`, `qwen3vl-2b` (alias `2b`), `qwen3vl-4b` (alias
+    /// `4b`) or `qwen3vl-4b-wide`.
     pub fn preset(name: &str) -> Result<Self> {
         match name {
             "tiny" => Ok(Self::tiny()),
             "small" => Ok(Self::small()),
+            "qwen3vl-2b" | "2b" => Ok(Self::qwen3vl_2b()),
             "qwen3vl-4b" | "4b" => Ok(Self::qwen3vl_4b()),
             "qwen3vl-4b-wide" => Ok(Self::qwen3vl_4b_wide()),
             other => Err(ArbiterError::UnknownPreset(other.to_string())),
@@ -131,7 +138,7 @@ impl ArbiterConfig {
         if self.depth == 0 {
             return bad("depth must be at least 1".into());
         }
-        if self.d_model == 0 || self.num_heads == 0 || self.d_model % self.num_heads != 0 {
+        if self.d_model == 0 || self.num_heads == 0 || !self.d_model.is_multiple_of(self.num_heads) {
             return bad(format!(
                 "d_model ({}) must be a positive multiple of num_heads ({})",
                 self.d_model, self.num_heads

@@ -88,6 +88,14 @@ pub struct DecoderConfig {
     pub fast_prompt: Option<PathBuf>,
     /// Slow prompt template (built-in `configs/prompts/slow.txt` when absent).
     pub slow_prompt: Option<PathBuf>,
+    /// What the decoders may sample (docs/decoding.md).
+    pub constrain: Constrain,
+    /// One process per decoder, or one process holding the weights once for both.
+    pub layout: DecoderLayout,
+    /// Most tokens of a decoder's KV cache, prompt and answer together; allocated once at
+    /// start. Absent: the longest prompt the preprocess pixel budget allows plus the
+    /// answer's token budget.
+    pub max_context_tokens: Option<usize>,
 }
 
 impl Default for DecoderConfig {
@@ -97,8 +105,40 @@ impl Default for DecoderConfig {
             slow_max_new_tokens: 256,
             fast_prompt: None,
             slow_prompt: None,
+            constrain: Constrain::GrammarRules,
+            layout: DecoderLayout::Separate,
+            max_context_tokens: None,
         }
     }
+}
+
+/// `[decoder] layout`: how the two decoders are placed in processes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DecoderLayout {
+    /// `dualpath-fast-decoder` and `dualpath-slow-decoder`, each with its own copy of the
+    /// text model: a fault in one leaves the other serving.
+    Separate,
+    /// `dualpath-decoder`: one process holding the text model once, serving the fast and
+    /// slow roles on two threads, each with its own KV cache. Half the weight memory; a
+    /// crash or hang of either role restarts both.
+    Shared,
+}
+
+/// `[decoder] constrain`: which tokens the decoders may sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+pub enum Constrain {
+    /// Any token: the model alone keeps the format.
+    #[serde(rename = "none")]
+    None,
+    /// Only tokens that keep the answer inside the S-CoT grammar (the fast answer inside
+    /// the action line), so every answer parses.
+    #[serde(rename = "grammar")]
+    Grammar,
+    /// The grammar, and once a slow answer's fact lines are written, only an intention
+    /// and an action that pass all nine rules for those facts.
+    #[serde(rename = "grammar+rules")]
+    GrammarRules,
 }
 
 /// What the validation gate emits when a model answer cannot be used.
@@ -332,6 +372,13 @@ impl PipelineConfig {
             d.fast_max_new_tokens > 0 && d.slow_max_new_tokens > 0,
             "decoder.fast_max_new_tokens and decoder.slow_max_new_tokens must be positive".into(),
         )?;
+        if let Some(n) = d.max_context_tokens {
+            let most = d.fast_max_new_tokens.max(d.slow_max_new_tokens);
+            ensure(
+                n > most && n <= 1 << 20,
+                format!("decoder.max_context_tokens = {n} must exceed the answer budget ({most}) and be at most {}", 1 << 20),
+            )?;
+        }
         within("supervisor.heartbeat_interval_ms", s.heartbeat_interval_ms, 1, MINUTE_MS)?;
         within("supervisor.heartbeat_timeout_ms", s.heartbeat_timeout_ms, 1, 10 * MINUTE_MS)?;
         within("supervisor.startup_timeout_ms", s.startup_timeout_ms, 1, HOUR_MS)?;
@@ -369,6 +416,10 @@ impl PipelineConfig {
                 format!("preprocess.min_pixels ({lo}) is larger than preprocess.max_pixels ({hi})"),
             )?;
         }
+        ensure(
+            s.stages == StageLaunch::Spawn || d.layout == DecoderLayout::Separate,
+            "decoder.layout = \"shared\" needs supervisor.stages = \"spawn\" (the stage units of deploy/units run one process per stage)".into(),
+        )?;
         ensure(
             s.stages == StageLaunch::Spawn || s.key_file.is_some(),
             "supervisor.stages = \"external\" needs supervisor.key_file (the key the stage units read)"

@@ -91,17 +91,13 @@ struct Runtime {
 }
 
 impl Runtime {
-    fn new(stage: StageId, config: &PipelineConfig, args: &StageArgs) -> Result<Runtime, PipelineError> {
+    fn new(
+        stage: StageId,
+        config: &PipelineConfig,
+        args: &StageArgs,
+        key: RunKey,
+    ) -> Result<Runtime, PipelineError> {
         let instance = InstanceId::new(&args.run.instance)?;
-        let key = match (&args.run.key_fd, &args.run.key_file) {
-            (Some(fd), _) => RunKey::read_from_fd(*fd)?,
-            (None, Some(file)) => RunKey::read_from_file(file)?,
-            (None, None) => {
-                return Err(PipelineError::Config(
-                    "no run key: the supervisor passes it with --key-fd; a stage a service manager starts reads --key-file".into(),
-                ))
-            }
-        };
         let bus =
             Bus::open(&instance, stage, BusOptions { key: Some(key), ..config.supervisor.bus_options() })?;
         let rt = Runtime {
@@ -211,6 +207,20 @@ impl Runtime {
     }
 }
 
+/// The run key, from the descriptor the supervisor wrote it to or the deployment's key file;
+/// read once per process (the descriptor is consumed).
+fn read_run_key(run: &RunHandle) -> Result<RunKey, PipelineError> {
+    Ok(match (&run.key_fd, &run.key_file) {
+        (Some(fd), _) => RunKey::read_from_fd(*fd)?,
+        (None, Some(file)) => RunKey::read_from_file(file)?,
+        (None, None) => {
+            return Err(PipelineError::Config(
+                "no run key: the supervisor passes it with --key-fd; a stage a service manager starts reads --key-file".into(),
+            ))
+        }
+    })
+}
+
 /// Runs `stage` until it is told to stop. Errors before `Ready` (config, model, bus) are
 /// returned (the binary prints them and exits 1); per-frame problems are reports.
 pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> {
@@ -223,15 +233,71 @@ pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> 
     let config = PipelineConfig::from_file(&args.config)?;
     crate::placement::apply_for(&config, stage.name())?;
     let _span = tracing::info_span!("stage", stage = %stage, pid = std::process::id()).entered();
+    let key = read_run_key(&args.run)?;
     match (stage, stage.decode_path()) {
-        (_, Some(path)) => launch::<_, DecoderPorts>(stage, Decoder::load(&config, path)?, &config, args),
-        (StageId::Preprocess, _) => {
-            launch::<_, PreprocessPorts>(stage, Preprocessor::load(&config)?, &config, args)
+        (_, Some(path)) => {
+            launch::<_, DecoderPorts>(stage, Decoder::load(&config, path)?, &config, args, key)
         }
-        (StageId::Encoder, _) => launch::<_, Pipe<_, _>>(stage, Encoder::load(&config)?, &config, args),
-        (StageId::Arbiter, _) => launch::<_, Pipe<_, _>>(stage, ArbiterStage::load(&config)?, &config, args),
+        (StageId::Preprocess, _) => {
+            launch::<_, PreprocessPorts>(stage, Preprocessor::load(&config)?, &config, args, key)
+        }
+        (StageId::Encoder, _) => launch::<_, Pipe<_, _>>(stage, Encoder::load(&config)?, &config, args, key),
+        (StageId::Arbiter, _) => {
+            launch::<_, Pipe<_, _>>(stage, ArbiterStage::load(&config)?, &config, args, key)
+        }
         _ => Err(PipelineError::Config("the supervisor is not a stage".into())),
     }
+}
+
+/// Runs both decoder roles in this process over one copy of the weights (`[decoder] layout =
+/// "shared"`) until told to stop. Each role runs on its own thread with its own runtime (node,
+/// heartbeats, control, reports, faults) and ports, and takes its own `[stages.<role>]`
+/// placement, so the supervisor sees two stages. The process is one unit of failure: when a
+/// role fails or panics the process exits, and the supervisor restarts both roles.
+pub fn run_shared_decoder(args: &StageArgs) -> Result<(), PipelineError> {
+    signal::install_stop_handlers()?;
+    // SAFETY: prctl(PR_SET_PDEATHSIG) only sets a flag of this process.
+    unsafe {
+        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+    }
+    let config = PipelineConfig::from_file(&args.config)?;
+    let _span = tracing::info_span!("shared decoder", pid = std::process::id()).entered();
+    let key = read_run_key(&args.run)?;
+    let (fast, slow) = Decoder::load_pair(&config)?;
+    let (done_tx, done_rx) = std::sync::mpsc::channel::<(StageId, Result<(), PipelineError>)>();
+    std::thread::scope(|scope| {
+        for decoder in [fast, slow] {
+            let id = StageId::decoder(decoder.kind());
+            let (config, done, key) = (&config, done_tx.clone(), key.clone());
+            std::thread::Builder::new()
+                .name(id.name().into())
+                .spawn_scoped(scope, move || {
+                    let run = std::panic::AssertUnwindSafe(|| {
+                        crate::placement::apply_for(config, id.name())?;
+                        let _span = tracing::info_span!("stage", stage = %id).entered();
+                        launch::<_, DecoderPorts>(id, decoder, config, args, key)
+                    });
+                    let result = std::panic::catch_unwind(run)
+                        .unwrap_or_else(|_| Err(PipelineError::Stage(format!("the {id} thread panicked"))));
+                    let _ = done.send((id, result));
+                })
+                .map_err(|error| PipelineError::Os {
+                    what: format!("cannot start the {id} thread"),
+                    error,
+                })?;
+        }
+        drop(done_tx);
+        // A role that stops with an error takes the process down: the supervisor restarts
+        // the whole process, never half of it. A requested stop ends both roles.
+        for (id, result) in done_rx.iter() {
+            if let Err(e) = result {
+                tracing::error!(stage = %id, error = %e, "decoder role failed; the shared process exits");
+                eprintln!("dualpath-decoder: error: {id}: {e}");
+                std::process::exit(1);
+            }
+        }
+        Ok(())
+    })
 }
 
 /// Joins the bus with a loaded stage, opens its ports and serves.
@@ -240,8 +306,9 @@ fn launch<S: Stage, P: StagePorts<S>>(
     mut stage: S,
     config: &PipelineConfig,
     args: &StageArgs,
+    key: RunKey,
 ) -> Result<(), PipelineError> {
-    let mut rt = Runtime::new(id, config, args)?;
+    let mut rt = Runtime::new(id, config, args, key)?;
     // Declared after the runtime: dropped before its node.
     let mut ports = P::open(&rt.bus, id.wiring(), config, args, &stage)?;
     serve(&mut rt, &mut stage, &mut ports)

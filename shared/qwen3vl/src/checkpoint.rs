@@ -15,38 +15,69 @@ use crate::config::{Preset, Qwen3VLConfig};
 use crate::tokenizer::{project_tokenizer_json, Tokenizer, SPECIAL_TOKENS};
 use crate::Error;
 
-/// A name -> tensor map read from a checkpoint, with shape-checked lookups.
-#[derive(Debug)]
+/// A checkpoint's tensors by name, with shape-checked lookups.
 pub struct Weights {
-    tensors: HashMap<String, Tensor>,
+    source: Source,
     origin: PathBuf,
     dtype: DType,
+}
+
+/// Where the tensors are.
+enum Source {
+    /// Built in memory.
+    Loaded(HashMap<String, Tensor>),
+    /// The checkpoint's safetensors files, memory-mapped: a lookup reads only its tensor, so
+    /// a stage holds the part of the checkpoint it uses (the encoder the vision tower, a
+    /// decoder the text model), never the whole file twice while loading.
+    Mapped(candle_core::safetensors::MmapedSafetensors, Device),
+}
+
+impl std::fmt::Debug for Weights {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let kind = match &self.source {
+            Source::Loaded(t) => format!("{} tensors in memory", t.len()),
+            Source::Mapped(..) => "memory-mapped safetensors".to_string(),
+        };
+        f.debug_struct("Weights").field("origin", &self.origin).field("source", &kind).finish()
+    }
 }
 
 impl Weights {
     /// Wraps tensors; lookups convert them to `dtype`. `origin` names them in errors.
     pub fn new(tensors: HashMap<String, Tensor>, origin: PathBuf, dtype: DType) -> Self {
-        Self { tensors, origin, dtype }
+        Self { source: Source::Loaded(tensors), origin, dtype }
     }
 
     /// The tensor `name`, checked to have `shape`, in the compute dtype.
     pub fn get(&self, name: &str, shape: &[usize]) -> Result<Tensor, Error> {
-        let t = self.tensors.get(name).ok_or_else(|| Error::Checkpoint {
-            path: self.origin.clone(),
-            reason: format!("tensor `{name}` is missing"),
-        })?;
-        if t.dims() != shape {
+        let missing =
+            || Error::Checkpoint { path: self.origin.clone(), reason: format!("tensor `{name}` is missing") };
+        let dims: Vec<usize> = match &self.source {
+            Source::Loaded(t) => t.get(name).ok_or_else(missing)?.dims().to_vec(),
+            Source::Mapped(files, _) => files.get(name).map_err(|_| missing())?.shape().to_vec(),
+        };
+        if dims != shape {
             return Err(Error::Checkpoint {
                 path: self.origin.clone(),
-                reason: format!("tensor `{name}` has shape {:?}, config implies {shape:?}", t.dims()),
+                reason: format!("tensor `{name}` has shape {dims:?}, config implies {shape:?}"),
             });
         }
+        let t = match &self.source {
+            Source::Loaded(t) => t[name].clone(),
+            Source::Mapped(files, device) => files.load(name, device).map_err(|e| Error::Checkpoint {
+                path: self.origin.clone(),
+                reason: format!("cannot read tensor `{name}`: {e}"),
+            })?,
+        };
         Ok(t.to_dtype(self.dtype)?)
     }
 
     /// Whether the checkpoint has `name`.
     pub fn contains(&self, name: &str) -> bool {
-        self.tensors.contains_key(name)
+        match &self.source {
+            Source::Loaded(t) => t.contains_key(name),
+            Source::Mapped(files, _) => files.get(name).is_ok(),
+        }
     }
 
     /// Compute dtype of lookups.
@@ -79,20 +110,47 @@ impl Checkpoint {
         }
         let config = Qwen3VLConfig::from_file(&cfg_path)?;
         let files = weight_files(dir)?;
-        let mut tensors = HashMap::new();
         for file in &files {
-            let loaded = candle_core::safetensors::load(file, device).map_err(|e| Error::Checkpoint {
-                path: file.clone(),
-                reason: format!("cannot read safetensors: {e}"),
-            })?;
-            tensors.extend(loaded);
+            std::fs::File::open(file).map_err(|e| Error::io(file, e))?;
         }
-        Ok(Self { dir: dir.to_path_buf(), config, weights: Weights::new(tensors, dir.to_path_buf(), dtype) })
+        // SAFETY: the files are mapped read-only for as long as the checkpoint lives (a
+        // stage drops it once its model is built); dualpath never writes a checkpoint it
+        // has open, and one changed underneath by another program is outside what a loaded
+        // model can survive anyway.
+        let mapped = unsafe { candle_core::safetensors::MmapedSafetensors::multi(&files) }.map_err(|e| {
+            Error::Checkpoint { path: dir.to_path_buf(), reason: format!("cannot read safetensors: {e}") }
+        })?;
+        let weights =
+            Weights { source: Source::Mapped(mapped, device.clone()), origin: dir.to_path_buf(), dtype };
+        Ok(Self { dir: dir.to_path_buf(), config, weights })
     }
 
-    /// The folder's `tokenizer.json`.
+    /// The folder's `tokenizer.json`, checked to have the special tokens the planner
+    /// writes and reads (`<|im_start|>`, `<|im_end|>`) and the vision tokens at the ids
+    /// `config.json` gives them, so a mismatched tokenizer fails here, at start, rather
+    /// than as wrong image positions on every frame.
     pub fn tokenizer(&self) -> Result<Tokenizer, Error> {
-        Tokenizer::from_file(&self.dir.join("tokenizer.json"))
+        let path = self.dir.join("tokenizer.json");
+        let tok = Tokenizer::from_file(&path)?;
+        let c = &self.config;
+        let expected = [
+            ("<|image_pad|>", Some(("image_token_id", c.image_token_id))),
+            ("<|vision_start|>", Some(("vision_start_token_id", c.vision_start_token_id))),
+            ("<|vision_end|>", Some(("vision_end_token_id", c.vision_end_token_id))),
+            ("<|im_start|>", None),
+            ("<|im_end|>", None),
+        ];
+        for (token, in_config) in expected {
+            let reason = match (tok.token_id(token), in_config) {
+                (None, _) => format!("has no special token `{token}`"),
+                (Some(id), Some((key, want))) if id != want => {
+                    format!("gives `{token}` id {id}, but config.json's {key} is {want}")
+                }
+                _ => continue,
+            };
+            return Err(Error::Checkpoint { path, reason });
+        }
+        Ok(tok)
     }
 }
 
@@ -427,6 +485,35 @@ mod tests {
         let jinja = std::fs::read_to_string(dir.join("chat_template.jinja")).unwrap();
         assert_eq!(tc["chat_template"].as_str(), Some(jinja.as_str()));
         assert_eq!(jinja, crate::prompts::CHAT_TEMPLATE);
+    }
+
+    #[test]
+    fn a_tokenizer_without_the_image_pad_token_or_with_another_id_fails_at_load() {
+        let dir = tmpdir("tok");
+        init_checkpoint(Preset::Tiny, &dir, 1).unwrap();
+        let path = dir.join("tokenizer.json");
+        let original = std::fs::read_to_string(&path).unwrap();
+        let mut json: serde_json::Value = serde_json::from_str(&original).unwrap();
+        let added = json["added_tokens"].as_array_mut().unwrap();
+        added.retain(|t| t["content"] != "<|image_pad|>");
+        // The project tokenizer also keeps its special tokens as vocabulary pieces.
+        for piece in json["model"]["vocab"].as_array_mut().unwrap() {
+            if piece[0] == "<|image_pad|>" {
+                piece[0] = "<|not_the_image_pad|>".into();
+            }
+        }
+        std::fs::write(&path, json.to_string()).unwrap();
+        let ck = Checkpoint::load(&dir, &Device::Cpu, DType::F32).unwrap();
+        let err = ck.tokenizer().unwrap_err().to_string();
+        assert!(err.contains("tokenizer.json") && err.contains("no special token `<|image_pad|>`"), "{err}");
+
+        // Present, but config.json points the image token elsewhere.
+        std::fs::write(&path, &original).unwrap();
+        let mut ck = Checkpoint::load(&dir, &Device::Cpu, DType::F32).unwrap();
+        ck.config.image_token_id += 1;
+        let err = ck.tokenizer().unwrap_err().to_string();
+        assert!(err.contains("config.json's image_token_id"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

@@ -496,14 +496,14 @@ impl Qwen3VLConfig {
         let v = &self.vision_config;
         if t.num_attention_heads == 0
             || t.num_key_value_heads == 0
-            || t.num_attention_heads % t.num_key_value_heads != 0
+            || !t.num_attention_heads.is_multiple_of(t.num_key_value_heads)
         {
             return Err(format!(
                 "text_config.num_attention_heads ({}) must be a multiple of num_key_value_heads ({})",
                 t.num_attention_heads, t.num_key_value_heads
             ));
         }
-        if t.head_dim % 2 != 0 {
+        if !t.head_dim.is_multiple_of(2) {
             return Err(format!("text_config.head_dim ({}) must be even", t.head_dim));
         }
         let sec = t.mrope_section();
@@ -542,13 +542,13 @@ impl Qwen3VLConfig {
         if t.hidden_act != "silu" {
             return Err(format!("text_config.hidden_act `{}` is not supported (only `silu`)", t.hidden_act));
         }
-        if v.num_heads == 0 || v.hidden_size % v.num_heads != 0 {
+        if v.num_heads == 0 || !v.hidden_size.is_multiple_of(v.num_heads) {
             return Err(format!(
                 "vision_config.hidden_size ({}) must be a multiple of num_heads ({})",
                 v.hidden_size, v.num_heads
             ));
         }
-        if (v.hidden_size / v.num_heads) % 4 != 0 {
+        if !(v.hidden_size / v.num_heads).is_multiple_of(4) {
             return Err(format!(
                 "vision head width {} must be a multiple of 4 (2-D rotary)",
                 v.hidden_size / v.num_heads

@@ -1,10 +1,12 @@
 //! Qwen3-VL's text decoder: Qwen3 layers (q/k RMSNorm, GQA), DeepStack injection,
-//! interleaved MRoPE with Qwen3-VL's 3-D rope index, causal prefill, a resettable KV
+//! interleaved MRoPE with Qwen3-VL's 3-D rope index, causal prefill, a preallocated KV
 //! cache, and greedy / seeded temperature + top-p generation.
 //!
 //! Follows `Qwen3VLTextModel` and `Qwen3VLModel.get_rope_index` of transformers 4.57.
 //! The model holds one sequence at a time (batch 1): the planner decodes one frame per
-//! call and resets the cache between frames.
+//! call and resets the cache between frames. The cache is allocated once, at load, for
+//! the most tokens a sequence may hold; a step writes its keys and values in place, so
+//! decoding allocates nothing per token for the cache and never copies it to grow.
 
 use std::time::{Duration, Instant};
 
@@ -179,25 +181,68 @@ impl Generation {
     }
 }
 
-/// The decoder with its KV cache.
-#[derive(Debug, Clone)]
+/// Keys and values of every layer, `[1, kv_heads, capacity, head_dim]` each, written in
+/// place; positions `0..len` hold the sequence so far.
+#[derive(Debug)]
+struct KvCache {
+    k: Vec<Tensor>,
+    v: Vec<Tensor>,
+    capacity: usize,
+    len: usize,
+}
+
+impl KvCache {
+    fn new(
+        layers: usize,
+        kv_heads: usize,
+        capacity: usize,
+        head_dim: usize,
+        dtype: DType,
+        device: &Device,
+    ) -> Result<Self, Error> {
+        let zeros = || Tensor::zeros((1, kv_heads, capacity, head_dim), dtype, device);
+        let k = (0..layers).map(|_| zeros()).collect::<candle_core::Result<Vec<_>>>()?;
+        let v = (0..layers).map(|_| zeros()).collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(KvCache { k, v, capacity, len: 0 })
+    }
+
+    /// Writes layer `layer`'s keys and values `[1, kv_heads, seq, head_dim]` at positions
+    /// `len..len + seq` and returns views of positions `0..len + seq` (no copy).
+    fn append(&self, layer: usize, k: &Tensor, v: &Tensor) -> Result<(Tensor, Tensor), Error> {
+        let end = self.len + k.dim(2)?;
+        self.k[layer].slice_set(k, 2, self.len)?;
+        self.v[layer].slice_set(v, 2, self.len)?;
+        Ok((self.k[layer].narrow(2, 0, end)?, self.v[layer].narrow(2, 0, end)?))
+    }
+}
+
+/// The decoder with its KV cache. Not `Clone`: the cache is written in place, so two
+/// handles must never share it; [`TextModel::fork`] shares the weights with a cache of
+/// its own.
+#[derive(Debug)]
 pub struct TextModel {
     cfg: Qwen3VLConfig,
-    embed: Tensor,
+    /// `[vocab, d]`; `None` when the embeddings are tied to the LM head, whose transposed
+    /// copy (`[d, vocab]`, laid out for the matmul) then serves the lookups too, so the
+    /// table is held once (1.2 GB at the 2B shape).
+    embed: Option<Tensor>,
     layers: Vec<Layer>,
     norm: RmsNorm,
     lm_head: Linear,
     inv_freq: Vec<f32>,
-    cache: Vec<Option<(Tensor, Tensor)>>,
-    cache_len: usize,
+    cache: KvCache,
     rope_delta: i64,
     device: Device,
     dtype: DType,
 }
 
 impl TextModel {
-    /// Loads `model.language_model.*` and `lm_head` (the embeddings when tied).
-    pub fn load(w: &Weights, cfg: &Qwen3VLConfig, device: &Device) -> Result<Self, Error> {
+    /// Loads `model.language_model.*` and `lm_head` (the embeddings when tied), with a KV
+    /// cache for `max_tokens` tokens (prompt and generated together), allocated now.
+    pub fn load(w: &Weights, cfg: &Qwen3VLConfig, device: &Device, max_tokens: usize) -> Result<Self, Error> {
+        if max_tokens == 0 {
+            return Err(Error::Config("the KV cache must hold at least one token".into()));
+        }
         let t = &cfg.text_config;
         let (d, hd) = (t.hidden_size, t.head_dim);
         let p = "model.language_model";
@@ -222,10 +267,10 @@ impl TextModel {
             });
         }
         let norm = RmsNorm::load(w, &format!("{p}.norm.weight"), d, t.rms_norm_eps)?;
-        let lm_head = if cfg.tied() {
-            Linear::from_weight(&embed)?
+        let (embed, lm_head) = if cfg.tied() {
+            (None, Linear::from_weight(&embed)?)
         } else {
-            Linear::load(w, "lm_head", t.vocab_size, d, false)?
+            (Some(embed), Linear::load(w, "lm_head", t.vocab_size, d, false)?)
         };
         // Default RoPE init: 1 / theta^(arange(0, hd, 2) / hd), in f32.
         let inv_freq =
@@ -237,11 +282,54 @@ impl TextModel {
             norm,
             lm_head,
             inv_freq,
-            cache: vec![None; t.num_hidden_layers],
-            cache_len: 0,
+            cache: KvCache::new(
+                t.num_hidden_layers,
+                t.num_key_value_heads,
+                max_tokens,
+                hd,
+                w.dtype(),
+                device,
+            )?,
             rope_delta: 0,
             device: device.clone(),
             dtype: w.dtype(),
+        })
+    }
+
+    /// Another decoder over the same weights (not copied: candle tensors share their
+    /// storage) with its own, empty KV cache for `max_tokens` tokens. Two forks decode
+    /// independent sequences, on separate threads if wanted.
+    pub fn fork(&self, max_tokens: usize) -> Result<Self, Error> {
+        if max_tokens == 0 {
+            return Err(Error::Config("the KV cache must hold at least one token".into()));
+        }
+        let t = &self.cfg.text_config;
+        Ok(Self {
+            cfg: self.cfg.clone(),
+            embed: self.embed.clone(),
+            layers: self.layers.clone(),
+            norm: self.norm.clone(),
+            lm_head: self.lm_head.clone(),
+            inv_freq: self.inv_freq.clone(),
+            cache: KvCache::new(
+                t.num_hidden_layers,
+                t.num_key_value_heads,
+                max_tokens,
+                t.head_dim,
+                self.dtype,
+                &self.device,
+            )?,
+            rope_delta: 0,
+            device: self.device.clone(),
+            dtype: self.dtype,
+        })
+    }
+
+    /// The embeddings of `ids`, `[n, d]`.
+    fn embed(&self, ids: &Tensor) -> Result<Tensor, Error> {
+        Ok(match &self.embed {
+            Some(table) => table.index_select(ids, 0)?,
+            None => self.lm_head.weight_t().index_select(ids, 1)?.t()?.contiguous()?,
         })
     }
 
@@ -250,16 +338,20 @@ impl TextModel {
         &self.cfg
     }
 
-    /// Drops the KV cache, ready for a new sequence.
+    /// Empties the KV cache (its memory is kept), ready for a new sequence.
     pub fn reset(&mut self) {
-        self.cache.iter_mut().for_each(|c| *c = None);
-        self.cache_len = 0;
+        self.cache.len = 0;
         self.rope_delta = 0;
     }
 
     /// Tokens in the KV cache.
     pub fn cache_len(&self) -> usize {
-        self.cache_len
+        self.cache.len
+    }
+
+    /// The most tokens the KV cache holds (prompt and generated together).
+    pub fn cache_capacity(&self) -> usize {
+        self.cache.capacity
     }
 
     /// cos/sin `[seq, hd / 2]` for 3-D positions with interleaved MRoPE: frequency j
@@ -306,8 +398,14 @@ impl TextModel {
         let t = &self.cfg.text_config;
         let seq = embeds.dim(0)?;
         let (nh, nkv, hd) = (t.num_attention_heads, t.num_key_value_heads, t.head_dim);
+        let past = self.cache.len;
+        if past + seq > self.cache.capacity {
+            return Err(Error::Input(format!(
+                "{} tokens do not fit the KV cache of {} tokens ({past} already in it)",
+                seq, self.cache.capacity
+            )));
+        }
         let (cos, sin) = self.mrope(pos)?;
-        let past = self.cache_len;
         let mask = if seq > 1 {
             // Causal over the new tokens; every cached token is visible.
             let m: Vec<f32> = (0..seq)
@@ -331,11 +429,7 @@ impl TextModel {
             let v = v.transpose(1, 2)?.contiguous()?;
             let q = rope(&q, &cos, &sin)?;
             let k = rope(&k, &cos, &sin)?;
-            let (k, v) = match &self.cache[li] {
-                Some((pk, pv)) => (Tensor::cat(&[pk, &k], 2)?, Tensor::cat(&[pv, &v], 2)?),
-                None => (k, v),
-            };
-            self.cache[li] = Some((k.clone(), v.clone()));
+            let (k, v) = self.cache.append(li, &k, &v)?;
             // GQA: query head group g reads kv head g; grouping queries as
             // [nkv, rep * seq] keeps one matmul per kv head without copying K/V.
             let rep = nh / nkv;
@@ -364,7 +458,7 @@ impl TextModel {
                 }
             }
         }
-        self.cache_len += seq;
+        self.cache.len += seq;
         Ok(self.norm.forward(&x)?.squeeze(0)?)
     }
 
@@ -408,7 +502,7 @@ impl TextModel {
         let image_tok = self.cfg.image_token_id;
         let merge = self.cfg.vision_config.spatial_merge_size;
         let ids_t = Tensor::from_slice(ids, ids.len(), &self.device)?;
-        let mut embeds = self.embed.index_select(&ids_t, 0)?;
+        let mut embeds = self.embed(&ids_t)?;
         let grids: &[[usize; 3]] = vision.map(|(_, g)| g).unwrap_or(&[]);
         let ri = rope_index(ids, grids, image_tok, self.cfg.vision_start_token_id, merge)?;
         let rows: Vec<u32> =
@@ -440,17 +534,17 @@ impl TextModel {
 
     /// One decode step for `token` after a prefill: logits `[vocab]` (f32).
     pub fn decode_step(&mut self, token: u32) -> Result<Tensor, Error> {
-        if self.cache_len == 0 {
+        if self.cache.len == 0 {
             return Err(Error::Input("decode_step before prefill".into()));
         }
         let vocab = self.cfg.text_config.vocab_size;
         if token as usize >= vocab {
             return Err(Error::Input(format!("token id {token} is outside the vocabulary ({vocab})")));
         }
-        let p = self.cache_len as i64 + self.rope_delta;
+        let p = self.cache.len as i64 + self.rope_delta;
         let pos = [vec![p], vec![p], vec![p]];
         let ids = Tensor::from_slice(&[token], 1, &self.device)?;
-        let e = self.embed.index_select(&ids, 0)?;
+        let e = self.embed(&ids)?;
         let h = self.run(e, &pos, None)?;
         Ok(self.lm_head.forward(&h)?.squeeze(0)?.to_dtype(DType::F32)?)
     }
@@ -499,8 +593,14 @@ impl TextModel {
 /// Greedy (temperature 0) or temperature + top-p sampling from `[vocab]` logits.
 pub fn sample(logits: &Tensor, opts: &GenerateOptions, rng: &mut impl Rng) -> Result<u32, Error> {
     let v: Vec<f32> = logits.to_dtype(DType::F32)?.to_vec1()?;
-    if v.is_empty() || v.iter().any(|x| x.is_nan()) {
-        return Err(Error::Input("logits are empty or NaN".into()));
+    sample_values(&v, opts, rng)
+}
+
+/// [`sample`] over logits already read out (a constrained decoder masks them first:
+/// `-inf` entries are never drawn, and at least one entry must be finite).
+pub fn sample_values(v: &[f32], opts: &GenerateOptions, rng: &mut impl Rng) -> Result<u32, Error> {
+    if v.is_empty() || v.iter().any(|x| x.is_nan()) || v.iter().all(|x| *x == f32::NEG_INFINITY) {
+        return Err(Error::Input("logits are empty, NaN or all -inf".into()));
     }
     let argmax = || {
         // First maximum, as torch.argmax.
@@ -521,6 +621,8 @@ pub fn sample(logits: &Tensor, opts: &GenerateOptions, rng: &mut impl Rng) -> Re
         v.iter().enumerate().map(|(i, &x)| (i, (((x - max) / t) as f64).exp())).collect();
     let z: f64 = p.iter().map(|x| x.1).sum();
     p.iter_mut().for_each(|x| x.1 /= z);
+    // Masked (-inf) entries have no mass and are never drawn, whatever the rounding.
+    p.retain(|x| x.1 > 0.0);
     p.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
     // Keep the smallest prefix whose mass reaches top_p (at least one token).
     let mut kept = 0;

@@ -31,6 +31,11 @@ impl Linear {
     pub(crate) fn from_weight(weight: &Tensor) -> Result<Self, Error> {
         Ok(Self { w_t: weight.t()?.contiguous()?, b: None })
     }
+
+    /// The weight as stored for the matmul, `[in, out]`.
+    pub(crate) fn weight_t(&self) -> &Tensor {
+        &self.w_t
+    }
 }
 
 impl Module for Linear {

@@ -41,7 +41,7 @@ fn cached_decode_equals_full_prefill_and_generation_behaves() {
     let prompt = PromptTemplate::builtin(DecodePath::Fast).render(&ego, "straight", p.num_patches() / 4);
     let ids = tok.encode(&prompt).unwrap();
 
-    let mut text = TextModel::load(&ck.weights, &ck.config, &dev).unwrap();
+    let mut text = TextModel::load(&ck.weights, &ck.config, &dev, 512).unwrap();
     // Prefill + 3 cached steps must equal one prefill over the extended sequence.
     let mut logits = text.prefill_last(&ids, Some((&vis, &grids))).unwrap();
     let mut seq = ids.clone();
@@ -83,7 +83,7 @@ fn cached_decode_equals_full_prefill_and_generation_behaves() {
 #[test]
 fn text_only_prompt_uses_plain_positions() {
     let (ck, tok) = tiny();
-    let mut text = TextModel::load(&ck.weights, &ck.config, &Device::Cpu).unwrap();
+    let mut text = TextModel::load(&ck.weights, &ck.config, &Device::Cpu, 64).unwrap();
     let ids = tok.encode("<|im_start|>user\nspeed 3 m/s<|im_end|>\n<|im_start|>assistant\n").unwrap();
     let full = text.prefill(&ids, None).unwrap();
     // Causality: the logits of a prefix do not depend on later tokens.
@@ -93,4 +93,42 @@ fn text_only_prompt_uses_plain_positions() {
     assert!(d <= 1e-5 * scale, "prefix logits moved by {d} (scale {scale})");
     let err = text.decode_step(u32::MAX).unwrap_err();
     assert!(err.to_string().contains("vocabulary"), "{err}");
+}
+
+#[test]
+fn the_kv_cache_is_fixed_at_load_refuses_overflow_and_forks_decode_independently() {
+    let (ck, tok) = tiny();
+    let ids = tok.encode("<|im_start|>user\nspeed 3 m/s<|im_end|>\n<|im_start|>assistant\n").unwrap();
+    let n = ids.len();
+    let mut text = TextModel::load(&ck.weights, &ck.config, &Device::Cpu, n + 2).unwrap();
+    assert_eq!(text.cache_capacity(), n + 2);
+    let mut logits = text.prefill_last(&ids, None).unwrap();
+    for _ in 0..2 {
+        let next = logits.argmax(0).unwrap().to_scalar::<u32>().unwrap();
+        logits = text.decode_step(next).unwrap();
+    }
+    assert_eq!(text.cache_len(), n + 2);
+    let err = text.decode_step(1).unwrap_err().to_string();
+    assert!(err.contains("do not fit the KV cache of") && err.contains(&format!("{}", n + 2)), "{err}");
+    assert!(TextModel::load(&ck.weights, &ck.config, &Device::Cpu, 0).is_err());
+    let too_long: Vec<u32> = ids.iter().cycle().take(n + 3).copied().collect();
+    assert!(text.prefill(&too_long, None).unwrap_err().to_string().contains("KV cache"));
+
+    // A fork shares the weights and has a cache of its own: interleaving two sequences
+    // gives each the logits it gets alone.
+    let mut a = TextModel::load(&ck.weights, &ck.config, &Device::Cpu, 64).unwrap();
+    let mut b = a.fork(64).unwrap();
+    let other = tok.encode("<|im_start|>user\nturn left<|im_end|>\n").unwrap();
+    let alone_a = a.prefill_last(&ids, None).unwrap();
+    let alone_b = b.prefill_last(&other, None).unwrap();
+    let step_b_alone = b.decode_step(5).unwrap();
+    a.prefill_last(&ids, None).unwrap();
+    b.prefill_last(&other, None).unwrap();
+    let step_a = a.decode_step(7).unwrap();
+    let step_b = b.decode_step(5).unwrap();
+    assert!(max_diff(&step_b, &step_b_alone) < 1e-6);
+    let mut c = a.fork(64).unwrap();
+    assert!(max_diff(&c.prefill_last(&ids, None).unwrap(), &alone_a) < 1e-6);
+    assert!(max_diff(&c.decode_step(7).unwrap(), &step_a) < 1e-6);
+    assert!(max_diff(&alone_b, &b.prefill_last(&other, None).unwrap()) < 1e-6);
 }

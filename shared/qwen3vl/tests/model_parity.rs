@@ -78,7 +78,7 @@ fn tiny_model_matches_transformers() {
     let want_delta: Vec<i64> = fx["rope_delta"].to_vec1().unwrap();
     assert_eq!(ri.delta, want_delta[0]);
 
-    let mut text = TextModel::load(&ck.weights, &ck.config, &dev).unwrap();
+    let mut text = TextModel::load(&ck.weights, &ck.config, &dev, 1024).unwrap();
     let logits = text.prefill(&ids, Some((&out, &grid))).unwrap();
     report.push(("prefill_logits", rel_err(&logits, &fx["prefill_logits"])));
 

@@ -1,8 +1,9 @@
 //! S-CoT v1: the one crate that knows the structured chain-of-thought format.
 //!
 //! It owns the meta-action and S-CoT types ([`types`], [`vocab`]), the strict
-//! parser and canonical writer ([`parse`], `Display`), the nine validator
-//! rules ([`validate`]), the perception items ([`perception`]), the label and
+//! parser and canonical writer ([`parse`], `Display`), the grammars constrained
+//! decoders sample under ([`grammar`]), the nine validator rules ([`validate`]),
+//! the perception items ([`perception`]), the label and
 //! prediction records ([`records`]) and the evaluation metrics ([`metrics`]),
 //! exactly as `shared/spec/scot.md` defines them.
 //!
@@ -11,6 +12,7 @@
 //! engine and `dualpath eval` share one implementation that is cheap to call
 //! and trivially testable.
 
+pub mod grammar;
 pub mod metrics;
 pub mod parse;
 pub mod perception;
@@ -28,8 +30,8 @@ pub use types::{
     MAX_CRITICAL_OBJECTS, MAX_REASONING_CHARS,
 };
 pub use validate::{
-    check_output, closest_compliant_action, expresses_ambiguity, scene_violations, validate, Checked,
-    FormatFailure, Rule, Violations,
+    check_output, closest_compliant_action, expresses_ambiguity, intention_allows, scene_violations,
+    validate, Checked, FormatFailure, Rule, Violations,
 };
 pub use vocab::{
     Certainty, CurrentLane, DecodePath, Distance, Lateral, Lighting, Longitudinal, Motion, ObjectClass,

@@ -161,10 +161,17 @@ pub fn expresses_ambiguity(scot: &Scot) -> bool {
 /// Applies all nine rules to an S-CoT and its own action.
 pub fn validate(scot: &Scot) -> Violations {
     let mut v = scene_violations(scot, scot.action);
-    if !scot.intention.verbs().all(|verb| verb.allows(scot.action)) {
+    if !intention_allows(&scot.intention, scot.action) {
         v.insert(Rule::IntentionAction);
     }
     v
+}
+
+/// The `intention_action` rule alone: whether `action` is compatible with every verb
+/// of `intention`. With [`scene_violations`] it makes up [`validate`], for callers that
+/// try many intentions and actions on one scene (the rule-safe grammar).
+pub fn intention_allows(intention: &crate::Intention, action: MetaAction) -> bool {
+    intention.verbs().all(|verb| verb.allows(action))
 }
 
 /// Applies the eight scene rules (all but `intention_action`) to the facts an

@@ -172,7 +172,7 @@ impl TensorHeader {
     }
 }
 
-const _: () = assert!(core::mem::size_of::<TensorHeader>() % TENSOR_ALIGN == 0);
+const _: () = assert!(core::mem::size_of::<TensorHeader>().is_multiple_of(TENSOR_ALIGN));
 const _: () = assert!(core::mem::align_of::<TensorHeader>() == TENSOR_ALIGN);
 const _: () = assert!(core::mem::size_of::<TensorHeader>() <= u16::MAX as usize);
 
@@ -331,7 +331,7 @@ pub fn validate(header: &TensorHeader, payload: &[u8]) -> Result<(), RejectedMes
         }
         // In bounds, so the offset fits usize.
         let addr = base.wrapping_add(desc.offset as usize);
-        if addr % dtype.align() != 0 {
+        if !addr.is_multiple_of(dtype.align()) {
             return Err(RejectedMessage::MisalignedData { index, addr, align: dtype.align() });
         }
         prev_end = end;

@@ -139,7 +139,7 @@ impl TensorPublisher {
         // stale contents are documented on `loan`.
         let sample = unsafe { uninit.assume_init() };
         let addr = sample.payload().as_ptr() as usize;
-        if addr % TENSOR_ALIGN != 0 {
+        if !addr.is_multiple_of(TENSOR_ALIGN) {
             return Err(BusError::Layout(format!(
                 "iceoryx2 placed the payload at {addr:#x}, not {TENSOR_ALIGN}-byte aligned"
             )));
@@ -538,7 +538,7 @@ impl<'a> TensorView<'a> {
 /// rather than a panic.
 fn cast<T: Element>(bytes: &[u8]) -> &[T] {
     let size = core::mem::size_of::<T>();
-    if bytes.as_ptr() as usize % core::mem::align_of::<T>() != 0 {
+    if !(bytes.as_ptr() as usize).is_multiple_of(core::mem::align_of::<T>()) {
         return &[];
     }
     // SAFETY: the address is aligned for T (checked above; the header validation and the
@@ -550,7 +550,7 @@ fn cast<T: Element>(bytes: &[u8]) -> &[T] {
 
 fn cast_mut<T: Element>(bytes: &mut [u8]) -> &mut [T] {
     let size = core::mem::size_of::<T>();
-    if bytes.as_ptr() as usize % core::mem::align_of::<T>() != 0 {
+    if !(bytes.as_ptr() as usize).is_multiple_of(core::mem::align_of::<T>()) {
         return &mut [];
     }
     // SAFETY: as in `cast`, plus the borrow is unique (&mut), so no aliasing view exists.

@@ -254,7 +254,7 @@ pub fn scene_seed(base: u64, index: u64) -> u64 {
 /// The preset of scene `index` under the config.
 pub fn preset_of(cfg: &GenConfig, index: u64) -> Preset {
     cfg.preset.unwrap_or_else(|| {
-        if index % 2 == 0 {
+        if index.is_multiple_of(2) {
             Preset::Mixed
         } else {
             Preset::ALL[1 + ((index / 2) % 6) as usize]

@@ -3,16 +3,28 @@
 //! text model with the frame's visual embeddings and DeepStack levels injected, greedy, ending
 //! at `<|im_end|>` (the fast one also at its first line break). Decoding checks a cancel hook
 //! between tokens, so a frame past its deadline stops costing compute.
+//!
+//! With `[decoder] constrain` on, each step samples only the tokens the answer's grammar
+//! allows next (`dualpath-constrain`), and with the rules on, a slow answer's intention and
+//! action are held to what passes the nine rules for the facts it wrote.
+//!
+//! The KV cache is allocated once, at load, for the longest prompt the pixel budget allows
+//! plus the answer's budget (`[decoder] max_context_tokens` overrides it).
+
+use std::sync::Arc;
 
 use candle_core::Device;
-use dualpath_qwen3vl::prompts::PromptTemplate;
-use dualpath_qwen3vl::text::sample;
+use dualpath_constrain::{Grammars, OutputConstraint};
+use dualpath_qwen3vl::prompts::{EgoState, PromptTemplate};
+use dualpath_qwen3vl::text::{sample, sample_values};
 use dualpath_qwen3vl::tokenizer::Tokenizer;
 use dualpath_qwen3vl::{Checkpoint, GenerateOptions, TextModel};
 use dualpath_scot::DecodePath;
 
-use crate::config::PipelineConfig;
+use crate::config::{Constrain, PipelineConfig};
 use crate::fault::GARBAGE_TEXT;
+use crate::scene::{ACCEL_BOUNDS_MPS2, SPEED_BOUNDS_MPS, YAW_RATE_BOUNDS_RPS};
+use crate::stage::preprocess::Preprocessor;
 use crate::stage::{Cancelled, DecodeInput, Stage};
 use crate::PipelineError;
 
@@ -32,41 +44,157 @@ pub struct DecodeResult {
 pub struct Decoder {
     kind: DecodePath,
     text: TextModel,
-    tokenizer: Tokenizer,
+    tokenizer: Arc<Tokenizer>,
     template: PromptTemplate,
     opts: GenerateOptions,
     image_tokens_per_merge: usize,
+    grammars: Option<Grammars>,
+    rules: bool,
+}
+
+/// What the fast and slow decoders both read besides the weights.
+struct Shared {
+    tokenizer: Arc<Tokenizer>,
+    grammars: Option<Grammars>,
+    merge: usize,
+}
+
+impl Shared {
+    /// Loads the text model with a KV cache for `kind`, the tokenizer (its special tokens
+    /// checked against config.json) and, when constrained, compiles the grammars.
+    fn load(config: &PipelineConfig, kind: DecodePath) -> Result<(TextModel, Shared), PipelineError> {
+        let device = Device::Cpu;
+        let ck = Checkpoint::load(&config.planner_dir(), &device, candle_core::DType::F32)?;
+        let tokenizer = Arc::new(ck.tokenizer()?);
+        let merge = ck.config.vision_config.spatial_merge_size;
+        let capacity = context_tokens(config, kind, &tokenizer, merge)?;
+        let text = TextModel::load(&ck.weights, &ck.config, &device, capacity)?;
+        tracing::info!(decoder = ?kind, kv_cache_tokens = capacity, constrain = ?config.decoder.constrain, "text model loaded");
+        let grammars = match config.decoder.constrain {
+            Constrain::None => None,
+            Constrain::Grammar | Constrain::GrammarRules => {
+                let path = ck.dir.join("tokenizer.json");
+                let json = std::fs::read_to_string(&path).map_err(PipelineError::os("cannot read", &path))?;
+                let json: serde_json::Value = serde_json::from_str(&json)
+                    .map_err(|e| PipelineError::Model(format!("{}: {e}", path.display())))?;
+                let end = tokenizer.require("<|im_end|>")?;
+                let vocab = ck.config.text_config.vocab_size;
+                let g = Grammars::new(&json, vocab, end)
+                    .map_err(|e| PipelineError::Model(format!("{}: {e}", ck.dir.display())))?;
+                Some(g)
+            }
+        };
+        Ok((text, Shared { tokenizer, grammars, merge }))
+    }
+}
+
+/// The KV cache size of `kind`'s decoder: `[decoder] max_context_tokens`, else the prompt
+/// rendered with the widest ego state and the most image tokens `[preprocess] max_pixels`
+/// allows, plus the answer's token budget.
+fn context_tokens(
+    config: &PipelineConfig,
+    kind: DecodePath,
+    tokenizer: &Tokenizer,
+    merge: usize,
+) -> Result<usize, PipelineError> {
+    let d = &config.decoder;
+    let max_new = match kind {
+        DecodePath::Fast => d.fast_max_new_tokens,
+        DecodePath::Slow => d.slow_max_new_tokens,
+    };
+    if let Some(n) = d.max_context_tokens {
+        return Ok(n);
+    }
+    let image = Preprocessor::load(config)?.image_config().clone();
+    let factor = image.patch_size * merge;
+    let image_tokens = image.max_pixels / (factor * factor).max(1);
+    let widest = EgoState {
+        speed_mps: SPEED_BOUNDS_MPS.1,
+        accel_mps2: ACCEL_BOUNDS_MPS2.0,
+        yaw_rate_rps: YAW_RATE_BOUNDS_RPS.0,
+    };
+    let prompt = template(config, kind)?.render(&widest, "straight", 0);
+    // Each image token is one id; the text around it is encoded as it will be.
+    Ok(tokenizer.encode(&prompt)?.len() + image_tokens + max_new)
+}
+
+fn template(config: &PipelineConfig, kind: DecodePath) -> Result<PromptTemplate, PipelineError> {
+    let prompt = match kind {
+        DecodePath::Fast => &config.decoder.fast_prompt,
+        DecodePath::Slow => &config.decoder.slow_prompt,
+    };
+    Ok(match prompt {
+        Some(p) => PromptTemplate::from_file(&config.resolve(p))?,
+        None => PromptTemplate::builtin(kind),
+    })
 }
 
 impl Decoder {
     /// Loads the planner's text model, tokenizer and the kind's prompt template.
     pub fn load(config: &PipelineConfig, kind: DecodePath) -> Result<Decoder, PipelineError> {
-        let device = Device::Cpu;
-        let ck = Checkpoint::load(&config.planner_dir(), &device, candle_core::DType::F32)?;
-        let text = TextModel::load(&ck.weights, &ck.config, &device)?;
-        let tokenizer = ck.tokenizer()?;
-        let (prompt, max_new) = match kind {
-            DecodePath::Fast => (&config.decoder.fast_prompt, config.decoder.fast_max_new_tokens),
-            DecodePath::Slow => (&config.decoder.slow_prompt, config.decoder.slow_max_new_tokens),
+        let (text, shared) = Shared::load(config, kind)?;
+        Decoder::new(config, kind, text, &shared)
+    }
+
+    /// The fast and the slow decoder over one copy of the weights, each with its own KV
+    /// cache (`[decoder] layout = "shared"`).
+    pub fn load_pair(config: &PipelineConfig) -> Result<(Decoder, Decoder), PipelineError> {
+        let (fast_text, shared) = Shared::load(config, DecodePath::Fast)?;
+        let slow_tokens = context_tokens(config, DecodePath::Slow, &shared.tokenizer, shared.merge)?;
+        let slow_text = fast_text.fork(slow_tokens)?;
+        tracing::info!(kv_cache_tokens = slow_tokens, "slow role forked over the same weights");
+        let fast = Decoder::new(config, DecodePath::Fast, fast_text, &shared)?;
+        let slow = Decoder::new(config, DecodePath::Slow, slow_text, &shared)?;
+        Ok((fast, slow))
+    }
+
+    fn new(
+        config: &PipelineConfig,
+        kind: DecodePath,
+        text: TextModel,
+        shared: &Shared,
+    ) -> Result<Decoder, PipelineError> {
+        let max_new = match kind {
+            DecodePath::Fast => config.decoder.fast_max_new_tokens,
+            DecodePath::Slow => config.decoder.slow_max_new_tokens,
         };
-        let template = match prompt {
-            Some(p) => PromptTemplate::from_file(&config.resolve(p))?,
-            None => PromptTemplate::builtin(kind),
-        };
-        let stop = tokenizer.require("<|im_end|>")?;
-        let merge = ck.config.vision_config.spatial_merge_size;
+        let stop = shared.tokenizer.require("<|im_end|>")?;
         Ok(Decoder {
             kind,
             text,
-            tokenizer,
-            template,
+            tokenizer: shared.tokenizer.clone(),
+            template: template(config, kind)?,
             opts: GenerateOptions {
                 max_new_tokens: max_new,
                 stop_tokens: vec![stop],
                 ..GenerateOptions::default()
             },
-            image_tokens_per_merge: merge * merge,
+            image_tokens_per_merge: shared.merge * shared.merge,
+            grammars: shared.grammars.clone(),
+            rules: config.decoder.constrain == Constrain::GrammarRules,
         })
+    }
+
+    /// Which path this decoder answers for.
+    pub fn kind(&self) -> DecodePath {
+        self.kind
+    }
+
+    /// Samples the next token: under the constraint's mask when there is one.
+    fn next_token(
+        &self,
+        logits: &candle_core::Tensor,
+        constraint: Option<&mut OutputConstraint>,
+        rng: &mut rand::rngs::StdRng,
+    ) -> Result<u32, PipelineError> {
+        match constraint {
+            None => Ok(sample(logits, &self.opts, rng)?),
+            Some(c) => {
+                let mut v: Vec<f32> = logits.to_vec1()?;
+                c.mask(&mut v).map_err(|e| PipelineError::Stage(e.to_string()))?;
+                Ok(sample_values(&v, &self.opts, rng)?)
+            }
+        }
     }
 }
 
@@ -83,26 +211,35 @@ impl Stage for Decoder {
         let prompt = self.template.render(&frame.ego, frame.command.name(), image_tokens);
         let ids = self.tokenizer.encode(&prompt)?;
         let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(self.opts.seed);
+        let mut constraint = self.grammars.as_ref().map(|g| g.start(self.kind, self.rules));
         let mut logits = self.text.prefill_last(&ids, Some((&i.features.vision, &[grid])))?;
         let mut tokens: Vec<u32> = Vec::new();
         let mut was_cancelled = false;
+        // An unconstrained fast answer ends at its first line break; the grammar offers none.
+        let watch_line_break = constraint.is_none() && self.kind == DecodePath::Fast;
         while tokens.len() < self.opts.max_new_tokens {
             if cancelled() {
                 was_cancelled = true;
                 break;
             }
-            let tok = sample(&logits, &self.opts, &mut rng)?;
+            let tok = self.next_token(&logits, constraint.as_mut(), &mut rng)?;
             if self.opts.stop_tokens.contains(&tok) {
                 break;
             }
             tokens.push(tok);
-            if self.kind == DecodePath::Fast && self.tokenizer.decode(&tokens, true)?.contains('\n') {
+            if let Some(c) = constraint.as_mut() {
+                c.advance(tok).map_err(|e| PipelineError::Stage(e.to_string()))?;
+            }
+            if watch_line_break && self.tokenizer.decode(&tokens, true)?.contains('\n') {
                 break;
             }
             if tokens.len() == self.opts.max_new_tokens {
                 break;
             }
             logits = self.text.decode_step(tok)?;
+        }
+        if let Some(c) = &constraint {
+            tracing::debug!(rule_safe = ?c.rule_safe(), tokens = tokens.len(), "constrained answer");
         }
         let mut text = self.tokenizer.decode(&tokens, true)?;
         if self.kind == DecodePath::Fast {

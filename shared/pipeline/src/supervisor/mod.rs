@@ -58,6 +58,10 @@ pub fn stage_binary(bin_dir: &Path, stage: StageId) -> PathBuf {
     bin_dir.join(format!("dualpath-{}", stage.name()))
 }
 
+/// The binary of the shared decoder process (`[decoder] layout = "shared"`), which serves
+/// both decoder roles: `dualpath-decoder`.
+pub const SHARED_DECODER: &str = "decoder";
+
 /// The folder of the stage binaries: `supervisor.bin_dir`, else the running executable's.
 pub fn bin_dir(config: &PipelineConfig) -> Result<PathBuf, PipelineError> {
     if let Some(d) = &config.supervisor.bin_dir {
@@ -91,6 +95,9 @@ struct Supervisor<'a, 's> {
     notify: Notifier,
     /// The output folder.
     out: PathBuf,
+    /// One process serves both decoder roles (`[decoder] layout = "shared"`); it is kept in
+    /// `children` under the fast decoder.
+    shared_decoder: bool,
 }
 
 /// The topic a decoder answers on.
@@ -325,6 +332,7 @@ fn run_instance(
         logs,
         table: ProcessTable::new(&StageId::WORKERS, RestartPolicy::from_config(&config.supervisor)),
         children: BTreeMap::new(),
+        shared_decoder: config.decoder.layout == crate::config::DecoderLayout::Shared,
         replay,
         copied: BTreeMap::new(),
         key,
@@ -436,8 +444,37 @@ impl Supervisor<'_, '_> {
         }
     }
 
+    /// The stage whose `children` entry is `stage`'s process: the fast decoder for both
+    /// decoder roles under the shared layout, else the stage itself.
+    fn host(&self, stage: StageId) -> StageId {
+        match stage {
+            StageId::SlowDecoder if self.shared_decoder => StageId::FastDecoder,
+            other => other,
+        }
+    }
+
+    /// The roles `stage`'s process serves: both decoders under the shared layout.
+    fn roles(&self, stage: StageId) -> Vec<StageId> {
+        match stage {
+            StageId::FastDecoder | StageId::SlowDecoder if self.shared_decoder => {
+                vec![StageId::FastDecoder, StageId::SlowDecoder]
+            }
+            other => vec![other],
+        }
+    }
+
+    /// The process name of `stage`: its own, or `decoder` for a shared decoder role.
+    fn process_name(&self, stage: StageId) -> &'static str {
+        if self.roles(stage).len() > 1 {
+            SHARED_DECODER
+        } else {
+            stage.name()
+        }
+    }
+
     fn log_path(&self, stage: StageId, incarnation: u32) -> Option<PathBuf> {
-        self.logs.as_ref().map(|d| d.join(format!("{}.{incarnation}.log", stage.name())))
+        let name = self.process_name(stage);
+        self.logs.as_ref().map(|d| d.join(format!("{name}.{incarnation}.log")))
     }
 
     fn spawn(&mut self, stage: StageId) -> Result<(), PipelineError> {
@@ -447,11 +484,18 @@ impl Supervisor<'_, '_> {
             self.table.started(stage, Instant::now());
             return Ok(());
         }
-        let bin = stage_binary(&self.bin_dir, stage);
+        let host = self.host(stage);
+        if host != stage && self.children.contains_key(&host) {
+            // The shared decoder process started for the other role serves this one too.
+            self.table.started(stage, Instant::now());
+            return Ok(());
+        }
+        let roles = self.roles(stage);
+        let bin = self.bin_dir.join(format!("dualpath-{}", self.process_name(stage)));
         let incarnation = self.table.row(stage).incarnation;
         let mut cmd = Command::new(&bin);
         cmd.arg("--config").arg(&self.config_path).arg("--instance").arg(self.instance.as_str());
-        for f in self.replay.faults.iter().filter(|f| f.stage == stage) {
+        for f in self.replay.faults.iter().filter(|f| roles.contains(&f.stage)) {
             cmd.arg("--fault").arg(f.to_string());
         }
         if self.live {
@@ -481,9 +525,10 @@ impl Supervisor<'_, '_> {
         drop(key_pipe);
         let child = child?;
         let pid = child.id();
-        tracing::info!(stage = %stage, pid, incarnation, "stage started");
-        self.replay.profiler.name_process(pid, &format!("{} #{incarnation}", stage.name()));
-        self.children.insert(stage, child);
+        let name = self.process_name(stage);
+        tracing::info!(stage = %stage, process = name, pid, incarnation, "stage started");
+        self.replay.profiler.name_process(pid, &format!("{name} #{incarnation}"));
+        self.children.insert(host, child);
         self.table.started(stage, Instant::now());
         Ok(())
     }
@@ -553,13 +598,26 @@ impl Supervisor<'_, '_> {
         }
     }
 
+    /// `stage`'s process died or was killed: every role it served is lost.
+    fn on_process_death(&mut self, stage: StageId, why: &str, ledger: &mut FrameLedger, ports: &mut Ports) {
+        for role in self.roles(stage) {
+            let why = if role == stage {
+                why.to_string()
+            } else {
+                format!("{why} (shares the process of {stage})")
+            };
+            self.on_death(role, &why, ledger, ports);
+        }
+    }
+
     /// A stage died or was killed: the ledger loses it, its node is cleaned, and a restart is
     /// scheduled (or it stays down past the bound).
     fn on_death(&mut self, stage: StageId, why: &str, ledger: &mut FrameLedger, ports: &mut Ports) {
         // The loss is seen now: its recovery time counts from here, not from after the cleanup.
         let seen = Instant::now();
         ledger.stage_lost(stage, why);
-        let pid = self.children.remove(&stage).map(|c| c.id()).unwrap_or(0);
+        let host = self.host(stage);
+        let pid = self.children.remove(&host).map(|c| c.id()).unwrap_or(0);
         self.replay.profiler.instant(
             &format!("{why} {stage}"),
             pid,
@@ -588,7 +646,8 @@ impl Supervisor<'_, '_> {
     }
 
     fn kill(&mut self, stage: StageId) {
-        if let Some(child) = self.children.get_mut(&stage) {
+        let host = self.host(stage);
+        if let Some(child) = self.children.get_mut(&host) {
             let _ = child.kill();
             let _ = child.wait();
         }
@@ -599,7 +658,7 @@ impl Supervisor<'_, '_> {
     fn supervise(&mut self, ledger: &mut FrameLedger, ports: &mut Ports) -> Result<(), PipelineError> {
         for (stage, status) in self.exited() {
             tracing::error!(stage = %stage, %status, "stage exited");
-            self.on_death(stage, &format!("exited ({status})"), ledger, ports);
+            self.on_process_death(stage, &format!("exited ({status})"), ledger, ports);
         }
         for stage in self.table.due(Instant::now()) {
             // Reaped and cleaned: the new node can take the old one's place.
@@ -609,9 +668,13 @@ impl Supervisor<'_, '_> {
         }
         let timeout = Duration::from_millis(self.config.supervisor.startup_timeout_ms);
         for stage in self.table.overdue(Instant::now(), timeout) {
+            if !self.external && !self.children.contains_key(&self.host(stage)) {
+                // Its shared process was just killed for the other role.
+                continue;
+            }
             tracing::error!(stage = %stage, "stage not ready in time; killing it");
             self.kill(stage);
-            self.on_death(stage, "not ready in time, killed", ledger, ports);
+            self.on_process_death(stage, "not ready in time, killed", ledger, ports);
         }
         Ok(())
     }
@@ -845,11 +908,11 @@ impl Supervisor<'_, '_> {
                 HealthEvent::Beat(hb) => self.on_beat(hb.stage(), hb.state()),
                 HealthEvent::MissedDeadline { stage, silent_for } => {
                     if self.table.row(stage).health == Health::Up
-                        && (self.external || self.children.contains_key(&stage))
+                        && (self.external || self.children.contains_key(&self.host(stage)))
                     {
                         tracing::error!(stage = %stage, silent_ms = ms(silent_for), "stage hung (missed heartbeats); killing it");
                         self.kill(stage);
-                        self.on_death(stage, "hung (missed heartbeats), killed", ledger, ports);
+                        self.on_process_death(stage, "hung (missed heartbeats), killed", ledger, ports);
                     }
                 }
                 other => tracing::debug!(event = ?other, "health event"),

@@ -363,6 +363,41 @@ fn a_missing_model_fails_the_run_with_a_message_naming_it() {
 }
 
 #[test]
+fn a_tokenizer_the_grammars_cannot_read_fails_the_run_at_startup_not_per_frame() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    // The tiny planner with a tokenizer whose decoder says neither byte level nor byte
+    // fallback: it still encodes and decodes, but no token's bytes can be known.
+    let planner = tmp.path().join("tiny-planner");
+    std::fs::create_dir_all(&planner).unwrap();
+    for entry in std::fs::read_dir(models().join("tiny-planner")).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), planner.join(entry.file_name())).unwrap();
+    }
+    let path = planner.join("tokenizer.json");
+    let mut tok: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    tok["decoder"] = serde_json::json!({"type": "Metaspace", "replacement": "▁", "prepend_scheme": "never", "split": true});
+    std::fs::write(&path, tok.to_string()).unwrap();
+    let cfg = write_config(tmp.path(), "tau = 0.70");
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let text =
+        text.replace(&models().join("tiny-planner").display().to_string(), &planner.display().to_string());
+    std::fs::write(&cfg, &text).unwrap();
+    let sc = scenes(tmp.path(), 2, &[]);
+    let out = dualpath_run(&cfg, &sc, &tmp.path().join("o")).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("during startup") && err.contains("tokenizer.json"), "{err}");
+    let decided =
+        std::fs::metadata(tmp.path().join("o/decisions.jsonl")).map(|m| m.len() > 0).unwrap_or(false);
+    assert!(!decided, "no frame was decided");
+    // Unconstrained, the same folder runs.
+    std::fs::write(&cfg, format!("{text}\n[decoder]\nconstrain = \"none\"\n")).unwrap();
+    let r = run(tmp.path(), &cfg, &sc, &[]);
+    assert_eq!(r.decisions.len(), 2);
+}
+
+#[test]
 fn an_arbiter_narrower_than_the_planner_fails_the_run_at_startup_in_both_modes() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::tempdir().unwrap();

@@ -290,9 +290,14 @@ fn preflight(config: &PipelineConfig) -> Result<PathBuf, PipelineError> {
     config.check_models()?;
     let bin_dir = bin_dir(config)?;
     let external = config.supervisor.stages == StageLaunch::External;
-    if let Some(bin) =
-        StageId::WORKERS.map(|s| stage_binary(&bin_dir, s)).into_iter().find(|b| !external && !b.is_file())
-    {
+    let shared = config.decoder.layout == crate::config::DecoderLayout::Shared;
+    // The binaries the supervisor will start: `dualpath-decoder` for both decoders when shared.
+    let mut binaries = StageId::WORKERS.into_iter().filter_map(|s| match s {
+        StageId::FastDecoder if shared => Some(bin_dir.join(format!("dualpath-{SHARED_DECODER}"))),
+        StageId::SlowDecoder if shared => None,
+        s => Some(stage_binary(&bin_dir, s)),
+    });
+    if let Some(bin) = binaries.find(|b| !external && !b.is_file()) {
         return Err(PipelineError::Input(format!(
             "stage binary {} is missing: build the stages with `cargo build --release` (or set supervisor.bin_dir)",
             bin.display()

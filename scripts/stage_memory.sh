@@ -4,6 +4,11 @@
 # (file pages of the mapped checkpoint included), peak RssAnon (the process's own memory),
 # and RssAnon when the first decision is written (serving, after load).
 # usage: scripts/stage_memory.sh CONFIG SCENES OUT (after `cargo build --release`)
+# Every process whose command line says `dualpath` is counted: run it with no other run.
+if [ $# -ne 3 ]; then
+    echo "usage: $0 CONFIG SCENES OUT" >&2
+    exit 2
+fi
 cfg=$1; scenes=$2; out=$3
 "$(dirname "$0")/../target/release/dualpath" run --config "$cfg" --scenes "$scenes" --out "$out" --quiet > "$out.log" 2>&1 &
 run=$!

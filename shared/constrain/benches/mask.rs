@@ -28,14 +28,7 @@ fn run(name: &str, json: &serde_json::Value, tok: &Tokenizer, vocab: usize) {
     let g = Grammars::new(json, vocab, end).unwrap();
     println!("[{name}] vocabulary {vocab}: grammars built in {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
     let texts = labels();
-    // The first pass finds the lexer caches cold (and compiles each rule-safe shape once),
-    // the second runs as a long-lived decoder does.
-    for (mode, rules, pass) in [
-        ("grammar", false, "cold"),
-        ("grammar", false, "warm"),
-        ("grammar+rules", true, "cold"),
-        ("grammar+rules", true, "warm"),
-    ] {
+    let pass = |g: &Grammars, rules: bool| {
         let (mut mask_s, mut advance_s, mut tokens) = (0.0, 0.0, 0usize);
         let mut logits = vec![0f32; vocab];
         for text in &texts {
@@ -51,11 +44,20 @@ fn run(name: &str, json: &serde_json::Value, tok: &Tokenizer, vocab: usize) {
                 tokens += 1;
             }
         }
+        (mask_s / tokens as f64 * 1e6, advance_s / tokens as f64 * 1e6, tokens)
+    };
+    // The first pass finds the lexer caches cold (and compiles each rule-safe shape once),
+    // the second runs as a long-lived decoder does.
+    for (mode, rules, state) in [
+        ("grammar", false, "cold"),
+        ("grammar", false, "warm"),
+        ("grammar+rules", true, "cold"),
+        ("grammar+rules", true, "warm"),
+    ] {
+        let (mask, advance, tokens) = pass(&g, rules);
         println!(
-            "  {mode:<14} {pass}: {tokens} tokens of {} answers: mask {:.1} us/token, advance {:.1} us/token",
-            texts.len(),
-            mask_s / tokens as f64 * 1e6,
-            advance_s / tokens as f64 * 1e6
+            "  {mode:<14} {state:<7} {tokens} tokens of {} answers: mask {mask:.1} us/token, advance {advance:.1} us/token",
+            texts.len()
         );
     }
 }

@@ -183,6 +183,7 @@ impl Grammars {
         OutputConstraint {
             grammars: self.clone(),
             matcher,
+            rule_safe_matcher: None,
             rules: rules && path == DecodePath::Slow,
             tokens: Vec::new(),
             bytes: Vec::new(),
@@ -232,7 +233,11 @@ pub enum RuleSafe {
 /// The constraint of one answer being decoded.
 pub struct OutputConstraint {
     grammars: Grammars,
+    /// The format grammar, for the whole answer.
     matcher: Matcher,
+    /// The rule-safe rest once it took over, beside the format grammar: a token is allowed
+    /// when both allow it.
+    rule_safe_matcher: Option<Matcher>,
     rules: bool,
     tokens: Vec<TokenId>,
     /// The answer's bytes so far (the tokens' bytes from the trie: no detokenizing).
@@ -253,7 +258,11 @@ impl OutputConstraint {
     /// Sets every logit the constraint does not allow next to `-inf`; once the answer is
     /// complete only the end token stays. `logits` has one entry per token of the model.
     pub fn mask(&mut self, logits: &mut [f32]) -> Result<(), ConstrainError> {
-        let allowed = self.matcher.compute_mask_or_eos().map_err(|e| ConstrainError::Step(e.to_string()))?;
+        let mut allowed =
+            self.matcher.compute_mask_or_eos().map_err(|e| ConstrainError::Step(e.to_string()))?;
+        if let Some(rules) = self.rule_safe_matcher.as_mut() {
+            allowed.and(&rules.compute_mask_or_eos().map_err(|e| ConstrainError::Step(e.to_string()))?);
+        }
         if allowed.is_zero() {
             return Err(ConstrainError::Step(format!(
                 "no token can follow the {} tokens decoded",
@@ -278,6 +287,9 @@ impl OutputConstraint {
             return Ok(());
         }
         self.matcher.consume_token(token).map_err(|e| ConstrainError::Step(e.to_string()))?;
+        if let Some(rules) = self.rule_safe_matcher.as_mut() {
+            rules.consume_token(token).map_err(|e| ConstrainError::Step(e.to_string()))?;
+        }
         self.tokens.push(token);
         if self.rules && self.rule_safe == RuleSafe::Pending {
             let token_bytes = self.grammars.0.factory.tok_env().tok_trie().token(token);
@@ -299,7 +311,7 @@ impl OutputConstraint {
         Ok(())
     }
 
-    /// Replaces the format grammar by the rule-safe one for the facts in `facts_text`.
+    /// Adds the rule-safe rest for the facts in `facts_text` beside the format grammar.
     /// When the tokens end exactly at the fact lines (the usual case: tokenizers split at
     /// line breaks) the cached rule-safe rest starts from there; otherwise a grammar with
     /// the fact lines spelled out is compiled and the answer's tokens replayed into it.
@@ -332,13 +344,17 @@ impl OutputConstraint {
             }
             m
         };
-        self.matcher = matcher;
+        self.rule_safe_matcher = Some(matcher);
         RuleSafe::Active
     }
 
     /// Whether the answer so far is complete (the end token may come next).
     pub fn is_complete(&mut self) -> bool {
-        self.matcher.is_accepting().unwrap_or(false)
+        let rules_done = match self.rule_safe_matcher.as_mut() {
+            Some(m) => m.is_accepting().unwrap_or(false),
+            None => true,
+        };
+        rules_done && self.matcher.is_accepting().unwrap_or(false)
     }
 
     /// Where the rule-safe part stands.

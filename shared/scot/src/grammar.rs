@@ -62,27 +62,34 @@ pub const FACT_LINES: usize = 3;
 /// reasoning and action are ignored).
 ///
 /// The text depends only on which actions pass with which intention, so equal texts
-/// can share one compiled grammar.
+/// can share one compiled grammar. It constrains the intention and the action, not the
+/// reasoning's form: it is meant to run beside [`slow_output`], a token being allowed when
+/// both allow it, and their intersection is what every property test checks.
 ///
 /// Returns `None` when no (intention, action) pair passes: the facts alone break a
 /// rule whatever is decided (the caller keeps the plain format grammar and the
 /// validation gate decides).
 pub fn rule_safe_rest(facts: &Scot) -> Option<String> {
-    rule_safe(None, facts)
+    rule_safe(None, &scene_compliant(facts))
+}
+
+/// The meta-actions that break none of the eight scene rules in `facts`.
+fn scene_compliant(facts: &Scot) -> Vec<MetaAction> {
+    MetaAction::all().filter(|&a| scene_violations(facts, a).is_empty()).collect()
 }
 
 /// As [`rule_safe_rest`], for the whole output: `facts_text` (the three fact lines, each
 /// ending in `\n`, exactly as decoded) literally, then the rule-safe rest. For a decoder
 /// whose last token runs past the end of the fact lines.
 pub fn rule_safe_slow_output(facts_text: &str, facts: &Scot) -> Option<String> {
-    rule_safe(Some(facts_text), facts)
+    rule_safe(Some(facts_text), &scene_compliant(facts))
 }
 
-fn rule_safe(facts_text: Option<&str>, facts: &Scot) -> Option<String> {
-    // All nine rules are the eight scene rules, which read the facts and the action,
-    // and `intention_action`: the scene rules run once per action.
-    let scene_ok: Vec<MetaAction> =
-        MetaAction::all().filter(|&a| scene_violations(facts, a).is_empty()).collect();
+/// All nine rules are the eight scene rules, which read the facts and the action (run once
+/// per action, `scene_ok`), and `intention_action`, run here per (intention, action).
+fn rule_safe(facts_text: Option<&str>, scene_ok: &[MetaAction]) -> Option<String> {
+    // In `MetaAction::all` order whatever the caller's: equal sets give equal texts.
+    let scene_ok: Vec<MetaAction> = MetaAction::all().filter(|a| scene_ok.contains(a)).collect();
     // Intention lists grouped by the set of actions that pass with them.
     let mut by_actions: BTreeMap<Vec<String>, Vec<String>> = BTreeMap::new();
     for intention in all_intentions() {
@@ -110,7 +117,11 @@ fn rule_safe(facts_text: Option<&str>, facts: &Scot) -> Option<String> {
         )
         .expect("writing to a String");
     }
-    reasoning_rules(&mut g);
+    // The reasoning's length and trimming stay with the format grammar, which a decoder
+    // runs beside this one (the allowed tokens are those both allow): here any one line.
+    // A bounded count here would be a second, cold copy of the format grammar's costliest
+    // lexer state for every rule-safe shape.
+    g.push_str("reasoning_line: \"reasoning: \" REASONING_ANY\nREASONING_ANY: /[^\\r\\n]+/\n");
     Some(g)
 }
 
@@ -298,6 +309,9 @@ mod tests {
         assert!(!g.contains(&lit("change_left")));
         assert!(g.starts_with(&format!("start: {} (", lit("facts\n"))));
         let rest = rule_safe_rest(&facts).unwrap();
+        let mut reversed = scene_compliant(&facts);
+        reversed.reverse();
+        assert_eq!(rule_safe(None, &reversed).unwrap(), rest, "the text names the set, not its order");
         assert_eq!(rest, g.replacen(&format!("{} ", lit("facts\n")), "", 1));
     }
 }

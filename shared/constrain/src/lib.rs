@@ -105,7 +105,7 @@ fn one_token_per_byte_string(bytes: &mut [Vec<u8>], vocab: &serde_json::Value) {
             }
         }
     }
-    let mut keeper: std::collections::HashMap<Vec<u8>, usize> = std::collections::HashMap::new();
+    let mut keeper: HashMap<Vec<u8>, usize> = HashMap::new();
     for id in 0..bytes.len() {
         if bytes[id].is_empty() {
             continue;
@@ -216,6 +216,11 @@ fn compile(factory: &ParserFactory, which: &'static str, lark: String) -> Result
     Ok(matcher)
 }
 
+/// A parser step that failed (llguidance reports `anyhow` errors).
+fn step_error(e: impl std::fmt::Display) -> ConstrainError {
+    ConstrainError::Step(e.to_string())
+}
+
 const NO_SAFE_PAIR: &str = "no intention and action pass the rules for these facts";
 
 /// Where the rule-safe part of a slow answer stands.
@@ -258,10 +263,9 @@ impl OutputConstraint {
     /// Sets every logit the constraint does not allow next to `-inf`; once the answer is
     /// complete only the end token stays. `logits` has one entry per token of the model.
     pub fn mask(&mut self, logits: &mut [f32]) -> Result<(), ConstrainError> {
-        let mut allowed =
-            self.matcher.compute_mask_or_eos().map_err(|e| ConstrainError::Step(e.to_string()))?;
+        let mut allowed = self.matcher.compute_mask_or_eos().map_err(step_error)?;
         if let Some(rules) = self.rule_safe_matcher.as_mut() {
-            allowed.and(&rules.compute_mask_or_eos().map_err(|e| ConstrainError::Step(e.to_string()))?);
+            allowed.and(&rules.compute_mask_or_eos().map_err(step_error)?);
         }
         if allowed.is_zero() {
             return Err(ConstrainError::Step(format!(
@@ -286,9 +290,9 @@ impl OutputConstraint {
         if token == self.grammars.0.end_token {
             return Ok(());
         }
-        self.matcher.consume_token(token).map_err(|e| ConstrainError::Step(e.to_string()))?;
+        self.matcher.consume_token(token).map_err(step_error)?;
         if let Some(rules) = self.rule_safe_matcher.as_mut() {
-            rules.consume_token(token).map_err(|e| ConstrainError::Step(e.to_string()))?;
+            rules.consume_token(token).map_err(step_error)?;
         }
         self.tokens.push(token);
         if self.rules && self.rule_safe == RuleSafe::Pending {
@@ -346,15 +350,6 @@ impl OutputConstraint {
         };
         self.rule_safe_matcher = Some(matcher);
         RuleSafe::Active
-    }
-
-    /// Whether the answer so far is complete (the end token may come next).
-    pub fn is_complete(&mut self) -> bool {
-        let rules_done = match self.rule_safe_matcher.as_mut() {
-            Some(m) => m.is_accepting().unwrap_or(false),
-            None => true,
-        };
-        rules_done && self.matcher.is_accepting().unwrap_or(false)
     }
 
     /// Where the rule-safe part stands.

@@ -57,19 +57,26 @@ struct Shared {
     tokenizer: Arc<Tokenizer>,
     grammars: Option<Grammars>,
     merge: usize,
+    /// The most image tokens `[preprocess] max_pixels` allows.
+    max_image_tokens: usize,
 }
 
 impl Shared {
-    /// Loads the text model with a KV cache for `kind`, the tokenizer (its special tokens
-    /// checked against config.json) and, when constrained, compiles the grammars.
-    fn load(config: &PipelineConfig, kind: DecodePath) -> Result<(TextModel, Shared), PipelineError> {
+    /// Loads the text model with a KV cache for `kind`'s `template`, the tokenizer (its
+    /// special tokens checked against config.json) and, when constrained, compiles the
+    /// grammars.
+    fn load(
+        config: &PipelineConfig,
+        kind: DecodePath,
+        template: &PromptTemplate,
+    ) -> Result<(TextModel, Shared), PipelineError> {
         let device = Device::Cpu;
         let ck = Checkpoint::load(&config.planner_dir(), &device, candle_core::DType::F32)?;
         let tokenizer = Arc::new(ck.tokenizer()?);
         let merge = ck.config.vision_config.spatial_merge_size;
-        let capacity = context_tokens(config, kind, &tokenizer, merge)?;
-        let text = TextModel::load(&ck.weights, &ck.config, &device, capacity)?;
-        tracing::info!(decoder = ?kind, kv_cache_tokens = capacity, constrain = ?config.decoder.constrain, "text model loaded");
+        let image = Preprocessor::load(config)?.image_config().clone();
+        let factor = image.patch_size * merge;
+        let max_image_tokens = image.max_pixels / (factor * factor).max(1);
         let grammars = match config.decoder.constrain {
             Constrain::None => None,
             Constrain::Grammar | Constrain::GrammarRules => {
@@ -84,38 +91,42 @@ impl Shared {
                 Some(g)
             }
         };
-        Ok((text, Shared { tokenizer, grammars, merge }))
+        let shared = Shared { tokenizer, grammars, merge, max_image_tokens };
+        let capacity = shared.context_tokens(config, kind, template)?;
+        let text = TextModel::load(&ck.weights, &ck.config, &device, capacity)?;
+        tracing::info!(decoder = ?kind, kv_cache_tokens = capacity, constrain = ?config.decoder.constrain, "text model loaded");
+        Ok((text, shared))
+    }
+
+    /// The KV cache size of `kind`'s decoder: `[decoder] max_context_tokens`, else its
+    /// `template` rendered with the widest ego state and the most image tokens the pixel
+    /// budget allows, plus the answer's token budget.
+    fn context_tokens(
+        &self,
+        config: &PipelineConfig,
+        kind: DecodePath,
+        template: &PromptTemplate,
+    ) -> Result<usize, PipelineError> {
+        if let Some(n) = config.decoder.max_context_tokens {
+            return Ok(n);
+        }
+        let widest = EgoState {
+            speed_mps: SPEED_BOUNDS_MPS.1,
+            accel_mps2: ACCEL_BOUNDS_MPS2.0,
+            yaw_rate_rps: YAW_RATE_BOUNDS_RPS.0,
+        };
+        let prompt = template.render(&widest, "straight", 0);
+        // Each image token is one id; the text around it is encoded as it will be.
+        Ok(self.tokenizer.encode(&prompt)?.len() + self.max_image_tokens + answer_budget(config, kind))
     }
 }
 
-/// The KV cache size of `kind`'s decoder: `[decoder] max_context_tokens`, else the prompt
-/// rendered with the widest ego state and the most image tokens `[preprocess] max_pixels`
-/// allows, plus the answer's token budget.
-fn context_tokens(
-    config: &PipelineConfig,
-    kind: DecodePath,
-    tokenizer: &Tokenizer,
-    merge: usize,
-) -> Result<usize, PipelineError> {
-    let d = &config.decoder;
-    let max_new = match kind {
-        DecodePath::Fast => d.fast_max_new_tokens,
-        DecodePath::Slow => d.slow_max_new_tokens,
-    };
-    if let Some(n) = d.max_context_tokens {
-        return Ok(n);
+/// The most tokens `kind`'s answer may have.
+fn answer_budget(config: &PipelineConfig, kind: DecodePath) -> usize {
+    match kind {
+        DecodePath::Fast => config.decoder.fast_max_new_tokens,
+        DecodePath::Slow => config.decoder.slow_max_new_tokens,
     }
-    let image = Preprocessor::load(config)?.image_config().clone();
-    let factor = image.patch_size * merge;
-    let image_tokens = image.max_pixels / (factor * factor).max(1);
-    let widest = EgoState {
-        speed_mps: SPEED_BOUNDS_MPS.1,
-        accel_mps2: ACCEL_BOUNDS_MPS2.0,
-        yaw_rate_rps: YAW_RATE_BOUNDS_RPS.0,
-    };
-    let prompt = template(config, kind)?.render(&widest, "straight", 0);
-    // Each image token is one id; the text around it is encoded as it will be.
-    Ok(tokenizer.encode(&prompt)?.len() + image_tokens + max_new)
 }
 
 fn template(config: &PipelineConfig, kind: DecodePath) -> Result<PromptTemplate, PipelineError> {
@@ -132,19 +143,22 @@ fn template(config: &PipelineConfig, kind: DecodePath) -> Result<PromptTemplate,
 impl Decoder {
     /// Loads the planner's text model, tokenizer and the kind's prompt template.
     pub fn load(config: &PipelineConfig, kind: DecodePath) -> Result<Decoder, PipelineError> {
-        let (text, shared) = Shared::load(config, kind)?;
-        Decoder::new(config, kind, text, &shared)
+        let template = template(config, kind)?;
+        let (text, shared) = Shared::load(config, kind, &template)?;
+        Decoder::new(config, kind, text, &shared, template)
     }
 
     /// The fast and the slow decoder over one copy of the weights, each with its own KV
     /// cache (`[decoder] layout = "shared"`).
     pub fn load_pair(config: &PipelineConfig) -> Result<(Decoder, Decoder), PipelineError> {
-        let (fast_text, shared) = Shared::load(config, DecodePath::Fast)?;
-        let slow_tokens = context_tokens(config, DecodePath::Slow, &shared.tokenizer, shared.merge)?;
+        let (fast_template, slow_template) =
+            (template(config, DecodePath::Fast)?, template(config, DecodePath::Slow)?);
+        let (fast_text, shared) = Shared::load(config, DecodePath::Fast, &fast_template)?;
+        let slow_tokens = shared.context_tokens(config, DecodePath::Slow, &slow_template)?;
         let slow_text = fast_text.fork(slow_tokens)?;
         tracing::info!(kv_cache_tokens = slow_tokens, "slow role forked over the same weights");
-        let fast = Decoder::new(config, DecodePath::Fast, fast_text, &shared)?;
-        let slow = Decoder::new(config, DecodePath::Slow, slow_text, &shared)?;
+        let fast = Decoder::new(config, DecodePath::Fast, fast_text, &shared, fast_template)?;
+        let slow = Decoder::new(config, DecodePath::Slow, slow_text, &shared, slow_template)?;
         Ok((fast, slow))
     }
 
@@ -153,19 +167,16 @@ impl Decoder {
         kind: DecodePath,
         text: TextModel,
         shared: &Shared,
+        template: PromptTemplate,
     ) -> Result<Decoder, PipelineError> {
-        let max_new = match kind {
-            DecodePath::Fast => config.decoder.fast_max_new_tokens,
-            DecodePath::Slow => config.decoder.slow_max_new_tokens,
-        };
         let stop = shared.tokenizer.require("<|im_end|>")?;
         Ok(Decoder {
             kind,
             text,
             tokenizer: shared.tokenizer.clone(),
-            template: template(config, kind)?,
+            template,
             opts: GenerateOptions {
-                max_new_tokens: max_new,
+                max_new_tokens: answer_budget(config, kind),
                 stop_tokens: vec![stop],
                 ..GenerateOptions::default()
             },

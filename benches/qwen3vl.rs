@@ -4,12 +4,13 @@
 //!
 //! For each preset the bench writes a random checkpoint and the inputs (a 256 x 256
 //! frame preprocessed to 256 patches = 64 visual tokens, the fast prompt around it) to a
-//! temporary folder, times the Rust side (median of `ITERS` runs after a warm-up), then
+//! temporary folder, times the Rust side (median of `ITERS` runs after `WARMUP` rounds), then
 //! runs `scripts/bench_hf.py` on the same folder with the same thread count, when a
 //! Python with torch and transformers is found (`DUALPATH_HF_PYTHON`, else
 //! `.venv/bin/python`); otherwise it prints only the Rust figures.
 //!
-//! Run: `cargo bench --bench qwen3vl` (`QWEN3VL_BENCH_PRESETS=tiny` to limit).
+//! Run: `cargo bench --bench qwen3vl` (`QWEN3VL_BENCH_PRESETS=tiny` to limit,
+//! `QWEN3VL_BENCH_IMAGE=512` for a 512 x 512 frame: 1024 patches).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -21,7 +22,11 @@ use dualpath_qwen3vl::tokenizer::Tokenizer;
 use dualpath_qwen3vl::{init_checkpoint, Checkpoint, Preset, TextModel, VisionModel};
 use dualpath_scot::DecodePath;
 
-const ITERS: usize = 5;
+const ITERS: usize = 7;
+/// Untimed rounds before the timed ones, on both sides: a serving process's steady state.
+/// The first rounds of a new process run up to 25 % slower (the allocator is still growing
+/// its heap: fresh pages fault in and are zeroed), which one warm-up round did not cover.
+const WARMUP: usize = 3;
 const DECODE_TOKENS: usize = 16;
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -29,11 +34,19 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+fn fastest(v: &[f64]) -> f64 {
+    v.iter().copied().fold(f64::INFINITY, f64::min)
+}
+
 struct Figures {
     encoder_ms: f64,
     prefill_ms: f64,
     prefill_tps: f64,
     decode_tps: f64,
+    /// The fastest run of each: on a shared VM whose speed drifts by 20-30 % between runs
+    /// the minimum is the steadier estimate of each side's own speed.
+    encoder_min_ms: f64,
+    prefill_min_ms: f64,
 }
 
 fn rust_side(dir: &Path, ids: &[u32], pixels: &Tensor, grid: [usize; 3]) -> Figures {
@@ -42,9 +55,12 @@ fn rust_side(dir: &Path, ids: &[u32], pixels: &Tensor, grid: [usize; 3]) -> Figu
     let vision = VisionModel::load(&ck.weights, &ck.config.vision_config, &dev).unwrap();
     let mut text = TextModel::load(&ck.weights, &ck.config, &dev, ids.len() + DECODE_TOKENS).unwrap();
     let grids = [grid];
-    let out = vision.forward(pixels, &grids).unwrap(); // warm-up
+    let out = vision.forward(pixels, &grids).unwrap();
     let (mut enc, mut pre, mut dec) = (Vec::new(), Vec::new(), Vec::new());
-    for _ in 0..ITERS {
+    for round in 0..WARMUP + ITERS {
+        if round == WARMUP {
+            (enc, pre, dec) = (Vec::new(), Vec::new(), Vec::new());
+        }
         let t = Instant::now();
         let out = vision.forward(pixels, &grids).unwrap();
         enc.push(t.elapsed().as_secs_f64());
@@ -59,12 +75,15 @@ fn rust_side(dir: &Path, ids: &[u32], pixels: &Tensor, grid: [usize; 3]) -> Figu
         dec.push(t.elapsed().as_secs_f64());
     }
     drop(out);
+    let (e_min, p_min) = (fastest(&enc), fastest(&pre));
     let (e, p, d) = (median(enc), median(pre), median(dec));
     Figures {
         encoder_ms: e * 1e3,
         prefill_ms: p * 1e3,
         prefill_tps: ids.len() as f64 / p,
         decode_tps: DECODE_TOKENS as f64 / d,
+        encoder_min_ms: e_min * 1e3,
+        prefill_min_ms: p_min * 1e3,
     }
 }
 
@@ -81,6 +100,7 @@ fn hf_side(dir: &Path, inputs: &Path, threads: usize) -> Option<Figures> {
         .arg(root.join("scripts/bench_hf.py"))
         .args(["--model".as_ref(), dir.as_os_str(), "--inputs".as_ref(), inputs.as_os_str()])
         .args(["--threads", &threads.to_string(), "--iters", &ITERS.to_string()])
+        .args(["--warmup", &WARMUP.to_string()])
         .args(["--decode-tokens", &DECODE_TOKENS.to_string()])
         .output()
         .ok()?;
@@ -97,6 +117,8 @@ fn hf_side(dir: &Path, inputs: &Path, threads: usize) -> Option<Figures> {
         prefill_ms: j["prefill_ms"].as_f64()?,
         prefill_tps: j["prefill_tps"].as_f64()?,
         decode_tps: j["decode_tps"].as_f64()?,
+        encoder_min_ms: j["encoder_min_ms"].as_f64()?,
+        prefill_min_ms: j["prefill_min_ms"].as_f64()?,
     })
 }
 
@@ -104,13 +126,20 @@ fn main() {
     // `cargo bench` passes `--bench`; nothing else to parse.
     let presets = std::env::var("QWEN3VL_BENCH_PRESETS").unwrap_or_else(|_| "tiny,mid".into());
     let threads = dualpath_qwen3vl::candle_core::utils::get_num_threads();
-    println!("qwen3vl CPU bench, {threads} threads, median of {ITERS}, decode {DECODE_TOKENS} tokens");
+    println!("qwen3vl CPU bench, {threads} threads, median of {ITERS} after {WARMUP} warm-up rounds, decode {DECODE_TOKENS} tokens");
     for name in presets.split(',') {
         let preset: Preset = name.parse().unwrap();
         let dir = std::env::temp_dir().join(format!("qwen3vl-bench-{name}-{}", std::process::id()));
         init_checkpoint(preset, &dir, 0).unwrap();
-        // Inputs: a synthetic 256 x 256 frame and the fast prompt around it.
-        let (w, h) = (256usize, 256usize);
+        // Inputs: a synthetic square frame (256 x 256 unless `QWEN3VL_BENCH_IMAGE` gives the
+        // side in pixels, a multiple of 32) and the fast prompt around it.
+        let side: usize = match std::env::var("QWEN3VL_BENCH_IMAGE") {
+            Ok(s) => s.parse().ok().filter(|s| s % 32 == 0 && *s > 0).unwrap_or_else(|| {
+                panic!("QWEN3VL_BENCH_IMAGE={s}: expected a side in pixels, a multiple of 32")
+            }),
+            Err(_) => 256,
+        };
+        let (w, h) = (side, side);
         let rgb: Vec<u8> = (0..w * h * 3).map(|i| ((i * 31) % 251) as u8).collect();
         let p = preprocess_rgb8(&rgb, w, h, &ImageProcessorConfig::default()).unwrap();
         let tok = Tokenizer::from_file(&dir.join("tokenizer.json")).unwrap();
@@ -154,7 +183,9 @@ fn main() {
         row("prefill ms", ours.prefill_ms, hf.as_ref().map(|h| h.prefill_ms), true);
         row("prefill tokens/s", ours.prefill_tps, hf.as_ref().map(|h| h.prefill_tps), false);
         row("decode tokens/s", ours.decode_tps, hf.as_ref().map(|h| h.decode_tps), false);
+        row("encoder fastest ms", ours.encoder_min_ms, hf.as_ref().map(|h| h.encoder_min_ms), true);
+        row("prefill fastest ms", ours.prefill_min_ms, hf.as_ref().map(|h| h.prefill_min_ms), true);
         let _ = std::fs::remove_dir_all(&dir);
     }
-    println!("\n(ratio > 1: dualpath faster)");
+    println!("\n(ratio > 1: dualpath faster; medians, then the fastest run of each side)");
 }

@@ -5,7 +5,8 @@ Loads a Qwen3-VL folder with `Qwen3VLForConditionalGeneration` (f32, CPU, eager
 attention as the Rust side computes it; `--attn sdpa` to compare), reads the inputs
 the Rust bench wrote (pixel_values, image_grid_thw, input_ids), and prints JSON:
 encoder ms per image, prefill ms and tokens/s, greedy decode tokens/s with the KV
-cache. Median of --iters runs after one warm-up, with torch.set_num_threads(--threads).
+cache. Median of --iters runs after --warmup untimed ones (the Rust side uses the same
+counts), with torch.set_num_threads(--threads).
 """
 import argparse
 import json
@@ -23,6 +24,7 @@ def main():
     ap.add_argument("--inputs", required=True)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--iters", type=int, default=5)
+    ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--decode-tokens", type=int, default=16)
     ap.add_argument("--attn", default="eager")
     a = ap.parse_args()
@@ -62,12 +64,15 @@ def main():
         return t1 - t0, t2 - t1, t3 - t2
 
     with torch.inference_mode():
-        run()
+        for _ in range(max(a.warmup, 1)):
+            run()
         runs = [run() for _ in range(a.iters)]
     enc, pre, dec = (statistics.median(r[k] for r in runs) for k in range(3))
     print(json.dumps({
         "encoder_ms": enc * 1e3, "prefill_ms": pre * 1e3, "prefill_tps": n / pre,
         "decode_tps": a.decode_tokens / dec, "threads": a.threads, "attn": a.attn,
+        "encoder_min_ms": min(r[0] for r in runs) * 1e3,
+        "prefill_min_ms": min(r[1] for r in runs) * 1e3,
         "torch": torch.__version__,
     }))
 

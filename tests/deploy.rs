@@ -40,9 +40,10 @@ fn the_units_pass_systemd_analyze_verify() {
     };
     put("dualpath-serve.service", &repo().join("deploy/dualpath-serve.service"));
     put("dualpath.target", &repo().join("deploy/units/dualpath.target"));
+    put("dualpath-shared.target", &repo().join("deploy/units/dualpath-shared.target"));
     put("dualpath-supervisor.service", &repo().join("deploy/units/dualpath-supervisor.service"));
     // The template, once per stage (verify checks each instance's ExecStart binary).
-    for stage in ["preprocess", "encoder", "arbiter", "fast-decoder", "slow-decoder"] {
+    for stage in ["preprocess", "encoder", "arbiter", "fast-decoder", "slow-decoder", "decoder"] {
         put(&format!("dualpath-stage@{stage}.service"), &repo().join("deploy/units/dualpath-stage@.service"));
     }
     let out = Command::new("systemd-analyze").arg("verify").args(&files).output().unwrap();
@@ -58,6 +59,13 @@ fn the_one_unit_per_stage_config_parses_with_external_stages() {
     assert_eq!(cfg.supervisor.stages, dualpath_pipeline::config::StageLaunch::External);
     assert!(cfg.supervisor.key_file.is_some());
     assert_eq!(cfg.serve.instance, "vehicle");
+    // The shared-decoder variant it documents: the commented table, uncommented, parses.
+    let text = std::fs::read_to_string(repo().join("deploy/units/units.toml")).unwrap();
+    assert!(text.contains("# [decoder]\n# layout = \"shared\"\n"), "the shared layout's lines moved");
+    let shared = text.replace("# [decoder]\n# layout = \"shared\"\n", "[decoder]\nlayout = \"shared\"\n");
+    let parsed = dualpath_pipeline::PipelineConfig::from_toml(&shared, &repo().join("deploy/units")).unwrap();
+    assert_eq!(parsed.decoder.layout, dualpath_pipeline::config::DecoderLayout::Shared);
+    assert_eq!(parsed.supervisor.stages, dualpath_pipeline::config::StageLaunch::External);
     // And the instance the stage units join is the same.
     let unit = std::fs::read_to_string(repo().join("deploy/units/dualpath-stage@.service")).unwrap();
     assert!(unit.contains("--instance vehicle") && unit.contains("--key-file /etc/dualpath/run.key"));

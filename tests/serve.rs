@@ -459,59 +459,117 @@ fn kill(child: &mut Child, sig: i32) {
     let _ = child.wait();
 }
 
-#[test]
-fn stages_started_by_a_service_manager_are_watched_and_a_hung_one_stops_feeding_its_watchdog() {
-    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let tmp = tempfile::tempdir().unwrap();
-    let key = tmp.path().join("run.key");
-    dualpath_tensorbus::RunKey::create_file(&key).unwrap();
-    // The [supervisor] table is written once: put the two keys into it.
-    let name = instance("units");
-    let cfg = write_config(tmp.path(), &name, "");
-    let text = std::fs::read_to_string(&cfg).unwrap().replace(
-        "[supervisor]\n",
-        &format!("[supervisor]\nstages = \"external\"\nkey_file = \"{}\"\n", key.display()),
-    );
-    std::fs::write(&cfg, text).unwrap();
-    // The encoder runs as a `Type=notify` unit with `WatchdogSec=`, and hangs at frame 1.
-    let sock_path = tmp.path().join("encoder-notify.sock");
-    let sock = std::os::unix::net::UnixDatagram::bind(&sock_path).unwrap();
-    sock.set_read_timeout(Some(Duration::from_millis(100))).unwrap();
-    let watchdog_env = [("NOTIFY_SOCKET", sock_path.to_str().unwrap()), ("WATCHDOG_USEC", "300000")];
-    let mut stages: Vec<(&str, Child)> = ["preprocess", "arbiter", "fast-decoder", "slow-decoder"]
-        .into_iter()
-        .map(|s| (s, start_stage(s, &cfg, &name, &key, &[], &[])))
-        .collect();
-    let mut encoder =
-        start_stage("encoder", &cfg, &name, &key, &watchdog_env, &["--fault", "encoder:hang@1"]);
+/// The one-unit-per-stage deployment without systemd: its config (`extra` added to the
+/// test config, with external stages and a key file), the key, and a notification socket
+/// standing in for systemd's, as a `Type=notify` unit with `WatchdogSec=` sees it.
+struct Units {
+    tmp: tempfile::TempDir,
+    key: PathBuf,
+    cfg: PathBuf,
+    name: String,
+    sock: std::os::unix::net::UnixDatagram,
+    sock_path: PathBuf,
+}
 
-    // The supervisor, with the same config: it starts nothing.
-    let out = tmp.path().join("out-units");
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_dualpath"));
-    cmd.args(["serve", "--config"]).arg(&cfg).arg("--out").arg(&out);
-    let mut serve = cmd.stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
-    let stdout = serve.stdout.take().unwrap();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-            let _ = tx.send(line);
-        }
-    });
-    let line = rx.recv_timeout(Duration::from_secs(180)).expect("no ready line");
-    assert!(line.starts_with("dualpath serve: ready"), "{line}");
-    let c = Client::from_connection_file(&out.join("serve.json")).unwrap();
-    let f = frames(2);
+impl Units {
+    fn new(tag: &str, extra: &str) -> Units {
+        let tmp = tempfile::tempdir().unwrap();
+        let key = tmp.path().join("run.key");
+        dualpath_tensorbus::RunKey::create_file(&key).unwrap();
+        // The [supervisor] table is written once: put the two keys into it.
+        let name = instance(tag);
+        let cfg = write_config(tmp.path(), &name, extra);
+        let text = std::fs::read_to_string(&cfg).unwrap().replace(
+            "[supervisor]\n",
+            &format!("[supervisor]\nstages = \"external\"\nkey_file = \"{}\"\n", key.display()),
+        );
+        std::fs::write(&cfg, text).unwrap();
+        let sock_path = tmp.path().join("notify.sock");
+        let sock = std::os::unix::net::UnixDatagram::bind(&sock_path).unwrap();
+        sock.set_read_timeout(Some(Duration::from_millis(100))).unwrap();
+        Units { tmp, key, cfg, name, sock, sock_path }
+    }
 
-    let mut beats = Vec::new();
-    let listen = |beats: &mut Vec<(Instant, String)>, for_: Duration| {
+    /// The environment of the stage whose watchdog the test watches.
+    fn watchdog_env(&self) -> [(&str, &str); 2] {
+        [("NOTIFY_SOCKET", self.sock_path.to_str().unwrap()), ("WATCHDOG_USEC", "300000")]
+    }
+
+    fn start(&self, stage: &str, env: &[(&str, &str)], args: &[&str]) -> Child {
+        start_stage(stage, &self.cfg, &self.name, &self.key, env, args)
+    }
+
+    /// `dualpath serve` with the same config (it starts nothing), once its ready line is out.
+    fn serve(&self, out: &Path) -> Child {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_dualpath"));
+        cmd.args(["serve", "--config"]).arg(&self.cfg).arg("--out").arg(out);
+        let mut serve = cmd.stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+        let stdout = serve.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        let line = rx.recv_timeout(Duration::from_secs(180)).expect("no ready line");
+        assert!(line.starts_with("dualpath serve: ready"), "{line}");
+        serve
+    }
+
+    /// What reached the notification socket within `for_`, appended to `beats`.
+    fn listen(&self, beats: &mut Vec<(Instant, String)>, for_: Duration) {
         let until = Instant::now() + for_;
         let mut buf = [0u8; 256];
         while Instant::now() < until {
-            if let Ok(n) = sock.recv(&mut buf) {
+            if let Ok(n) = self.sock.recv(&mut buf) {
                 beats.push((Instant::now(), String::from_utf8_lossy(&buf[..n]).into_owned()));
             }
         }
-    };
+    }
+
+    /// Sends frames from `first` until one is decided undegraded (a restarted stage is back);
+    /// returns the next frame id.
+    fn until_recovered(&self, c: &Client, f: &[(u32, u32, Vec<u8>, Ego, Nav)], first: u64) -> u64 {
+        let until = Instant::now() + Duration::from_secs(60);
+        let mut id = first;
+        loop {
+            send(c, id, f);
+            let d = collect(c, &[id], Duration::from_secs(60));
+            if d[0].degraded().is_none() {
+                return id + 1;
+            }
+            assert!(Instant::now() < until, "frames after the restart are never decided: {:?}", d[0].record);
+            id += 1;
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+
+    fn assert_no_files_left(&self) {
+        let files = dualpath_tensorbus::instance_files(
+            &InstanceId::new(&self.name).unwrap(),
+            &dualpath_tensorbus::BusOptions::default(),
+        )
+        .unwrap();
+        assert!(files.is_empty(), "instance {} left files: {files:?}", self.name);
+    }
+}
+
+#[test]
+fn stages_started_by_a_service_manager_are_watched_and_a_hung_one_stops_feeding_its_watchdog() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let units = Units::new("units", "");
+    // The encoder runs as a `Type=notify` unit with `WatchdogSec=`, and hangs at frame 1.
+    let mut stages: Vec<(&str, Child)> = ["preprocess", "arbiter", "fast-decoder", "slow-decoder"]
+        .into_iter()
+        .map(|s| (s, units.start(s, &[], &[])))
+        .collect();
+    let mut encoder = units.start("encoder", &units.watchdog_env(), &["--fault", "encoder:hang@1"]);
+    let out = units.tmp.path().join("out-units");
+    let mut serve = units.serve(&out);
+    let c = Client::from_connection_file(&out.join("serve.json")).unwrap();
+    let f = frames(2);
+    let mut beats = Vec::new();
+    let listen = |beats: &mut Vec<(Instant, String)>, for_: Duration| units.listen(beats, for_);
     send(&c, 0, &f);
     let first = collect(&c, &[0], Duration::from_secs(60));
     assert_eq!(first[0].degraded(), None, "{:?}", first[0].record);
@@ -534,34 +592,90 @@ fn stages_started_by_a_service_manager_are_watched_and_a_hung_one_stops_feeding_
     );
     // What systemd does then: kill it and start it again.
     kill(&mut encoder, libc::SIGKILL);
-    let mut encoder = start_stage("encoder", &cfg, &name, &key, &[], &[]);
-    let until = Instant::now() + Duration::from_secs(60);
-    let mut id = 2;
-    loop {
-        send(&c, id, &f);
-        let d = collect(&c, &[id], Duration::from_secs(60));
-        if d[0].degraded().is_none() {
-            break;
-        }
-        assert!(Instant::now() < until, "frames after the restart are never decided: {:?}", d[0].record);
-        id += 1;
-        std::thread::sleep(Duration::from_millis(200));
-    }
+    let mut encoder = units.start("encoder", &[], &[]);
+    let next = units.until_recovered(&c, &f, 2);
     drop(c);
     kill(&mut serve, libc::SIGTERM);
     let summary: Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
-    assert_eq!(summary["frames"].as_u64(), Some(id + 1));
+    assert_eq!(summary["frames"].as_u64(), Some(next));
     // The supervisor left its stages running (they are the units'): stop them as systemd would.
     assert!(encoder.try_wait().unwrap().is_none(), "an external stage outlives the supervisor");
     kill(&mut encoder, libc::SIGTERM);
     for (_, s) in &mut stages {
         kill(s, libc::SIGTERM);
     }
-    let files = dualpath_tensorbus::instance_files(
-        &InstanceId::new(&name).unwrap(),
-        &dualpath_tensorbus::BusOptions::default(),
-    )
-    .unwrap();
-    assert!(files.is_empty(), "instance {name} left files: {files:?}");
+    units.assert_no_files_left();
+}
+
+/// The shared decoder as a unit (`dualpath-stage@decoder`, deploy/units/dualpath-shared.target):
+/// one process, one unit to systemd for both roles. It is ready once both roles are, and a
+/// hang of either role stops its watchdog even though the other role still beats.
+#[test]
+fn the_shared_decoder_as_a_unit_is_ready_with_both_roles_and_one_hung_role_starves_its_watchdog() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let units = Units::new("shared-units", "\n[decoder]\nlayout = \"shared\"\n");
+    // A separate decoder binary under this config, and the shared one under a separate-layout
+    // config, each refuse to start, naming the layout.
+    let wrong = Command::new(bin_dir().join("dualpath-fast-decoder"))
+        .args(["--config"])
+        .arg(&units.cfg)
+        .args(["--instance", &units.name, "--key-file"])
+        .arg(&units.key)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&wrong.stderr);
+    assert!(!wrong.status.success() && err.contains("decoder.layout = \"shared\""), "{err}");
+    let other = units.tmp.path().join("separate");
+    std::fs::create_dir(&other).unwrap();
+    let separate = write_config(&other, &units.name, "");
+    let wrong = Command::new(bin_dir().join("dualpath-decoder"))
+        .args(["--config"])
+        .arg(&separate)
+        .args(["--instance", &units.name, "--key-file"])
+        .arg(&units.key)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&wrong.stderr);
+    assert!(!wrong.status.success() && err.contains("decoder.layout is \"separate\""), "{err}");
+    let mut stages: Vec<(&str, Child)> =
+        ["preprocess", "encoder", "arbiter"].into_iter().map(|s| (s, units.start(s, &[], &[]))).collect();
+    let mut decoder = units.start("decoder", &units.watchdog_env(), &["--fault", "fast-decoder:hang@1"]);
+    let out = units.tmp.path().join("out-shared-units");
+    let mut serve = units.serve(&out);
+    let c = Client::from_connection_file(&out.join("serve.json")).unwrap();
+    let f = frames(2);
+    let mut beats = Vec::new();
+    send(&c, 0, &f);
+    let first = collect(&c, &[0], Duration::from_secs(60));
+    assert_eq!(first[0].degraded(), None, "{:?}", first[0].record);
+    units.listen(&mut beats, Duration::from_millis(600));
+    assert_eq!(
+        beats.iter().filter(|(_, m)| m == "READY=1").count(),
+        1,
+        "one READY=1 for both roles: {beats:?}"
+    );
+    assert!(beats.iter().filter(|(_, m)| m == "WATCHDOG=1").count() >= 2, "{beats:?}");
+
+    // Frame 1 hangs the fast role; the slow role goes on beating, yet the watchdog starves.
+    send(&c, 1, &f);
+    let hung = collect(&c, &[1], Duration::from_secs(60));
+    assert_eq!(hung.len(), 1, "frame 1 is decided once");
+    let before = beats.len();
+    units.listen(&mut beats, Duration::from_millis(900));
+    assert!(
+        beats[before..].iter().all(|(_, m)| m != "WATCHDOG=1"),
+        "one hung role must stop the shared process's watchdog: {:?}",
+        &beats[before..]
+    );
+    kill(&mut decoder, libc::SIGKILL);
+    let mut decoder = units.start("decoder", &[], &[]);
+    units.until_recovered(&c, &f, 2);
+    drop(c);
+    kill(&mut serve, libc::SIGTERM);
+    kill(&mut decoder, libc::SIGTERM);
+    for (_, s) in &mut stages {
+        kill(s, libc::SIGTERM);
+    }
+    units.assert_no_files_left();
 }

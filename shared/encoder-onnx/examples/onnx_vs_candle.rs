@@ -2,7 +2,8 @@
 //! same checkpoint and pixels.
 //!
 //! `ORT_DYLIB_PATH=$(scripts/ort-dylib.sh) cargo run -p dualpath-encoder-onnx --example onnx_vs_candle -- CKPT_DIR MODEL.onnx [H W] [ITERS]`
-//! (H, W in patches, even; default 32 x 32 = 1024 patches; 5 timed runs after a warm-up).
+//! (H, W in patches, even; default 32 x 32 = 1024 patches; three rounds of ITERS (default 5)
+//! timed runs of each backend after a warm-up, medians over all).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -32,14 +33,24 @@ fn main() -> anyhow::Result<()> {
     let grid = [1, h, w];
     let pv = Tensor::rand(-1f32, 1.0, (h * w, 1536), &dev)?;
     let (mut tc, mut to) = (Vec::new(), Vec::new());
-    let (mut a, mut b) = (candle.forward(&pv, &[grid])?, onnx.encode(&pv, grid)?);
-    for _ in 0..iters {
-        let t = Instant::now();
-        a = candle.forward(&pv, &[grid])?;
-        tc.push(t.elapsed().as_secs_f64() * 1e3);
-        let t = Instant::now();
-        b = onnx.encode(&pv, grid)?;
-        to.push(t.elapsed().as_secs_f64() * 1e3);
+    // Rounds of `iters` runs of one backend, then of the other, three times: runs of the two
+    // interleaved one by one measure each against the other's thread pool, whose workers
+    // still spin from the previous run (candle measured 81 ms that way and 41 ms alone).
+    let mut a = candle.forward(&pv, &[grid])?;
+    let mut b = onnx.encode(&pv, grid)?;
+    for _ in 0..3 {
+        for _ in 0..iters {
+            let t = Instant::now();
+            a = candle.forward(&pv, &[grid])?;
+            tc.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(200));
+        for _ in 0..iters {
+            let t = Instant::now();
+            b = onnx.encode(&pv, grid)?;
+            to.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(200));
     }
     let mut worst = 0f32;
     for (x, y) in b.feature_maps().into_iter().zip(a.feature_maps()) {

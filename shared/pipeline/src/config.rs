@@ -417,10 +417,6 @@ impl PipelineConfig {
             )?;
         }
         ensure(
-            s.stages == StageLaunch::Spawn || d.layout == DecoderLayout::Separate,
-            "decoder.layout = \"shared\" needs supervisor.stages = \"spawn\" (the stage units of deploy/units run one process per stage)".into(),
-        )?;
-        ensure(
             s.stages == StageLaunch::Spawn || s.key_file.is_some(),
             "supervisor.stages = \"external\" needs supervisor.key_file (the key the stage units read)"
                 .into(),

@@ -31,7 +31,7 @@ use dualpath_tensorbus::{
     Wiring, FRAME_BUFFER,
 };
 
-use crate::config::PipelineConfig;
+use crate::config::{DecoderLayout, PipelineConfig};
 use crate::fault::{work_under, FaultKind, FaultPlan, FaultSpec};
 use crate::scene::{FrameInput, ImageRef};
 use crate::signal;
@@ -84,8 +84,8 @@ struct Runtime {
     stopping: bool,
     parent: i32,
     /// systemd's socket, when the stage runs as a `Type=notify` unit of its own: its
-    /// heartbeats feed the unit's watchdog.
-    notify: crate::notify::Notifier,
+    /// heartbeats feed the unit's watchdog (with the other role's, in the shared decoder).
+    notify: crate::notify::RoleNotifier,
     // Declared last: ports are dropped before their node.
     bus: Bus,
 }
@@ -96,6 +96,7 @@ impl Runtime {
         config: &PipelineConfig,
         args: &StageArgs,
         key: RunKey,
+        notify: crate::notify::RoleNotifier,
     ) -> Result<Runtime, PipelineError> {
         let instance = InstanceId::new(&args.run.instance)?;
         let bus =
@@ -112,7 +113,7 @@ impl Runtime {
             stopping: false,
             // SAFETY: getppid has no preconditions.
             parent: unsafe { libc::getppid() },
-            notify: crate::notify::Notifier::from_env(),
+            notify,
             bus,
         };
         rt.heartbeat.beat(StageState::Starting, None)?;
@@ -130,7 +131,7 @@ impl Runtime {
         if let Err(e) = self.heartbeat.beat(state, frame) {
             tracing::warn!(error = %e, "heartbeat failed");
         }
-        self.notify.watchdog();
+        self.notify.beat();
         self.last_beat = Instant::now();
     }
 
@@ -233,17 +234,26 @@ pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> 
     let config = PipelineConfig::from_file(&args.config)?;
     crate::placement::apply_for(&config, stage.name())?;
     let _span = tracing::info_span!("stage", stage = %stage, pid = std::process::id()).entered();
+    if stage.decode_path().is_some() && config.decoder.layout == DecoderLayout::Shared {
+        return Err(PipelineError::Config(format!(
+            "{}: decoder.layout = \"shared\" serves both decoder roles from dualpath-decoder; start it instead of dualpath-{stage}",
+            args.config.display()
+        )));
+    }
     let key = read_run_key(&args.run)?;
+    let notify = crate::notify::RoleNotifier::roles(1).pop().expect("one role");
     match (stage, stage.decode_path()) {
         (_, Some(path)) => {
-            launch::<_, DecoderPorts>(stage, Decoder::load(&config, path)?, &config, args, key)
+            launch::<_, DecoderPorts>(stage, Decoder::load(&config, path)?, &config, args, key, notify)
         }
         (StageId::Preprocess, _) => {
-            launch::<_, PreprocessPorts>(stage, Preprocessor::load(&config)?, &config, args, key)
+            launch::<_, PreprocessPorts>(stage, Preprocessor::load(&config)?, &config, args, key, notify)
         }
-        (StageId::Encoder, _) => launch::<_, Pipe<_, _>>(stage, Encoder::load(&config)?, &config, args, key),
+        (StageId::Encoder, _) => {
+            launch::<_, Pipe<_, _>>(stage, Encoder::load(&config)?, &config, args, key, notify)
+        }
         (StageId::Arbiter, _) => {
-            launch::<_, Pipe<_, _>>(stage, ArbiterStage::load(&config)?, &config, args, key)
+            launch::<_, Pipe<_, _>>(stage, ArbiterStage::load(&config)?, &config, args, key, notify)
         }
         _ => Err(PipelineError::Config("the supervisor is not a stage".into())),
     }
@@ -261,12 +271,20 @@ pub fn run_shared_decoder(args: &StageArgs) -> Result<(), PipelineError> {
         libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
     }
     let config = PipelineConfig::from_file(&args.config)?;
+    if config.decoder.layout != DecoderLayout::Shared {
+        return Err(PipelineError::Config(format!(
+            "{}: decoder.layout is \"separate\": the decoder roles run as dualpath-fast-decoder and dualpath-slow-decoder, not dualpath-decoder",
+            args.config.display()
+        )));
+    }
     let _span = tracing::info_span!("shared decoder", pid = std::process::id()).entered();
     let key = read_run_key(&args.run)?;
     let (fast, slow) = Decoder::load_pair(&config)?;
+    // One unit to systemd: ready with both roles, its watchdog fed while both beat.
+    let notifiers = crate::notify::RoleNotifier::roles(2);
     let (done_tx, done_rx) = std::sync::mpsc::channel::<(StageId, Result<(), PipelineError>)>();
     std::thread::scope(|scope| {
-        for decoder in [fast, slow] {
+        for (decoder, notify) in [fast, slow].into_iter().zip(notifiers) {
             let id = StageId::decoder(decoder.kind());
             let (config, done, key) = (&config, done_tx.clone(), key.clone());
             std::thread::Builder::new()
@@ -275,7 +293,7 @@ pub fn run_shared_decoder(args: &StageArgs) -> Result<(), PipelineError> {
                     let run = std::panic::AssertUnwindSafe(|| {
                         crate::placement::apply_for(config, id.name())?;
                         let _span = tracing::info_span!("stage", stage = %id).entered();
-                        launch::<_, DecoderPorts>(id, decoder, config, args, key)
+                        launch::<_, DecoderPorts>(id, decoder, config, args, key, notify)
                     });
                     let result = std::panic::catch_unwind(run)
                         .unwrap_or_else(|_| Err(PipelineError::Stage(format!("the {id} thread panicked"))));
@@ -307,8 +325,9 @@ fn launch<S: Stage, P: StagePorts<S>>(
     config: &PipelineConfig,
     args: &StageArgs,
     key: RunKey,
+    notify: crate::notify::RoleNotifier,
 ) -> Result<(), PipelineError> {
-    let mut rt = Runtime::new(id, config, args, key)?;
+    let mut rt = Runtime::new(id, config, args, key, notify)?;
     // Declared after the runtime: dropped before its node.
     let mut ports = P::open(&rt.bus, id.wiring(), config, args, &stage)?;
     serve(&mut rt, &mut stage, &mut ports)
@@ -391,7 +410,7 @@ fn serve<S: Stage, P: StagePorts<S>>(
     ports: &mut P,
 ) -> Result<(), PipelineError> {
     rt.beat(StageState::Ready, None);
-    rt.notify.send("READY=1");
+    rt.notify.ready();
     while !rt.should_stop() {
         for fid in rt.poll_control() {
             ports.forget(fid);
@@ -428,7 +447,7 @@ fn serve<S: Stage, P: StagePorts<S>>(
         rt.wait(&ports.listeners());
     }
     rt.beat(StageState::Stopping, None);
-    rt.notify.send("STOPPING=1");
+    rt.notify.stopping();
     Ok(())
 }
 

@@ -132,6 +132,29 @@ impl Checkpoint {
     pub fn tokenizer(&self) -> Result<Tokenizer, Error> {
         let path = self.dir.join("tokenizer.json");
         let tok = Tokenizer::from_file(&path)?;
+        self.check_special_tokens(&tok, path)?;
+        Ok(tok)
+    }
+
+    /// [`tokenizer`](Self::tokenizer) and the file's JSON, from one read and one parse of
+    /// the file (a constrained decoder builds its token table from the JSON; Qwen's file is
+    /// 11 MB).
+    pub fn tokenizer_and_json(&self) -> Result<(Tokenizer, serde_json::Value), Error> {
+        let path = self.dir.join("tokenizer.json");
+        if !path.is_file() {
+            return Err(Error::Checkpoint { path, reason: "tokenizer.json is missing".into() });
+        }
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| Error::Checkpoint { path: path.clone(), reason: format!("cannot read: {e}") })?;
+        let json: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| Error::Tokenizer(format!("{}: {e}", path.display())))?;
+        let tok = Tokenizer::from_json_value(&json)
+            .map_err(|e| Error::Tokenizer(format!("{}: {e}", path.display())))?;
+        self.check_special_tokens(&tok, path)?;
+        Ok((tok, json))
+    }
+
+    fn check_special_tokens(&self, tok: &Tokenizer, path: PathBuf) -> Result<(), Error> {
         let c = &self.config;
         let expected = [
             ("<|image_pad|>", Some(("image_token_id", c.image_token_id))),
@@ -150,7 +173,7 @@ impl Checkpoint {
             };
             return Err(Error::Checkpoint { path, reason });
         }
-        Ok(tok)
+        Ok(())
     }
 }
 
@@ -506,14 +529,23 @@ mod tests {
         let ck = Checkpoint::load(&dir, &Device::Cpu, DType::F32).unwrap();
         let err = ck.tokenizer().unwrap_err().to_string();
         assert!(err.contains("tokenizer.json") && err.contains("no special token `<|image_pad|>`"), "{err}");
+        // The one-read form (tokenizer and JSON) checks the same.
+        assert_eq!(ck.tokenizer_and_json().unwrap_err().to_string(), err);
 
         // Present, but config.json points the image token elsewhere.
         std::fs::write(&path, &original).unwrap();
         let mut ck = Checkpoint::load(&dir, &Device::Cpu, DType::F32).unwrap();
+        let (tok, json) = ck.tokenizer_and_json().unwrap();
+        let text = "<|im_start|>user\nlanes: left=blocked<|im_end|>";
+        assert_eq!(tok.encode(text).unwrap(), ck.tokenizer().unwrap().encode(text).unwrap());
+        assert_eq!(json, serde_json::from_str::<serde_json::Value>(&original).unwrap());
         ck.config.image_token_id += 1;
         let err = ck.tokenizer().unwrap_err().to_string();
         assert!(err.contains("config.json's image_token_id"), "{err}");
+        assert!(ck.tokenizer_and_json().unwrap_err().to_string().contains("config.json's image_token_id"));
         std::fs::remove_dir_all(&dir).unwrap();
+        let err = ck.tokenizer_and_json().unwrap_err().to_string();
+        assert!(err.contains("tokenizer.json is missing"), "{err}");
     }
 
     #[test]

@@ -10,7 +10,10 @@
 //! RoPE). It must not touch transport, routing, validation or the Arbiter: those live in
 //! other crates and read this crate's tensors.
 //!
-//! CPU runs f32; the `cuda` feature compiles the same code for a GPU.
+//! CPU runs f32 through the crate's own kernels (`ops`: column-split gemm on one thread
+//! pool, fused attention, row-parallel norms and activations), which put the vision tower
+//! and the decoder ahead of transformers on the same threads (docs/PERFORMANCE.md); the
+//! `cuda` feature compiles the same model code for a GPU, where every op is candle's.
 
 use std::path::{Path, PathBuf};
 

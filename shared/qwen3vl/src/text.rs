@@ -15,7 +15,8 @@ use rand::{Rng, SeedableRng};
 
 use crate::checkpoint::Weights;
 use crate::config::Qwen3VLConfig;
-use crate::vision::{rope, Linear, VisionOutput};
+use crate::ops::{attention, split_qkv, swiglu, HeadNorms, Heads, Visible};
+use crate::vision::{Linear, VisionOutput};
 use crate::Error;
 
 #[derive(Debug, Clone)]
@@ -29,20 +30,19 @@ impl RmsNorm {
         Ok(Self { w: w.get(name, &[dim])?, eps: eps as f32 })
     }
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        candle_nn::ops::rms_norm(x, &self.w, self.eps)
+        crate::ops::rms_norm(x, &self.w, self.eps)
     }
 }
 
 #[derive(Debug, Clone)]
 struct Layer {
-    q: Linear,
-    k: Linear,
-    v: Linear,
+    /// q_proj | k_proj | v_proj, fused at load: one matmul.
+    qkv: Linear,
     o: Linear,
     q_norm: RmsNorm,
     k_norm: RmsNorm,
-    gate: Linear,
-    up: Linear,
+    /// gate_proj | up_proj, fused at load.
+    gate_up: Linear,
     down: Linear,
     ln1: RmsNorm,
     ln2: RmsNorm,
@@ -181,8 +181,9 @@ impl Generation {
     }
 }
 
-/// Keys and values of every layer, `[1, kv_heads, capacity, head_dim]` each, written in
-/// place; positions `0..len` hold the sequence so far.
+/// Keys and values of every layer, `[capacity, kv_heads * head_dim]` each (a row per
+/// position, as the projection writes it), written in place; rows `0..len` hold the
+/// sequence so far.
 #[derive(Debug)]
 struct KvCache {
     k: Vec<Tensor>,
@@ -200,19 +201,20 @@ impl KvCache {
         dtype: DType,
         device: &Device,
     ) -> Result<Self, Error> {
-        let zeros = || Tensor::zeros((1, kv_heads, capacity, head_dim), dtype, device);
+        let zeros = || Tensor::zeros((capacity, kv_heads * head_dim), dtype, device);
         let k = (0..layers).map(|_| zeros()).collect::<candle_core::Result<Vec<_>>>()?;
         let v = (0..layers).map(|_| zeros()).collect::<candle_core::Result<Vec<_>>>()?;
         Ok(KvCache { k, v, capacity, len: 0 })
     }
 
-    /// Writes layer `layer`'s keys and values `[1, kv_heads, seq, head_dim]` at positions
-    /// `len..len + seq` and returns views of positions `0..len + seq` (no copy).
+    /// Writes layer `layer`'s keys and values `[seq, kv_heads * head_dim]` at rows
+    /// `len..len + seq` (one contiguous copy each) and returns views of rows `0..len + seq`
+    /// (no copy).
     fn append(&self, layer: usize, k: &Tensor, v: &Tensor) -> Result<(Tensor, Tensor), Error> {
-        let end = self.len + k.dim(2)?;
-        self.k[layer].slice_set(k, 2, self.len)?;
-        self.v[layer].slice_set(v, 2, self.len)?;
-        Ok((self.k[layer].narrow(2, 0, end)?, self.v[layer].narrow(2, 0, end)?))
+        let end = self.len + k.dim(0)?;
+        self.k[layer].slice_set(k, 0, self.len)?;
+        self.v[layer].slice_set(v, 0, self.len)?;
+        Ok((self.k[layer].narrow(0, 0, end)?, self.v[layer].narrow(0, 0, end)?))
     }
 }
 
@@ -253,14 +255,18 @@ impl TextModel {
             let (nq, nkv) = (t.num_attention_heads * hd, t.num_key_value_heads * hd);
             let b = t.attention_bias;
             layers.push(Layer {
-                q: Linear::load(w, &format!("{l}.self_attn.q_proj"), nq, d, b)?,
-                k: Linear::load(w, &format!("{l}.self_attn.k_proj"), nkv, d, b)?,
-                v: Linear::load(w, &format!("{l}.self_attn.v_proj"), nkv, d, b)?,
+                qkv: Linear::concat(&[
+                    Linear::load(w, &format!("{l}.self_attn.q_proj"), nq, d, b)?,
+                    Linear::load(w, &format!("{l}.self_attn.k_proj"), nkv, d, b)?,
+                    Linear::load(w, &format!("{l}.self_attn.v_proj"), nkv, d, b)?,
+                ])?,
                 o: Linear::load(w, &format!("{l}.self_attn.o_proj"), d, nq, b)?,
                 q_norm: RmsNorm::load(w, &format!("{l}.self_attn.q_norm.weight"), hd, t.rms_norm_eps)?,
                 k_norm: RmsNorm::load(w, &format!("{l}.self_attn.k_norm.weight"), hd, t.rms_norm_eps)?,
-                gate: Linear::load(w, &format!("{l}.mlp.gate_proj"), t.intermediate_size, d, false)?,
-                up: Linear::load(w, &format!("{l}.mlp.up_proj"), t.intermediate_size, d, false)?,
+                gate_up: Linear::concat(&[
+                    Linear::load(w, &format!("{l}.mlp.gate_proj"), t.intermediate_size, d, false)?,
+                    Linear::load(w, &format!("{l}.mlp.up_proj"), t.intermediate_size, d, false)?,
+                ])?,
                 down: Linear::load(w, &format!("{l}.mlp.down_proj"), d, t.intermediate_size, false)?,
                 ln1: RmsNorm::load(w, &format!("{l}.input_layernorm.weight"), d, t.rms_norm_eps)?,
                 ln2: RmsNorm::load(w, &format!("{l}.post_attention_layernorm.weight"), d, t.rms_norm_eps)?,
@@ -406,60 +412,28 @@ impl TextModel {
             )));
         }
         let (cos, sin) = self.mrope(pos)?;
-        let mask = if seq > 1 {
-            // Causal over the new tokens; every cached token is visible.
-            let m: Vec<f32> = (0..seq)
-                .flat_map(|i| {
-                    (0..past + seq).map(move |j| if j > past + i { f32::NEG_INFINITY } else { 0.0 })
-                })
-                .collect();
-            Some(Tensor::from_vec(m, (1, 1, seq, past + seq), &self.device)?.to_dtype(self.dtype)?)
-        } else {
-            None
-        };
+        let shape = Heads { heads: nh, kv_heads: nkv, head_dim: hd };
         let scale = (hd as f64).powf(-0.5);
-        let mut x = embeds.unsqueeze(0)?;
+        let mut x = embeds;
         for (li, layer) in self.layers.iter().enumerate() {
             let h = layer.ln1.forward(&x)?;
-            let q = layer.q.forward(&h)?.reshape((1, seq, nh, hd))?;
-            let k = layer.k.forward(&h)?.reshape((1, seq, nkv, hd))?;
-            let v = layer.v.forward(&h)?.reshape((1, seq, nkv, hd))?;
-            let q = layer.q_norm.forward(&q)?.transpose(1, 2)?.contiguous()?;
-            let k = layer.k_norm.forward(&k)?.transpose(1, 2)?.contiguous()?;
-            let v = v.transpose(1, 2)?.contiguous()?;
-            let q = rope(&q, &cos, &sin)?;
-            let k = rope(&k, &cos, &sin)?;
+            let qkv = layer.qkv.forward(&h)?;
+            let norms = HeadNorms { q: &layer.q_norm.w, k: &layer.k_norm.w, eps: layer.q_norm.eps };
+            let (q, k, v) = split_qkv(&qkv, (nh, nkv, hd), Some(norms), &cos, &sin)?;
             let (k, v) = self.cache.append(li, &k, &v)?;
-            // GQA: query head group g reads kv head g; grouping queries as
-            // [nkv, rep * seq] keeps one matmul per kv head without copying K/V.
-            let rep = nh / nkv;
-            let kv_len = k.dim(2)?;
-            let qg = q.reshape((1, nkv, rep * seq, hd))?;
-            let att = (qg.matmul(&k.t()?)? * scale)?.reshape((1, nh, seq, kv_len))?;
-            let att = match &mask {
-                Some(m) => att.broadcast_add(m)?,
-                None => att,
-            };
-            let att = candle_nn::ops::softmax_last_dim(&att)?;
-            let o = att
-                .reshape((1, nkv, rep * seq, kv_len))?
-                .matmul(&v)?
-                .reshape((1, nh, seq, hd))?
-                .transpose(1, 2)?
-                .reshape((1, seq, nh * hd))?;
-            x = (x + layer.o.forward(&o)?)?;
+            // Causal over the new tokens; every cached token is visible.
+            let o = attention(&q, &k, &v, shape, Visible::Causal { past }, scale)?;
+            x = layer.o.forward_add(&o, &x)?;
             let h = layer.ln2.forward(&x)?;
-            let g = crate::ops::silu(&layer.gate.forward(&h)?)?;
-            let u = layer.up.forward(&h)?;
-            x = (x + layer.down.forward(&(g * u)?)?)?;
+            x = layer.down.forward_add(&swiglu(&layer.gate_up.forward(&h)?)?, &x)?;
             if let Some((rows, levels)) = visual_rows {
                 if let Some(level) = levels.get(li) {
-                    x = x.squeeze(0)?.index_add(rows, &level.to_dtype(self.dtype)?, 0)?.unsqueeze(0)?;
+                    x = x.index_add(rows, &level.to_dtype(self.dtype)?, 0)?;
                 }
             }
         }
         self.cache.len += seq;
-        Ok(self.norm.forward(&x)?.squeeze(0)?)
+        Ok(self.norm.forward(&x)?)
     }
 
     /// Causal prefill of a prompt after [`reset`](Self::reset): image-token rows take the

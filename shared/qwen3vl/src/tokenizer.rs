@@ -225,6 +225,13 @@ impl Tokenizer {
         Ok(Self { inner })
     }
 
+    /// Builds a tokenizer from `tokenizer.json` already parsed (no second parse of the text).
+    pub fn from_json_value(json: &serde_json::Value) -> Result<Self, Error> {
+        use serde::Deserialize;
+        let inner = tokenizers::Tokenizer::deserialize(json).map_err(|e| Error::Tokenizer(e.to_string()))?;
+        Ok(Self { inner })
+    }
+
     /// The project tokenizer.
     pub fn project() -> Self {
         Self::from_json(&project_tokenizer_json().to_string())

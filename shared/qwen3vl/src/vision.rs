@@ -7,10 +7,11 @@
 //! follow too. Output: the merged embeddings and one map per DeepStack index, each
 //! `[N / merge^2, out_hidden_size]`.
 
-use candle_core::{DType, Device, IndexOp, Module, Tensor};
+use candle_core::{DType, Device, Module, Tensor};
 
 use crate::checkpoint::Weights;
 use crate::config::VisionConfig;
+use crate::ops::{attention, split_qkv, Heads, Visible};
 use crate::Error;
 
 /// A dense layer `x W^T + b` (weights as transformers stores them: `[out, in]`).
@@ -32,29 +33,34 @@ impl Linear {
         Ok(Self { w_t: weight.t()?.contiguous()?, b: None })
     }
 
+    /// Layers that read the same input, fused into one (their outputs side by side, in
+    /// order): one matmul instead of several, as q | k | v or gate | up.
+    pub(crate) fn concat(parts: &[Linear]) -> Result<Self, Error> {
+        let ws: Vec<&Tensor> = parts.iter().map(|l| &l.w_t).collect();
+        let w_t = Tensor::cat(&ws, 1)?;
+        let b = match parts.iter().map(|l| l.b.as_ref()).collect::<Option<Vec<_>>>() {
+            Some(bs) if !bs.is_empty() => Some(Tensor::cat(&bs, 0)?),
+            _ if parts.iter().all(|l| l.b.is_none()) => None,
+            _ => return Err(Error::Config("fused layers must all have a bias or none".into())),
+        };
+        Ok(Self { w_t, b })
+    }
+
     /// The weight as stored for the matmul, `[in, out]`.
     pub(crate) fn weight_t(&self) -> &Tensor {
         &self.w_t
+    }
+
+    /// `residual + x W^T + b`, the add folded into the matmul.
+    pub(crate) fn forward_add(&self, x: &Tensor, residual: &Tensor) -> candle_core::Result<Tensor> {
+        crate::ops::linear(x, &self.w_t, self.b.as_ref(), Some(residual))
     }
 }
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         // Leading dims are folded into rows: one 2-D GEMM, no broadcast copy of W.
-        let y = match x.rank() {
-            2 => x.matmul(&self.w_t)?,
-            _ => {
-                let dims = x.dims().to_vec();
-                let rows: usize = dims[..dims.len() - 1].iter().product();
-                let mut out = dims.clone();
-                *out.last_mut().expect("rank >= 1") = self.w_t.dim(1)?;
-                x.reshape((rows, dims[dims.len() - 1]))?.matmul(&self.w_t)?.reshape(out)?
-            }
-        };
-        match &self.b {
-            Some(b) => y.broadcast_add(b),
-            None => Ok(y),
-        }
+        crate::ops::linear(x, &self.w_t, self.b.as_ref(), None)
     }
 }
 
@@ -73,7 +79,7 @@ impl LayerNorm {
     }
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         // transformers' LayerNorm eps for the vision tower is 1e-6.
-        candle_nn::ops::layer_norm(x, &self.w, &self.b, 1e-6)
+        crate::ops::layer_norm(x, &self.w, &self.b, 1e-6)
     }
 }
 
@@ -96,7 +102,7 @@ impl Act {
     fn apply(self, x: &Tensor) -> candle_core::Result<Tensor> {
         match self {
             Self::GeluTanh => crate::ops::gelu_tanh(x),
-            Self::GeluErf => x.gelu_erf(),
+            Self::GeluErf => crate::ops::gelu_erf(x),
             Self::Silu => crate::ops::silu(x),
         }
     }
@@ -144,7 +150,7 @@ impl Merger {
             self.norm.forward(x)?.reshape((n / group, h * group))?
         };
         // The merger's activation is nn.GELU() (erf), unlike the blocks' tanh GELU.
-        self.fc2.forward(&self.fc1.forward(&x)?.gelu_erf()?)
+        self.fc2.forward(&crate::ops::gelu_erf(&self.fc1.forward(&x)?)?)
     }
 }
 
@@ -282,13 +288,19 @@ impl VisionModel {
     }
 
     /// cos/sin of the 2-D rotary embedding, `[N, head_dim / 2]` each (`rot_pos_emb`; the
-    /// duplicated half of `cat(freqs, freqs)` is implied by candle's fused `rope`).
+    /// duplicated half of `cat(freqs, freqs)` is implied by the rotary of `ops::split_qkv`).
     fn rotary(&self, grids: &[[usize; 3]]) -> Result<(Tensor, Tensor), Error> {
         let head_dim = self.cfg.hidden_size / self.cfg.num_heads;
         let dim = head_dim / 2;
         // inv_freq = 1 / 10000^(arange(0, dim, 2) / dim), in f32 as torch computes it.
         let inv: Vec<f32> = (0..dim).step_by(2).map(|i| 1.0 / 10000f32.powf(i as f32 / dim as f32)).collect();
         let m = self.cfg.spatial_merge_size;
+        // A position's angles are its row's then its column's: a table per coordinate value
+        // (as many as the longest side) holds every cos and sin the grids need.
+        let side = grids.iter().map(|g| g[1].max(g[2])).max().unwrap_or(0);
+        let angle = |p: usize| inv.iter().map(move |f| p as f32 * f);
+        let cos_of: Vec<Vec<f32>> = (0..side).map(|p| angle(p).map(f32::cos).collect()).collect();
+        let sin_of: Vec<Vec<f32>> = (0..side).map(|p| angle(p).map(f32::sin).collect()).collect();
         let mut cos = Vec::new();
         let mut sin = Vec::new();
         for &[t, h, w] in grids {
@@ -297,11 +309,11 @@ impl VisionModel {
                     for bw in 0..w / m {
                         for mh in 0..m {
                             for mw in 0..m {
-                                let (r, c) = ((bh * m + mh) as f32, (bw * m + mw) as f32);
-                                let half: Vec<f32> =
-                                    inv.iter().map(|f| r * f).chain(inv.iter().map(|f| c * f)).collect();
-                                cos.extend(half.iter().map(|v| v.cos()));
-                                sin.extend(half.iter().map(|v| v.sin()));
+                                let (r, c) = (bh * m + mh, bw * m + mw);
+                                cos.extend_from_slice(&cos_of[r]);
+                                cos.extend_from_slice(&cos_of[c]);
+                                sin.extend_from_slice(&sin_of[r]);
+                                sin.extend_from_slice(&sin_of[c]);
                             }
                         }
                     }
@@ -341,32 +353,18 @@ impl VisionModel {
         }
         let heads = cfg.num_heads;
         let hd = cfg.hidden_size / heads;
+        let shape = Heads { heads, kv_heads: heads, head_dim: hd };
         let scale = (hd as f64).powf(-0.5);
         let mut deepstack = Vec::new();
         for (i, blk) in self.blocks.iter().enumerate() {
             let y = blk.norm1.forward(&x)?;
-            // [3, heads, N, hd]
-            let qkv = blk.qkv.forward(&y)?.reshape((n, 3, heads, hd))?.permute((1, 2, 0, 3))?;
-            let q = rope(&qkv.i(0)?.contiguous()?.unsqueeze(0)?, &cos, &sin)?.squeeze(0)?;
-            let k = rope(&qkv.i(1)?.contiguous()?.unsqueeze(0)?, &cos, &sin)?.squeeze(0)?;
-            let v = qkv.i(2)?.contiguous()?;
-            let mut outs = Vec::with_capacity(frames.len());
-            let mut off = 0;
-            for &len in &frames {
-                // [heads, len, hd]; a no-op copy for the single frame of an image.
-                let qf = q.narrow(1, off, len)?.contiguous()?;
-                let kf = k.narrow(1, off, len)?.contiguous()?;
-                let vf = v.narrow(1, off, len)?.contiguous()?;
-                let att = (qf.matmul(&kf.t()?)? * scale)?;
-                let att = candle_nn::ops::softmax_last_dim(&att)?;
-                outs.push(att.matmul(&vf)?);
-                off += len;
-            }
-            let o = Tensor::cat(&outs, 1)?.transpose(0, 1)?.reshape((n, cfg.hidden_size))?;
-            x = (x + blk.proj.forward(&o)?)?;
+            // [N, 3 * hidden]: q | k | v, each head-major, as transformers' qkv layer.
+            let qkv = blk.qkv.forward(&y)?;
+            let (q, k, v) = split_qkv(&qkv, (heads, heads, hd), None, &cos, &sin)?;
+            let o = attention(&q, &k, &v, shape, Visible::Blocks(&frames), scale)?;
+            x = blk.proj.forward_add(&o, &x)?;
             let y = blk.norm2.forward(&x)?;
-            let y = blk.fc2.forward(&self.act.apply(&blk.fc1.forward(&y)?)?)?;
-            x = (x + y)?;
+            x = blk.fc2.forward_add(&self.act.apply(&blk.fc1.forward(&y)?)?, &x)?;
             if let Some(j) = cfg.deepstack_visual_indexes.iter().position(|&d| d == i) {
                 deepstack.push((j, self.deepstack[j].forward(&x, m * m)?));
             }
@@ -375,12 +373,6 @@ impl VisionModel {
         let embeds = self.merger.forward(&x, m * m)?;
         Ok(VisionOutput { embeds, deepstack: deepstack.into_iter().map(|(_, t)| t).collect() })
     }
-}
-
-/// `x * cos + rotate_half(x) * sin` (HF's `apply_rotary_pos_emb`) for contiguous `x`
-/// `[b, heads, seq, hd]` and `cos`/`sin` `[seq, hd / 2]`: candle's fused kernel.
-pub(crate) fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> candle_core::Result<Tensor> {
-    candle_nn::rotary_emb::rope(x, cos, sin)
 }
 
 /// torch's CPU `linspace` for f32: `start + i*step` for the first half, `end - (n-1-i)*step`

@@ -55,8 +55,18 @@ fn prompts_and_decoding_match_transformers_on_the_real_qwen3_tokenizer() {
         );
         return;
     };
-    let tok = Tokenizer::from_file(&path).unwrap();
-    assert!(tok.vocab_size() >= 151_643, "not the real Qwen3 vocabulary: {}", tok.vocab_size());
+    let file = Tokenizer::from_file(&path).unwrap();
+    assert!(file.vocab_size() >= 151_643, "not the real Qwen3 vocabulary: {}", file.vocab_size());
+    // The decoder's form: the file's JSON parsed once, the tokenizer built from it. Both forms
+    // must give transformers' ids.
+    let json: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let from_json = Tokenizer::from_json_value(&json).unwrap();
+    for tok in [file, from_json] {
+        check(&tok);
+    }
+}
+
+fn check(tok: &Tokenizer) {
     let fixture: Value =
         serde_json::from_str(&std::fs::read_to_string(fixtures().join("qwen3.json")).unwrap()).unwrap();
     let prompts = fixture["prompts"].as_array().unwrap();

@@ -72,18 +72,22 @@ impl Shared {
     ) -> Result<(TextModel, Shared), PipelineError> {
         let device = Device::Cpu;
         let ck = Checkpoint::load(&config.planner_dir(), &device, candle_core::DType::F32)?;
-        let tokenizer = Arc::new(ck.tokenizer()?);
+        // The grammars build their token table from the same file: read and parsed once.
+        let (tokenizer, tokenizer_json) = match config.decoder.constrain {
+            Constrain::None => (ck.tokenizer()?, None),
+            Constrain::Grammar | Constrain::GrammarRules => {
+                let (tok, json) = ck.tokenizer_and_json()?;
+                (tok, Some(json))
+            }
+        };
+        let tokenizer = Arc::new(tokenizer);
         let merge = ck.config.vision_config.spatial_merge_size;
         let image = Preprocessor::load(config)?.image_config().clone();
         let factor = image.patch_size * merge;
         let max_image_tokens = image.max_pixels / (factor * factor).max(1);
-        let grammars = match config.decoder.constrain {
-            Constrain::None => None,
-            Constrain::Grammar | Constrain::GrammarRules => {
-                let path = ck.dir.join("tokenizer.json");
-                let json = std::fs::read_to_string(&path).map_err(PipelineError::os("cannot read", &path))?;
-                let json: serde_json::Value = serde_json::from_str(&json)
-                    .map_err(|e| PipelineError::Model(format!("{}: {e}", path.display())))?;
+        let grammars = match tokenizer_json {
+            None => None,
+            Some(json) => {
                 let end = tokenizer.require("<|im_end|>")?;
                 let vocab = ck.config.text_config.vocab_size;
                 let g = Grammars::new(&json, vocab, end)

@@ -693,6 +693,27 @@ fn a_stopped_supervisor_still_uses_the_answers_sent_before_the_deadline() {
     }
 }
 
+/// Each stage process gets the `[compute]` settings in its environment: the thread count, and
+/// a spin limit of 0 when none is configured (the stages share the cores).
+#[test]
+fn stage_processes_get_the_compute_settings_in_their_environment() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = write_config_with(tmp.path(), "tau = 0.7", "\n[compute]\nthreads = 2\n");
+    let sc = scenes(tmp.path(), 4, &[]);
+    let out = tmp.path().join("o");
+    let mut child = spawn_run(&cfg, &sc, &out, &[]);
+    wait_decisions(&out, 1);
+    let pid = stage_pid(child.id(), "encoder").expect("no encoder process");
+    let environ = std::fs::read(format!("/proc/{pid}/environ")).unwrap();
+    let vars: Vec<&[u8]> = environ.split(|&b| b == 0).collect();
+    for want in ["RAYON_NUM_THREADS=2", "CANDLE_BARRIER_POOL_SPIN_LIMIT=0"] {
+        assert!(vars.contains(&want.as_bytes()), "the encoder's environment lacks {want}");
+    }
+    assert!(child.wait().unwrap().success());
+    assert_eq!(read_outputs(&out).decisions.len(), 4);
+}
+
 /// The pid of the stage process `stage` (e.g. `encoder`) that the `dualpath run` with pid
 /// `parent` started, if it runs.
 fn stage_pid(parent: u32, stage: &str) -> Option<u32> {

@@ -190,11 +190,31 @@ pub struct ComputeConfig {
     /// monolithic process); 0 leaves the library default (every core). Small models run faster
     /// on one thread per process (docs/PERFORMANCE.md).
     pub threads: usize,
+    /// How many times candle's pool workers spin for the next op before they sleep
+    /// (`CANDLE_BARRIER_POOL_SPIN_LIMIT`; it matters only above 1 thread). Unset, the stages
+    /// the supervisor starts get 0 unless its own environment sets the variable: they share
+    /// the cores, and with 2 threads on 2 cores candle's 25,000 spins more than doubled the
+    /// replay's p95 latency (docs/PERFORMANCE.md). The monolithic process keeps candle's
+    /// default then: nothing else runs beside it.
+    pub spin_limit: Option<u32>,
 }
 
 impl ComputeConfig {
     /// The environment variable that carries [`ComputeConfig::threads`] to candle and rayon.
     pub const ENV: &'static str = "RAYON_NUM_THREADS";
+    /// The environment variable that carries [`ComputeConfig::spin_limit`] to candle.
+    pub const SPIN_ENV: &'static str = "CANDLE_BARRIER_POOL_SPIN_LIMIT";
+
+    /// The spin limit a stage process is given: the configured one; else nothing when
+    /// `inherited` (the supervisor's own `CANDLE_BARRIER_POOL_SPIN_LIMIT`) is set, so the
+    /// stage inherits it; else 0.
+    pub fn stage_spin_limit(&self, inherited: Option<&str>) -> Option<u32> {
+        match (self.spin_limit, inherited) {
+            (Some(v), _) => Some(v),
+            (None, Some(_)) => None,
+            (None, None) => Some(0),
+        }
+    }
 }
 
 /// `[supervisor]`: the restart and health policy (OTP's intensity/period, AUTOSAR PHM's alive
@@ -495,6 +515,24 @@ mod tests {
         assert!(c.gates.speculative_fast);
         assert_eq!(c.planner_dir(), PathBuf::from("/etc/dp/p"));
         assert!(c.faults.is_empty());
+    }
+
+    #[test]
+    fn the_stages_spin_limit_is_the_configured_one_else_the_inherited_one_else_zero() {
+        let c = PipelineConfig::from_toml(MIN, Path::new(".")).unwrap();
+        assert_eq!(c.compute.spin_limit, None);
+        assert_eq!(c.compute.stage_spin_limit(None), Some(0));
+        assert_eq!(c.compute.stage_spin_limit(Some("9000")), None, "the supervisor's own value is inherited");
+        let c = PipelineConfig::from_toml(
+            &format!("{MIN}[compute]\nthreads = 2\nspin_limit = 500\n"),
+            Path::new("."),
+        )
+        .unwrap();
+        assert_eq!(c.compute.stage_spin_limit(None), Some(500));
+        assert_eq!(c.compute.stage_spin_limit(Some("9000")), Some(500));
+        let e = PipelineConfig::from_toml(&format!("{MIN}[compute]\nspin_limit = -1\n"), Path::new("."))
+            .unwrap_err();
+        assert!(e.to_string().contains("spin_limit"), "{e}");
     }
 
     #[test]

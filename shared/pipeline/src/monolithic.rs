@@ -77,6 +77,10 @@ pub fn run(
         // Before any model work: rayon's pool and candle's matmuls read it on first use.
         std::env::set_var(crate::config::ComputeConfig::ENV, config.compute.threads.to_string());
     }
+    if let Some(spin) = config.compute.spin_limit {
+        // Before any model work too: candle reads it when its pool starts.
+        std::env::set_var(crate::config::ComputeConfig::SPIN_ENV, spin.to_string());
+    }
     crate::signal::install_stop_handlers()?;
     let scenes = read_scenes(&opts.scenes, opts.images)?;
     let mut planner = MonolithicPlanner::load(config)?;

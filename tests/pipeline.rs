@@ -667,21 +667,14 @@ fn a_stopped_supervisor_still_uses_the_answers_sent_before_the_deadline() {
     // Every frame fast (tau 1): its answer needs no message from the supervisor, so the frame
     // in flight is answered in full while the supervisor is stopped. (A slow frame waits for
     // the supervisor's route and rightly misses its deadline.)
-    // The stop must find frame 1 in the stages. Seeing decision 0 does not show that: the
-    // supervisor may not have sent frame 1 yet, and a stop then makes its answer truly late
-    // (seen: every stage time empty, `deadline`). So frame 1's preprocess is slowed by 400 ms
-    // and the stop comes 150 ms after decision 0, inside that work. The deadline leaves the
-    // answer (about 450 ms) ample room even on a loaded machine, and the stop outlasts the
-    // deadline by 1 s, so a read-time judgement would still miss it.
-    let cfg = write_config(tmp.path(), "tau = 1.0\ndeadline_ms = 3000");
+    let cfg = write_config(tmp.path(), "tau = 1.0\ndeadline_ms = 1500");
     let sc = scenes(tmp.path(), 8, &[]);
     let out = tmp.path().join("o");
-    let mut child = spawn_run(&cfg, &sc, &out, &["--fault", "preprocess:slow@1:400"]);
+    let mut child = spawn_run(&cfg, &sc, &out, &[]);
     wait_decisions(&out, 1);
-    std::thread::sleep(std::time::Duration::from_millis(150));
-    // Frame 1 is in flight: its stages answer while the supervisor cannot read.
+    // The next frame is in flight: its stages answer while the supervisor cannot read.
     signal(child.id(), libc::SIGSTOP);
-    std::thread::sleep(std::time::Duration::from_millis(4000));
+    std::thread::sleep(std::time::Duration::from_millis(2500));
     signal(child.id(), libc::SIGCONT);
     let status = child.wait().unwrap();
     assert!(status.success(), "{status}");

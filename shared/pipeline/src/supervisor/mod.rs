@@ -770,7 +770,11 @@ impl Supervisor<'_, '_> {
             if let Input::Live(live) = &mut input {
                 live.enforce(&mut ledger, monotonic_ns());
             }
-            Self::decide(&mut ledger, ports, now.max(monotonic_ns()));
+            // At `now`, not the time of this call: a stop or a deschedule after the drain would
+            // otherwise expire frames whose in-time answers arrived meanwhile, unread (the
+            // stopped-supervisor test caught this now and then). A frame due after `now` is
+            // decided on the next turn, which `next_wake` makes immediate.
+            Self::decide(&mut ledger, ports, now);
             self.replay.emit(&mut ledger, &mut |d| input.publish(d), on_decision)?;
             self.notify.watchdog();
             if input.received().is_some() && last_summary.elapsed() >= summary_every {

@@ -70,9 +70,14 @@ impl Server {
     fn start(dir: &Path, tag: &str, extra_toml: &str, args: &[&str], env: &[(&str, &str)]) -> Server {
         let instance = instance(tag);
         let cfg = write_config(dir, &instance, extra_toml);
-        let out = dir.join(format!("out-{tag}"));
+        Server::start_with(&cfg, &dir.join(format!("out-{tag}")), instance, args, env)
+    }
+
+    /// [`Server::start`] on a config already written, serving `instance`, writing to `out`.
+    fn start_with(cfg: &Path, out: &Path, instance: String, args: &[&str], env: &[(&str, &str)]) -> Server {
+        let out = out.to_path_buf();
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_dualpath"));
-        cmd.args(["serve", "--config"]).arg(&cfg).arg("--out").arg(&out).args(args);
+        cmd.args(["serve", "--config"]).arg(cfg).arg("--out").arg(&out).args(args);
         std::fs::create_dir_all(&out).unwrap();
         let log = std::fs::File::create(out.join("serve.stderr")).unwrap();
         cmd.envs(env.iter().copied()).stdout(Stdio::piped()).stderr(log);
@@ -118,13 +123,17 @@ impl Server {
         for d in &decisions {
             check_decision(d, 0.70);
         }
-        let id = InstanceId::new(&self.instance).unwrap();
-        let files =
-            dualpath_tensorbus::instance_files(&id, &dualpath_tensorbus::BusOptions::default()).unwrap();
-        assert!(files.is_empty(), "instance {} left files: {files:?}", self.instance);
+        assert_no_files_left(&self.instance);
         assert_eq!(summary["interrupted_by"], "SIGTERM");
         (summary, decisions)
     }
+}
+
+/// Asserts that nothing of `instance` is left in shared memory or the iceoryx2 folder.
+fn assert_no_files_left(instance: &str) {
+    let id = InstanceId::new(instance).unwrap();
+    let files = dualpath_tensorbus::instance_files(&id, &dualpath_tensorbus::BusOptions::default()).unwrap();
+    assert!(files.is_empty(), "instance {instance} left files: {files:?}");
 }
 
 /// A malformed-header case: frame id, what is broken, payload bytes, what the reason names.
@@ -500,20 +509,8 @@ impl Units {
     }
 
     /// `dualpath serve` with the same config (it starts nothing), once its ready line is out.
-    fn serve(&self, out: &Path) -> Child {
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_dualpath"));
-        cmd.args(["serve", "--config"]).arg(&self.cfg).arg("--out").arg(out);
-        let mut serve = cmd.stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
-        let stdout = serve.stdout.take().unwrap();
-        let (tx, rx) = std::sync::mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                let _ = tx.send(line);
-            }
-        });
-        let line = rx.recv_timeout(Duration::from_secs(180)).expect("no ready line");
-        assert!(line.starts_with("dualpath serve: ready"), "{line}");
-        serve
+    fn serve(&self, out: &Path) -> Server {
+        Server::start_with(&self.cfg, out, self.name.clone(), &[], &[])
     }
 
     /// What reached the notification socket within `for_`, appended to `beats`.
@@ -543,15 +540,6 @@ impl Units {
             std::thread::sleep(Duration::from_millis(200));
         }
     }
-
-    fn assert_no_files_left(&self) {
-        let files = dualpath_tensorbus::instance_files(
-            &InstanceId::new(&self.name).unwrap(),
-            &dualpath_tensorbus::BusOptions::default(),
-        )
-        .unwrap();
-        assert!(files.is_empty(), "instance {} left files: {files:?}", self.name);
-    }
 }
 
 #[test]
@@ -566,7 +554,7 @@ fn stages_started_by_a_service_manager_are_watched_and_a_hung_one_stops_feeding_
     let mut encoder = units.start("encoder", &units.watchdog_env(), &["--fault", "encoder:hang@1"]);
     let out = units.tmp.path().join("out-units");
     let mut serve = units.serve(&out);
-    let c = Client::from_connection_file(&out.join("serve.json")).unwrap();
+    let c = serve.client();
     let f = frames(2);
     let mut beats = Vec::new();
     let listen = |beats: &mut Vec<(Instant, String)>, for_: Duration| units.listen(beats, for_);
@@ -595,7 +583,7 @@ fn stages_started_by_a_service_manager_are_watched_and_a_hung_one_stops_feeding_
     let mut encoder = units.start("encoder", &[], &[]);
     let next = units.until_recovered(&c, &f, 2);
     drop(c);
-    kill(&mut serve, libc::SIGTERM);
+    kill(&mut serve.child, libc::SIGTERM);
     let summary: Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["frames"].as_u64(), Some(next));
@@ -605,7 +593,7 @@ fn stages_started_by_a_service_manager_are_watched_and_a_hung_one_stops_feeding_
     for (_, s) in &mut stages {
         kill(s, libc::SIGTERM);
     }
-    units.assert_no_files_left();
+    assert_no_files_left(&units.name);
 }
 
 /// The shared decoder as a unit (`dualpath-stage@decoder`, deploy/units/dualpath-shared.target):
@@ -643,7 +631,7 @@ fn the_shared_decoder_as_a_unit_is_ready_with_both_roles_and_one_hung_role_starv
     let mut decoder = units.start("decoder", &units.watchdog_env(), &["--fault", "fast-decoder:hang@1"]);
     let out = units.tmp.path().join("out-shared-units");
     let mut serve = units.serve(&out);
-    let c = Client::from_connection_file(&out.join("serve.json")).unwrap();
+    let c = serve.client();
     let f = frames(2);
     let mut beats = Vec::new();
     send(&c, 0, &f);
@@ -672,10 +660,10 @@ fn the_shared_decoder_as_a_unit_is_ready_with_both_roles_and_one_hung_role_starv
     let mut decoder = units.start("decoder", &[], &[]);
     units.until_recovered(&c, &f, 2);
     drop(c);
-    kill(&mut serve, libc::SIGTERM);
+    kill(&mut serve.child, libc::SIGTERM);
     kill(&mut decoder, libc::SIGTERM);
     for (_, s) in &mut stages {
         kill(s, libc::SIGTERM);
     }
-    units.assert_no_files_left();
+    assert_no_files_left(&units.name);
 }

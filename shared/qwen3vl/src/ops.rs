@@ -209,15 +209,13 @@ pub(crate) fn linear(
     Tensor::from_vec(dst, out_dims, &Device::Cpu)
 }
 
-/// Applies `f(input row, output row)` to each row of the last dimension of `x`, on the pool.
+/// Applies `f(input row, output row)` to each row of the last dimension of `x`, a CPU f32
+/// tensor (callers check [`cpu_f32`] and take candle's op otherwise), on the pool.
 fn map_rows(
     x: &Tensor,
     out_cols: usize,
     f: impl Fn(&[f32], &mut [f32]) + Sync,
-) -> candle_core::Result<Option<Tensor>> {
-    if !cpu_f32(&[x]) {
-        return Ok(None);
-    }
+) -> candle_core::Result<Tensor> {
     let x = x.contiguous()?;
     let cols = x.dim(D::Minus1)?;
     let rows = x.elem_count() / cols.max(1);
@@ -241,7 +239,7 @@ fn map_rows(
         });
     })
     .ok_or_else(|| candle_core::Error::Msg("map_rows: CPU f32 storage expected".into()))?;
-    Ok(Some(Tensor::from_vec(dst, out_dims, &Device::Cpu)?))
+    Tensor::from_vec(dst, out_dims, &Device::Cpu)
 }
 
 /// transformers' `LayerNorm` over the last dimension.
@@ -262,8 +260,7 @@ pub(crate) fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> candle
         for (((o, s), w), b) in out.iter_mut().zip(src).zip(&w).zip(&b) {
             *o = (s - mean) * inv * w + b;
         }
-    })?
-    .ok_or_else(|| candle_core::Error::Msg("layer_norm: CPU f32 expected".into()))
+    })
 }
 
 fn rms_norm_row(src: &[f32], w: &[f32], eps: f32, out: &mut [f32]) {
@@ -284,8 +281,7 @@ pub(crate) fn rms_norm(x: &Tensor, w: &Tensor, eps: f32) -> candle_core::Result<
     if w.len() != cols {
         candle_core::bail!("rms_norm: {cols} features, weight {}", w.len());
     }
-    map_rows(x, cols, |src, out| rms_norm_row(src, &w, eps, out))?
-        .ok_or_else(|| candle_core::Error::Msg("rms_norm: CPU f32 expected".into()))
+    map_rows(x, cols, |src, out| rms_norm_row(src, &w, eps, out))
 }
 
 /// Rotary embedding of one head in place, `rotate_half` form (HF's `apply_rotary_pos_emb`):
@@ -804,19 +800,16 @@ pub(crate) fn swiglu(gate_up: &Tensor) -> candle_core::Result<Tensor> {
         candle_core::bail!("swiglu: {width} columns do not split into gate and up");
     }
     let inter = width / 2;
-    let y = map_rows(gate_up, inter, |src, out| {
+    if !cpu_f32(&[gate_up]) {
+        let last = gate_up.rank() - 1;
+        return gate_up.narrow(last, 0, inter)?.silu()? * gate_up.narrow(last, inter, inter)?;
+    }
+    map_rows(gate_up, inter, |src, out| {
         let (g, u) = src.split_at(inter);
         for ((o, g), u) in out.iter_mut().zip(g).zip(u) {
             *o = silu_scalar(*g) * u;
         }
-    })?;
-    match y {
-        Some(y) => Ok(y),
-        None => {
-            let last = gate_up.rank() - 1;
-            gate_up.narrow(last, 0, inter)?.silu()? * gate_up.narrow(last, inter, inter)?
-        }
-    }
+    })
 }
 
 #[cfg(test)]

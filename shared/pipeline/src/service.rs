@@ -208,6 +208,29 @@ impl Runtime {
     }
 }
 
+/// The variable through which the supervisor gives the stages it starts its pid.
+pub const SUPERVISOR_PID_ENV: &str = "DUALPATH_SUPERVISOR_PID";
+
+/// Dies with the supervisor rather than linger as an orphan holding shared memory
+/// (`PR_SET_PDEATHSIG`). That flag only covers a parent that dies after it is set: a
+/// supervisor killed between starting this process and this call has already left it to
+/// init, which `$DUALPATH_SUPERVISOR_PID` shows. (A stage a service manager starts has no
+/// such variable.)
+fn die_with_supervisor() -> Result<(), PipelineError> {
+    // SAFETY: prctl(PR_SET_PDEATHSIG) only sets a flag of this process; getppid has no
+    // preconditions.
+    let parent = unsafe {
+        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+        libc::getppid()
+    };
+    match std::env::var(SUPERVISOR_PID_ENV).ok().and_then(|p| p.parse::<i32>().ok()) {
+        Some(supervisor) if supervisor != parent => Err(PipelineError::Stage(format!(
+            "the supervisor (pid {supervisor}) exited before this stage started"
+        ))),
+        _ => Ok(()),
+    }
+}
+
 /// The run key, from the descriptor the supervisor wrote it to or the deployment's key file;
 /// read once per process (the descriptor is consumed).
 fn read_run_key(run: &RunHandle) -> Result<RunKey, PipelineError> {
@@ -226,11 +249,7 @@ fn read_run_key(run: &RunHandle) -> Result<RunKey, PipelineError> {
 /// returned (the binary prints them and exits 1); per-frame problems are reports.
 pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> {
     signal::install_stop_handlers()?;
-    // Die with the supervisor rather than linger as an orphan holding shared memory.
-    // SAFETY: prctl(PR_SET_PDEATHSIG) only sets a flag of this process.
-    unsafe {
-        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-    }
+    die_with_supervisor()?;
     let config = PipelineConfig::from_file(&args.config)?;
     crate::placement::apply_for(&config, stage.name())?;
     let _span = tracing::info_span!("stage", stage = %stage, pid = std::process::id()).entered();
@@ -266,10 +285,7 @@ pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> 
 /// role fails or panics the process exits, and the supervisor restarts both roles.
 pub fn run_shared_decoder(args: &StageArgs) -> Result<(), PipelineError> {
     signal::install_stop_handlers()?;
-    // SAFETY: prctl(PR_SET_PDEATHSIG) only sets a flag of this process.
-    unsafe {
-        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-    }
+    die_with_supervisor()?;
     let config = PipelineConfig::from_file(&args.config)?;
     if config.decoder.layout != DecoderLayout::Shared {
         return Err(PipelineError::Config(format!(

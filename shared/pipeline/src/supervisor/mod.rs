@@ -506,6 +506,7 @@ impl Supervisor<'_, '_> {
         if self.live {
             cmd.arg("--live");
         }
+        cmd.env(crate::service::SUPERVISOR_PID_ENV, std::process::id().to_string());
         if self.config.compute.threads > 0 {
             cmd.env(crate::config::ComputeConfig::ENV, self.config.compute.threads.to_string());
         }

@@ -268,16 +268,25 @@ impl FrameLedger {
     /// Decides every open frame whose outcome can no longer improve at `now_ns`; returns the
     /// ids decided by this call (the caller cancels their remaining work).
     pub fn poll(&mut self, now_ns: u64) -> Vec<u64> {
+        self.poll_due(now_ns, now_ns)
+    }
+
+    /// [`poll`](Self::poll) with deadlines judged at `due_ns` and the decisions stamped
+    /// `decided_ns`, the time they are made. The two differ when the caller judges at a time
+    /// taken before it read its queues; a frame admitted since then must not read as decided
+    /// before it was admitted.
+    pub fn poll_due(&mut self, due_ns: u64, decided_ns: u64) -> Vec<u64> {
+        let decided_ns = decided_ns.max(due_ns);
         let mut decided = Vec::new();
         let ids: Vec<u64> =
             self.entries.iter().filter(|(_, e)| e.decision.is_none()).map(|(k, _)| *k).collect();
         for id in ids {
             let t0 = dualpath_tensorbus::monotonic_ns();
-            if let Some((route, outcome, detail)) = self.judge(id, now_ns) {
+            if let Some((route, outcome, detail)) = self.judge(id, due_ns) {
                 let gate_ms = dualpath_tensorbus::monotonic_ns().saturating_sub(t0) as f64 / 1e6;
                 let e = self.entries.get_mut(&id).expect("open entry");
                 let detail = detail.or_else(|| e.note.clone());
-                e.decision = Some(build(id, e, route, outcome, detail, now_ns, gate_ms));
+                e.decision = Some(build(id, e, route, outcome, detail, decided_ns, gate_ms));
                 decided.push(id);
             }
         }
@@ -496,6 +505,24 @@ mod tests {
         assert_eq!(d[1].action_source, ActionSource::MinimalRisk);
         assert_eq!(d[1].detail.as_deref(), Some("replaced by a newer frame"));
         assert_eq!(serde_json::to_value(&d[1]).unwrap()["degraded"], "dropped_stale");
+    }
+
+    #[test]
+    fn deadlines_are_judged_at_the_due_time_and_decisions_stamped_when_made() {
+        let mut l = ledger(true);
+        l.admit(0, "a", 0);
+        l.p_complex(0, 0.9);
+        l.answer(0, DecodePath::Fast, ok(FAST));
+        // Admitted after the due time was taken (read in the same turn) and refused at once.
+        l.admit(1, "b", 600);
+        l.dropped_stale(1, "replaced by a newer frame");
+        // Frame 0 is not due at 500 even though the decisions are made at 1_200.
+        assert_eq!(l.poll_due(500, 1_200), vec![1]);
+        assert_eq!(l.poll_due(1_000, 1_300), vec![0]);
+        let d = l.drain_ready();
+        assert_eq!((d[0].decided_ns, d[0].latency_ms), (1_300, 1_300.0 / 1e6));
+        assert_eq!(d[1].decided_ns, 1_200);
+        assert!(d.iter().all(|d| d.decided_ns >= d.admitted_ns));
     }
 
     #[test]

@@ -754,7 +754,9 @@ impl Supervisor<'_, '_> {
             self.drain(&mut ledger, ports);
             self.supervise(&mut ledger, ports)?;
             if let Input::Live(live) = &mut input {
-                live.receive(&mut ledger, now)?;
+                // A capture stamp is checked against the time it is read: a frame captured
+                // after `now` is not from the future.
+                live.receive(&mut ledger, monotonic_ns())?;
             }
             // Dispatch while there is room and no stage is (re)starting.
             while ledger.open_frames() < g.frames_in_flight && self.table.settled() {
@@ -774,7 +776,8 @@ impl Supervisor<'_, '_> {
             // At `now`, not the time of this call: a stop or a deschedule after the drain would
             // otherwise expire frames whose in-time answers arrived meanwhile, unread (the
             // stopped-supervisor test caught this now and then). A frame due after `now` is
-            // decided on the next turn, which `next_wake` makes immediate.
+            // decided on the next turn, which `next_wake` makes immediate. The decisions are
+            // stamped with the time they are made.
             Self::decide(&mut ledger, ports, now);
             self.replay.emit(&mut ledger, &mut |d| input.publish(d), on_decision)?;
             self.notify.watchdog();
@@ -936,8 +939,8 @@ impl Supervisor<'_, '_> {
 
     /// Applies the gates to every open frame and cancels the remaining work of those decided
     /// (nobody should spend more time on them; a late answer is dropped anyway).
-    fn decide(ledger: &mut FrameLedger, ports: &Ports, now_ns: u64) {
-        for fid in ledger.poll(now_ns) {
+    fn decide(ledger: &mut FrameLedger, ports: &Ports, due_ns: u64) {
+        for fid in ledger.poll_due(due_ns, monotonic_ns()) {
             let _ = ports.control.send(ControlMessage::new(ControlKind::CancelFrame, None, fid, 0));
         }
     }

@@ -348,6 +348,129 @@ fn monolithic_decides_what_the_pipeline_decides() {
     }
 }
 
+/// The ONNX export the encoder backend's own tests run (`shared/encoder-onnx`).
+fn onnx_fixture() -> PathBuf {
+    repo().join("shared/encoder-onnx/tests/fixtures/tiny_vision_f16.onnx")
+}
+
+/// A models folder whose planner is the checkpoint [`onnx_fixture`] was exported from: the
+/// tiny preset at seed 0, with its vision weights rounded to f16 as the export stores them;
+/// beside it the shipped tiny Arbiter.
+fn onnx_fixture_models(dir: &Path) -> PathBuf {
+    use candle_core::{DType, Device};
+    let folder = dir.join("onnx-models");
+    let planner = folder.join("tiny-planner");
+    dualpath_qwen3vl::checkpoint::init_checkpoint(dualpath_qwen3vl::Preset::Tiny, &planner, 0).unwrap();
+    let file = planner.join("model.safetensors");
+    let tensors: std::collections::HashMap<String, candle_core::Tensor> =
+        candle_core::safetensors::load(&file, &Device::Cpu)
+            .unwrap()
+            .into_iter()
+            .map(|(k, t)| match k.starts_with("model.visual.") {
+                true => (k, t.to_dtype(DType::F16).unwrap().to_dtype(DType::F32).unwrap()),
+                false => (k, t),
+            })
+            .collect();
+    candle_core::safetensors::save(&tensors, &file).unwrap();
+    std::os::unix::fs::symlink(models().join("tiny-arbiter"), folder.join("tiny-arbiter")).unwrap();
+    folder
+}
+
+/// `[encoder]` for the ONNX backend over `model`, with `more` lines.
+fn onnx_encoder(model: &Path, more: &str) -> String {
+    format!("\n[encoder]\nbackend = \"onnx\"\nonnx_model = \"{}\"\n{more}", model.display())
+}
+
+#[test]
+fn the_onnx_encoder_backend_decides_what_the_candle_one_decides_in_both_modes() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let models = onnx_fixture_models(tmp.path());
+    let config = |name: &str, extra: &str| {
+        let path = tmp.path().join(name);
+        let text = common::test_config(&models, &bin_dir(), "tau = 0.70\ndeadline_ms = 4000", extra);
+        std::fs::write(&path, text).unwrap();
+        path
+    };
+    let candle = config("candle.toml", "");
+    let onnx = config("onnx.toml", &onnx_encoder(&onnx_fixture(), ""));
+    let sc = scenes(tmp.path(), 12, &[]);
+    let c = run(tmp.path(), &candle, &sc, &["--monolithic"]);
+    let o = run(tmp.path(), &onnx, &sc, &[]);
+    let m = run(tmp.path(), &onnx, &sc, &["--monolithic"]);
+    assert_eq!(ids(&o), shipped_ids(12));
+    assert_eq!(
+        (c.summary["encoder"].as_str(), m.summary["encoder"].as_str()),
+        (Some("candle"), Some("onnx"))
+    );
+    assert_eq!(o.summary["encoder"], "onnx");
+    for (name, r) in [("pipeline", &o), ("monolithic", &m)] {
+        assert_eq!(ids(r), ids(&c));
+        for (a, b) in r.decisions.iter().zip(&c.decisions) {
+            check_decision(a, 0.70);
+            assert!(a["stages_ms"]["encoder"].is_number(), "{name}: the encoder ran: {a}");
+            for key in ["route", "output", "action", "degraded", "validation", "action_source"] {
+                assert_eq!(a[key], b[key], "{key}: onnx {name} {a} vs candle {b}");
+            }
+            // The two backends agree to 1e-4 on the maps (the backend's own test).
+            let (pa, pb) = (a["p_complex"].as_f64().unwrap(), b["p_complex"].as_f64().unwrap());
+            assert!((pa - pb).abs() < 1e-4, "{name}: p_complex {pa} (onnx) vs {pb} (candle)");
+        }
+    }
+}
+
+#[test]
+fn an_onnx_encoder_that_cannot_serve_the_planner_fails_the_run_at_startup() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let sc = scenes(tmp.path(), 2, &[]);
+    let small = tmp.path().join("small");
+    std::fs::create_dir_all(&small).unwrap();
+    for name in ["tiny-planner", "tiny-arbiter"] {
+        let shipped = name.replace("tiny", "small");
+        std::os::unix::fs::symlink(repo().join("models").join(shipped), small.join(name)).unwrap();
+    }
+    let (shipped, missing) = (models(), tmp.path().join("no-such.onnx"));
+    let no_runtime = tmp.path().join("libonnxruntime.so.0");
+    let cases = [
+        // The tiny export beside the small planner, which reads 128-wide maps.
+        (small.as_path(), onnx_encoder(&onnx_fixture(), ""), "writes maps 64 wide, but the planner"),
+        (shipped.as_path(), onnx_encoder(&missing, ""), "encoder.onnx_model:"),
+        (
+            shipped.as_path(),
+            onnx_encoder(&onnx_fixture(), &format!("ort_dylib = \"{}\"\n", no_runtime.display())),
+            "(from encoder.ort_dylib) does not exist",
+        ),
+    ];
+    // Last, a good export with no runtime library named anywhere.
+    let cases = cases.into_iter().map(|(m, e, w)| (m, e, w, false));
+    let no_library = (
+        shipped.as_path(),
+        onnx_encoder(&onnx_fixture(), ""),
+        "set encoder.ort_dylib or ORT_DYLIB_PATH",
+        true,
+    );
+    for (i, (models, extra, want, unset)) in cases.chain([no_library]).enumerate() {
+        let cfg = tmp.path().join(format!("run{i}.toml"));
+        std::fs::write(&cfg, common::test_config(models, &bin_dir(), "tau = 0.70", &extra)).unwrap();
+        for mode in [None, Some("--monolithic")] {
+            let out_dir = tmp.path().join(format!("out{i}{}", mode.unwrap_or("")));
+            let mut cmd = dualpath_run(&cfg, &sc, &out_dir);
+            if unset {
+                cmd.env_remove("ORT_DYLIB_PATH");
+            }
+            let out = cmd.args(mode).output().unwrap();
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert!(!out.status.success(), "case {i} {mode:?}: the run succeeded");
+            assert!(err.contains(want), "case {i} {mode:?}: wanted {want:?} in {err}");
+            // Refused by the config check, no output is opened; by the stage at load, none is
+            // written.
+            let decided = std::fs::read_to_string(out_dir.join("decisions.jsonl")).unwrap_or_default();
+            assert!(decided.is_empty(), "case {i} {mode:?}: a frame was decided: {decided}");
+        }
+    }
+}
+
 #[test]
 fn a_missing_model_fails_the_run_with_a_message_naming_it() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());

@@ -24,6 +24,9 @@ pub struct PipelineConfig {
     /// Image preprocessing (pixel budget).
     #[serde(default)]
     pub preprocess: PreprocessConfig,
+    /// Which backend runs the vision tower.
+    #[serde(default)]
+    pub encoder: EncoderConfig,
     /// Decoding limits and prompt templates.
     #[serde(default)]
     pub decoder: DecoderConfig,
@@ -74,6 +77,41 @@ pub struct PreprocessConfig {
     pub max_input_pixels: Option<u64>,
     /// Largest image file, bytes (larger, or not a regular file: `bad_input`).
     pub max_input_bytes: Option<u64>,
+}
+
+/// `[encoder]`: which backend runs the planner's vision tower.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EncoderConfig {
+    /// candle on the checkpoint's own weights, or onnxruntime on an export of them.
+    pub backend: EncoderBackend,
+    /// The exported vision tower (`.onnx`, docs/onnx-encoder.md); required with
+    /// `backend = "onnx"`, refused without it.
+    pub onnx_model: Option<PathBuf>,
+    /// libonnxruntime.so.*; absent: `ORT_DYLIB_PATH`. Only with `backend = "onnx"`.
+    pub ort_dylib: Option<PathBuf>,
+}
+
+/// `[encoder] backend`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EncoderBackend {
+    /// The candle vision tower of `models.planner`: no runtime library, no exported file.
+    #[default]
+    Candle,
+    /// `encoder.onnx_model` through onnxruntime (MLAS on CPU), loaded at run time: 8 to 15 %
+    /// faster than candle at 1024 patches, about even at the shipped 256 (docs/PERFORMANCE.md).
+    Onnx,
+}
+
+impl EncoderBackend {
+    /// The config's spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            EncoderBackend::Candle => "candle",
+            EncoderBackend::Onnx => "onnx",
+        }
+    }
 }
 
 /// `[decoder]`.
@@ -436,6 +474,17 @@ impl PipelineConfig {
                 format!("preprocess.min_pixels ({lo}) is larger than preprocess.max_pixels ({hi})"),
             )?;
         }
+        let e = &self.encoder;
+        match e.backend {
+            EncoderBackend::Onnx => ensure(
+                e.onnx_model.is_some(),
+                "encoder.backend = \"onnx\" needs encoder.onnx_model (the exported vision tower, docs/onnx-encoder.md)".into(),
+            )?,
+            EncoderBackend::Candle => ensure(
+                e.onnx_model.is_none() && e.ort_dylib.is_none(),
+                "encoder.onnx_model and encoder.ort_dylib are read only with encoder.backend = \"onnx\"; the backend is \"candle\"".into(),
+            )?,
+        }
         ensure(
             s.stages == StageLaunch::Spawn || s.key_file.is_some(),
             "supervisor.stages = \"external\" needs supervisor.key_file (the key the stage units read)"
@@ -480,11 +529,28 @@ impl PipelineConfig {
         self.resolve(&self.models.arbiter)
     }
 
+    /// The ONNX vision tower, resolved, when `encoder.backend = "onnx"`.
+    pub fn onnx_model(&self) -> Option<PathBuf> {
+        match self.encoder.backend {
+            EncoderBackend::Onnx => self.encoder.onnx_model.as_deref().map(|p| self.resolve(p)),
+            EncoderBackend::Candle => None,
+        }
+    }
+
     /// Checks that the two model folders fit each other, from their `config.json` files alone
     /// (no weights are read): the Arbiter must read maps as wide as the planner's vision
     /// tower writes. Both run modes call it before any stage loads, so a tiny Arbiter beside
-    /// a wider planner fails the run at startup instead of every frame.
+    /// a wider planner fails the run at startup instead of every frame. An ONNX encoder's
+    /// file must exist; its graph is checked against the planner when the stage loads it.
     pub fn check_models(&self) -> Result<(), PipelineError> {
+        if let Some(onnx) = self.onnx_model() {
+            if !onnx.is_file() {
+                return Err(PipelineError::Config(format!(
+                    "encoder.onnx_model: {} is not a file (export one with scripts/export_vision_onnx.py)",
+                    onnx.display()
+                )));
+            }
+        }
         let (planner, arbiter) =
             (self.planner_dir().join("config.json"), self.arbiter_dir().join("config.json"));
         let writes = dualpath_qwen3vl::Qwen3VLConfig::from_file(&planner)?.vision_config.out_hidden_size;
@@ -571,6 +637,32 @@ mod tests {
             let text = format!("{MIN}[{section}]\n{key} = {value}\n");
             let e = PipelineConfig::from_toml(&text, Path::new(".")).unwrap_err();
             assert!(e.to_string().contains(&format!("{section}.{key}")), "{key}: {e}");
+        }
+    }
+
+    #[test]
+    fn the_onnx_encoder_needs_its_file_and_the_candle_one_refuses_onnx_keys() {
+        let c = PipelineConfig::from_toml(MIN, Path::new("/etc/dp")).unwrap();
+        assert_eq!((c.encoder.backend, c.onnx_model()), (EncoderBackend::Candle, None));
+        for b in [EncoderBackend::Candle, EncoderBackend::Onnx] {
+            let text = format!("{MIN}[encoder]\nbackend = \"{}\"\nonnx_model = \"v.onnx\"\n", b.name());
+            let parsed = toml::from_str::<PipelineConfig>(&text).unwrap().encoder.backend;
+            assert_eq!(parsed, b, "the summary's name is the config's spelling");
+        }
+        let onnx = format!("{MIN}[encoder]\nbackend = \"onnx\"\nonnx_model = \"v.onnx\"\n");
+        let c = PipelineConfig::from_toml(&onnx, Path::new("/etc/dp")).unwrap();
+        assert_eq!(c.onnx_model(), Some(PathBuf::from("/etc/dp/v.onnx")));
+        let e = c.check_models().unwrap_err().to_string();
+        assert!(e.contains("encoder.onnx_model: /etc/dp/v.onnx is not a file"), "{e}");
+        for (body, key) in [
+            ("backend = \"onnx\"\n", "needs encoder.onnx_model"),
+            ("onnx_model = \"v.onnx\"\n", "backend is \"candle\""),
+            ("ort_dylib = \"libonnxruntime.so\"\n", "backend is \"candle\""),
+            ("backend = \"tensorrt\"\n", "unknown variant `tensorrt`"),
+        ] {
+            let e = PipelineConfig::from_toml(&format!("{MIN}[encoder]\n{body}"), Path::new("."));
+            let e = e.unwrap_err().to_string();
+            assert!(e.contains(key), "{body}: {e}");
         }
     }
 

@@ -38,6 +38,8 @@ pub struct TransportSummary {
 pub struct RunSummary {
     /// `pipeline` or `monolithic`.
     pub mode: String,
+    /// The encoder's backend: `candle` or `onnx` (`[encoder] backend`).
+    pub encoder: String,
     /// Pipeline instance id (`null` for monolithic).
     pub instance: Option<String>,
     /// Frames in the scenes file (lines with an id).

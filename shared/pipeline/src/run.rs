@@ -13,7 +13,7 @@ use dualpath_profile::{Profiler, Span};
 use dualpath_qwen3vl::file::create_output;
 use dualpath_tensorbus::StageId;
 
-use crate::config::PipelineConfig;
+use crate::config::{EncoderBackend, PipelineConfig};
 use crate::decision::Decision;
 use crate::fault::FaultSpec;
 use crate::ledger::FrameLedger;
@@ -62,6 +62,8 @@ pub fn merged_faults(config: &PipelineConfig, extra: &[FaultSpec]) -> Vec<FaultS
 pub struct Replay<'s> {
     /// `pipeline` or `monolithic`.
     mode: &'static str,
+    /// The encoder's backend.
+    encoder: EncoderBackend,
     /// The frames, in input order.
     pub frames: Vec<&'s Frame>,
     skipped: Vec<SkippedScene>,
@@ -115,6 +117,7 @@ impl<'s> Replay<'s> {
         profiler.name_process(std::process::id(), process);
         Ok(Replay {
             mode,
+            encoder: config.encoder.backend,
             frames,
             skipped,
             decisions,
@@ -190,6 +193,7 @@ impl<'s> Replay<'s> {
         let decisions = self.written;
         RunSummary {
             mode: self.mode.to_string(),
+            encoder: self.encoder.name().to_string(),
             instance: None,
             frames: self.frames.len(),
             decisions,

@@ -596,6 +596,50 @@ fn stages_started_by_a_service_manager_are_watched_and_a_hung_one_stops_feeding_
     assert_no_files_left(&units.name);
 }
 
+/// The names of a process's threads.
+fn thread_names(pid: u32) -> Vec<String> {
+    std::fs::read_dir(format!("/proc/{pid}/task"))
+        .unwrap()
+        .flatten()
+        .filter_map(|t| std::fs::read_to_string(t.path().join("comm")).ok())
+        .map(|n| n.trim().to_string())
+        .collect()
+}
+
+/// A stage started by a service manager has no supervisor to give it `compute.threads`: it
+/// applies its config itself, over a thread count its unit's environment sets. The encoder's
+/// candle pool shows it: with 1 thread it has no worker (`candle-bp-*`), with 2 it has one.
+#[test]
+fn stages_started_by_a_service_manager_take_their_thread_count_from_the_config() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    for (threads, unit_env, workers) in [(1, "2", false), (2, "1", true)] {
+        let units = Units::new(&format!("threads{threads}"), &format!("[compute]\nthreads = {threads}\n"));
+        let env = [("RAYON_NUM_THREADS", unit_env)];
+        let mut stages: Vec<Child> = ["preprocess", "encoder", "arbiter", "fast-decoder", "slow-decoder"]
+            .into_iter()
+            .map(|s| units.start(s, &env, &[]))
+            .collect();
+        let out = units.tmp.path().join("out-threads");
+        let mut serve = units.serve(&out);
+        let c = serve.client();
+        send(&c, 0, &frames(1));
+        let d = collect(&c, &[0], Duration::from_secs(60));
+        assert_eq!(d[0].degraded(), None, "{:?}", d[0].record);
+        let names = thread_names(stages[1].id());
+        let pool = names.iter().any(|n| n.starts_with("candle-bp-"));
+        assert_eq!(
+            pool, workers,
+            "threads = {threads}, RAYON_NUM_THREADS={unit_env}: encoder threads {names:?}"
+        );
+        drop(c);
+        kill(&mut serve.child, libc::SIGTERM);
+        for s in &mut stages {
+            kill(s, libc::SIGTERM);
+        }
+        assert_no_files_left(&units.name);
+    }
+}
+
 /// The shared decoder as a unit (`dualpath-stage@decoder`, deploy/units/dualpath-shared.target):
 /// one process, one unit to systemd for both roles. It is ready once both roles are, and a
 /// hang of either role stops its watchdog even though the other role still beats.

@@ -253,6 +253,17 @@ impl ComputeConfig {
             (None, None) => Some(0),
         }
     }
+
+    /// The variables a stage process runs with, over those of the environment it starts
+    /// from (`inherited_spin` is that environment's spin limit): the thread count unless it
+    /// is 0, and the [`stage_spin_limit`](Self::stage_spin_limit). The supervisor gives them to
+    /// the stages it starts, and a stage applies them itself, so one started by a service
+    /// manager runs the same.
+    pub fn stage_env(&self, inherited_spin: Option<&str>) -> Vec<(&'static str, String)> {
+        let threads = (self.threads > 0).then(|| (Self::ENV, self.threads.to_string()));
+        let spin = self.stage_spin_limit(inherited_spin).map(|v| (Self::SPIN_ENV, v.to_string()));
+        threads.into_iter().chain(spin).collect()
+    }
 }
 
 /// `[supervisor]`: the restart and health policy (OTP's intensity/period, AUTOSAR PHM's alive
@@ -596,6 +607,12 @@ mod tests {
         .unwrap();
         assert_eq!(c.compute.stage_spin_limit(None), Some(500));
         assert_eq!(c.compute.stage_spin_limit(Some("9000")), Some(500));
+        let env = |c: &PipelineConfig, inherited| c.compute.stage_env(inherited);
+        let (threads, spin) = (ComputeConfig::ENV, ComputeConfig::SPIN_ENV);
+        assert_eq!(env(&c, Some("9000")), [(threads, "2".to_string()), (spin, "500".to_string())]);
+        let c = PipelineConfig::from_toml(MIN, Path::new(".")).unwrap();
+        assert_eq!(env(&c, None), [(spin, "0".to_string())], "threads = 0 leaves candle's default");
+        assert_eq!(env(&c, Some("9000")), [], "nothing over what is inherited");
         let e = PipelineConfig::from_toml(&format!("{MIN}[compute]\nspin_limit = -1\n"), Path::new("."))
             .unwrap_err();
         assert!(e.to_string().contains("spin_limit"), "{e}");

@@ -231,6 +231,22 @@ fn die_with_supervisor() -> Result<(), PipelineError> {
     }
 }
 
+/// Gives this process its config's compute settings ([`ComputeConfig::stage_env`]) before
+/// any model work: rayon and candle read them when their pools start. The supervisor passes
+/// the same values to the stages it starts; a stage a service manager starts gets them only
+/// here, so `compute.threads` holds over a thread count in the unit's environment.
+///
+/// [`ComputeConfig::stage_env`]: crate::config::ComputeConfig::stage_env
+fn apply_compute(config: &PipelineConfig) {
+    use crate::config::ComputeConfig;
+    let inherited = std::env::var(ComputeConfig::SPIN_ENV).ok();
+    for (var, value) in config.compute.stage_env(inherited.as_deref()) {
+        // Still one thread: nothing else reads the environment yet.
+        std::env::set_var(var, &value);
+        tracing::debug!(var, value, "compute setting");
+    }
+}
+
 /// The run key, from the descriptor the supervisor wrote it to or the deployment's key file;
 /// read once per process (the descriptor is consumed).
 fn read_run_key(run: &RunHandle) -> Result<RunKey, PipelineError> {
@@ -251,6 +267,7 @@ pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> 
     signal::install_stop_handlers()?;
     die_with_supervisor()?;
     let config = PipelineConfig::from_file(&args.config)?;
+    apply_compute(&config);
     crate::placement::apply_for(&config, stage.name())?;
     let _span = tracing::info_span!("stage", stage = %stage, pid = std::process::id()).entered();
     if stage.decode_path().is_some() && config.decoder.layout == DecoderLayout::Shared {
@@ -287,6 +304,7 @@ pub fn run_shared_decoder(args: &StageArgs) -> Result<(), PipelineError> {
     signal::install_stop_handlers()?;
     die_with_supervisor()?;
     let config = PipelineConfig::from_file(&args.config)?;
+    apply_compute(&config);
     if config.decoder.layout != DecoderLayout::Shared {
         return Err(PipelineError::Config(format!(
             "{}: decoder.layout is \"separate\": the decoder roles run as dualpath-fast-decoder and dualpath-slow-decoder, not dualpath-decoder",

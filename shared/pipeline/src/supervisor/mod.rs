@@ -507,13 +507,8 @@ impl Supervisor<'_, '_> {
             cmd.arg("--live");
         }
         cmd.env(crate::service::SUPERVISOR_PID_ENV, std::process::id().to_string());
-        if self.config.compute.threads > 0 {
-            cmd.env(crate::config::ComputeConfig::ENV, self.config.compute.threads.to_string());
-        }
         let inherited = std::env::var(crate::config::ComputeConfig::SPIN_ENV).ok();
-        if let Some(spin) = self.config.compute.stage_spin_limit(inherited.as_deref()) {
-            cmd.env(crate::config::ComputeConfig::SPIN_ENV, spin.to_string());
-        }
+        cmd.envs(self.config.compute.stage_env(inherited.as_deref()));
         cmd.stdin(Stdio::null()).stdout(Stdio::null());
         // systemd's socket is the supervisor's: its children are watched through heartbeats.
         for var in ["NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"] {

@@ -432,25 +432,26 @@ fn an_onnx_encoder_that_cannot_serve_the_planner_fails_the_run_at_startup() {
     }
     let (shipped, missing) = (models(), tmp.path().join("no-such.onnx"));
     let no_runtime = tmp.path().join("libonnxruntime.so.0");
+    // (models, [encoder], the message, whether ORT_DYLIB_PATH is removed)
     let cases = [
         // The tiny export beside the small planner, which reads 128-wide maps.
-        (small.as_path(), onnx_encoder(&onnx_fixture(), ""), "writes maps 64 wide, but the planner"),
-        (shipped.as_path(), onnx_encoder(&missing, ""), "encoder.onnx_model:"),
+        (small.as_path(), onnx_encoder(&onnx_fixture(), ""), "writes maps 64 wide, but the planner", false),
+        (shipped.as_path(), onnx_encoder(&missing, ""), "encoder.onnx_model:", false),
         (
             shipped.as_path(),
             onnx_encoder(&onnx_fixture(), &format!("ort_dylib = \"{}\"\n", no_runtime.display())),
             "(from encoder.ort_dylib) does not exist",
+            false,
+        ),
+        // A good export with no runtime library named anywhere.
+        (
+            shipped.as_path(),
+            onnx_encoder(&onnx_fixture(), ""),
+            "set encoder.ort_dylib or ORT_DYLIB_PATH",
+            true,
         ),
     ];
-    // Last, a good export with no runtime library named anywhere.
-    let cases = cases.into_iter().map(|(m, e, w)| (m, e, w, false));
-    let no_library = (
-        shipped.as_path(),
-        onnx_encoder(&onnx_fixture(), ""),
-        "set encoder.ort_dylib or ORT_DYLIB_PATH",
-        true,
-    );
-    for (i, (models, extra, want, unset)) in cases.chain([no_library]).enumerate() {
+    for (i, (models, extra, want, unset)) in cases.into_iter().enumerate() {
         let cfg = tmp.path().join(format!("run{i}.toml"));
         std::fs::write(&cfg, common::test_config(models, &bin_dir(), "tau = 0.70", &extra)).unwrap();
         for mode in [None, Some("--monolithic")] {

@@ -58,9 +58,26 @@ impl OnnxEncoder {
         Ok(Self { session, _env: env, model_path, out_hidden, device: device.clone() })
     }
 
-    /// The model's `out_hidden_size` when the graph declares it statically.
+    /// The model's `out_hidden_size` when the graph declares it statically (or since
+    /// [`expect_out_hidden_size`](Self::expect_out_hidden_size)).
     pub fn out_hidden_size(&self) -> Option<usize> {
         self.out_hidden
+    }
+
+    /// Holds every output of [`encode`](Self::encode) to `width`, as if the graph declared it:
+    /// the caller knows the width its consumers read, which a graph with a dynamic width
+    /// does not say. A graph that declares another width is refused.
+    pub fn expect_out_hidden_size(&mut self, width: usize) -> Result<()> {
+        match self.out_hidden {
+            Some(declared) if declared != width => Err(OnnxEncoderError::Contract {
+                path: self.model_path.clone(),
+                reason: format!("its outputs are declared {declared} wide, {width} expected"),
+            }),
+            _ => {
+                self.out_hidden = Some(width);
+                Ok(())
+            }
+        }
     }
 
     /// The `.onnx` file.

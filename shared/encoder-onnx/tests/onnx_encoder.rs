@@ -93,6 +93,17 @@ fn a_graph_without_the_deepstack_outputs_is_rejected_at_load() {
 }
 
 #[test]
+fn an_expected_width_other_than_the_declared_one_is_refused() {
+    let mut onnx = encoder("tiny_vision_f16.onnx");
+    let err = onnx.expect_out_hidden_size(128).unwrap_err();
+    assert!(matches!(err, OnnxEncoderError::Contract { .. }), "{err}");
+    assert!(err.to_string().contains("declared 64 wide, 128 expected"), "{err}");
+    onnx.expect_out_hidden_size(64).unwrap();
+    let out = onnx.encode(&pixels([1, 4, 6], 0), [1, 4, 6]).unwrap();
+    assert_eq!(out.embeds.dims(), &[6, 64]);
+}
+
+#[test]
 fn outputs_of_the_wrong_shape_are_rejected_at_run_time() {
     let mut onnx = encoder("bad_shapes.onnx");
     let err = onnx.encode(&pixels([1, 2, 2], 0), [1, 2, 2]).unwrap_err();

@@ -42,15 +42,19 @@ impl Encoder {
                     dylib_path: config.encoder.ort_dylib.as_deref().map(|p| config.resolve(p)),
                     intra_threads: (threads > 0).then_some(threads),
                 };
-                let onnx = OnnxEncoder::load(&onnx_config, &device).map_err(onnx_load_error)?;
-                if let Some(width) = onnx.out_hidden_size().filter(|&w| w != feature_dim) {
-                    return Err(PipelineError::Config(format!(
-                        "encoder.onnx_model {} writes maps {width} wide, but the planner ({}) reads {feature_dim}: \
+                let mut onnx = OnnxEncoder::load(&onnx_config, &device).map_err(onnx_load_error)?;
+                // Every output is held to the planner's width from here on, by the backend's
+                // own output check.
+                let declared = onnx.out_hidden_size();
+                onnx.expect_out_hidden_size(feature_dim).map_err(|_| {
+                    PipelineError::Config(format!(
+                        "encoder.onnx_model {} writes maps {} wide, but the planner ({}) reads {feature_dim}: \
                          it is an export of another checkpoint",
                         onnx.model_path().display(),
+                        declared.unwrap_or_default(),
                         dir.display()
-                    )));
-                }
+                    ))
+                })?;
                 Ok(Encoder { tower: Tower::Onnx(onnx), feature_dim, device })
             }
             (EncoderBackend::Onnx, None) => {
@@ -79,18 +83,7 @@ impl Encoder {
         match &mut self.tower {
             Tower::Candle(vision) => Ok(vision.forward(&px.values, &[px.grid])?),
             Tower::Onnx(onnx) => {
-                let out =
-                    onnx.encode(&px.values, px.grid).map_err(|e| PipelineError::Stage(e.to_string()))?;
-                // A graph with a dynamic width is checked here, on its first output.
-                let width = out.embeds.dims().last().copied().unwrap_or(0);
-                if width != self.feature_dim {
-                    return Err(PipelineError::Stage(format!(
-                        "encoder.onnx_model {} wrote maps {width} wide, the planner reads {}",
-                        onnx.model_path().display(),
-                        self.feature_dim
-                    )));
-                }
-                Ok(out)
+                onnx.encode(&px.values, px.grid).map_err(|e| PipelineError::Stage(e.to_string()))
             }
         }
     }

@@ -26,6 +26,90 @@ pub const TRAFFIC_LIGHT_ID: u16 = 0xFF00;
 /// Instance id of the stop sign face in the masks.
 pub const STOP_SIGN_ID: u16 = 0xFF01;
 
+/// The semantic class of a pixel: what the renderer drew there. The per-token
+/// targets ([`crate::dense`]) take the class of a token from these.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+#[repr(u8)]
+pub enum SemanticClass {
+    /// Anything else: sky, grass, sidewalk, poles, animals, debris.
+    #[default]
+    Other = 0,
+    /// The carriageway and the intersection's asphalt.
+    Road = 1,
+    /// Painted lines: edges, lane dashes, centre and stop lines, crosswalk stripes.
+    LaneMarking = 2,
+    /// Cars, trucks, buses and motorcycles.
+    Vehicle = 3,
+    /// Pedestrians.
+    Pedestrian = 4,
+    /// Cyclists.
+    Cyclist = 5,
+    /// Cones and barriers.
+    ConeBarrier = 6,
+    /// The traffic light's housing and lamps.
+    TrafficLight = 7,
+    /// The stop sign's face.
+    StopSign = 8,
+}
+
+impl SemanticClass {
+    /// Every class, in the order of its `u8` value.
+    pub const ALL: [SemanticClass; 9] = [
+        SemanticClass::Other,
+        SemanticClass::Road,
+        SemanticClass::LaneMarking,
+        SemanticClass::Vehicle,
+        SemanticClass::Pedestrian,
+        SemanticClass::Cyclist,
+        SemanticClass::ConeBarrier,
+        SemanticClass::TrafficLight,
+        SemanticClass::StopSign,
+    ];
+
+    /// The class's name in the class maps' documentation and the targets' index.
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            SemanticClass::Other => "other",
+            SemanticClass::Road => "road",
+            SemanticClass::LaneMarking => "lane_marking",
+            SemanticClass::Vehicle => "vehicle",
+            SemanticClass::Pedestrian => "pedestrian",
+            SemanticClass::Cyclist => "cyclist",
+            SemanticClass::ConeBarrier => "cone_barrier",
+            SemanticClass::TrafficLight => "traffic_light",
+            SemanticClass::StopSign => "stop_sign",
+        }
+    }
+
+    /// The class of an agent of a given object class.
+    pub const fn of_object(class: ObjectClass) -> SemanticClass {
+        match class {
+            ObjectClass::Vehicle | ObjectClass::Truck | ObjectClass::Bus | ObjectClass::Motorcycle => {
+                SemanticClass::Vehicle
+            }
+            ObjectClass::Pedestrian => SemanticClass::Pedestrian,
+            ObjectClass::Cyclist => SemanticClass::Cyclist,
+            ObjectClass::Cone | ObjectClass::Barrier => SemanticClass::ConeBarrier,
+            ObjectClass::Animal | ObjectClass::Obstacle => SemanticClass::Other,
+        }
+    }
+
+    /// The class of a stored `u8` value, `None` past the last class.
+    pub fn from_u8(v: u8) -> Option<SemanticClass> {
+        SemanticClass::ALL.get(v as usize).copied()
+    }
+}
+
+/// The lamp a traffic light shows (the one the renderer lights), `None` without a light.
+pub fn shown_light(scene: &Scene) -> Option<LightState> {
+    match scene.control {
+        Some(control @ TrafficControl::Light { .. }) => {
+            Some(control.light_at(scene.time).unwrap_or(LightState::Green))
+        }
+        _ => None,
+    }
+}
+
 /// Pinhole intrinsics and mounting.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Camera {
@@ -128,8 +212,19 @@ pub struct Frame {
     pub depth: Vec<f32>,
     /// Instance id per pixel (0 = background: road, ground, sky, poles).
     pub instance: Vec<u16>,
+    /// Semantic class per pixel.
+    pub class: Vec<SemanticClass>,
     /// Per instance, the pixels it would cover if nothing occluded it.
     pub silhouette_px: HashMap<u16, u32>,
+}
+
+/// What a triangle of the background (instance 0) is; the class of an instance's
+/// triangles comes from the instance.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Surface {
+    Other,
+    Road,
+    Marking,
 }
 
 struct Tri {
@@ -138,6 +233,7 @@ struct Tri {
     id: u16,
     emissive: bool,
     decal: bool,
+    surface: Surface,
 }
 
 struct Raster<'a> {
@@ -146,6 +242,7 @@ struct Raster<'a> {
     emissive: Vec<bool>,
     depth: Vec<f32>,
     id: Vec<u16>,
+    surface: Vec<Surface>,
     silhouette: HashMap<u16, u32>,
 }
 
@@ -222,6 +319,7 @@ impl Raster<'_> {
                     self.colour[i] = tri.colour;
                     self.emissive[i] = tri.emissive;
                     self.id[i] = tri.id;
+                    self.surface[i] = tri.surface;
                 }
             }
         }
@@ -237,7 +335,15 @@ struct Mesh<'a> {
 
 impl Mesh<'_> {
     /// A planar quad `a b c d` (counter-clockwise seen from the front).
-    fn quad(&mut self, q: [[f64; 3]; 4], colour: [f32; 3], id: u16, emissive: bool, decal: bool) {
+    fn quad(
+        &mut self,
+        q: [[f64; 3]; 4],
+        colour: [f32; 3],
+        id: u16,
+        emissive: bool,
+        decal: bool,
+        surface: Surface,
+    ) {
         let n = normalise(cross(sub(q[1], q[0]), sub(q[2], q[0])));
         // Cull faces turned away from the lens.
         if dot(n, sub(q[0], self.pose.origin())) >= 0.0 {
@@ -247,12 +353,13 @@ impl Mesh<'_> {
         let colour = [colour[0] * lambert, colour[1] * lambert, colour[2] * lambert];
         let c: Vec<[f64; 3]> = q.iter().map(|p| self.pose.to_camera(*p)).collect();
         for (i, j, k) in [(0, 1, 2), (0, 2, 3)] {
-            self.tris.push(Tri { v: [c[i], c[j], c[k]], colour, id, emissive, decal });
+            self.tris.push(Tri { v: [c[i], c[j], c[k]], colour, id, emissive, decal, surface });
         }
     }
 
     /// A horizontal strip on the road surface between lateral offsets `y0 < y1`
-    /// from `s0` to `s1`, at height `z`, split along `s` to follow curves.
+    /// from `s0` to `s1`, at height `z`, split along `s` to follow curves; a
+    /// marking is drawn as a decal over the surface below it.
     #[allow(clippy::too_many_arguments)]
     fn strip(
         &mut self,
@@ -263,8 +370,9 @@ impl Mesh<'_> {
         y1: f64,
         z: f64,
         colour: [f32; 3],
-        decal: bool,
+        surface: Surface,
     ) {
+        let decal = surface == Surface::Marking;
         let step = if scene.road.curvature.abs() > 1e-9 { 4.0 } else { 40.0 };
         let mut s = s0;
         while s < s1 - 1e-9 {
@@ -273,7 +381,7 @@ impl Mesh<'_> {
                 let (x, yy) = scene.road.to_world(s, y);
                 [x, yy, z]
             };
-            self.quad([p(s, y0), p(e, y0), p(e, y1), p(s, y1)], colour, 0, false, decal);
+            self.quad([p(s, y0), p(e, y0), p(e, y1), p(s, y1)], colour, 0, false, decal, surface);
             s = e;
         }
     }
@@ -296,11 +404,15 @@ impl Mesh<'_> {
         let (hl, hw, z1) = (l / 2.0, w / 2.0, z0 + h);
         let b = [corner(-hl, -hw, z0), corner(hl, -hw, z0), corner(hl, hw, z0), corner(-hl, hw, z0)];
         let t = [corner(-hl, -hw, z1), corner(hl, -hw, z1), corner(hl, hw, z1), corner(-hl, hw, z1)];
-        self.quad([t[0], t[1], t[2], t[3]], colour, id, emissive, false);
-        self.quad([b[0], b[1], t[1], t[0]], colour, id, emissive, false);
-        self.quad([b[1], b[2], t[2], t[1]], colour, id, emissive, false);
-        self.quad([b[2], b[3], t[3], t[2]], colour, id, emissive, false);
-        self.quad([b[3], b[0], t[0], t[3]], colour, id, emissive, false);
+        for face in [
+            [t[0], t[1], t[2], t[3]],
+            [b[0], b[1], t[1], t[0]],
+            [b[1], b[2], t[2], t[1]],
+            [b[2], b[3], t[3], t[2]],
+            [b[3], b[0], t[0], t[3]],
+        ] {
+            self.quad(face, colour, id, emissive, false, Surface::Other);
+        }
     }
 
     /// A small rectangle on the face of a box (a lamp), pushed out by 2 cm.
@@ -335,7 +447,7 @@ impl Mesh<'_> {
                 at(across - hw, z + hh),
             ]
         };
-        self.quad(q, colour, id, emissive, true);
+        self.quad(q, colour, id, emissive, true, Surface::Other);
     }
 }
 
@@ -509,6 +621,7 @@ fn scene_mesh<'a>(scene: &Scene, pose: &'a Pose) -> Mesh<'a> {
         0,
         false,
         false,
+        Surface::Other,
     );
 
     // Carriageway, sidewalks (cut at the intersection), edge and lane lines.
@@ -528,17 +641,17 @@ fn scene_mesh<'a>(scene: &Scene, pose: &'a Pose) -> Mesh<'a> {
         }
         out
     };
-    m.strip(scene, s0, s1, re, le, 0.01, asphalt, false);
+    m.strip(scene, s0, s1, re, le, 0.01, asphalt, Surface::Road);
     let walk = if snow { [0.9, 0.9, 0.92] } else { [0.62, 0.62, 0.6] };
     for (a, b) in spans(s0, s1) {
-        m.strip(scene, a, b, re - SIDEWALK_WIDTH, re, 0.12, walk, false);
-        m.strip(scene, a, b, le, le + SIDEWALK_WIDTH, 0.12, walk, false);
-        m.strip(scene, a, b, re + 0.1, re + 0.25, 0.02, [0.9, 0.9, 0.9], true);
-        m.strip(scene, a, b, le - 0.25, le - 0.1, 0.02, [0.9, 0.9, 0.9], true);
+        m.strip(scene, a, b, re - SIDEWALK_WIDTH, re, 0.12, walk, Surface::Other);
+        m.strip(scene, a, b, le, le + SIDEWALK_WIDTH, 0.12, walk, Surface::Other);
+        m.strip(scene, a, b, re + 0.1, re + 0.25, 0.02, [0.9, 0.9, 0.9], Surface::Marking);
+        m.strip(scene, a, b, le - 0.25, le - 0.1, 0.02, [0.9, 0.9, 0.9], Surface::Marking);
         if road.oncoming_lane {
             let c = road.centre_line();
-            m.strip(scene, a, b, c - 0.25, c - 0.1, 0.02, [0.95, 0.8, 0.1], true);
-            m.strip(scene, a, b, c + 0.1, c + 0.25, 0.02, [0.95, 0.8, 0.1], true);
+            m.strip(scene, a, b, c - 0.25, c - 0.1, 0.02, [0.95, 0.8, 0.1], Surface::Marking);
+            m.strip(scene, a, b, c + 0.1, c + 0.25, 0.02, [0.95, 0.8, 0.1], Surface::Marking);
         }
         for lane in 1..road.lanes {
             let y = road.lane_centre(lane) - LANE_WIDTH / 2.0;
@@ -547,25 +660,26 @@ fn scene_mesh<'a>(scene: &Scene, pose: &'a Pose) -> Mesh<'a> {
             while d < b {
                 let (d0, d1) = (d.max(a), (d + 3.0).min(b));
                 if d1 > d0 {
-                    m.strip(scene, d0, d1, y - 0.075, y + 0.075, 0.02, [0.92, 0.92, 0.92], true);
+                    m.strip(scene, d0, d1, y - 0.075, y + 0.075, 0.02, [0.92, 0.92, 0.92], Surface::Marking);
                 }
                 d += 9.0;
             }
         }
     }
     if let Some(i) = road.intersection {
-        m.strip(scene, i.near_edge_s(), i.far_edge_s(), -80.0, 80.0, 0.015, asphalt, false);
+        m.strip(scene, i.near_edge_s(), i.far_edge_s(), -80.0, 80.0, 0.015, asphalt, Surface::Road);
         let mid = i.near_edge_s() + i.width / 2.0;
-        m.strip(scene, mid - 0.08, mid + 0.08, -80.0, re - SIDEWALK_WIDTH, 0.025, [0.95, 0.8, 0.1], true);
-        m.strip(scene, mid - 0.08, mid + 0.08, le + SIDEWALK_WIDTH, 80.0, 0.025, [0.95, 0.8, 0.1], true);
+        let yellow = [0.95, 0.8, 0.1];
+        m.strip(scene, mid - 0.08, mid + 0.08, -80.0, re - SIDEWALK_WIDTH, 0.025, yellow, Surface::Marking);
+        m.strip(scene, mid - 0.08, mid + 0.08, le + SIDEWALK_WIDTH, 80.0, 0.025, yellow, Surface::Marking);
     }
     if let Some(line) = scene.stop_line_s {
-        m.strip(scene, line - 0.4, line, re, road.centre_line(), 0.025, [0.95, 0.95, 0.95], true);
+        m.strip(scene, line - 0.4, line, re, road.centre_line(), 0.025, [0.95, 0.95, 0.95], Surface::Marking);
     }
     if let Some(cw) = road.crosswalk_s {
         let mut y = re + 0.3;
         while y + 0.5 < le {
-            m.strip(scene, cw, cw + 3.0, y, y + 0.5, 0.025, [0.95, 0.95, 0.95], true);
+            m.strip(scene, cw, cw + 3.0, y, y + 0.5, 0.025, [0.95, 0.95, 0.95], Surface::Marking);
             y += 1.0;
         }
     }
@@ -575,7 +689,7 @@ fn scene_mesh<'a>(scene: &Scene, pose: &'a Pose) -> Mesh<'a> {
         let heading = road.heading(line);
         match control {
             TrafficControl::Light { .. } => {
-                let state = control.light_at(scene.time).unwrap_or(LightState::Green);
+                let state = shown_light(scene).unwrap_or(LightState::Green);
                 let pole = road.to_world(line + 0.5, re - 0.8);
                 m.cuboid(pole, 0.0, heading, (0.2, 0.2, 5.6), [0.25, 0.25, 0.25], 0, false);
                 let arm_y = (re + road.centre_line()) / 2.0;
@@ -626,6 +740,7 @@ fn scene_mesh<'a>(scene: &Scene, pose: &'a Pose) -> Mesh<'a> {
                         STOP_SIGN_ID,
                         false,
                         false,
+                        Surface::Other,
                     );
                 }
             }
@@ -658,6 +773,7 @@ pub fn render(scene: &Scene, camera: &Camera) -> Frame {
         emissive: vec![false; n],
         depth: vec![f32::INFINITY; n],
         id: vec![0; n],
+        surface: vec![Surface::Other; n],
         silhouette: HashMap::new(),
     };
     for tri in &mesh.tris {
@@ -720,12 +836,29 @@ pub fn render(scene: &Scene, camera: &Camera) -> Frame {
         }
     }
     precipitation(&mut rgb, scene, camera);
+    let agent_class: HashMap<u16, SemanticClass> =
+        scene.agents.iter().map(|a| (a.id, SemanticClass::of_object(a.class))).collect();
+    let class =
+        r.id.iter()
+            .zip(&r.surface)
+            .map(|(&id, &surface)| match id {
+                0 => match surface {
+                    Surface::Road => SemanticClass::Road,
+                    Surface::Marking => SemanticClass::LaneMarking,
+                    Surface::Other => SemanticClass::Other,
+                },
+                TRAFFIC_LIGHT_ID => SemanticClass::TrafficLight,
+                STOP_SIGN_ID => SemanticClass::StopSign,
+                agent => agent_class.get(&agent).copied().unwrap_or_default(),
+            })
+            .collect();
     Frame {
         width: camera.width,
         height: camera.height,
         rgb,
         depth: r.depth,
         instance: r.id,
+        class,
         silhouette_px: r.silhouette,
     }
 }
@@ -795,6 +928,28 @@ mod tests {
         assert!((d - expected).abs() / expected < 0.03, "depth {d} vs {expected}");
         // Sky above the horizon.
         assert!(f.depth[10 * cam.width as usize + 320].is_infinite());
+    }
+
+    #[test]
+    fn the_class_map_says_what_was_drawn() {
+        let scene = single_lane_scene();
+        let cam = Camera::default();
+        let f = render(&scene, &cam);
+        let at = |u: usize, v: usize| f.class[v * cam.width as usize + u];
+        assert_eq!(at(320, 260), SemanticClass::Road, "the lane just ahead");
+        assert_eq!(at(320, 10), SemanticClass::Other, "the sky");
+        // Every pixel of the car (instance 1) is a vehicle, and only those.
+        for (i, &c) in f.class.iter().enumerate() {
+            assert_eq!(f.instance[i] == 1, c == SemanticClass::Vehicle, "pixel {i}");
+        }
+        // The edge lines are markings: some pixels of the lower rows are.
+        let w = cam.width as usize;
+        let markings = (200..320).flat_map(|v| (0..w).map(move |u| v * w + u));
+        assert!(markings.filter(|&i| f.class[i] == SemanticClass::LaneMarking).count() > 50);
+        for c in SemanticClass::ALL {
+            assert_eq!(SemanticClass::from_u8(c as u8), Some(c));
+        }
+        assert_eq!(SemanticClass::from_u8(SemanticClass::ALL.len() as u8), None);
     }
 
     #[test]

@@ -3,6 +3,11 @@
 //! Scenes are generated, rolled out and rendered on worker threads; the main
 //! thread writes them in scene order. Each worker owns one bounded channel of
 //! depth 1, so at most `2 x jobs` clips are in memory whatever `--frames` is.
+//!
+//! The settings are written to `datagen.json` first; `--resume` reopens a folder
+//! whose settings match and goes on after its last whole scene (a scene's frame
+//! depends only on the base seed and the scene index), so an interrupted or a
+//! longer run ends with the files one run would have written.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -57,7 +62,26 @@ pub struct Args {
     /// Do not write the depth maps (`detections[].depth_m` in the priors stays).
     #[arg(long)]
     pub no_depth: bool,
+    /// Go on in a folder an earlier run of the same settings (`datagen.json`) wrote,
+    /// after its last whole scene, up to `--frames` (which may be more than before).
+    #[arg(long)]
+    pub resume: bool,
 }
+
+/// The settings that decide a folder's frames, as `datagen.json` records them.
+#[derive(Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+struct Settings {
+    seed: u64,
+    preset: String,
+    width: u32,
+    height: u32,
+    hfov_deg: f64,
+    mount_height: f64,
+    frames_per_scene: usize,
+    depth: bool,
+}
+
+const SETTINGS_FILE: &str = "datagen.json";
 
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
@@ -99,13 +123,51 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let fps = args.frames_per_scene as u64;
     let scenes = args.frames.div_ceil(fps);
 
-    let mut writer =
-        DatasetWriter::create(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    let settings = Settings {
+        seed: args.seed,
+        preset: args.preset.clone(),
+        width: args.width,
+        height: args.height,
+        hfov_deg: args.hfov_deg,
+        mount_height: args.mount_height,
+        frames_per_scene: args.frames_per_scene,
+        depth: !args.no_depth,
+    };
+    let settings_path = args.out.join(SETTINGS_FILE);
+    let (mut writer, kept) = if args.resume {
+        let text = std::fs::read_to_string(&settings_path)
+            .with_context(|| format!("--resume: cannot read {}", settings_path.display()))?;
+        let earlier: Settings = serde_json::from_str(&text).with_context(|| {
+            format!("--resume: {} is not a datagen settings file", settings_path.display())
+        })?;
+        anyhow::ensure!(
+            earlier == settings,
+            "--resume: {} was written with other settings ({text}); rerun with those, or into another folder",
+            settings_path.display()
+        );
+        DatasetWriter::resume(&args.out, fps)
+            .with_context(|| format!("cannot resume {}", args.out.display()))?
+    } else {
+        let writer = DatasetWriter::create(&args.out)
+            .with_context(|| format!("cannot create {}", args.out.display()))?;
+        let text = serde_json::to_string_pretty(&settings).expect("plain data serialises");
+        std::fs::write(&settings_path, text + "\n")
+            .with_context(|| format!("cannot write {}", settings_path.display()))?;
+        (writer, 0)
+    };
+    anyhow::ensure!(
+        kept <= args.frames,
+        "--resume: {} already holds {kept} frames, more than --frames {}",
+        args.out.display(),
+        args.frames
+    );
+    let first_scene = kept / fps;
     let bar = if args.no_progress {
         indicatif::ProgressBar::hidden()
     } else {
         indicatif::ProgressBar::new(args.frames)
     };
+    bar.set_position(kept.min(args.frames));
     bar.set_style(
         indicatif::ProgressStyle::with_template(
             "{elapsed_precise} [{bar:40}] {pos}/{len} frames ({per_sec}, eta {eta})",
@@ -121,7 +183,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             receivers.push(rx);
             let cfg = &cfg;
             scope.spawn(move || {
-                let mut index = worker;
+                let mut index = first_scene + worker;
                 while index < scenes {
                     let frames = fps.min(args.frames - index * fps) as usize;
                     let clip = generate_clip(cfg, index, index * fps, frames);
@@ -132,9 +194,10 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
                 }
             });
         }
-        for index in 0..scenes {
-            let clip =
-                receivers[(index % jobs as u64) as usize].recv().context("a generator thread stopped")?;
+        for index in first_scene..scenes {
+            let clip = receivers[((index - first_scene) % jobs as u64) as usize]
+                .recv()
+                .context("a generator thread stopped")?;
             for frame in &clip {
                 writer.write(frame)?;
                 bar.inc(1);
@@ -145,14 +208,18 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     writer.finish()?;
     bar.finish_and_clear();
     let secs = started.elapsed().as_secs_f64();
+    let made = args.frames.saturating_sub(kept);
     eprintln!(
-        "datagen: {} frames ({} scenes) at {}x{} in {:.1} s ({:.1} frames/s, {} threads) -> {}",
+        "datagen: {} frames ({} scenes; {} kept from an earlier run, {} made) at {}x{} in {:.1} s \
+         ({:.1} frames/s, {} threads) -> {}",
         args.frames,
         scenes,
+        kept.min(args.frames),
+        made,
         args.width,
         args.height,
         secs,
-        args.frames as f64 / secs.max(1e-9),
+        made as f64 / secs.max(1e-9),
         jobs,
         args.out.display()
     );

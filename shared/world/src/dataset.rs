@@ -1,6 +1,7 @@
 //! Turning scenes into a dataset folder: the replay files of pipeline.md
 //! (`scenes.jsonl`, `images/`), the perception priors (`priors.jsonl`,
-//! `masks/`, `depth/`) and the ground truth (`world.jsonl`).
+//! `masks/`, `depth/`), the ground truth (`world.jsonl`) and the renderer's
+//! semantic class maps (`classes/`, from which the per-token targets are made).
 //!
 //! The priors are written in the form a detector + segmenter + depth model
 //! pipeline (Grounding DINO, SAM, Depth Anything) can be converted to; docs/world.md
@@ -550,7 +551,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
 impl DatasetWriter {
     /// Creates the folder layout (truncating existing jsonl files).
     pub fn create(dir: &Path) -> Result<Self, DatasetError> {
-        for sub in ["images", "masks", "depth"] {
+        for sub in ["images", "masks", "depth", "classes"] {
             let p = dir.join(sub);
             fs::create_dir_all(&p).map_err(io(&p))?;
         }
@@ -566,7 +567,46 @@ impl DatasetWriter {
         })
     }
 
-    /// Writes one frame: three PNGs and three jsonl lines.
+    /// Reopens a folder an earlier, interrupted run of the same settings wrote, to go on
+    /// after its last whole group of `group` frames (a clip: frames of one scene come
+    /// from one rollout, so a scene is written whole or again). Each jsonl file is cut
+    /// after the line of that frame (a line cut mid-write goes with it) and appended to;
+    /// the frames' PNGs past it are overwritten when those frames are written again.
+    /// Returns the writer and the frames kept.
+    pub fn resume(dir: &Path, group: u64) -> Result<(Self, u64), DatasetError> {
+        let names = ["scenes.jsonl", "priors.jsonl", "world.jsonl"];
+        let mut ends: Vec<Vec<u64>> = Vec::with_capacity(names.len());
+        for name in names {
+            let p = dir.join(name);
+            let bytes = fs::read(&p).map_err(io(&p))?;
+            ends.push(
+                bytes.iter().enumerate().filter(|(_, &b)| b == b'\n').map(|(i, _)| i as u64 + 1).collect(),
+            );
+        }
+        let whole = ends.iter().map(Vec::len).min().unwrap_or(0) as u64;
+        let keep = whole - whole % group.max(1);
+        let open = |name: &str, lines: &[u64]| -> Result<BufWriter<File>, DatasetError> {
+            let p = dir.join(name);
+            let file = fs::OpenOptions::new().write(true).open(&p).map_err(io(&p))?;
+            let len = if keep == 0 { 0 } else { lines[keep as usize - 1] };
+            file.set_len(len).map_err(io(&p))?;
+            drop(file);
+            fs::OpenOptions::new().append(true).open(&p).map(BufWriter::new).map_err(io(&p))
+        };
+        for sub in ["images", "masks", "depth", "classes"] {
+            let p = dir.join(sub);
+            fs::create_dir_all(&p).map_err(io(&p))?;
+        }
+        let writer = DatasetWriter {
+            dir: dir.to_path_buf(),
+            scenes: open(names[0], &ends[0])?,
+            priors: open(names[1], &ends[1])?,
+            world: open(names[2], &ends[2])?,
+        };
+        Ok((writer, keep))
+    }
+
+    /// Writes one frame: four PNGs (three without depth) and three jsonl lines.
     pub fn write(&mut self, g: &GeneratedFrame) -> Result<(), DatasetError> {
         let f = &g.frame;
         let img = self.dir.join(&g.priors.image);
@@ -576,14 +616,13 @@ impl DatasetWriter {
         save_png(&mask, &bytes, f.width, f.height, image::ExtendedColorType::L16)?;
         if let Some(depth) = &g.priors.depth {
             let depth = self.dir.join(depth);
-            let bytes: Vec<u8> = f
-                .depth
-                .iter()
-                .map(|d| if d.is_finite() { (d * 100.0).round().min(65535.0) as u16 } else { u16::MAX })
-                .flat_map(|v| v.to_ne_bytes())
-                .collect();
+            let bytes: Vec<u8> =
+                f.depth.iter().map(|&d| depth_code(d)).flat_map(|v| v.to_ne_bytes()).collect();
             save_png(&depth, &bytes, f.width, f.height, image::ExtendedColorType::L16)?;
         }
+        let classes = self.dir.join(class_map_path(&g.priors.id));
+        let bytes: Vec<u8> = f.class.iter().map(|&c| c as u8).collect();
+        save_png(&classes, &bytes, f.width, f.height, image::ExtendedColorType::L8)?;
         let line = |w: &mut BufWriter<File>, name: &str, v: &dyn erased::Json| -> Result<(), DatasetError> {
             let p = self.dir.join(name);
             w.write_all(v.json().as_bytes()).and_then(|_| w.write_all(b"\n")).map_err(io(&p))
@@ -606,6 +645,23 @@ impl DatasetWriter {
         }
         Ok(())
     }
+}
+
+/// A depth as stored in `depth/`: centimetres, [`SKY_DEPTH_CODE`] for sky.
+fn depth_code(d: f32) -> u16 {
+    if d.is_finite() {
+        (d * 100.0).round().min(65534.0) as u16
+    } else {
+        SKY_DEPTH_CODE
+    }
+}
+
+/// The stored depth of a pixel that sees no surface.
+pub const SKY_DEPTH_CODE: u16 = u16::MAX;
+
+/// The semantic class map of frame `id`, relative to the dataset folder.
+pub fn class_map_path(id: &str) -> String {
+    format!("classes/{id}.png")
 }
 
 mod erased {
@@ -682,6 +738,31 @@ mod tests {
             });
             assert_eq!(n.count() as u32, d.pixels);
         }
+    }
+
+    #[test]
+    fn a_resumed_folder_goes_on_after_its_last_whole_clip_and_ends_as_one_run_would() {
+        let base = std::env::temp_dir().join(format!("dualpath-world-resume-{}", std::process::id()));
+        let (once, twice) = (base.join("once"), base.join("twice"));
+        let cfg = GenConfig { camera: Camera::with_size(64, 32), ..GenConfig::default() };
+        let clips: Vec<Vec<GeneratedFrame>> = (0..3).map(|i| generate_clip(&cfg, i, i * 3, 3)).collect();
+        let mut w = DatasetWriter::create(&once).unwrap();
+        clips.iter().flatten().try_for_each(|g| w.write(g)).unwrap();
+        w.finish().unwrap();
+        // An interrupted run: four whole frames, then half of the fifth's scenes line.
+        let mut w = DatasetWriter::create(&twice).unwrap();
+        clips.iter().flatten().take(4).try_for_each(|g| w.write(g)).unwrap();
+        w.finish().unwrap();
+        let mut f = fs::OpenOptions::new().append(true).open(twice.join("scenes.jsonl")).unwrap();
+        f.write_all(b"{\"id\":\"f0000").unwrap();
+        let (mut w, kept) = DatasetWriter::resume(&twice, 3).unwrap();
+        assert_eq!(kept, 3, "the second clip was not whole");
+        clips.iter().flatten().skip(kept as usize).try_for_each(|g| w.write(g)).unwrap();
+        w.finish().unwrap();
+        for name in ["scenes.jsonl", "priors.jsonl", "world.jsonl"] {
+            assert_eq!(fs::read(once.join(name)).unwrap(), fs::read(twice.join(name)).unwrap(), "{name}");
+        }
+        fs::remove_dir_all(&base).ok();
     }
 
     #[test]

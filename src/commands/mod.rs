@@ -13,6 +13,7 @@ pub mod preprocess;
 pub mod reward;
 pub mod run;
 pub mod serve;
+pub mod targets;
 pub mod validate;
 
 use std::fs::File;

@@ -15,6 +15,7 @@ use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 
 use dualpath_world::dataset::{Priors, SceneLine, WorldLine};
+use dualpath_world::render::SemanticClass;
 
 /// What went wrong reading the input, and where.
 #[derive(Debug, thiserror::Error)]
@@ -358,9 +359,52 @@ pub fn read_depth(path: &Path, width: u32, height: u32) -> Result<Vec<f32>, Inpu
         .collect())
 }
 
+/// Reads a semantic class map (8-bit grey PNG, one [`SemanticClass`] value a pixel) of the
+/// expected size.
+pub fn read_class_map(path: &Path, width: u32, height: u32) -> Result<Vec<SemanticClass>, InputError> {
+    let bad = |message: String| InputError::BadImage { path: path.to_path_buf(), message };
+    let img = image::open(path).map_err(|e| bad(e.to_string()))?;
+    if (img.width(), img.height()) != (width, height) {
+        return Err(bad(format!(
+            "class map is {}x{}, priors say {width}x{height}",
+            img.width(),
+            img.height()
+        )));
+    }
+    let image::DynamicImage::ImageLuma8(buf) = img else {
+        return Err(bad("class map is not an 8-bit grey image".into()));
+    };
+    let last = SemanticClass::ALL.len() - 1;
+    buf.into_raw()
+        .into_iter()
+        .enumerate()
+        .map(|(i, v)| {
+            SemanticClass::from_u8(v).ok_or_else(|| {
+                bad(format!(
+                    "pixel ({}, {}) holds {v}, not a class (0 to {last})",
+                    i % width as usize,
+                    i / width as usize
+                ))
+            })
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_class_map_reads_its_classes_and_refuses_an_unknown_value() {
+        let path = temp_png("classes");
+        image::GrayImage::from_raw(3, 1, vec![0, 1, 8]).unwrap().save(&path).unwrap();
+        let c = read_class_map(&path, 3, 1).unwrap();
+        assert_eq!(c, vec![SemanticClass::Other, SemanticClass::Road, SemanticClass::StopSign]);
+        image::GrayImage::from_raw(3, 1, vec![0, 9, 1]).unwrap().save(&path).unwrap();
+        let e = read_class_map(&path, 3, 1).unwrap_err().to_string();
+        assert!(e.contains("pixel (1, 0) holds 9, not a class (0 to 8)"), "{e}");
+        std::fs::remove_file(&path).ok();
+    }
 
     fn temp_png(name: &str) -> PathBuf {
         std::env::temp_dir().join(format!("dualpath-input-{}-{name}.png", std::process::id()))

@@ -6,15 +6,17 @@
 //! annotation behind one trait with a deterministic template expert
 //! ([`expert`]) and an OpenAI-compatible chat client ([`openai`]), and the run
 //! itself: resumable journal, splits by scene seed and report ([`engine`]), and
-//! the audit against the world's ground truth ([`audit`]).
+//! the audit against the world's ground truth ([`audit`]); and, for training, the
+//! dense per-visual-token targets from the world's maps and truth ([`dense`]).
 //!
 //! It must not write S-CoT logic of its own (parsing, validation, perception
 //! items are `dualpath-scot`'s) and must not read the world's ground truth to
-//! make an annotation: `world.jsonl` is used only for the audit, the split key
-//! and the reference meta-action label.
+//! make an annotation: `world.jsonl` is used only for the audit, the split key,
+//! the reference meta-action label and the dense training targets.
 
 pub mod audit;
 pub mod baseline;
+pub mod dense;
 pub mod engine;
 pub mod expert;
 pub mod facts;

@@ -444,6 +444,93 @@ pub fn output_grid(width: usize, height: usize, cfg: &ImageProcessorConfig) -> R
     Ok([1, rh / cfg.patch_size, rw / cfg.patch_size])
 }
 
+/// Where the pixels of an image land among the vision tower's output tokens: the
+/// processor's resize ([`smart_resize`]) followed by patches of `patch_size` merged
+/// `merge_size` x `merge_size` into one token. Tokens are numbered row-major over the
+/// merged grid, which is the order of the merger's output rows (the patch order of
+/// [`preprocess_pixels_into`] keeps each merged block together, block after block).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TokenGrid {
+    /// Input image width, px.
+    pub width: usize,
+    /// Input image height, px.
+    pub height: usize,
+    /// Width after the resize, px.
+    pub resized_width: usize,
+    /// Height after the resize, px.
+    pub resized_height: usize,
+    /// Spatial patch side, px of the resized image.
+    pub patch_size: usize,
+    /// Patches merged per side into one token.
+    pub merge_size: usize,
+}
+
+impl TokenGrid {
+    /// The grid of an image of `width x height` pixels under `cfg`.
+    pub fn new(width: usize, height: usize, cfg: &ImageProcessorConfig) -> Result<Self, String> {
+        let [_, gh, gw] = output_grid(width, height, cfg)?;
+        Ok(TokenGrid {
+            width,
+            height,
+            resized_width: gw * cfg.patch_size,
+            resized_height: gh * cfg.patch_size,
+            patch_size: cfg.patch_size,
+            merge_size: cfg.merge_size,
+        })
+    }
+
+    /// The patch grid `(t, h, w)`, as `image_grid_thw`.
+    pub fn grid_thw(&self) -> [usize; 3] {
+        [1, self.resized_height / self.patch_size, self.resized_width / self.patch_size]
+    }
+
+    /// Token rows.
+    pub fn rows(&self) -> usize {
+        self.resized_height / self.cell()
+    }
+
+    /// Token columns.
+    pub fn cols(&self) -> usize {
+        self.resized_width / self.cell()
+    }
+
+    /// Tokens of the image.
+    pub fn len(&self) -> usize {
+        self.rows() * self.cols()
+    }
+
+    /// Whether the grid has no token (never, for a grid [`TokenGrid::new`] made).
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Side of one token in resized pixels.
+    fn cell(&self) -> usize {
+        self.patch_size * self.merge_size
+    }
+
+    /// The token whose cell holds the centre of input pixel `(x, y)`: the resize scales
+    /// the whole image, so the centre `x + 0.5` lands at `(x + 0.5) * resized / input`.
+    pub fn token_of(&self, x: usize, y: usize) -> usize {
+        let along = |p: usize, input: usize, resized: usize, cells: usize| {
+            (((2 * p + 1) * resized) / (2 * input) / self.cell()).min(cells - 1)
+        };
+        along(y, self.height, self.resized_height, self.rows()) * self.cols()
+            + along(x, self.width, self.resized_width, self.cols())
+    }
+
+    /// [`TokenGrid::token_of`] of every input pixel, row-major.
+    pub fn pixel_tokens(&self) -> Vec<u32> {
+        let mut out = Vec::with_capacity(self.width * self.height);
+        for y in 0..self.height {
+            for x in 0..self.width {
+                out.push(self.token_of(x, y) as u32);
+            }
+        }
+        out
+    }
+}
+
 /// [`preprocess_pixels`] writing the patches into `out` (exactly `h * w * patch_dim` values of
 /// [`output_grid`]), e.g. a loaned shared-memory sample; returns the grid.
 pub fn preprocess_pixels_into(
@@ -589,6 +676,35 @@ impl<T: image::ImageDecoder> ImageDecoderDyn for T {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_pixel_lands_on_the_token_the_resize_and_merge_put_it_in_and_a_budget_change_moves_it() {
+        let budget = |max_pixels| ImageProcessorConfig {
+            min_pixels: 16384,
+            max_pixels,
+            ..ImageProcessorConfig::default()
+        };
+        // The shipped budget: 640x320 -> 352x160, patches 22x10, tokens 11x5.
+        let g = TokenGrid::new(640, 320, &budget(65536)).unwrap();
+        assert_eq!((g.resized_width, g.resized_height, g.cols(), g.rows(), g.len()), (352, 160, 11, 5, 55));
+        assert_eq!(g.grid_thw(), [1, 10, 22]);
+        // (320.5 * 352 / 640, 100.5 * 160 / 320) = (176.3, 50.3): token column 5, row 1.
+        assert_eq!(g.token_of(320, 100), 11 + 5);
+        assert_eq!((g.token_of(0, 0), g.token_of(639, 319)), (0, 54));
+        // Four times the pixels: no resize, 32 px cells, tokens 20x10; (320, 100) is column 10, row 3.
+        let big = TokenGrid::new(640, 320, &budget(262_144)).unwrap();
+        assert_eq!((big.cols(), big.rows()), (20, 10));
+        assert_eq!(big.token_of(320, 100), 3 * 20 + 10);
+        // The map covers every pixel with a token of the grid, each token at least once.
+        let map = g.pixel_tokens();
+        assert_eq!(map.len(), 640 * 320);
+        let mut seen = vec![0u32; g.len()];
+        for &t in &map {
+            seen[t as usize] += 1;
+        }
+        assert!(seen.iter().all(|&n| n > 0), "{seen:?}");
+        assert_eq!(map[100 * 640 + 320], 16);
+    }
 
     #[test]
     fn pixels_read_in_place_in_any_order_and_stride_give_the_packed_rgb_result() {

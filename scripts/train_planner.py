@@ -4,9 +4,13 @@ ecosystem's tools (torch, transformers 4.57.1, TRL 1.20), and evaluates it. Run 
 never in CI. docs/training.md is the guide: the recipe, every setting, the 4B variant.
 
   perception
-          pre-trains the vision tower on the world's perception facts (zone, signal,
-          lanes, the nearest critical object per region), one linear head per fact on the
-          pooled visual tokens; the planner learnt from scratch does not learn to see
+          pre-trains the vision tower on the world's perception facts: per frame (zone,
+          signal, lanes, the nearest critical object per region and the ego path's one's
+          class, motion and certainty) one linear head per fact on the pooled visual
+          tokens; per visual token (`dualpath targets`: class, light, depth bin, ego path,
+          motion) one linear head per field on every level the Arbiter and the decoder read,
+          the merger's output and each DeepStack merger's. Training images are
+          photometrically augmented. The planner learnt from scratch does not learn to see
           from SFT's text loss alone (docs/training.md). SFT then starts from it.
   sft     supervised fine-tuning of both modes with TRL's SFTTrainer: fast prompt ->
           action line (plain cross-entropy), slow prompt -> the S-CoT with the paper's
@@ -25,12 +29,13 @@ Both trainers resume from the last checkpoint in --work (rerun the same command)
 progress bars and write trainer_state.json; `--max-minutes` bounds a step's wall clock.
 The Arbiter is trained in Rust (scripts/train_arbiter.sh), never here.
 
-Preprocessing: transformers' slow Qwen2VLImageProcessor with min_pixels=16384 and
-max_pixels=65536, bit-exact with the Rust preprocessor (scripts/make_preprocess_fixtures.py):
-640x320 -> 352x160, grid (1, 10, 22), 55 visual tokens. Prompts are configs/prompts/*.txt
-as shared/qwen3vl/src/prompts.rs renders them (three decimals), never truncated, so the
-image tokens stay intact. The SFT target is the answer text then <|im_end|>, tokenized on
-its own as it is generated; the loss is on the answer tokens only.
+Preprocessing: transformers' slow Qwen2VLImageProcessor, bit-exact with the Rust preprocessor
+(scripts/make_preprocess_fixtures.py), with min_pixels=16384 and max_pixels=65536 unless
+--min-pixels/--max-pixels say otherwise: 640x320 -> 352x160, grid (1, 10, 22), 55 visual
+tokens. Prompts are configs/prompts/*.txt as shared/qwen3vl/src/prompts.rs renders them
+(three decimals), never truncated, so the image tokens stay intact. The SFT target is the
+answer text then <|im_end|>, tokenized on its own as it is generated; the loss is on the
+answer tokens only.
 """
 import argparse
 import json
@@ -51,12 +56,15 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np
 import torch
 import torch.nn.functional as F
-from PIL import Image
+from PIL import Image, ImageFilter
 from safetensors.torch import load_file, save_file
 from tokenizers import Tokenizer
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-MIN_PIXELS, MAX_PIXELS = 16384, 65536
+# The pixel budget of the image processor: the Rust runtime's defaults (640x320 -> 352x160).
+# `--min-pixels`/`--max-pixels` of every command that preprocesses replace them (main).
+DEFAULT_MIN_PIXELS, DEFAULT_MAX_PIXELS = 16384, 65536
+MIN_PIXELS, MAX_PIXELS = DEFAULT_MIN_PIXELS, DEFAULT_MAX_PIXELS
 FEATURE_NAMES = ["embeds", "deepstack_0", "deepstack_1", "deepstack_2"]
 SCOT_LINES = ["environment", "critical_objects", "lanes", "intention", "reasoning", "action"]
 LOG = None
@@ -82,6 +90,15 @@ def read_config(path):
 
 
 # ---------------------------------------------------------------- data
+
+
+def set_pixel_budget(min_pixels, max_pixels):
+    """The processor's pixel budget for this run (every preprocessing step and the saved
+    preprocessor_config.json use it)."""
+    global MIN_PIXELS, MAX_PIXELS
+    if not 0 < min_pixels <= max_pixels:
+        sys.exit(f"--min-pixels {min_pixels} and --max-pixels {max_pixels}: need 0 < min <= max")
+    MIN_PIXELS, MAX_PIXELS = min_pixels, max_pixels
 
 
 def processor():
@@ -357,18 +374,30 @@ class WallClock:
 
 
 PERCEPTION_FACTS = ["zone", "signal", "lane_left", "lane_current", "lane_right", "any_critical_object",
-                    "ego_path_object", "left_lane_object", "right_lane_object"]
+                    "ego_path_object", "ego_path_object_class", "ego_path_object_motion",
+                    "ego_path_object_certainty", "left_lane_object", "right_lane_object"]
+# The dense per-token fields `dualpath targets` writes; their vocabularies come from its index.json.
+DENSE_FIELDS = ["class", "light", "depth", "ego_path", "motion"]
+# Fields scored only on the tokens whose target is not class 0 (`none`): a light's state on the
+# tokens that show a light (the class field learns where lights are), an object's motion on the
+# tokens that show an object.
+MASKED_FIELDS = ["light", "motion"]
+# The photometric augmentation of training images: a strength and a probability each.
+AUGMENT_KEYS = ["brightness", "brightness_p", "contrast", "contrast_p", "blur", "blur_p", "noise", "noise_p"]
+PERCEPTION_KEYS = ["learning_rate", "warmup_fraction", "batch_size", "weight_decay", "max_grad_norm",
+                   "dense_weight"] + AUGMENT_KEYS
 
 
 def perception_facts(truth):
-    """The perception stage's targets from one frame's truth (world.jsonl): one class each."""
+    """The perception stage's per-frame targets from one frame's truth (world.jsonl): one
+    class each."""
     env, lanes, objs = truth["environment"], truth["lanes"], truth["critical_objects"]
 
     def nearest(region):
         # The critical-object list is ordered nearest first.
-        hits = [o["distance"] for o in objs if o["region"] == region]
-        return hits[0] if hits else "none"
+        return next((o for o in objs if o["region"] == region), None)
 
+    ego, left, right = nearest("ego_path"), nearest("left_lane"), nearest("right_lane")
     return {
         "zone": env["zone"],
         "signal": env["signal"],
@@ -377,108 +406,368 @@ def perception_facts(truth):
         "lane_right": lanes["right"],
         "any_critical_object": str(bool(objs)),
         # How far the nearest critical object is in the ego path and in each side lane:
-        # what lane keeping, car following and a lane change are decided on.
-        "ego_path_object": nearest("ego_path"),
-        "left_lane_object": nearest("left_lane"),
-        "right_lane_object": nearest("right_lane"),
+        # what lane keeping, car following and a lane change are decided on. Of the one in
+        # the ego path also what it is, how it moves and how sure its sighting is.
+        "ego_path_object": ego["distance"] if ego else "none",
+        "ego_path_object_class": ego["class"] if ego else "none",
+        "ego_path_object_motion": ego["motion"] if ego else "none",
+        "ego_path_object_certainty": ego["certainty"] if ego else "none",
+        "left_lane_object": left["distance"] if left else "none",
+        "right_lane_object": right["distance"] if right else "none",
     }
 
 
-def perception_frames(split_dir, labels_path, complex_only):
-    """(pixels, grid, facts) of a split's labelled frames, or of its complex ones only."""
+def dense_targets(folder):
+    """The dense per-token targets `dualpath targets` wrote to `folder` (<data>/targets/
+    px<max_pixels>/): its index.json and, per frame id, a u8 [tokens, DENSE_FIELDS] tensor
+    in the merged grid's row-major token order (the order of the vision tower's outputs)."""
+    from safetensors import safe_open
+
+    folder = pathlib.Path(folder)
+    if not (folder / "index.json").is_file():
+        sys.exit(f"{folder}: no index.json (`dualpath targets` writes <data>/targets/px<max_pixels>/)")
+    index = json.loads((folder / "index.json").read_text())
+    if index.get("format") != "dualpath-dense-targets" or index.get("version") != 1:
+        sys.exit(f"{folder}/index.json: format {index.get('format')!r} version {index.get('version')!r}, "
+                 "not dualpath-dense-targets version 1")
+    fields = index["fields"]
+    missing = [f for f in DENSE_FIELDS if f not in fields]
+    if missing:
+        sys.exit(f"{folder}/index.json: no vocabulary for {', '.join(missing)}")
+    for f in MASKED_FIELDS:
+        if fields[f][0] != "none":
+            sys.exit(f"{folder}/index.json: class 0 of {f} is {fields[f][0]!r}, not 'none' "
+                     "(its loss is on the tokens whose target is not 0)")
+    n = index["tokens"]["count"]
+    rows = {}
+    for shard in index["shards"]:
+        path = folder / shard["file"]
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            if "ids" not in meta:
+                sys.exit(f"{path}: no `ids` in the safetensors metadata")
+            ids = json.loads(meta["ids"])
+            t = torch.stack([f.get_tensor(k) for k in DENSE_FIELDS], -1)
+        shape = (shard["frames"], n, len(DENSE_FIELDS))
+        if t.dtype != torch.uint8 or tuple(t.shape) != shape or len(ids) != shard["frames"]:
+            sys.exit(f"{path}: {len(ids)} ids and fields of shape {list(t.shape[:2])} ({t.dtype}); "
+                     f"index.json says [{shard['frames']}, {n}] u8")
+        for j, k in enumerate(DENSE_FIELDS):
+            top = int(t[..., j].max()) if t.numel() else 0
+            if top >= len(fields[k]):
+                sys.exit(f"{path}: {k} holds class {top}; its vocabulary has {len(fields[k])}")
+        rows.update(zip(ids, t))
+    if len(rows) != index["frames"]:
+        sys.exit(f"{folder}/index.json: {index['frames']} frames, but its shards hold {len(rows)} distinct ids")
+    log(f"{folder}: dense targets of {len(rows)} frames, {n} tokens; classes "
+        + ", ".join(f"{k} {len(fields[k])}" for k in DENSE_FIELDS))
+    return {"folder": folder, "index": index, "rows": rows}
+
+
+def check_targets(targets, grid, resized):
+    """Refuses targets made for another pixel budget or grid than this run's processor gives
+    the frames (`grid` its [t, h, w], `resized` its (width, height)), naming both values."""
+    t, h, w = grid
+    want = {"min_pixels": MIN_PIXELS, "max_pixels": MAX_PIXELS, "patch_size": 16, "merge_size": 2,
+            "grid_thw": [t, h, w], "resized": {"width": resized[0], "height": resized[1]},
+            "tokens": {"rows": h // 2, "cols": w // 2, "count": t * h * w // 4}}
+    index = targets["index"]
+    wrong = [f"{k} {index.get(k)} (the processor's: {v})" for k, v in want.items() if index.get(k) != v]
+    if wrong:
+        sys.exit(f"{targets['folder']}/index.json: {'; '.join(wrong)}, with --min-pixels {MIN_PIXELS} "
+                 f"--max-pixels {MAX_PIXELS}: use the targets of this pixel budget, or this budget for those targets")
+
+
+def same_data(targets, split_dir, frame):
+    """Frame ids repeat across data folders, so a frame's targets are taken only where the
+    targets folder's data folder (<data>/targets/px<max_pixels>) has the split's image for it:
+    the same file, or one of the same size (`annotate` links or copies the images)."""
+    data_image = targets["folder"].parent.parent / frame["image"]
+    split_image = image_path(split_dir, frame)
+    if not data_image.is_file():
+        if not targets.setdefault("unplaced", False):
+            targets["unplaced"] = True
+            log(f"{targets['folder']}: not inside a data folder with the frames' images; "
+                "the frames are matched by id alone")
+        return
+    if data_image.stat().st_size != split_image.stat().st_size:
+        sys.exit(f"{targets['folder']}: frame {frame['id']} of {split_dir} is not the one these targets were made "
+                 f"for ({split_image} and {data_image} differ): the targets of another data folder?")
+
+
+def perception_frames(split_dir, labels_path, complex_only, targets, keep_images, limit=None):
+    """A split's labelled frames (or its complex ones only) as dicts: id, facts
+    (perception_facts), dense (the frame's row of `targets`), grid and either `image`, the
+    image at the processor's size (uint8; `keep_images`, the training frames: augmented and
+    preprocessed at every draw), or `pixels`, its preprocessed pixels (half precision, the
+    validation frames). `targets` None: no dense row (scripts/readability_ceiling.py);
+    `limit`: the first `limit` such frames only."""
+    from transformers.models.qwen2_vl.image_processing_qwen2_vl import smart_resize
+
     split_dir = pathlib.Path(split_dir)
     world = {w["id"]: w for w in read_jsonl(split_dir / "world.jsonl")}
     proc = processor()
-    out = []
+    out, checked = [], set()
     for frame in split_frames(split_dir, labels_path):
+        if limit is not None and len(out) >= limit:
+            break
         if complex_only and not frame["label"].get("scot"):
             continue
         if frame["id"] not in world:
             sys.exit(f"{split_dir / 'world.jsonl'}: no truth for frame {frame['id']}")
-        pv, grid = preprocess(proc, image_path(split_dir, frame))
-        out.append((pv.half(), grid, perception_facts(world[frame["id"]]["truth"])))
+        if targets is not None and frame["id"] not in targets["rows"]:
+            sys.exit(f"{targets['folder']}: no dense targets for frame {frame['id']} of {split_dir} "
+                     "(the targets of another data folder? --targets and --val-targets name each split's)")
+        if targets is not None:
+            same_data(targets, split_dir, frame)
+        img = Image.open(image_path(split_dir, frame)).convert("RGB")
+        d = {"id": frame["id"], "facts": perception_facts(world[frame["id"]]["truth"])}
+        if targets is not None:
+            d["dense"] = targets["rows"][frame["id"]]
+        h, w = smart_resize(img.height, img.width, factor=proc.patch_size * proc.merge_size,
+                            min_pixels=MIN_PIXELS, max_pixels=MAX_PIXELS)
+        if keep_images:
+            # The processor's own resize (bicubic) done once: augmenting and preprocessing the
+            # resized image later is the processor's output on the full one, as checked here.
+            small = img.resize((w, h), resample=Image.BICUBIC)
+            pv, d["grid"] = pixels(proc, [small])
+            if not out and not torch.equal(pv, pixels(proc, [img])[0]):
+                sys.exit(f"perception: the processor's output on {frame['id']} resized beforehand differs "
+                         "from its output on the full image; the training images cannot be kept resized")
+            d["image"] = np.asarray(small)
+        else:
+            pv, d["grid"] = pixels(proc, [img])
+            d["pixels"] = pv.half()
+        if targets is not None and tuple(d["grid"][0].tolist()) not in checked:
+            check_targets(targets, d["grid"][0].tolist(), (w, h))
+            checked.add(tuple(d["grid"][0].tolist()))
+        out.append(d)
     return out
 
 
+def pixels(proc, images):
+    """The processor's pixel values (f32) and grids of PIL images."""
+    r = proc(images=images, return_tensors="np")
+    return (torch.from_numpy(r["pixel_values"].astype(np.float32)),
+            torch.from_numpy(r["image_grid_thw"].astype(np.int64)))
+
+
+def augment(image, cfg, rng):
+    """Photometric augmentation of one training image (uint8 HxWx3 at the processor's size),
+    each step drawn with its probability: brightness (a factor in 1 +- brightness), contrast
+    (the deviation from the image's mean scaled by a factor in 1 +- contrast), Gaussian blur
+    (radius up to `blur` pixels) and Gaussian noise (standard deviation up to `noise` of 255).
+    No geometric change: the dense targets and the lanes' sides stay where they are."""
+    x = image.astype(np.float32)
+    if rng.random() < cfg["brightness_p"]:
+        x *= rng.uniform(1 - cfg["brightness"], 1 + cfg["brightness"])
+    if rng.random() < cfg["contrast_p"]:
+        m = x.mean()
+        x = (x - m) * rng.uniform(1 - cfg["contrast"], 1 + cfg["contrast"]) + m
+    if rng.random() < cfg["blur_p"]:
+        blurred = Image.fromarray(np.rint(np.clip(x, 0, 255)).astype(np.uint8))
+        x = np.asarray(blurred.filter(ImageFilter.GaussianBlur(rng.uniform(0, cfg["blur"]))), dtype=np.float32)
+    if rng.random() < cfg["noise_p"]:
+        x += rng.standard_normal(x.shape, dtype=np.float32) * np.float32(rng.uniform(0, cfg["noise"]))
+    return Image.fromarray(np.rint(np.clip(x, 0, 255)).astype(np.uint8))
+
+
+def plot_perception(history, png, levels, majority):
+    """perception_curves.png: the losses, the facts' mean validation accuracy and, one panel
+    per dense field, each level's validation token accuracy beside the majority class."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [("loss", ["loss", "frame_loss", "dense_loss"], None),
+              ("val facts\nmean accuracy", ["val_mean_accuracy"], None)]
+    panels += [(f"val {f}\ntoken accuracy", [f"val_dense/{lvl}/{f}" for lvl in levels], majority[f])
+               for f in DENSE_FIELDS]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(7, 1.9 * len(panels)), squeeze=False, sharex=True)
+    for ax, (name, keys, major) in zip(axes[:, 0], panels):
+        for k in keys:
+            pts = [(h["step"], h[k]) for h in history if k in h]
+            if pts:
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], marker="." if len(pts) < 30 else None,
+                        label=k.split("/")[1] if k.startswith("val_dense/") else k)
+        if major is not None:
+            ax.axhline(major, color="grey", linestyle="--", linewidth=1, label="majority")
+        ax.set_ylabel(name, fontsize=8)
+        ax.grid(alpha=0.3)
+        if len(keys) > 1 or major is not None:
+            ax.legend(fontsize=6, ncol=5, loc="best")
+    axes[-1, 0].set_xlabel("step")
+    fig.tight_layout()
+    fig.savefig(png, dpi=90)
+    plt.close(fig)
+    log(f"curves: losses, val fact and dense accuracies -> {png}")
+
+
 def cmd_perception(args):
-    """Pre-trains the vision tower on the world's perception facts: one linear head per fact
-    on the mean- and max-pooled visual tokens, the sum of the heads' cross-entropies. The
-    heads are dropped afterwards; --out is the init with its trained vision tower."""
+    """Pre-trains the vision tower on the world's perception facts: per frame, one linear
+    head per fact on the mean- and max-pooled merged tokens; per token, one linear head per
+    dense field on each level the Arbiter and the decoder read (the merger's output and each
+    DeepStack merger's). The loss is the facts' cross-entropies plus dense_weight times the
+    dense ones. The heads are dropped afterwards; --out is the init with its trained tower."""
     from tqdm import tqdm
 
     work, cfg = open_run(args, "perception")
+    missing = [k for k in PERCEPTION_KEYS if k not in cfg]
+    if missing:
+        sys.exit(f"{args.config}: [perception] lacks {', '.join(missing)}")
     torch.manual_seed(args.seed)
     rng = random.Random(args.seed)
-    train = perception_frames(args.split, args.labels, complex_only=args.train_frames == "complex")
-    val = perception_frames(args.val, args.labels, complex_only=True)
+    aug_rng = np.random.default_rng(args.seed)
+    targets = dense_targets(args.targets)
+    val_targets = targets
+    if args.val_targets and pathlib.Path(args.val_targets).resolve() != pathlib.Path(args.targets).resolve():
+        val_targets = dense_targets(args.val_targets)
+    fields = targets["index"]["fields"]
+    if val_targets["index"]["fields"] != fields:
+        sys.exit(f"perception: the vocabularies of {args.targets} ({fields}) and {args.val_targets} "
+                 f"({val_targets['index']['fields']}) differ")
+    train = perception_frames(args.split, args.labels, args.train_frames == "complex", targets, keep_images=True)
+    val = perception_frames(args.val, args.labels, True, val_targets, keep_images=False)
     if not train or not val:
         sys.exit(f"perception: no frames to train on ({len(train)} in {args.split}) or to validate "
                  f"on ({len(val)} complex in {args.val})")
+    n_tok = int(train[0]["grid"].prod()) // 4
     log(f"perception: {len(train)} train frames ({args.train_frames}), {len(val)} complex val frames, "
-        f"{int(train[0][1].prod()) // 4} visual tokens, config {cfg}")
-    classes = {k: sorted({f[k] for _, _, f in train + val}) for k in PERCEPTION_FACTS}
+        f"{n_tok} visual tokens (pixels {MIN_PIXELS}..{MAX_PIXELS}), config {cfg}")
+    classes = {k: sorted({f["facts"][k] for f in train + val}) for k in PERCEPTION_FACTS}
     model = load_model(args.init)
     visual = model.model.visual.train()
-    width = visual.merger.linear_fc2.out_features
+    width = model.config.vision_config.out_hidden_size
+    levels = ["embeds"] + [f"deepstack_{i}" for i in range(len(visual.deepstack_merger_list))]
     heads = torch.nn.ModuleDict({k: torch.nn.Linear(2 * width, len(v)) for k, v in classes.items()})
-    params = list(visual.parameters()) + list(heads.parameters())
+    dense_heads = torch.nn.ModuleDict({
+        lvl: torch.nn.ModuleDict({f: torch.nn.Linear(width, len(fields[f])) for f in DENSE_FIELDS})
+        for lvl in levels})
+    params = list(visual.parameters()) + list(heads.parameters()) + list(dense_heads.parameters())
     opt = torch.optim.AdamW(params, lr=cfg["learning_rate"], weight_decay=cfg["weight_decay"])
+    # OneCycleLR divides by (warm-up steps - 1): a short run warms up over 2 steps at least.
+    warmup = min(0.5, max(cfg["warmup_fraction"], 2 / args.max_steps))
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg["learning_rate"], total_steps=args.max_steps,
-                                                pct_start=cfg["warmup_fraction"])
+                                                pct_start=warmup)
+    proc = processor()
 
-    def logits(batch):
-        pv = torch.cat([b[0].float() for b in batch])
-        emb, _ = visual(pv, grid_thw=torch.cat([b[1] for b in batch]))
-        e = emb.view(len(batch), -1, emb.shape[-1])
+    def forward(pv, grid, n):
+        """Fact logits per fact, dense logits per level and field ([n * tokens, classes])."""
+        emb, deepstack = visual(pv, grid_thw=grid)
+        e = emb.view(n, -1, emb.shape[-1])
         pooled = torch.cat([e.mean(1), e.max(1).values], -1)
-        return {k: h(pooled) for k, h in heads.items()}
+        facts = {k: h(pooled) for k, h in heads.items()}
+        dense = {lvl: {f: dense_heads[lvl][f](x) for f in DENSE_FIELDS} for lvl, x in zip(levels, [emb, *deepstack])}
+        return facts, dense
 
-    def target(batch, k):
-        return torch.tensor([classes[k].index(b[2][k]) for b in batch])
+    def fact_target(batch, k):
+        return torch.tensor([classes[k].index(b["facts"][k]) for b in batch])
+
+    def dense_target(batch):
+        """[frames * tokens, fields], in the order of the tower's outputs."""
+        return torch.stack([b["dense"] for b in batch]).flatten(0, 1).long()
+
+    def scored(field, t):
+        """The tokens a field is scored on: every token, or those with a target for the masked ones."""
+        return t != 0 if field in MASKED_FIELDS else torch.ones_like(t, dtype=torch.bool)
+
+    def losses(batch, pv, grid):
+        facts, dense = forward(pv, grid, len(batch))
+        frame = sum(F.cross_entropy(facts[k], fact_target(batch, k)) for k in PERCEPTION_FACTS)
+        tgt = dense_target(batch)
+        terms = []
+        for j, f in enumerate(DENSE_FIELDS):
+            m = scored(f, tgt[:, j])
+            if m.any():
+                terms += [F.cross_entropy(dense[lvl][f][m], tgt[m, j]) for lvl in levels]
+        return frame, sum(terms) / len(levels)
 
     def evaluate():
         visual.eval()
         hits = {k: 0 for k in PERCEPTION_FACTS}
+        dense_hits = {(lvl, f): 0 for lvl in levels for f in DENSE_FIELDS}
         with torch.no_grad():
             for i in range(0, len(val), cfg["batch_size"]):
                 b = val[i : i + cfg["batch_size"]]
-                out = logits(b)
+                pv, grid = torch.cat([x["pixels"].float() for x in b]), torch.cat([x["grid"] for x in b])
+                facts, dense = forward(pv, grid, len(b))
                 for k in PERCEPTION_FACTS:
-                    hits[k] += int((out[k].argmax(-1) == target(b, k)).sum())
+                    hits[k] += int((facts[k].argmax(-1) == fact_target(b, k)).sum())
+                tgt = dense_target(b)
+                for j, f in enumerate(DENSE_FIELDS):
+                    m = scored(f, tgt[:, j])
+                    for lvl in levels:
+                        dense_hits[lvl, f] += int((dense[lvl][f].argmax(-1)[m] == tgt[m, j]).sum())
         visual.train()
-        return {k: hits[k] / len(val) for k in PERCEPTION_FACTS}
+        acc = {k: hits[k] / len(val) for k in PERCEPTION_FACTS}
+        dense_acc = {lvl: {f: dense_hits[lvl, f] / dense_tokens[f] if dense_tokens[f] else None
+                           for f in DENSE_FIELDS} for lvl in levels}
+        return acc, dense_acc
 
-    # Resumable: the whole training state (tower, heads, optimiser, schedule, sampler) in one
-    # file, replaced atomically, so an interrupted run continues where it stopped.
+    # The validation tokens each dense field is scored on, and its majority class's share.
+    vt = dense_target(val)
+    dense_tokens, dense_majority = {}, {}
+    for j, f in enumerate(DENSE_FIELDS):
+        t = vt[scored(f, vt[:, j]), j]
+        dense_tokens[f] = len(t)
+        dense_majority[f] = int(torch.bincount(t).max()) / len(t) if len(t) else None
+
+    def record_eval(acc, dense_acc):
+        h = {"step": step, "val_mean_accuracy": sum(acc.values()) / len(acc)}
+        h.update({f"val_dense/{lvl}/{f}": v for lvl in levels for f, v in dense_acc[lvl].items() if v is not None})
+        # A rerun of a finished run evaluates its last step again: replace, do not repeat it.
+        history[:] = [x for x in history if not (x["step"] == step and "val_mean_accuracy" in x)] + [h]
+        log(f"perception: step {step} val " + " ".join(f"{k} {100 * v:.1f}" for k, v in acc.items()))
+        log(f"perception: step {step} val dense (token accuracy) " + "; ".join(
+            f"{lvl} " + " ".join(f"{f} {'-' if v is None else f'{100 * v:.1f}'}" for f, v in dense_acc[lvl].items())
+            for lvl in levels))
+
+    # Resumable: the whole training state (tower, both kinds of heads, optimiser, schedule,
+    # sampler, augmentation) in one file, replaced atomically, so an interrupted run continues
+    # where it stopped.
     state_path = work / "perception_state.pt"
     step, history = 0, []
+    recent = []  # the losses since the last logged step, whose mean is logged
+    identity = {"classes": classes, "fields": fields, "levels": levels, "pixels": [MIN_PIXELS, MAX_PIXELS]}
     if state_path.is_file():
         st = torch.load(state_path, weights_only=False)
+        if "dense_heads" not in st:
+            sys.exit(f"{state_path}: a perception state without per-token heads (written before the dense "
+                     "targets); it cannot be resumed with them: use another --work, or delete it to start over")
         if st["max_steps"] != args.max_steps:
             sys.exit(f"{state_path}: a run to step {st['max_steps']}, not {args.max_steps}; use another --work")
+        for k, v in identity.items():
+            if st[k] != v:
+                sys.exit(f"{state_path}: a run with {k} {st[k]}, this one has {v}; use another --work")
         visual.load_state_dict(st["visual"])
         heads.load_state_dict(st["heads"])
+        dense_heads.load_state_dict(st["dense_heads"])
         opt.load_state_dict(st["opt"])
         sched.load_state_dict(st["sched"])
         rng.setstate(st["rng"])
+        aug_rng.bit_generator.state = st["aug_rng"]
         torch.set_rng_state(st["torch_rng"])
-        step, history = st["step"], st["history"]
+        step, history, recent = st["step"], st["history"], st["recent"]
         log(f"perception: resuming {state_path} at step {step}")
 
     def save_state():
         tmp = state_path.with_suffix(".tmp")
         torch.save({"max_steps": args.max_steps, "step": step, "visual": visual.state_dict(),
-                    "heads": heads.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                    "rng": rng.getstate(), "torch_rng": torch.get_rng_state(), "history": history}, tmp)
+                    "heads": heads.state_dict(), "dense_heads": dense_heads.state_dict(), "opt": opt.state_dict(),
+                    "sched": sched.state_dict(), "rng": rng.getstate(), "aug_rng": aug_rng.bit_generator.state,
+                    "torch_rng": torch.get_rng_state(), "history": history, "recent": recent, **identity}, tmp)
         tmp.replace(state_path)
         (work / "trainer_state.json").write_text(json.dumps({"log_history": history}) + "\n")
 
-    t0 = time.time()
+    t0 = t_win = time.time()
+    n_win = 0  # the steps this process timed since t_win
     bar = tqdm(total=args.max_steps, initial=step, desc="perception")
     while step < args.max_steps:
         batch = rng.sample(train, min(cfg["batch_size"], len(train)))
-        out = logits(batch)
-        loss = sum(F.cross_entropy(out[k], target(batch, k)) for k in PERCEPTION_FACTS)
+        # Augmented afresh at every draw: only the resized image is kept between steps.
+        frame_loss, dense_loss = losses(batch, *pixels(proc, [augment(b["image"], cfg, aug_rng) for b in batch]))
+        loss = frame_loss + cfg["dense_weight"] * dense_loss
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, cfg["max_grad_norm"])
@@ -486,13 +775,17 @@ def cmd_perception(args):
         sched.step()
         step += 1
         bar.update(1)
-        if step % 10 == 0:
-            history.append({"step": step, "loss": round(loss.item(), 4)})
-            bar.set_postfix(loss=f"{loss.item():.3f}")
+        recent.append((loss.item(), frame_loss.item(), dense_loss.item()))
+        n_win += 1
+        if step % 10 == 0 or step == 1:
+            mean = [sum(r[i] for r in recent) / len(recent) for i in range(3)]
+            history.append({"step": step, "loss": round(mean[0], 4), "frame_loss": round(mean[1], 4),
+                            "dense_loss": round(mean[2], 4), "s_per_step": round((time.time() - t_win) / n_win, 3)})
+            bar.set_postfix(loss=f"{mean[0]:.3f}", frame=f"{mean[1]:.3f}", dense=f"{mean[2]:.3f}")
+            recent, t_win, n_win = [], time.time(), 0
         if args.eval_every and step % args.eval_every == 0 and step < args.max_steps:
-            acc = evaluate()
-            history.append({"step": step, "val_mean_accuracy": sum(acc.values()) / len(acc)})
-            log(f"perception: step {step} val " + " ".join(f"{k} {100 * v:.1f}" for k, v in acc.items()))
+            record_eval(*evaluate())
+            t_win, n_win = time.time(), 0  # s_per_step counts training steps only
         if step % args.save_steps == 0 or step == args.max_steps:
             save_state()
         if args.max_minutes and time.time() - t0 > args.max_minutes * 60 and step < args.max_steps:
@@ -501,19 +794,31 @@ def cmd_perception(args):
             return
     bar.close()
 
-    acc = evaluate()
-    history.append({"step": step, "val_mean_accuracy": sum(acc.values()) / len(acc)})
+    acc, dense_acc = evaluate()
+    record_eval(acc, dense_acc)
     save_state()
-    report = {"init": args.init, "steps": step, "train_frames": len(train), "val_frames": len(val), "facts": {}}
+    report = {"init": args.init, "steps": step, "train_frames": len(train), "val_frames": len(val),
+              "targets": str(args.targets), "val_targets": str(val_targets["folder"]),
+              "min_pixels": MIN_PIXELS, "max_pixels": MAX_PIXELS, "grid_thw": train[0]["grid"][0].tolist(),
+              "dense_weight": cfg["dense_weight"], "facts": {}, "dense": {}}
     print("| fact | val accuracy | majority class |\n|---|---|---|")
     for k in PERCEPTION_FACTS:
-        majority = max(sum(1 for _, _, f in val if f[k] == c) for c in classes[k]) / len(val)
+        majority = max(sum(1 for f in val if f["facts"][k] == c) for c in classes[k]) / len(val)
         report["facts"][k] = {"accuracy": acc[k], "majority": majority}
         print(f"| {k} | {100 * acc[k]:.1f} | {100 * majority:.1f} |")
+    pct = lambda v: "-" if v is None else f"{100 * v:.1f}"
+    print("\n| val token accuracy | " + " | ".join(DENSE_FIELDS) + " |\n|---|" + "---|" * len(DENSE_FIELDS))
+    for lvl in levels:
+        print(f"| {lvl} | " + " | ".join(pct(dense_acc[lvl][f]) for f in DENSE_FIELDS) + " |")
+    print("| majority class | " + " | ".join(pct(dense_majority[f]) for f in DENSE_FIELDS) + " |")
+    print("| scored tokens | " + " | ".join(str(dense_tokens[f]) for f in DENSE_FIELDS) + " |")
+    for f in DENSE_FIELDS:
+        report["dense"][f] = {"tokens": dense_tokens[f], "majority": dense_majority[f],
+                              "accuracy": {lvl: dense_acc[lvl][f] for lvl in levels}}
     (work / "perception_report.json").write_text(json.dumps(report, indent=2) + "\n")
     save_planner(model, args.init, args.out)
     log(f"perception: step {step} of {args.max_steps} -> {args.out} (report: {work / 'perception_report.json'})")
-    plot_curves(work, work / "perception_curves.png", ["loss", "val_mean_accuracy"])
+    plot_perception(history, work / "perception_curves.png", levels, dense_majority)
 
 
 # ---------------------------------------------------------------- sft
@@ -940,6 +1245,13 @@ def cmd_parity(args):
     log(f"decode parity: {agree}/{total} answers reproduced token for token by the Rust text model")
 
 
+def add_pixel_args(p):
+    p.add_argument("--min-pixels", type=int, default=DEFAULT_MIN_PIXELS,
+                   help=f"the image processor's min_pixels (default {DEFAULT_MIN_PIXELS})")
+    p.add_argument("--max-pixels", type=int, default=DEFAULT_MAX_PIXELS,
+                   help=f"the image processor's max_pixels (default {DEFAULT_MAX_PIXELS}: 640x320 -> 352x160)")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -958,8 +1270,14 @@ def main():
         p.add_argument("--threads", type=int, default=2)
         p.add_argument("--learning-rate", type=float, default=None,
                        help="replaces the config's learning_rate (a wider preset takes a smaller step)")
+        add_pixel_args(p)
         if name == "perception":
             p.add_argument("--val", required=True, help="the validation split folder (e.g. ann/val)")
+            p.add_argument("--targets", required=True,
+                           help="the dense per-token targets of the data folder --split was annotated from "
+                                "(`dualpath targets`: <data>/targets/px<max_pixels>), found by frame id")
+            p.add_argument("--val-targets", default=None,
+                           help="those of --val's data folder, where it is another one (default: --targets)")
             p.add_argument("--train-frames", choices=["complex", "all"], default="all",
                            help="train on every labelled frame (default) or on the complex ones only; "
                                 "validation is always the complex frames")
@@ -995,7 +1313,11 @@ def main():
     q.add_argument("--dualpath", required=True)
     q.add_argument("--n", type=int, default=5)
     q.add_argument("--threads", type=int, default=2)
+    add_pixel_args(e)
+    add_pixel_args(q)
     args = ap.parse_args()
+    if hasattr(args, "min_pixels"):
+        set_pixel_budget(args.min_pixels, args.max_pixels)
     {"perception": cmd_perception, "sft": cmd_sft, "grpo": cmd_grpo, "curves": cmd_curves, "eval": cmd_eval, "parity": cmd_parity}[args.cmd](args)
 
 

@@ -247,7 +247,7 @@ def main():
     ap.add_argument("--split", required=True, help="the training split folder of `dualpath annotate` (e.g. ann/train)")
     ap.add_argument("--val", required=True, help="the validation split folder (e.g. ann/val); its complex frames")
     ap.add_argument("--labels", required=True, help="the labels.jsonl of that annotate run")
-    ap.add_argument("--train-frames", default="all",
+    ap.add_argument("--train-frames", type=tp.train_frames_arg, default="all",
                     help="all (default: every labelled frame, as the perception stage), complex, "
                          "or N: the first N labelled frames of --split")
     ap.add_argument("--epochs", type=int, default=30)
@@ -268,8 +268,6 @@ def main():
     tp.add_pixel_args(ap)
     args = ap.parse_args()
     tp.set_pixel_budget(args.min_pixels, args.max_pixels)
-    if args.train_frames not in ("all", "complex") and not (args.train_frames.isdigit() and int(args.train_frames) > 0):
-        sys.exit(f"--train-frames {args.train_frames}: all, complex or a positive count")
 
     work = pathlib.Path(args.work)
     work.mkdir(parents=True, exist_ok=True)

@@ -495,6 +495,13 @@ def same_data(targets, split_dir, frame):
                  f"for ({split_image} and {data_image} differ): the targets of another data folder?")
 
 
+def train_frames_arg(value):
+    """`--train-frames`: all, complex, or a positive count (the first N labelled frames)."""
+    if value in ("all", "complex") or (value.isdigit() and int(value) > 0):
+        return value
+    raise argparse.ArgumentTypeError(f"{value!r}: all, complex or a positive count")
+
+
 def perception_frames(split_dir, labels_path, complex_only, targets, keep_images, limit=None):
     """A split's labelled frames (or its complex ones only) as dicts: id, facts
     (perception_facts), dense (the frame's row of `targets`), grid and either `image`, the
@@ -627,7 +634,8 @@ def cmd_perception(args):
     if val_targets["index"]["fields"] != fields:
         sys.exit(f"perception: the vocabularies of {args.targets} ({fields}) and {args.val_targets} "
                  f"({val_targets['index']['fields']}) differ")
-    train = perception_frames(args.split, args.labels, args.train_frames == "complex", targets, keep_images=True)
+    train = perception_frames(args.split, args.labels, args.train_frames == "complex", targets, keep_images=True,
+                              limit=int(args.train_frames) if args.train_frames.isdigit() else None)
     val = perception_frames(args.val, args.labels, True, val_targets, keep_images=False)
     if not train or not val:
         sys.exit(f"perception: no frames to train on ({len(train)} in {args.split}) or to validate "
@@ -1278,9 +1286,10 @@ def main():
                                 "(`dualpath targets`: <data>/targets/px<max_pixels>), found by frame id")
             p.add_argument("--val-targets", default=None,
                            help="those of --val's data folder, where it is another one (default: --targets)")
-            p.add_argument("--train-frames", choices=["complex", "all"], default="all",
-                           help="train on every labelled frame (default) or on the complex ones only; "
-                                "validation is always the complex frames")
+            p.add_argument("--train-frames", type=train_frames_arg, default="all",
+                           help="train on every labelled frame (default), on the complex ones only, or on "
+                                "the first N labelled frames (a learning curve's subsets); validation is "
+                                "always the complex frames")
             p.add_argument("--eval-every", type=int, default=500, help="report validation every N steps (0: at the end)")
             continue
         p.add_argument("--freeze-vision", action="store_true",

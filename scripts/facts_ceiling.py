@@ -20,7 +20,7 @@ split of an annotated folder and scored on its test split, with these inputs:
 then, for the facts row, accuracy per reference action class and per risk
 dimension (from OUT/annotations.jsonl, the engine's labels), the main
 confusions, and a sweep of alternative thresholds for the distance bins and
-the signal range (section 2a of shared/spec/scot.md fixes the meanings, the
+the signal range (section 2a of docs/scot.md fixes the meanings, the
 project the thresholds): which placement lets the facts carry more of the
 decision.
 
@@ -57,7 +57,7 @@ try:
 except ImportError:  # pragma: no cover - a usage error, not a code path
     sys.exit("facts_ceiling.py needs scikit-learn: pip install scikit-learn numpy")
 
-# S-CoT vocabularies (shared/spec/scot.md section 2).
+# S-CoT vocabularies (docs/scot.md section 2).
 WEATHER = ["clear", "rain", "snow", "fog", "uncertain"]
 LIGHTING = ["day", "dusk", "night", "uncertain"]
 VISIBILITY = ["good", "reduced", "poor", "uncertain"]

@@ -48,7 +48,7 @@ enum Command {
     /// Rule-based baselines that `dualpath eval` scores (`idm-mobil`).
     Baseline(commands::baseline::Args),
     /// Run the planner on a replay folder: five stage processes under the supervisor (or
-    /// `--monolithic`), decisions.jsonl + summary.json (shared/spec/pipeline.md).
+    /// `--monolithic`), decisions.jsonl + summary.json (docs/pipeline.md).
     Run(commands::run::Args),
     /// Serve camera frames live until SIGTERM: the same stages and supervisor as `run`, frames
     /// in over iceoryx2 (`dualpath/<instance>/frames`), decisions out

@@ -1,4 +1,4 @@
-//! The multi-process pipeline end to end (`shared/spec/pipeline.md`): `dualpath run` over the
+//! The multi-process pipeline end to end (`docs/pipeline.md`): `dualpath run` over the
 //! shipped tiny checkpoints and shipped scenes, with the five stage binaries of this package.
 //!
 //! * one decision per frame, in input order, ids matching; routing by tau; nothing marked as a

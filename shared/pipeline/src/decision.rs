@@ -1,4 +1,4 @@
-//! One `decisions.jsonl` line (`shared/spec/pipeline.md`, "Input and output"): a superset of
+//! One `decisions.jsonl` line (`docs/pipeline.md`, "Input and output"): a superset of
 //! `dualpath eval`'s prediction format. Keys are written in the contract's order; the extra
 //! keys (`action_source`, `rejected_output`, `detail`) come last.
 

@@ -1,4 +1,4 @@
-//! Fault injection (`shared/spec/pipeline.md`, "Supervision and faults"): a stage told to
+//! Fault injection (`docs/pipeline.md`, "Supervision and faults"): a stage told to
 //! fail at a chosen frame. Off unless a config `[[faults]]` entry or a `--fault` flag asks.
 //!
 //! A fault fires once, when its stage starts work on the frame whose pipeline frame id (the

@@ -1,4 +1,4 @@
-//! The routing and validation gates and the fallback chain (`shared/spec/pipeline.md`,
+//! The routing and validation gates and the fallback chain (`docs/pipeline.md`,
 //! "Gates"). Pure functions of the answers; the one validator is `dualpath_scot`'s
 //! (`parse_output`, `validate`, `scene_violations`, `closest_compliant_action`), the same code
 //! `dualpath validate`, `dualpath eval` and the rewards use.

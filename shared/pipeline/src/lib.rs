@@ -1,6 +1,6 @@
 //! # dualpath-pipeline: the runtime of the dual-process planner
 //!
-//! What `shared/spec/pipeline.md` promises, in the order a frame flows:
+//! What `docs/pipeline.md` promises, in the order a frame flows:
 //!
 //! 1. [`scene`]: `scenes.jsonl` lines -> frames (or `bad_input`, or skipped lines).
 //! 2. [`stage`]: the work of each stage (preprocess, encoder, arbiter, decoders), shared by

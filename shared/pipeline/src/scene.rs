@@ -1,4 +1,4 @@
-//! Replay input: `scenes.jsonl` (one frame a line, `shared/spec/pipeline.md` "Input and
+//! Replay input: `scenes.jsonl` (one frame a line, `docs/pipeline.md` "Input and
 //! output") read into [`SceneLine`]s, and the frame line that travels to the stages.
 //!
 //! A line that is not UTF-8, not JSON, has no string `id` or repeats an earlier `id` is

@@ -5,7 +5,7 @@
 //! decoders sample under ([`grammar`]), the nine validator rules ([`validate`]),
 //! the perception items ([`perception`]), the label and
 //! prediction records ([`records`]) and the evaluation metrics ([`metrics`]),
-//! exactly as `shared/spec/scot.md` defines them.
+//! exactly as `docs/scot.md` defines them.
 //!
 //! It must not do I/O (no files, sockets, clocks or logging): callers feed it
 //! text and get values back, so the run-time gate, the rewards, the data

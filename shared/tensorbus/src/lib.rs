@@ -1,6 +1,6 @@
 //! # dualpath-tensorbus: zero-copy tensor transport over iceoryx2
 //!
-//! The transport of the multi-process pipeline (`shared/spec/pipeline.md`): it owns
+//! The transport of the multi-process pipeline (`docs/pipeline.md`): it owns
 //! every iceoryx2 service of a pipeline instance and the `#[repr(C)]` messages on them.
 //!
 //! * [`Bus`]: one instance ([`InstanceId`]) as seen from one process (one [`StageId`]):

@@ -1,6 +1,6 @@
 //! The stages of a pipeline and the topics they exchange: the one place that lists every
 //! service of an instance and the topology table ([`WIRING`], the stage <-> topic map of
-//! `shared/spec/pipeline.md`). Who publishes and who reads a topic ([`Topic::producer`],
+//! `docs/pipeline.md`). Who publishes and who reads a topic ([`Topic::producer`],
 //! [`Topic::consumers`]), the ports each stage opens, the IPC hop names of the profile and
 //! the stages a result depends on ([`StageId::upstream`]) are all read from the table.
 

@@ -17,7 +17,7 @@ use dualpath_pipeline::PipelineConfig;
 /// Arguments of `dualpath serve`.
 #[derive(Debug, clap::Args)]
 #[command(
-    after_help = "Examples:\n  dualpath serve --config configs/default.toml --out out/serve\n  cargo run --release --example live_replay -- --connection out/serve/serve.json --scenes examples/replay --hz 10"
+    after_help = "Examples:\n  dualpath serve --config configs/default.toml --out out/serve\n  cargo run --release -p dualpath-client --example replay -- --connection out/serve/serve.json --scenes examples/replay --hz 10"
 )]
 pub struct Args {
     /// Run configuration (TOML; `[serve]` holds the live settings).

@@ -2,16 +2,11 @@
 //! perception-level (docs/dataengine.md, "Baseline"), on a small generated set.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 use std::sync::OnceLock;
 
-fn dualpath(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dualpath"))
-        .args(args)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("run dualpath")
-}
+mod cli;
+use cli::dualpath;
 
 fn ok(out: &Output) -> String {
     assert_eq!(out.status.code(), Some(0), "{}", String::from_utf8_lossy(&out.stderr));

@@ -2,20 +2,13 @@
 //! ends with the files one run writes, and other settings are refused.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
-fn dualpath(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dualpath"))
-        .args(args)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("run dualpath")
-}
+mod cli;
+use cli::dualpath;
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dualpath-cli-datagen-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+    cli::fresh_dir("cli-datagen", name)
 }
 
 fn datagen(out: &Path, frames: &str, extra: &[&str]) -> Output {

@@ -5,7 +5,7 @@
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 
 use dualpath_dataengine::dense::{read_index, Shard, LIGHT_NAMES};
 use dualpath_dataengine::input::read_class_map;
@@ -14,22 +14,11 @@ use dualpath_qwen3vl::ImageProcessorConfig;
 use dualpath_world::dataset::{class_map_path, WorldLine};
 use dualpath_world::render::{shown_light, SemanticClass};
 
-fn dualpath(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dualpath"))
-        .args(args)
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .expect("run dualpath")
-}
-
-fn stderr(out: &Output) -> String {
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
+mod cli;
+use cli::{dualpath, stderr};
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("dualpath-cli-targets-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+    cli::fresh_dir("cli-targets", name)
 }
 
 fn datagen(dir: &Path, extra: &[&str]) {

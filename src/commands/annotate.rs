@@ -129,15 +129,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             &*openai.insert(OpenAiExpert { client: ChatClient::new(chat, Arc::clone(&budget)) })
         }
     };
-    let bar =
-        if args.no_progress { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(0) };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:40}] {pos}/{len} samples ({per_sec}, eta {eta})",
-        )
-        .expect("static template")
-        .progress_chars("=> "),
-    );
+    let bar = super::progress_bar(0, "samples", args.no_progress);
     let progress = |done: usize, total: usize| {
         bar.set_length(total as u64);
         bar.set_position(done as u64);

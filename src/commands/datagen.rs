@@ -162,19 +162,8 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
         args.frames
     );
     let first_scene = kept / fps;
-    let bar = if args.no_progress {
-        indicatif::ProgressBar::hidden()
-    } else {
-        indicatif::ProgressBar::new(args.frames)
-    };
+    let bar = super::progress_bar(args.frames, "frames", args.no_progress);
     bar.set_position(kept.min(args.frames));
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:40}] {pos}/{len} frames ({per_sec}, eta {eta})",
-        )
-        .expect("static template")
-        .progress_chars("=> "),
-    );
     let started = Instant::now();
     std::thread::scope(|scope| -> anyhow::Result<()> {
         let mut receivers = Vec::with_capacity(jobs);

@@ -22,6 +22,18 @@ use std::path::Path;
 
 use anyhow::Context;
 
+/// A progress bar over `len` `unit`s (frames, samples) on stderr, or a hidden one
+/// (`--no-progress`): one style for every long-running command.
+pub fn progress_bar(len: u64, unit: &str, hidden: bool) -> indicatif::ProgressBar {
+    let bar = if hidden { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(len) };
+    let template =
+        format!("{{elapsed_precise}} [{{bar:40}}] {{pos}}/{{len}} {unit} ({{per_sec}}, eta {{eta}})");
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(&template).expect("a fixed template").progress_chars("=> "),
+    );
+    bar
+}
+
 /// Logs go to stderr, filtered by `RUST_LOG` (default `warn`).
 pub fn init_tracing() {
     crate::init_logging("warn");

@@ -87,18 +87,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let jobs =
         if args.jobs == 0 { std::thread::available_parallelism().map_or(1, |n| n.get()) } else { args.jobs };
 
-    let bar = if args.no_progress {
-        indicatif::ProgressBar::hidden()
-    } else {
-        indicatif::ProgressBar::new(dataset.len() as u64)
-    };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{elapsed_precise} [{bar:40}] {pos}/{len} frames ({per_sec}, eta {eta})",
-        )
-        .expect("static template")
-        .progress_chars("=> "),
-    );
+    let bar = super::progress_bar(dataset.len() as u64, "frames", args.no_progress);
     let started = Instant::now();
     let report = write_folder(
         &dataset,

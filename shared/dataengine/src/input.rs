@@ -323,14 +323,25 @@ impl Dataset {
     }
 }
 
+/// Decodes the map at `path` (`what` names it in messages) and checks it is `width x height`.
+fn open_map(path: &Path, what: &str, width: u32, height: u32) -> Result<image::DynamicImage, InputError> {
+    let img = image::open(path).map_err(|e| bad_image(path, e.to_string()))?;
+    if (img.width(), img.height()) != (width, height) {
+        return Err(bad_image(
+            path,
+            format!("{what} is {}x{}, priors say {width}x{height}", img.width(), img.height()),
+        ));
+    }
+    Ok(img)
+}
+
+fn bad_image(path: &Path, message: String) -> InputError {
+    InputError::BadImage { path: path.to_path_buf(), message }
+}
+
 /// Reads an instance mask (16-bit grey PNG) and checks its size.
 pub fn read_mask(path: &Path, width: u32, height: u32) -> Result<Vec<u16>, InputError> {
-    let bad = |message: String| InputError::BadImage { path: path.to_path_buf(), message };
-    let img = image::open(path).map_err(|e| bad(e.to_string()))?;
-    if (img.width(), img.height()) != (width, height) {
-        return Err(bad(format!("mask is {}x{}, priors say {width}x{height}", img.width(), img.height())));
-    }
-    match img {
+    match open_map(path, "mask", width, height)? {
         image::DynamicImage::ImageLuma16(buf) => Ok(buf.into_raw()),
         // An 8-bit mask holds ids up to 255 directly; never rescale ids.
         other => Ok(other.to_luma8().into_raw().into_iter().map(u16::from).collect()),
@@ -340,17 +351,8 @@ pub fn read_mask(path: &Path, width: u32, height: u32) -> Result<Vec<u16>, Input
 /// Reads a depth map (16-bit grey PNG, depth along the optical axis in
 /// centimetres, 65535 = sky) of the expected size, in metres (infinite for sky).
 pub fn read_depth(path: &Path, width: u32, height: u32) -> Result<Vec<f32>, InputError> {
-    let bad = |message: String| InputError::BadImage { path: path.to_path_buf(), message };
-    let img = image::open(path).map_err(|e| bad(e.to_string()))?;
-    if (img.width(), img.height()) != (width, height) {
-        return Err(bad(format!(
-            "depth map is {}x{}, priors say {width}x{height}",
-            img.width(),
-            img.height()
-        )));
-    }
-    let image::DynamicImage::ImageLuma16(buf) = img else {
-        return Err(bad("depth map is not a 16-bit grey image (centimetres)".into()));
+    let image::DynamicImage::ImageLuma16(buf) = open_map(path, "depth map", width, height)? else {
+        return Err(bad_image(path, "depth map is not a 16-bit grey image (centimetres)".into()));
     };
     Ok(buf
         .into_raw()
@@ -362,17 +364,8 @@ pub fn read_depth(path: &Path, width: u32, height: u32) -> Result<Vec<f32>, Inpu
 /// Reads a semantic class map (8-bit grey PNG, one [`SemanticClass`] value a pixel) of the
 /// expected size.
 pub fn read_class_map(path: &Path, width: u32, height: u32) -> Result<Vec<SemanticClass>, InputError> {
-    let bad = |message: String| InputError::BadImage { path: path.to_path_buf(), message };
-    let img = image::open(path).map_err(|e| bad(e.to_string()))?;
-    if (img.width(), img.height()) != (width, height) {
-        return Err(bad(format!(
-            "class map is {}x{}, priors say {width}x{height}",
-            img.width(),
-            img.height()
-        )));
-    }
-    let image::DynamicImage::ImageLuma8(buf) = img else {
-        return Err(bad("class map is not an 8-bit grey image".into()));
+    let image::DynamicImage::ImageLuma8(buf) = open_map(path, "class map", width, height)? else {
+        return Err(bad_image(path, "class map is not an 8-bit grey image".into()));
     };
     let last = SemanticClass::ALL.len() - 1;
     buf.into_raw()
@@ -380,11 +373,8 @@ pub fn read_class_map(path: &Path, width: u32, height: u32) -> Result<Vec<Semant
         .enumerate()
         .map(|(i, v)| {
             SemanticClass::from_u8(v).ok_or_else(|| {
-                bad(format!(
-                    "pixel ({}, {}) holds {v}, not a class (0 to {last})",
-                    i % width as usize,
-                    i / width as usize
-                ))
+                let (x, y) = (i % width as usize, i / width as usize);
+                bad_image(path, format!("pixel ({x}, {y}) holds {v}, not a class (0 to {last})"))
             })
         })
         .collect()

@@ -100,6 +100,19 @@ impl Server {
         Client::from_connection_file(&self.out.join("serve.json")).unwrap()
     }
 
+    /// Waits until the rolling `summary.json` satisfies `done`, or `limit` has passed (the
+    /// caller's assertions on the final summary then say what is missing).
+    fn wait_for_summary(&self, limit: Duration, done: impl Fn(&Value) -> bool) {
+        let until = Instant::now() + limit;
+        while Instant::now() < until {
+            let text = std::fs::read_to_string(self.out.join("summary.json")).unwrap_or_default();
+            if serde_json::from_str::<Value>(&text).is_ok_and(|s| done(&s)) {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
     /// SIGTERM, wait, and the outputs; asserts a clean exit and no files left.
     fn stop(mut self) -> (Value, Vec<Value>) {
         // SAFETY: kill(2) on our own child.
@@ -396,6 +409,9 @@ fn a_stage_crash_and_a_hang_under_serve_still_answer_every_frame_once() {
     }
     assert_eq!(got[2].degraded(), Some("stage_down:encoder"), "{:?}", got[2].record);
     assert!(got[3..].iter().any(|d| d.degraded().is_none()), "frames after the restart are decided");
+    // The hang is found on missed heartbeats, which can come after the last frame's answer
+    // (a slow-path one does not wait for the fast decoder): wait for the restart to be counted.
+    server.wait_for_summary(Duration::from_secs(30), |s| s["restarts"]["fast-decoder"].as_u64() >= Some(1));
     drop(c);
     let (summary, _) = server.stop();
     assert_eq!(summary["restarts"]["encoder"], 1);

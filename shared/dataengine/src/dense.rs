@@ -193,32 +193,25 @@ pub fn token_targets(
     let t = map.tokens;
     let classes = SemanticClass::ALL.len();
     let mut class_count = vec![0u32; t * classes];
-    let mut depth_count = vec![0u32; t * DEPTH_NAMES.len()];
-    let mut pixels = vec![0u32; t];
     let mut path = vec![0u32; t];
     let mut light = vec![false; t];
-    // Per token and instance: pixels and their depth bins.
+    // Per token and instance: pixels and their depth bins (a token's own are their sums).
     let mut instance_count: Vec<HashMap<u16, (u32, [u32; DEPTH_NAMES.len()])>> = vec![HashMap::new(); t];
     let w = map.width as usize;
     for i in 0..n {
         let token = map.of_pixel[i] as usize;
         let (id, d) = (maps.instance[i], maps.depth[i]);
-        pixels[token] += 1;
         class_count[token * classes + maps.class[i] as usize] += 1;
-        let bin = depth_bin(d);
-        depth_count[token * DEPTH_NAMES.len() + bin] += 1;
         let seen = instance_count[token].entry(id).or_insert((0, [0; DEPTH_NAMES.len()]));
         seen.0 += 1;
-        seen.1[bin] += 1;
+        seen.1[depth_bin(d)] += 1;
         light[token] |= id == TRAFFIC_LIGHT_ID;
         let in_path = if agents.contains_key(&id) {
             on_path.get(&id).copied().unwrap_or(false)
         } else if d.is_finite() {
-            // Back-project the pixel centre: depth is along the optical axis.
+            // Back-project the pixel centre.
             let (u, v) = ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
-            let d = d as f64;
-            let cam = [d, -(u - camera.cx) / camera.fx * d, -(v - camera.cy) / camera.fy * d];
-            let dir = pose.dir_to_world(cam);
+            let dir = pose.dir_to_world(camera.unproject(u, v, d as f64));
             let (x, y, z) = (origin[0] + dir[0], origin[1] + dir[1], origin[2] + dir[2]);
             let (s, lateral) = scene.road.to_road(x, y);
             let ahead = s - ego.s;
@@ -232,23 +225,30 @@ pub fn token_targets(
         path[token] += u32::from(in_path);
     }
 
+    let argmax = |counts: &[u32]| {
+        let mut best = 0;
+        for (j, &c) in counts.iter().enumerate() {
+            if c > counts[best] {
+                best = j;
+            }
+        }
+        best as u8
+    };
     let mut out = TokenTargets::default();
     for k in 0..t {
-        let argmax = |counts: &[u32]| {
-            let mut best = 0;
-            for (j, &c) in counts.iter().enumerate() {
-                if c > counts[best] {
-                    best = j;
+        let (pixels, all_bins) =
+            instance_count[k].values().fold((0, [0; DEPTH_NAMES.len()]), |(n, mut bins), seen| {
+                for (b, c) in bins.iter_mut().zip(seen.1) {
+                    *b += c;
                 }
-            }
-            best as u8
-        };
+                (n + seen.0, bins)
+            });
         // The object that covers the most of the token, when it covers enough of it.
         let dominant = instance_count[k]
             .iter()
             .filter(|(&id, _)| id != 0)
             .max_by(|a, b| a.1 .0.cmp(&b.1 .0).then(b.0.cmp(a.0)))
-            .filter(|(_, seen)| seen.0 * OBJECT_SHARE_INVERSE >= pixels[k])
+            .filter(|(_, seen)| seen.0 * OBJECT_SHARE_INVERSE >= pixels)
             .map(|(&id, seen)| (id, seen));
         let object_class = dominant.and_then(|(id, _)| match id {
             TRAFFIC_LIGHT_ID => Some(SemanticClass::TrafficLight),
@@ -261,8 +261,8 @@ pub fn token_targets(
         out.light.push(if light[k] { lit } else { 0 });
         // The depth of its object where it has one, else of all its pixels.
         let (bins, counted) = match dominant {
-            Some((_, (count, bins))) => (&bins[..], *count),
-            None => (&depth_count[k * DEPTH_NAMES.len()..(k + 1) * DEPTH_NAMES.len()], pixels[k]),
+            Some((_, (count, bins))) => (bins, *count),
+            None => (&all_bins, pixels),
         };
         let mut below = 0;
         let median = bins
@@ -273,7 +273,7 @@ pub fn token_targets(
             })
             .unwrap_or(DEPTH_NAMES.len() - 1);
         out.depth.push(median as u8);
-        out.ego_path.push(u8::from(2 * path[k] > pixels[k]));
+        out.ego_path.push(u8::from(2 * path[k] > pixels));
         let motion = dominant.and_then(|(id, _)| agents.get(&id)).map_or(0, |a| {
             motion_class(th, a.speed, a.heading, a.lateral_speed, a.y - ego.y).index() as u8 + 1
         });

@@ -153,6 +153,12 @@ impl Camera {
         }
         Some((self.cx - self.fx * p[1] / p[0], self.cy - self.fy * p[2] / p[0], p[0]))
     }
+
+    /// The camera-frame point at image position `(u, v)` and `depth` along the optical
+    /// axis: the inverse of [`Camera::project`].
+    pub fn unproject(&self, u: f64, v: f64, depth: f64) -> [f64; 3] {
+        [depth, -(u - self.cx) / self.fx * depth, -(v - self.cy) / self.fy * depth]
+    }
 }
 
 impl Default for Camera {

@@ -464,13 +464,14 @@ def dense_targets(folder):
     return {"folder": folder, "index": index, "rows": rows}
 
 
-def check_targets(targets, grid, resized):
-    """Refuses targets made for another pixel budget or grid than this run's processor gives
-    the frames (`grid` its [t, h, w], `resized` its (width, height)), naming both values."""
+def check_targets(targets, proc, grid, resized):
+    """Refuses targets made for another pixel budget or grid than this run's processor `proc`
+    gives the frames (`grid` its [t, h, w], `resized` its (width, height)), naming both values."""
     t, h, w = grid
-    want = {"min_pixels": MIN_PIXELS, "max_pixels": MAX_PIXELS, "patch_size": 16, "merge_size": 2,
+    m = proc.merge_size
+    want = {"min_pixels": MIN_PIXELS, "max_pixels": MAX_PIXELS, "patch_size": proc.patch_size, "merge_size": m,
             "grid_thw": [t, h, w], "resized": {"width": resized[0], "height": resized[1]},
-            "tokens": {"rows": h // 2, "cols": w // 2, "count": t * h * w // 4}}
+            "tokens": {"rows": h // m, "cols": w // m, "count": t * h * w // (m * m)}}
     index = targets["index"]
     wrong = [f"{k} {index.get(k)} (the processor's: {v})" for k, v in want.items() if index.get(k) != v]
     if wrong:
@@ -546,7 +547,7 @@ def perception_frames(split_dir, labels_path, complex_only, targets, keep_images
             pv, d["grid"] = pixels(proc, [img])
             d["pixels"] = pv.half()
         if targets is not None and tuple(d["grid"][0].tolist()) not in checked:
-            check_targets(targets, d["grid"][0].tolist(), (w, h))
+            check_targets(targets, proc, d["grid"][0].tolist(), (w, h))
             checked.add(tuple(d["grid"][0].tolist()))
         out.append(d)
     return out

@@ -330,6 +330,9 @@ class LiveClient:
                     self._frames_event.notifier_builder().default_event_id(iox2.EventId.new(EVENT_SAMPLE)).create()
                 )
                 self._subscriber = self._decisions.subscriber_builder().buffer_size(DECISION_BUFFER).create()
+                # Connected now (has_samples connects), not at the first read: what the server
+                # answers before it stops is read after it is gone.
+                self._subscriber.has_samples()
                 self._listener = self._decisions_event.listener_builder().create()
             except Exception as e:
                 raise LiveError(f"instance {self.instance!r}: creating the client's ports: {e!r}") from e
@@ -437,6 +440,9 @@ class LiveClient:
         length = stride * (height - 1) + row
 
         capture = monotonic_ns() if capture_ns is None else int(capture_ns)
+        # The answer must find this client connected to the server's publisher of now (a
+        # restarted server's is new), or it is lost if that server stops before the next read.
+        self._subscriber.has_samples()
         sample = self._publisher.loan_slice_uninit(length)
         h = sample.user_header().contents
         h.magic = CAMERA_MAGIC

@@ -548,10 +548,7 @@ mod tests {
         let c = base_config(&BusOptions::default()).unwrap();
         assert_eq!(c.global.prefix.as_string().to_string(), "dp_");
         assert_eq!(c.global.root_path().as_string().to_string(), format!("{}/", private_root().display()));
-        assert_eq!(
-            c.defaults.publish_subscribe.publisher_allocation_strategy,
-            AllocationStrategy::PowerOfTwo
-        );
+        assert_eq!(c.defaults.publish_subscribe.publisher_allocation_strategy, AllocationStrategy::Static);
     }
 
     #[test]

@@ -21,6 +21,7 @@ use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
@@ -484,6 +485,10 @@ impl ClientPorts {
             .buffer_size(DECISION_BUFFER)
             .create()
             .map_err(BusError::port("subscriber", decisions_name))?;
+        // Connected now, not at the first read: a decision lies in a connection this client
+        // holds, which outlives the server's publisher, so what the server answered before it
+        // stopped is still read after it is gone.
+        subscriber.update_connections().map_err(BusError::service(ServiceOp::Open, decisions_name))?;
         let decisions_listener = decisions_event
             .listener_builder()
             .create()
@@ -597,6 +602,8 @@ impl DecisionPublisher {
         let service_name = LiveService::Decisions.service_name(instance);
         let service = decision_service(node, instance, Open::Create)?;
         let event = event_service(node, instance, LiveService::Decisions, Open::Create)?;
+        // A fixed-size message: in the static segment of the bus config's default, which a
+        // client maps when it connects, so what is sent survives this publisher.
         let publisher = service
             .publisher_builder()
             .max_loaned_samples(2)
@@ -735,6 +742,13 @@ impl LiveClient {
         len: usize,
         fill: impl FnOnce(&mut [u8]),
     ) -> Result<(), BusError> {
+        // The answer to this frame must find this client connected to the publisher that
+        // is there now (a restarted server's is new), or it is lost if that server stops
+        // before the next read.
+        self.ports()
+            .subscriber
+            .update_connections()
+            .map_err(BusError::service(ServiceOp::Receive, &self.decisions_name))?;
         let uninit = self.ports().publisher.loan_slice_uninit(len).map_err(|e| BusError::Loan {
             service: self.frames_name.clone(),
             bytes: len,

@@ -18,17 +18,13 @@ use std::sync::Mutex;
 
 mod common;
 
-use common::check_decision;
+use common::{bin_dir, check_decision};
 use serde_json::Value;
 
 static SERIAL: Mutex<()> = Mutex::new(());
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn bin_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_dualpath-encoder")).parent().unwrap().to_path_buf()
 }
 
 /// The checkpoints under test: the shipped `models/` (`DUALPATH_TEST_MODELS` names another
@@ -179,7 +175,7 @@ fn end_to_end_one_decision_per_frame_in_order() {
         serde_json::from_str(&std::fs::read_to_string(r.out.join("trace.json")).unwrap()).unwrap();
     assert!(trace["traceEvents"].as_array().unwrap().len() > 16 * 4);
     for d in r.decisions.iter().take(16) {
-        assert!(d["stages_ms"]["encoder"].as_f64().unwrap() > 0.0, "{d}");
+        assert!(d["stages_ms"]["encoder"].as_f64().is_some_and(|ms| ms > 0.0), "{d}");
         // The decoder whose answer was decided has its time, however late its report came.
         if d["degraded"].is_null() {
             let decoder = if d["route"] == "slow" { "slow" } else { "fast" };

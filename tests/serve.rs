@@ -26,7 +26,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use common::check_decision;
+use common::{bin_dir, check_decision};
 use dualpath_client::{monotonic_ns, Client, Command as Nav, Decision, Ego, FrameMeta, PixelFormat};
 use dualpath_tensorbus::{CameraFrameHeader, InstanceId};
 use serde_json::Value;
@@ -35,10 +35,6 @@ static SERIAL: Mutex<()> = Mutex::new(());
 
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
-
-fn bin_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_dualpath-encoder")).parent().unwrap().to_path_buf()
 }
 
 /// A serving config over the tiny checkpoints with test timings; `extra` is appended to

@@ -2,8 +2,8 @@
 //! the planner's text model once and serves the fast-decoder and slow-decoder roles on two
 //! threads, each with its own KV cache, its own heartbeats and its own ports, so the
 //! supervisor and the frame ledger see the same two stages as with one process each. Started
-//! by the supervisor; everything it does is `dualpath_pipeline::service::run_shared_decoder`.
+//! by the supervisor; everything it does is `dualpath_pipeline::process::run_shared_decoder`.
 
 fn main() -> std::process::ExitCode {
-    dualpath_cli::stage::main_shared_decoder()
+    dualpath_pipeline::process::main_shared_decoder()
 }

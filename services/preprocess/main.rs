@@ -1,8 +1,8 @@
 //! `dualpath-preprocess`: the preprocess stage process of the dualpath pipeline, normally started by
 //! the supervisor (`dualpath run`, `dualpath-supervisor`) or a systemd unit from `deploy/`.
-//! Everything it does is `dualpath_pipeline::service` (behind the stage command line of
-//! `dualpath_cli::stage`); this binary only names the stage.
+//! Everything it does is `dualpath_pipeline::process` (the stage command line, then the stage
+//! runtime); this binary only names the stage.
 
 fn main() -> std::process::ExitCode {
-    dualpath_cli::stage::main(dualpath_tensorbus::StageId::Preprocess)
+    dualpath_pipeline::process::main(dualpath_tensorbus::StageId::Preprocess)
 }

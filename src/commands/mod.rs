@@ -36,7 +36,7 @@ pub fn progress_bar(len: u64, unit: &str, hidden: bool) -> indicatif::ProgressBa
 
 /// Logs go to stderr, filtered by `RUST_LOG` (default `warn`).
 pub fn init_tracing() {
-    crate::init_logging("warn");
+    dualpath_pipeline::process::init_logging("warn");
 }
 
 /// One physical line of a JSON-lines input: its text, or why it is not text.

@@ -6,6 +6,21 @@ use std::path::Path;
 use dualpath_scot::{check_output, parse_output, Output};
 use serde_json::Value;
 
+/// The folder of the built binaries: `dualpath` and the stage binaries of the
+/// `dualpath-services` package, which Cargo builds beside it when the workspace is tested (or
+/// built). The stage binaries are another package's, so this checks they are there.
+pub fn bin_dir() -> std::path::PathBuf {
+    let dir = Path::new(env!("CARGO_BIN_EXE_dualpath")).parent().unwrap().to_path_buf();
+    let encoder = dir.join("dualpath-encoder");
+    assert!(
+        encoder.is_file(),
+        "{}: not built; the stage binaries are the dualpath-services package: \
+         `cargo test --workspace` (or `cargo build -p dualpath-services` first)",
+        encoder.display()
+    );
+    dir
+}
+
 /// A run config over the tiny checkpoints in `models` with the test timings (heartbeats and
 /// backoffs short, so faults resolve in a second); `gates` is the body of `[gates]`, `extra`
 /// is appended (more tables).

@@ -3,17 +3,17 @@
 //!
 //! A frame's life here, in the order the supervisor drives it:
 //!
-//! 1. [`LiveInput::receive`]: every sample is read (header only; the pixels stay in shared
+//! 1. [`CameraFeed::receive`]: every sample is read (header only; the pixels stay in shared
 //!    memory for the preprocess stage). A header that fails a check (layout, ego bounds,
 //!    command, capture time, a repeated id) is admitted and decided `bad_input` at once,
 //!    with the reason. A good one waits.
-//! 2. [`LiveInput::next`]: while the pipeline has room, the oldest waiting frame is admitted
+//! 2. [`CameraFeed::next`]: while the pipeline has room, the oldest waiting frame is admitted
 //!    (its deadline counts from its capture time) and dispatched.
-//! 3. [`LiveInput::enforce`]: what still waits beyond the policy's room is admitted and
+//! 3. [`CameraFeed::enforce`]: what still waits beyond the policy's room is admitted and
 //!    decided `dropped_stale` (`latest`: one waits; `queue`: `queue_depth` wait, the oldest
 //!    goes first), and a waiting frame whose deadline has passed is admitted so the ledger
 //!    decides it `deadline`.
-//! 4. [`LiveInput::publish`]: each decision, as it is emitted in admission order, gets the
+//! 4. [`CameraFeed::publish`]: each decision, as it is emitted in admission order, gets the
 //!    frame's ids and stamps and is published to the clients.
 //!
 //! So every frame a client sends is answered exactly once: decided, degraded or dropped.
@@ -54,7 +54,7 @@ pub struct Admitted {
 
 /// The live side of a serving supervisor (see the module docs).
 #[derive(Debug)]
-pub struct LiveInput {
+pub struct CameraFeed {
     policy: StalePolicy,
     depth: usize,
     deadline_ns: u64,
@@ -76,7 +76,7 @@ pub struct LiveInput {
     decisions: DecisionPublisher,
 }
 
-impl LiveInput {
+impl CameraFeed {
     /// Opens (creates) the instance's `frames` and `decisions` services on the supervisor's
     /// node.
     pub fn open(
@@ -86,8 +86,8 @@ impl LiveInput {
         instance: &InstanceId,
         serve: &ServeConfig,
         deadline_ms: u64,
-    ) -> Result<LiveInput, PipelineError> {
-        Ok(LiveInput {
+    ) -> Result<CameraFeed, PipelineError> {
+        Ok(CameraFeed {
             policy: serve.stale,
             depth: match serve.stale {
                 StalePolicy::Latest => 1,

@@ -10,7 +10,7 @@
 //!    deadline and stage losses applied.
 //! 5. [`decision`] and [`report`]: `decisions.jsonl` (flushed per frame) and `summary.json`.
 //!
-//! The two runners: [`service`] (one OS process per stage over iceoryx2, started and watched by
+//! The two runners: [`process`] (one OS process per stage over iceoryx2, started and watched by
 //! [`supervisor`]) and [`monolithic`] (the same stage code in one process: the benchmark
 //! baseline and a debugging aid). [`config`] is the run configuration, [`fault`] the fault
 //! injection.
@@ -21,19 +21,19 @@
 //! `dualpath-arbiter`), the transport's wire format (`dualpath-tensorbus`) and latency
 //! statistics (`dualpath-profile`). It never parses S-CoT text itself.
 
+pub mod camera;
 pub mod config;
 pub mod decision;
 pub mod fault;
 pub mod gate;
 pub mod ledger;
-pub mod live;
 pub mod monolithic;
 pub mod notify;
 pub mod placement;
+pub mod process;
 pub mod report;
 pub mod run;
 pub mod scene;
-pub mod service;
 pub mod signal;
 pub mod stage;
 pub mod supervisor;

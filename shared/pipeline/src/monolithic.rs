@@ -14,7 +14,7 @@ use crate::decision::Decision;
 use crate::fault::{work_under, FaultKind, FaultPlan, FaultSpec};
 use crate::ledger::{Answer, FrameLedger};
 use crate::report::RunSummary;
-use crate::run::{merged_faults, Replay, RunOptions};
+use crate::run::{merged_faults, RunOptions, RunRecorder};
 use crate::scene::{read_scenes, FrameInput};
 use crate::stage::arbiter::ArbiterStage;
 use crate::stage::decoder::Decoder;
@@ -84,39 +84,46 @@ pub fn run(
     crate::signal::install_stop_handlers()?;
     let scenes = read_scenes(&opts.scenes, opts.images)?;
     let mut planner = MonolithicPlanner::load(config)?;
-    let mut replay = Replay::new("monolithic", "monolithic", config, opts, &scenes)?;
+    let mut recorder = RunRecorder::new("monolithic", "monolithic", config, opts, &scenes)?;
     let mut ledger = FrameLedger::from_config(&config.gates);
-    let mut faults = FaultPlan::new(&replay.faults);
+    let mut faults = FaultPlan::new(&recorder.faults);
     let started = Instant::now();
-    for i in 0..replay.frames.len() {
+    for i in 0..recorder.frames.len() {
         if crate::signal::stop_requested() {
             tracing::warn!(signal = crate::signal::stop_signal(), "stop requested; ending the run");
             break;
         }
-        let frame = replay.frames[i];
+        let frame = recorder.frames[i];
         let fid = frame.frame_id;
         ledger.admit(fid, &frame.id, monotonic_ns());
         match &frame.input {
             Err(reason) => ledger.bad_input(fid, reason),
-            Ok(input) => run_frame(&mut planner, &mut ledger, &mut faults, &mut replay, fid, input, config),
+            Ok(input) => run_frame(&mut planner, &mut ledger, &mut faults, &mut recorder, fid, input, config),
         }
         ledger.poll(monotonic_ns());
-        replay.emit(&mut ledger, &mut |_| {}, on_decision)?;
+        recorder.emit(&mut ledger, &mut |_| {}, on_decision)?;
     }
     let wall_s = started.elapsed().as_secs_f64();
-    replay.finish(ledger.counts().late_messages, wall_s)
+    recorder.finish(ledger.counts().late_messages, wall_s)
 }
 
 /// `stage` worked on the frame from `start` until now.
-fn span(replay: &mut Replay, ledger: &mut FrameLedger, stage: StageId, fid: u64, id: &str, start: u64) {
-    replay.span(ledger, stage, fid, id, start..monotonic_ns(), std::process::id());
+fn span(
+    recorder: &mut RunRecorder,
+    ledger: &mut FrameLedger,
+    stage: StageId,
+    fid: u64,
+    id: &str,
+    start: u64,
+) {
+    recorder.span(ledger, stage, fid, id, start..monotonic_ns(), std::process::id());
 }
 
 fn run_frame(
     p: &mut MonolithicPlanner,
     ledger: &mut FrameLedger,
     faults: &mut FaultPlan,
-    replay: &mut Replay,
+    recorder: &mut RunRecorder,
     fid: u64,
     input: &FrameInput,
     config: &PipelineConfig,
@@ -133,7 +140,7 @@ fn run_frame(
         Ok(pre) => pre,
         Err(reason) => return ledger.bad_input(fid, &reason.to_string()),
     };
-    span(replay, ledger, StageId::Preprocess, fid, id, t);
+    span(recorder, ledger, StageId::Preprocess, fid, id, t);
     // 2. encoder
     let t = monotonic_ns();
     let fault = faults.take(StageId::Encoder, fid);
@@ -150,7 +157,7 @@ fn run_frame(
         // In one process there is no header to break: corrupt the features instead.
         features.vision = nan_features(&features.vision).unwrap_or(features.vision);
     }
-    span(replay, ledger, StageId::Encoder, fid, id, t);
+    span(recorder, ledger, StageId::Encoder, fid, id, t);
     // 3. arbiter
     let t = monotonic_ns();
     slow_fault(&faults.take(StageId::Arbiter, fid));
@@ -161,7 +168,7 @@ fn run_frame(
             None
         }
     };
-    span(replay, ledger, StageId::Arbiter, fid, id, t);
+    span(recorder, ledger, StageId::Arbiter, fid, id, t);
     let deadline = ledger.deadline_of(fid).unwrap_or(u64::MAX);
     // 4. decoders: the fast one speculatively (or when routed fast), the slow one when routed slow.
     for path in DecodePath::ALL.iter().copied() {
@@ -179,7 +186,7 @@ fn run_frame(
         let decoder = if path == DecodePath::Fast { &mut p.fast } else { &mut p.slow };
         let input = DecodeInput { frame: input.clone(), features: features.clone() };
         let result = work_under(decoder, fault.as_ref(), input, &mut || monotonic_ns() >= deadline);
-        span(replay, ledger, stage, fid, id, t);
+        span(recorder, ledger, stage, fid, id, t);
         // A late answer is never used: the deadline is applied before it is recorded.
         ledger.poll(monotonic_ns());
         match result {

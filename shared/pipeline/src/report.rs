@@ -1,5 +1,5 @@
 //! The run's summary (`summary.json`): profile, routing mix, degraded counts, restarts and
-//! transport figures. The runners build it ([`crate::run::Replay::finish`]); the command line
+//! transport figures. The runners build it ([`crate::run::RunRecorder::finish`]); the command line
 //! adds `dualpath eval`'s metrics when the scenes folder has `labels.jsonl` and writes it.
 
 use std::collections::BTreeMap;

@@ -1,8 +1,8 @@
 //! What a run is given ([`RunOptions`], the scenes) and what both runners do around their
 //! frame loop, once: split the scenes into frames and skipped lines, merge the faults, open
-//! `decisions.jsonl` and the profiler ([`Replay::new`]), emit decisions as the ledger
+//! `decisions.jsonl` and the profiler ([`RunRecorder::new`]), emit decisions as the ledger
 //! releases them, and at the end write the trace and build the [`RunSummary`]
-//! ([`Replay::finish`]).
+//! ([`RunRecorder::finish`]).
 
 use std::fs::File;
 use std::io::Write;
@@ -59,7 +59,7 @@ pub fn merged_faults(config: &PipelineConfig, extra: &[FaultSpec]) -> Vec<FaultS
 
 /// A run between its setup and its summary.
 #[derive(Debug)]
-pub struct Replay<'s> {
+pub struct RunRecorder<'s> {
     /// `pipeline` or `monolithic`.
     mode: &'static str,
     /// The encoder's backend.
@@ -84,7 +84,7 @@ pub struct Replay<'s> {
     pub faults: Vec<FaultSpec>,
 }
 
-impl<'s> Replay<'s> {
+impl<'s> RunRecorder<'s> {
     /// Splits `scenes`, creates `<out>/decisions.jsonl` and the profiler (this process named
     /// `process` in the trace).
     pub fn new(
@@ -93,11 +93,11 @@ impl<'s> Replay<'s> {
         config: &PipelineConfig,
         opts: &RunOptions,
         scenes: &'s [SceneLine],
-    ) -> Result<Replay<'s>, PipelineError> {
-        Replay::open(mode, process, config, &opts.out, opts.trace, &opts.faults, scenes)
+    ) -> Result<RunRecorder<'s>, PipelineError> {
+        RunRecorder::open(mode, process, config, &opts.out, opts.trace, &opts.faults, scenes)
     }
 
-    /// As [`Replay::new`], from its parts: a serving run has no scenes and never a trace
+    /// As [`RunRecorder::new`], from its parts: a serving run has no scenes and never a trace
     /// (it would grow for hours).
     pub fn open(
         mode: &'static str,
@@ -107,7 +107,7 @@ impl<'s> Replay<'s> {
         trace: bool,
         faults: &[FaultSpec],
         scenes: &'s [SceneLine],
-    ) -> Result<Replay<'s>, PipelineError> {
+    ) -> Result<RunRecorder<'s>, PipelineError> {
         let (frames, skipped) = split_scenes(scenes);
         std::fs::create_dir_all(out).map_err(PipelineError::os("cannot create", out))?;
         let decisions_path = out.join("decisions.jsonl");
@@ -115,7 +115,7 @@ impl<'s> Replay<'s> {
             create_output(&decisions_path).map_err(PipelineError::os("cannot create", &decisions_path))?;
         let mut profiler = Profiler::new(trace);
         profiler.name_process(std::process::id(), process);
-        Ok(Replay {
+        Ok(RunRecorder {
             mode,
             encoder: config.encoder.backend,
             frames,

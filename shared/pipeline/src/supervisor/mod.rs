@@ -37,14 +37,14 @@ use dualpath_tensorbus::{
     ReportStatus, RunKey, StageId, StageReport, StageState, Topic,
 };
 
+use crate::camera::CameraFeed;
 use crate::config::{PipelineConfig, StageLaunch};
 use crate::decision::Decision;
 use crate::fault::FaultSpec;
 use crate::ledger::{Answer, FrameLedger};
-use crate::live::LiveInput;
 use crate::notify::Notifier;
 use crate::report::{RunSummary, TransportSummary};
-use crate::run::{Replay, RunOptions};
+use crate::run::{RunOptions, RunRecorder};
 use crate::scene::{read_scenes, Frame, FrameInput};
 use crate::signal;
 use crate::PipelineError;
@@ -81,7 +81,7 @@ struct Supervisor<'a, 's> {
     logs: Option<PathBuf>,
     table: ProcessTable,
     children: BTreeMap<StageId, Child>,
-    replay: Replay<'s>,
+    recorder: RunRecorder<'s>,
     copied: BTreeMap<StageId, Copied>,
     /// The run's key: every message of the instance is signed with it, and each stage gets it
     /// on an inherited pipe.
@@ -156,7 +156,7 @@ enum Input<'s> {
     /// A replay folder's frames, in order.
     Replay(VecDeque<&'s Frame>),
     /// Camera frames from clients, until a stop signal.
-    Live(Box<LiveInput>),
+    Live(Box<CameraFeed>),
 }
 
 impl Input<'_> {
@@ -187,9 +187,9 @@ pub fn run(
     signal::install_stop_handlers()?;
     let scenes = read_scenes(&opts.scenes, opts.images)?;
     let bin_dir = preflight(config)?;
-    let replay = Replay::new("pipeline", "supervisor", config, opts, &scenes)?;
+    let recorder = RunRecorder::new("pipeline", "supervisor", config, opts, &scenes)?;
     let instance = InstanceId::unique("run");
-    run_instance(config, config_path, bin_dir, &opts.out, instance, replay, false, on_decision, &mut |_| {})
+    run_instance(config, config_path, bin_dir, &opts.out, instance, recorder, false, on_decision, &mut |_| {})
 }
 
 /// What `dualpath serve` was asked to do.
@@ -259,8 +259,8 @@ pub fn serve(
     if alive.is_empty() {
         purge_instance(&instance, &options)?;
     }
-    let replay = Replay::open("serve", "supervisor", config, &opts.out, false, &opts.faults, &[])?;
-    run_instance(config, config_path, bin_dir, &opts.out, instance, replay, true, on_decision, on_ready)
+    let recorder = RunRecorder::open("serve", "supervisor", config, &opts.out, false, &opts.faults, &[])?;
+    run_instance(config, config_path, bin_dir, &opts.out, instance, recorder, true, on_decision, on_ready)
 }
 
 /// The alive nodes of an instance but this process's, as `<name> pid <pid>`; dead ones are
@@ -314,7 +314,7 @@ fn run_instance(
     bin_dir: PathBuf,
     out: &Path,
     instance: InstanceId,
-    replay: Replay<'_>,
+    recorder: RunRecorder<'_>,
     live: bool,
     on_decision: &mut dyn FnMut(&Decision, usize),
     on_ready: &mut dyn FnMut(&Ready),
@@ -338,7 +338,7 @@ fn run_instance(
         table: ProcessTable::new(&StageId::WORKERS, RestartPolicy::from_config(&config.supervisor)),
         children: BTreeMap::new(),
         shared_decoder: config.decoder.layout == crate::config::DecoderLayout::Shared,
-        replay,
+        recorder,
         copied: BTreeMap::new(),
         key,
         live,
@@ -351,10 +351,10 @@ fn run_instance(
         let mut ports = Ports::open(&bus)?;
         let outcome = (|| {
             let input = if live {
-                let l = LiveInput::open(bus.node(), &instance, &config.serve, config.gates.deadline_ms)?;
+                let l = CameraFeed::open(bus.node(), &instance, &config.serve, config.gates.deadline_ms)?;
                 Input::Live(Box::new(l))
             } else {
-                Input::Replay(sup.replay.frames.iter().copied().collect())
+                Input::Replay(sup.recorder.frames.iter().copied().collect())
             };
             sup.serve(&mut ports, input, on_decision, on_ready)
         })();
@@ -373,7 +373,7 @@ fn run_instance(
         }
     }
     let served = result?;
-    sup.replay.write_trace()?;
+    sup.recorder.write_trace()?;
     Ok(sup.summary(&served, rejected))
 }
 
@@ -434,8 +434,8 @@ impl Supervisor<'_, '_> {
                     .collect(),
                 rejected_messages: rejected,
             }),
-            frames: served.received.map_or(self.replay.frames.len(), |n| n as usize),
-            ..self.replay.summary(served.late_messages, served.wall_s)
+            frames: served.received.map_or(self.recorder.frames.len(), |n| n as usize),
+            ..self.recorder.summary(served.late_messages, served.wall_s)
         }
     }
 
@@ -500,13 +500,13 @@ impl Supervisor<'_, '_> {
         let incarnation = self.table.row(stage).incarnation;
         let mut cmd = Command::new(&bin);
         cmd.arg("--config").arg(&self.config_path).arg("--instance").arg(self.instance.as_str());
-        for f in self.replay.faults.iter().filter(|f| roles.contains(&f.stage)) {
+        for f in self.recorder.faults.iter().filter(|f| roles.contains(&f.stage)) {
             cmd.arg("--fault").arg(f.to_string());
         }
         if self.live {
             cmd.arg("--live");
         }
-        cmd.env(crate::service::SUPERVISOR_PID_ENV, std::process::id().to_string());
+        cmd.env(crate::process::SUPERVISOR_PID_ENV, std::process::id().to_string());
         let inherited = std::env::var(crate::config::ComputeConfig::SPIN_ENV).ok();
         cmd.envs(self.config.compute.stage_env(inherited.as_deref()));
         cmd.stdin(Stdio::null()).stdout(Stdio::null());
@@ -532,7 +532,7 @@ impl Supervisor<'_, '_> {
         let pid = child.id();
         let name = self.process_name(stage);
         tracing::info!(stage = %stage, process = name, pid, incarnation, "stage started");
-        self.replay.profiler.name_process(pid, &format!("{name} #{incarnation}"));
+        self.recorder.profiler.name_process(pid, &format!("{name} #{incarnation}"));
         self.children.insert(host, child);
         self.table.started(stage, Instant::now());
         Ok(())
@@ -623,7 +623,7 @@ impl Supervisor<'_, '_> {
         ledger.stage_lost(stage, why);
         let host = self.host(stage);
         let pid = self.children.remove(&host).map(|c| c.id()).unwrap_or(0);
-        self.replay.profiler.instant(
+        self.recorder.profiler.instant(
             &format!("{why} {stage}"),
             pid,
             monotonic_ns(),
@@ -774,7 +774,7 @@ impl Supervisor<'_, '_> {
             // decided on the next turn, which `next_wake` makes immediate. The decisions are
             // stamped with the time they are made.
             Self::decide(&mut ledger, ports, now);
-            self.replay.emit(&mut ledger, &mut |d| input.publish(d), on_decision)?;
+            self.recorder.emit(&mut ledger, &mut |d| input.publish(d), on_decision)?;
             self.notify.watchdog();
             if input.received().is_some() && last_summary.elapsed() >= summary_every {
                 last_summary = Instant::now();
@@ -802,7 +802,7 @@ impl Supervisor<'_, '_> {
     /// so every frame a client sent is answered before the services go away.
     fn finish_live(
         &mut self,
-        live: &mut LiveInput,
+        live: &mut CameraFeed,
         ledger: &mut FrameLedger,
         ports: &mut Ports,
         on_decision: &mut dyn FnMut(&Decision, usize),
@@ -814,14 +814,14 @@ impl Supervisor<'_, '_> {
             self.drain(ledger, ports);
             self.supervise(ledger, ports)?;
             Self::decide(ledger, ports, now);
-            self.replay.emit(ledger, &mut |d| live.publish(d), on_decision)?;
+            self.recorder.emit(ledger, &mut |d| live.publish(d), on_decision)?;
         }
         let now = monotonic_ns();
         live.receive(ledger, now)?;
         live.drop_all(ledger, "the server is stopping");
         ledger.expire_all();
         Self::decide(ledger, ports, now);
-        self.replay.emit(ledger, &mut |d| live.publish(d), on_decision)?;
+        self.recorder.emit(ledger, &mut |d| live.publish(d), on_decision)?;
         Ok(())
     }
 
@@ -860,7 +860,7 @@ impl Supervisor<'_, '_> {
             if ledger.sent_late(m.frame_id, m.end_ns) {
                 continue;
             }
-            self.replay.profiler.record_hop(
+            self.recorder.profiler.record_hop(
                 &Topic::PComplex.hop_to(StageId::Supervisor),
                 monotonic_ns().saturating_sub(m.end_ns),
             );
@@ -878,7 +878,7 @@ impl Supervisor<'_, '_> {
                     continue;
                 }
                 let hop = answer_topic(a.route().unwrap_or(path)).hop_to(StageId::Supervisor);
-                self.replay.profiler.record_hop(&hop, monotonic_ns().saturating_sub(a.end_ns));
+                self.recorder.profiler.record_hop(&hop, monotonic_ns().saturating_sub(a.end_ns));
                 // The answer carries the decoder's span: `stages_ms` has it even when the
                 // decoder's report is read after the decision is written.
                 ledger.span(a.frame_id, StageId::decoder(path), a.start_ns, a.end_ns);
@@ -894,9 +894,9 @@ impl Supervisor<'_, '_> {
             let _ = sub.drain_events();
             while let Some(r) = sub.next_valid() {
                 let Some(stage) = r.stage() else { continue };
-                self.replay.span(ledger, stage, r.frame_id, "", r.start_ns..r.end_ns, r.pid);
+                self.recorder.span(ledger, stage, r.frame_id, "", r.start_ns..r.end_ns, r.pid);
                 if let Some(hop) = stage.input_hop().filter(|_| r.input_hop_ns > 0) {
-                    self.replay.profiler.record_hop(&hop, r.input_hop_ns);
+                    self.recorder.profiler.record_hop(&hop, r.input_hop_ns);
                 }
                 let c = self.copied.entry(stage).or_default();
                 c.bytes += r.bytes_copied;

@@ -1,12 +1,12 @@
-//! The live side of a serving supervisor, alone: `LiveInput` over real iceoryx2 services of
+//! The live side of a serving supervisor, alone: `CameraFeed` over real iceoryx2 services of
 //! a private instance, fed by a `LiveClient`, driving a `FrameLedger`, with no stage process.
 //! The stale-frame policies, the checks of a frame header, a repeated frame id, the deadline
 //! of a waiting frame, and the stop that answers everything.
 
+use dualpath_pipeline::camera::CameraFeed;
 use dualpath_pipeline::config::{GateConfig, ServeConfig, StalePolicy};
 use dualpath_pipeline::gate::Degraded;
 use dualpath_pipeline::ledger::FrameLedger;
-use dualpath_pipeline::live::LiveInput;
 use dualpath_pipeline::Decision;
 use dualpath_tensorbus::{
     monotonic_ns, Bus, BusOptions, CameraFrameHeader, InstanceId, LiveClient, PixelFormat, StageId,
@@ -15,7 +15,7 @@ use dualpath_tensorbus::{
 /// A private instance: the server's bus and live input, and a client.
 struct Rig {
     instance: InstanceId,
-    live: LiveInput,
+    live: CameraFeed,
     ledger: FrameLedger,
     client: LiveClient,
     // Declared last: dropped after the ports.
@@ -26,7 +26,7 @@ fn rig(stale: StalePolicy, queue_depth: usize, deadline_ms: u64) -> Rig {
     let instance = InstanceId::unique("live");
     let bus = Bus::open(&instance, StageId::Supervisor, BusOptions::default()).unwrap();
     let serve = ServeConfig { stale, queue_depth, ..ServeConfig::default() };
-    let live = LiveInput::open(bus.node(), &instance, &serve, deadline_ms).unwrap();
+    let live = CameraFeed::open(bus.node(), &instance, &serve, deadline_ms).unwrap();
     let client = LiveClient::connect(&instance, &BusOptions::default(), 4096).unwrap();
     let gates = GateConfig { deadline_ms, ..GateConfig::default() };
     Rig { instance, live, ledger: FrameLedger::from_config(&gates), client, _bus: bus }

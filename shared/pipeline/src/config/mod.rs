@@ -3,12 +3,19 @@
 //! unknown keys are errors, so a typo never silently falls back to a default.
 
 use std::path::{Path, PathBuf};
-use std::time::Duration;
 
 use serde::Deserialize;
 
 use crate::fault::FaultSpec;
 use crate::PipelineError;
+
+mod compute;
+mod serve;
+mod supervisor;
+
+pub use compute::ComputeConfig;
+pub use serve::{ServeConfig, StalePolicy};
+pub use supervisor::{StageLaunch, SupervisorConfig};
 
 /// Largest config file read.
 const CONFIG_MAX_BYTES: u64 = 1 << 20;
@@ -216,172 +223,6 @@ impl Default for GateConfig {
             speculative_fast: true,
             fallback: FallbackPolicy::Chain,
             frames_in_flight: 1,
-        }
-    }
-}
-
-/// `[compute]`.
-#[derive(Debug, Clone, Default, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ComputeConfig {
-    /// candle CPU threads per process (`RAYON_NUM_THREADS` of every stage process, and of the
-    /// monolithic process); 0 leaves the library default (every core). Small models run faster
-    /// on one thread per process (docs/PERFORMANCE.md).
-    pub threads: usize,
-    /// How many times candle's pool workers spin for the next op before they sleep
-    /// (`CANDLE_BARRIER_POOL_SPIN_LIMIT`; it matters only above 1 thread). Unset, the stages
-    /// the supervisor starts get 0 unless its own environment sets the variable: they share
-    /// the cores, and with 2 threads on 2 cores candle's 25,000 spins more than doubled the
-    /// replay's p95 latency (docs/PERFORMANCE.md). The monolithic process keeps candle's
-    /// default then: nothing else runs beside it.
-    pub spin_limit: Option<u32>,
-}
-
-impl ComputeConfig {
-    /// The environment variable that carries [`ComputeConfig::threads`] to candle and rayon.
-    pub const ENV: &'static str = "RAYON_NUM_THREADS";
-    /// The environment variable that carries [`ComputeConfig::spin_limit`] to candle.
-    pub const SPIN_ENV: &'static str = "CANDLE_BARRIER_POOL_SPIN_LIMIT";
-
-    /// The spin limit a stage process is given: the configured one; else nothing when
-    /// `inherited` (the supervisor's own `CANDLE_BARRIER_POOL_SPIN_LIMIT`) is set, so the
-    /// stage inherits it; else 0.
-    pub fn stage_spin_limit(&self, inherited: Option<&str>) -> Option<u32> {
-        match (self.spin_limit, inherited) {
-            (Some(v), _) => Some(v),
-            (None, Some(_)) => None,
-            (None, None) => Some(0),
-        }
-    }
-
-    /// The variables a stage process runs with, over those of the environment it starts
-    /// from (`inherited_spin` is that environment's spin limit): the thread count unless it
-    /// is 0, and the [`stage_spin_limit`](Self::stage_spin_limit). The supervisor gives them to
-    /// the stages it starts, and a stage applies them itself, so one started by a service
-    /// manager runs the same.
-    pub fn stage_env(&self, inherited_spin: Option<&str>) -> Vec<(&'static str, String)> {
-        let threads = (self.threads > 0).then(|| (Self::ENV, self.threads.to_string()));
-        let spin = self.stage_spin_limit(inherited_spin).map(|v| (Self::SPIN_ENV, v.to_string()));
-        threads.into_iter().chain(spin).collect()
-    }
-}
-
-/// `[supervisor]`: the restart and health policy (OTP's intensity/period, AUTOSAR PHM's alive
-/// supervision by heartbeats).
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct SupervisorConfig {
-    /// How often a stage heartbeats, milliseconds.
-    pub heartbeat_interval_ms: u64,
-    /// A stage silent this long is hung: killed and restarted. Must exceed the interval.
-    pub heartbeat_timeout_ms: u64,
-    /// Time a starting stage has to load its model and report ready.
-    pub startup_timeout_ms: u64,
-    /// Restarts allowed per stage within `restart_period_s` (OTP intensity); one more and the
-    /// stage stays down.
-    pub restart_intensity: u32,
-    /// The sliding window of the restart bound, seconds (OTP period).
-    pub restart_period_s: u64,
-    /// Delay before the first restart; doubled per restart in the window.
-    pub backoff_initial_ms: u64,
-    /// Upper bound of the backoff.
-    pub backoff_max_ms: u64,
-    /// Time a stage has to exit after SIGTERM before it is killed.
-    pub stop_grace_ms: u64,
-    /// Folder of the stage binaries (`dualpath-<stage>`); default: the running executable's.
-    pub bin_dir: Option<PathBuf>,
-    /// Write each stage's stderr to `<out>/logs/<stage>.<n>.log` (else inherit the terminal).
-    pub stage_logs: bool,
-    /// Who starts the stage processes: `spawn` (the supervisor, and it restarts them) or
-    /// `external` (a service manager, one unit per stage: the supervisor waits for their
-    /// heartbeats, counts a silent one as lost and waits for it to come back).
-    pub stages: StageLaunch,
-    /// The run key every process reads when the stages are `external` (32 bytes, mode 600).
-    pub key_file: Option<PathBuf>,
-}
-
-/// Who starts the stage processes (`supervisor.stages`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum StageLaunch {
-    /// The supervisor starts, reaps and restarts them.
-    #[default]
-    Spawn,
-    /// A service manager does (deploy/units/); the supervisor only watches.
-    External,
-}
-
-impl SupervisorConfig {
-    /// Bus options of every process of a run (they must agree: iceoryx2 refuses an event
-    /// service opened with another deadline).
-    pub fn bus_options(&self) -> dualpath_tensorbus::BusOptions {
-        dualpath_tensorbus::BusOptions {
-            heartbeat_deadline: Duration::from_millis(self.heartbeat_timeout_ms),
-            ..dualpath_tensorbus::BusOptions::default()
-        }
-    }
-}
-
-impl Default for SupervisorConfig {
-    fn default() -> Self {
-        SupervisorConfig {
-            heartbeat_interval_ms: 100,
-            heartbeat_timeout_ms: 1500,
-            startup_timeout_ms: 120_000,
-            restart_intensity: 3,
-            restart_period_s: 60,
-            backoff_initial_ms: 100,
-            backoff_max_ms: 2000,
-            stop_grace_ms: 3000,
-            bin_dir: None,
-            stage_logs: true,
-            stages: StageLaunch::Spawn,
-            key_file: None,
-        }
-    }
-}
-
-/// What `dualpath serve` does with a frame that arrives while the pipeline is busy.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum StalePolicy {
-    /// One frame waits; a newer one replaces it and the replaced one is answered
-    /// `dropped_stale` (a vehicle wants the freshest view).
-    #[default]
-    Latest,
-    /// Up to `serve.queue_depth` frames wait in arrival order; past that the oldest waiting
-    /// one is answered `dropped_stale`.
-    Queue,
-}
-
-/// `[serve]`: live serving.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ServeConfig {
-    /// The instance name clients join (`dualpath/<instance>/frames`); `--instance` overrides.
-    pub instance: String,
-    /// Frames waiting while the pipeline is busy.
-    pub stale: StalePolicy,
-    /// Waiting frames under `stale = "queue"`.
-    pub queue_depth: usize,
-    /// How often `summary.json` is rewritten while serving, seconds.
-    pub summary_every_s: u64,
-    /// Put the full emitted text (the S-CoT of a slow frame) in each published decision;
-    /// without it the record's `output` is left out (`decisions.jsonl` always has it).
-    pub decision_text: bool,
-    /// Largest frame a client may send, bytes (it sizes the client's shared memory).
-    pub max_frame_bytes: usize,
-}
-
-impl Default for ServeConfig {
-    fn default() -> Self {
-        ServeConfig {
-            instance: "vehicle".into(),
-            stale: StalePolicy::Latest,
-            queue_depth: 4,
-            summary_every_s: 10,
-            decision_text: false,
-            max_frame_bytes: 1920 * 1080 * 4,
         }
     }
 }

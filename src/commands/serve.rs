@@ -61,7 +61,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             r.connection_file.display()
         );
     };
-    let summary = supervisor::serve(&config, &args.config, &opts, &mut on_ready, &mut |_, _| {})
+    let summary = supervisor::run_live(&config, &args.config, &opts, &mut on_ready, &mut |_, _| {})
         .with_context(|| format!("serve (config {})", args.config.display()))?;
     eprintln!(
         "dualpath serve: stopped by {} after {} frames, {} decisions ({})",

@@ -46,18 +46,29 @@ pub use run::RunOptions;
 /// What can go wrong in a run (a frame's problems are decisions, not errors).
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {
-    /// A config value or file is wrong.
+    /// A config value or file is wrong: the key or file, and why.
     #[error("config: {0}")]
     Config(String),
-    /// The input folder or an output file cannot be used.
+    /// The run cannot use what it was given: the scenes folder, an output file, the
+    /// instance to serve, the stage binaries.
     #[error("{0}")]
-    Input(String),
+    Run(String),
+    /// One frame's input cannot be used (its image, task line or camera frame): the frame
+    /// is decided `bad_input` and the run goes on. The only error a stage reports as
+    /// `bad_input` rather than as its own failure.
+    #[error("{0}")]
+    BadInput(String),
     /// A model could not be loaded or run.
     #[error("model: {0}")]
     Model(String),
-    /// A stage's computation failed.
+    /// A stage's computation failed on a frame (a tensor of the wrong shape, non-finite
+    /// values, a panicked thread): the frame falls back, the stage goes on.
     #[error("stage: {0}")]
     Stage(String),
+    /// The stage processes could not be brought up: one exited or was not ready in time,
+    /// a stop came first, or a stage outlived its supervisor.
+    #[error("startup: {0}")]
+    Startup(String),
     /// The transport failed.
     #[error("transport: {0}")]
     Bus(#[from] dualpath_tensorbus::BusError),

@@ -155,7 +155,7 @@ pub enum ImagePaths {
 pub fn read_scenes(dir: &Path, images: ImagePaths) -> Result<Vec<SceneLine>, crate::PipelineError> {
     let path = dir.join("scenes.jsonl");
     let bytes = dualpath_qwen3vl::file::read_regular(&path, SCENES_MAX_BYTES)
-        .map_err(|e| crate::PipelineError::Input(format!("cannot read {}: {e}", path.display())))?;
+        .map_err(|e| crate::PipelineError::Run(format!("cannot read {}: {e}", path.display())))?;
     Ok(parse_scenes(&bytes, dir, images))
 }
 

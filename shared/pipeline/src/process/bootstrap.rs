@@ -54,7 +54,7 @@ pub(crate) fn die_with_supervisor() -> Result<(), PipelineError> {
         libc::getppid()
     };
     match std::env::var(SUPERVISOR_PID_ENV).ok().and_then(|p| p.parse::<i32>().ok()) {
-        Some(supervisor) if supervisor != parent => Err(PipelineError::Stage(format!(
+        Some(supervisor) if supervisor != parent => Err(PipelineError::Startup(format!(
             "the supervisor (pid {supervisor}) exited before this stage started"
         ))),
         _ => Ok(()),

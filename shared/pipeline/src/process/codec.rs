@@ -37,7 +37,7 @@ impl Decode for FrameInput {
 
     fn decode(task: &FrameTask) -> Result<(FrameInput, u64), PipelineError> {
         let frame = task.line.as_str().map_err(|e| e.to_string()).and_then(FrameInput::from_task_line);
-        Ok((frame.map_err(PipelineError::Input)?, 0))
+        Ok((frame.map_err(PipelineError::BadInput)?, 0))
     }
 }
 

@@ -31,7 +31,7 @@ pub trait Stage {
     type Output;
 
     /// Works on one frame. `cancelled` is polled where the work can stop early (between
-    /// decode tokens). [`PipelineError::Input`] means the frame's input is unusable
+    /// decode tokens). [`PipelineError::BadInput`] means the frame's input is unusable
     /// (`bad_input`), any other error that the stage failed on this frame.
     fn work(&mut self, input: Self::Input, cancelled: Cancelled) -> Result<Self::Output, PipelineError>;
 

@@ -98,7 +98,7 @@ impl ImageInput {
     pub fn file_of(frame: &crate::scene::FrameInput) -> Result<ImageInput, PipelineError> {
         match frame.image.file() {
             Some(p) => Ok(ImageInput::File(p.to_path_buf())),
-            None => Err(PipelineError::Input(format!(
+            None => Err(PipelineError::BadInput(format!(
                 "frame `{}` is a camera frame, not an image file",
                 frame.id
             ))),
@@ -115,11 +115,12 @@ impl Stage for Preprocessor {
         match image {
             ImageInput::File(path) => preprocess_file(&path, &self.cfg)
                 .map(Patches::Owned)
-                .map_err(|e| PipelineError::Input(e.to_string())),
+                .map_err(|e| PipelineError::BadInput(e.to_string())),
             ImageInput::Camera { frame, into } => {
                 let h = *frame.header();
-                let pixels = frame.pixels().map_err(PipelineError::Input)?;
-                let format = h.format().ok_or_else(|| PipelineError::Input("unknown pixel format".into()))?;
+                let pixels = frame.pixels().map_err(PipelineError::BadInput)?;
+                let format =
+                    h.format().ok_or_else(|| PipelineError::BadInput("unknown pixel format".into()))?;
                 let view = PixelView {
                     data: pixels,
                     width: h.width as usize,
@@ -128,7 +129,7 @@ impl Stage for Preprocessor {
                     bytes_per_pixel: format.bytes_per_pixel(),
                     rgb_offsets: format.rgb_offsets(),
                 };
-                let bad = |e: String| PipelineError::Input(format!("camera frame {}: {e}", h.frame_id));
+                let bad = |e: String| PipelineError::BadInput(format!("camera frame {}: {e}", h.frame_id));
                 match into {
                     Some(mut sample) => {
                         let grid = preprocess_pixels_into(&view, &self.cfg, sample.tensor_mut::<f32>(0)?)
@@ -172,7 +173,7 @@ mod tests {
         image::RgbImage::new(5000, 4000).save(&path).unwrap();
         let mut p = Preprocessor::load(&config("")).unwrap();
         let e = p.work(ImageInput::File(path.clone()), &mut || false).unwrap_err();
-        assert!(matches!(e, PipelineError::Input(_)) && e.to_string().contains("5000"), "{e}");
+        assert!(matches!(e, PipelineError::BadInput(_)) && e.to_string().contains("5000"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -45,8 +45,11 @@ impl Published {
 
     /// Nothing published: the input was bad or the stage failed.
     pub(crate) fn failed(e: &PipelineError) -> Published {
-        let status =
-            if matches!(e, PipelineError::Input(_)) { ReportStatus::BadInput } else { ReportStatus::Failed };
+        let status = if matches!(e, PipelineError::BadInput(_)) {
+            ReportStatus::BadInput
+        } else {
+            ReportStatus::Failed
+        };
         Published { status, text: e.to_string(), copied: 0, end_ns: monotonic_ns() }
     }
 }

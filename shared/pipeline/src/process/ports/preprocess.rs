@@ -86,7 +86,7 @@ impl PreprocessPorts {
             h.source_id == source_id && h.frame_id == frame_id
         });
         let Some(at) = at else {
-            return Err(PipelineError::Input(format!(
+            return Err(PipelineError::BadInput(format!(
                 "camera frame {frame_id} of source {source_id} is not in shared memory any more \
                  (sent before this stage started, or overwritten by {} newer frames)",
                 FRAME_BUFFER - 1

@@ -1,7 +1,8 @@
 //! The pipeline against `--monolithic`: the same frames, model and gates, run as five
 //! stage processes over iceoryx2 and as one process, in the same run.
 //!
-//! Run: `cargo bench --bench pipeline`. `DP_BENCH_FRAMES=<n>` (default 60) picks how many of
+//! Run: `cargo build --release && cargo bench --bench pipeline` (the stage binaries are the
+//! `dualpath-services` package, which a bench of this one does not build). `DP_BENCH_FRAMES=<n>` (default 60) picks how many of
 //! the shipped frames (`examples/replay`) to replay; `DP_BENCH_CONFIG` another config
 //! (default `configs/default.toml`); `DP_BENCH_THREADS=<n>` sets `[compute] threads` (candle's
 //! threads per process, stage processes included) for every series. Each series writes its outputs under

@@ -7,14 +7,13 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
-// Only the binaries' folder is used here.
-#[allow(dead_code)]
-mod common;
-
-use common::bin_dir;
-
 fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// The folder of `dualpath` and, when the workspace is built, the stage binaries.
+fn bin_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_dualpath")).parent().unwrap().to_path_buf()
 }
 
 /// A unit file with the install paths pointed at this build and a temp env file.

@@ -18,14 +18,10 @@ use std::sync::Mutex;
 
 mod common;
 
-use common::{bin_dir, check_decision};
+use common::{bin_dir, check_decision, repo};
 use serde_json::Value;
 
 static SERIAL: Mutex<()> = Mutex::new(());
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
 
 /// The checkpoints under test: the shipped `models/` (`DUALPATH_TEST_MODELS` names another
 /// folder with `tiny-planner/` and `tiny-arbiter/`, to run this suite on other checkpoints).
@@ -69,7 +65,7 @@ fn scenes(dir: &Path, n: usize, extra: &[&str]) -> PathBuf {
 
 /// `dualpath run --quiet --config .. --scenes .. --out ..`, to be completed and started.
 fn dualpath_run(config: &Path, scenes: &Path, out: &Path) -> Command {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_dualpath"));
+    let mut cmd = Command::new(common::dualpath());
     cmd.args(["run", "--quiet", "--config"]).arg(config).arg("--scenes").arg(scenes).arg("--out").arg(out);
     cmd
 }
@@ -523,7 +519,7 @@ fn an_arbiter_narrower_than_the_planner_fails_the_run_at_startup_in_both_modes()
     let tmp = tempfile::tempdir().unwrap();
     // A planner of the small preset writes 128-wide maps; the tiny Arbiter reads 64.
     let wide = tmp.path().join("small-planner");
-    let init = Command::new(env!("CARGO_BIN_EXE_dualpath"))
+    let init = Command::new(common::dualpath())
         .args(["model", "init", "--preset", "small", "--out"])
         .arg(&wide)
         .output()

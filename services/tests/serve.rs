@@ -26,16 +26,12 @@ use std::process::{Child, Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use common::{bin_dir, check_decision};
+use common::{bin_dir, check_decision, repo};
 use dualpath_client::{monotonic_ns, Client, Command as Nav, Decision, Ego, FrameMeta, PixelFormat};
 use dualpath_tensorbus::{CameraFrameHeader, InstanceId};
 use serde_json::Value;
 
 static SERIAL: Mutex<()> = Mutex::new(());
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-}
 
 /// A serving config over the tiny checkpoints with test timings; `extra` is appended to
 /// `[serve]`.
@@ -72,7 +68,7 @@ impl Server {
     /// [`Server::start`] on a config already written, serving `instance`, writing to `out`.
     fn start_with(cfg: &Path, out: &Path, instance: String, args: &[&str], env: &[(&str, &str)]) -> Server {
         let out = out.to_path_buf();
-        let mut cmd = Command::new(env!("CARGO_BIN_EXE_dualpath"));
+        let mut cmd = Command::new(common::dualpath());
         cmd.args(["serve", "--config"]).arg(cfg).arg("--out").arg(&out).args(args);
         std::fs::create_dir_all(&out).unwrap();
         let log = std::fs::File::create(out.join("serve.stderr")).unwrap();
@@ -296,7 +292,7 @@ fn two_clients_each_get_one_answer_per_frame_and_bad_headers_are_bad_input() {
     assert_eq!(rolling["frames"].as_u64(), Some(8 + 8 + 6 + 1), "{rolling}");
     assert!(rolling["profile"]["stages"]["preprocess"]["count"].as_u64().unwrap() > 0, "{rolling}");
     // A second server on the same instance is refused, naming the one serving.
-    let second = Command::new(env!("CARGO_BIN_EXE_dualpath"))
+    let second = Command::new(common::dualpath())
         .args(["serve", "--config"])
         .arg(tmp.path().join("serve.toml"))
         .arg("--out")

@@ -1,24 +1,34 @@
 //! What the pipeline's integration tests share: the invariants every decision keeps, whether
 //! it came from a replay (`tests/pipeline.rs`) or a live client (`tests/serve.rs`).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use dualpath_scot::{check_output, parse_output, Output};
 use serde_json::Value;
 
-/// The folder of the built binaries: `dualpath` and the stage binaries of the
-/// `dualpath-services` package, which Cargo builds beside it when the workspace is tested (or
-/// built). The stage binaries are another package's, so this checks they are there.
-pub fn bin_dir() -> std::path::PathBuf {
-    let dir = Path::new(env!("CARGO_BIN_EXE_dualpath")).parent().unwrap().to_path_buf();
-    let encoder = dir.join("dualpath-encoder");
+/// The repository: the models, configs and examples the tests run on.
+pub fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+/// The folder of the built binaries: the stage binaries of this package, and `dualpath`
+/// (the root package's), which Cargo builds beside them when the workspace is tested or
+/// built. `dualpath` is another package's, so this checks it is there.
+pub fn bin_dir() -> PathBuf {
+    let dir = Path::new(env!("CARGO_BIN_EXE_dualpath-encoder")).parent().unwrap().to_path_buf();
+    let cli = dir.join("dualpath");
     assert!(
-        encoder.is_file(),
-        "{}: not built; the stage binaries are the dualpath-services package: \
-         `cargo test --workspace` (or `cargo build -p dualpath-services` first)",
-        encoder.display()
+        cli.is_file(),
+        "{}: not built; the end-to-end tests run the `dualpath` CLI of the root package: \
+         `cargo test --workspace` (or `cargo build -p dualpath` first)",
+        cli.display()
     );
     dir
+}
+
+/// The `dualpath` CLI: `run` and `serve` drive the pipeline in these tests.
+pub fn dualpath() -> PathBuf {
+    bin_dir().join("dualpath")
 }
 
 /// A run config over the tiny checkpoints in `models` with the test timings (heartbeats and

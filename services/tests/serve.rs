@@ -338,6 +338,95 @@ fn sigterm_with_frames_in_flight_answers_them_before_stopping() {
     assert_eq!(decisions.len(), 5);
 }
 
+#[test]
+fn a_killed_server_restarted_on_the_same_out_folder_keeps_the_earlier_decisions() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let mut first = Server::start(tmp.path(), "restart", "", &[], &[]);
+    let f = frames(2);
+    let c = first.client();
+    for i in 0..3 {
+        send(&c, i, &f);
+    }
+    collect_from(&c, &[0, 1, 2], Duration::from_secs(60), Some(&first));
+    drop(c);
+    // A crash, as systemd's Restart=on-failure sees one: no chance to clean up.
+    kill(&mut first.child, libc::SIGKILL);
+    // Its stages follow it (PR_SET_PDEATHSIG); the next server clears what they leave.
+    let until = Instant::now() + Duration::from_secs(30);
+    while !stage_processes_of(&first.instance).is_empty() {
+        assert!(Instant::now() < until, "the killed server's stages did not stop");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let cfg = tmp.path().join("serve.toml");
+    let second = Server::start_with(&cfg, &first.out, first.instance.clone(), &[], &[]);
+    let earlier = std::fs::read_to_string(first.out.join("decisions.1.jsonl")).unwrap();
+    let ids: Vec<u64> = earlier
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).unwrap()["frame_id"].as_u64().unwrap())
+        .collect();
+    assert_eq!(ids, [0, 1, 2], "the killed run's decisions are kept, whole");
+    let c = second.client();
+    send(&c, 7, &f);
+    collect_from(&c, &[7], Duration::from_secs(60), Some(&second));
+    drop(c);
+    let (summary, decisions) = second.stop();
+    assert_eq!(decisions.len(), 1, "the new run's log has its own decisions only");
+    let kept = summary["decision_log"]["earlier_log"].as_str().unwrap();
+    assert!(kept.ends_with("decisions.1.jsonl"), "{summary}");
+}
+
+#[test]
+fn a_stage_past_its_restart_bound_ends_serve_with_status_3_after_answering_every_frame() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    // The encoder crashes on each of the first six frames: the test config allows five
+    // restarts, so the sixth loss is past the bound.
+    let faults: Vec<String> = (0..6).map(|i| format!("encoder:crash@{i}")).collect();
+    let args: Vec<&str> = faults.iter().flat_map(|f| ["--fault", f.as_str()]).collect();
+    let mut server = Server::start(tmp.path(), "bound", "", &args, &[]);
+    let f = frames(2);
+    let c = server.client();
+    for i in 0..6 {
+        send(&c, i, &f);
+        let d = collect_from(&c, &[i], Duration::from_secs(60), Some(&server));
+        assert_eq!(d[0].degraded(), Some("stage_down:encoder"), "frame {i}");
+    }
+    // The client's node and ports are the instance's too.
+    drop(c);
+    let until = Instant::now() + Duration::from_secs(30);
+    let status = loop {
+        if let Some(s) = server.child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(Instant::now() < until, "serve went on with its encoder down for good");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert_eq!(status.code(), Some(3), "{status}");
+    let summary: Value =
+        serde_json::from_str(&std::fs::read_to_string(server.out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["given_up_on"], "encoder", "{summary}");
+    assert_eq!(summary["frames"], 6);
+    assert_eq!(summary["decisions"], 6);
+    assert_no_files_left(&server.instance);
+}
+
+/// The pids of the stage processes (not the supervisor) serving `instance`.
+fn stage_processes_of(instance: &str) -> Vec<u32> {
+    let mut pids = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<u32>() else { continue };
+        let Ok(cmdline) = std::fs::read(format!("/proc/{pid}/cmdline")) else { continue };
+        let args: Vec<String> =
+            cmdline.split(|&b| b == 0).map(|a| String::from_utf8_lossy(a).into_owned()).collect();
+        let is_stage = args.first().is_some_and(|a| a.contains("dualpath-") && !a.ends_with("dualpath"));
+        if is_stage && args.iter().any(|a| a == instance) {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
 /// The body of the client that dies (run as a child process of the test binary).
 #[test]
 fn client_that_dies_mid_stream_child() {

@@ -4,7 +4,9 @@
 //! until SIGTERM or SIGINT, publishing every decision on `dualpath/<instance>/decisions`. It
 //! prints one ready line on stdout once every stage is up (with the service names and the
 //! connection file clients read), rewrites `<out>/summary.json` every `serve.summary_every_s`
-//! and at exit, and appends each decision to `<out>/decisions.jsonl`.
+//! and at exit, and writes each decision to `<out>/decisions.jsonl` (an earlier run's log
+//! there is kept as `decisions.<n>.jsonl`). Exit status 3: a stage went past its restart
+//! bound (`serve.exit_on_stage_down`).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -63,12 +65,17 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     let summary = supervisor::run_live(&config, &args.config, &opts, &mut on_ready, &mut |_, _| {})
         .with_context(|| format!("serve (config {})", args.config.display()))?;
+    let stopped_by = match (&summary.given_up_on, &summary.interrupted_by) {
+        (Some(stage), _) => format!("{stage} past its restart bound"),
+        (None, Some(signal)) => signal.clone(),
+        (None, None) => "the end of input".to_string(),
+    };
     eprintln!(
-        "dualpath serve: stopped by {} after {} frames, {} decisions ({})",
-        summary.interrupted_by.as_deref().unwrap_or("the end of input"),
+        "dualpath serve: stopped by {stopped_by} after {} frames, {} decisions ({})",
         summary.frames,
         summary.decisions,
         summary.counts.degraded.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
     );
-    Ok(ExitCode::SUCCESS)
+    // A service manager restarts a unit that fails: the stage gets a fresh bound.
+    Ok(if summary.given_up_on.is_some() { ExitCode::from(3) } else { ExitCode::SUCCESS })
 }

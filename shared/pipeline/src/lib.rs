@@ -24,6 +24,7 @@
 pub mod camera;
 pub mod config;
 pub mod decision;
+pub mod decision_log;
 pub mod fault;
 pub mod gate;
 pub mod ledger;

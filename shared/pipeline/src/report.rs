@@ -9,6 +9,7 @@ use dualpath_scot::{DecodePath, EvalReport};
 use serde::Serialize;
 
 use crate::decision::Decision;
+use crate::decision_log::DecisionLogSummary;
 use crate::scene::SkippedScene;
 
 /// Routing mix.
@@ -77,6 +78,11 @@ pub struct RunSummary {
     /// The signal (`SIGTERM`, `SIGINT`) that ended the run before every frame was decided;
     /// `null` for a run that finished. An interrupted run has no `eval`.
     pub interrupted_by: Option<String>,
+    /// The stage whose restart bound ended a serving run (`serve.exit_on_stage_down`);
+    /// `null` otherwise.
+    pub given_up_on: Option<String>,
+    /// How `decisions.jsonl` fared: lines written and lost, the earlier run's log kept.
+    pub decision_log: DecisionLogSummary,
 }
 
 /// How a run's decisions came out, counted as they are written.

@@ -4,8 +4,6 @@
 //! releases them, and at the end write the trace and build the [`RunSummary`]
 //! ([`RunRecorder::finish`]).
 
-use std::fs::File;
-use std::io::Write;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
@@ -15,6 +13,7 @@ use dualpath_tensorbus::StageId;
 
 use crate::config::{EncoderBackend, PipelineConfig};
 use crate::decision::Decision;
+use crate::decision_log::{DecisionLog, OnLogError};
 use crate::fault::FaultSpec;
 use crate::ledger::FrameLedger;
 use crate::report::{DecisionCounts, RunSummary};
@@ -67,10 +66,9 @@ pub struct RunRecorder<'s> {
     /// The frames, in input order.
     pub frames: Vec<&'s Frame>,
     skipped: Vec<SkippedScene>,
-    /// `<out>/decisions.jsonl`, appended and flushed per decision (a killed run keeps what it
-    /// decided).
-    decisions: File,
-    decisions_path: PathBuf,
+    /// `<out>/decisions.jsonl`, a whole line flushed per decision (a killed run keeps what
+    /// it decided).
+    log: DecisionLog,
     /// The output folder.
     out: PathBuf,
     /// Whether `trace.json` is written at the end.
@@ -86,7 +84,8 @@ pub struct RunRecorder<'s> {
 
 impl<'s> RunRecorder<'s> {
     /// Splits `scenes`, creates `<out>/decisions.jsonl` and the profiler (this process named
-    /// `process` in the trace).
+    /// `process` in the trace) of a replay, whose log replaces an earlier one and whose first
+    /// failed log write ends the run.
     pub fn new(
         mode: &'static str,
         process: &str,
@@ -94,25 +93,33 @@ impl<'s> RunRecorder<'s> {
         opts: &RunOptions,
         scenes: &'s [SceneLine],
     ) -> Result<RunRecorder<'s>, PipelineError> {
-        RunRecorder::open(mode, process, config, &opts.out, opts.trace, &opts.faults, scenes)
+        let log = DecisionLog::create(&opts.out, OnLogError::Fail)?;
+        RunRecorder::open(mode, process, config, log, opts.trace, &opts.faults, scenes)
     }
 
-    /// As [`RunRecorder::new`], from its parts: a serving run has no scenes and never a trace
-    /// (it would grow for hours).
-    pub fn open(
+    /// The recorder of a serving run (`dualpath serve`) writing to `out`: no scenes and never
+    /// a trace (it would grow for hours); an earlier run's log there is kept, and a log line
+    /// that cannot be written is counted, not fatal (the decision is still published).
+    pub fn serving(
+        config: &PipelineConfig,
+        out: &Path,
+        faults: &[FaultSpec],
+    ) -> Result<RunRecorder<'static>, PipelineError> {
+        let log = DecisionLog::create(out, OnLogError::Count)?;
+        RunRecorder::open("serve", "supervisor", config, log, false, faults, &[])
+    }
+
+    fn open(
         mode: &'static str,
         process: &str,
         config: &PipelineConfig,
-        out: &Path,
+        log: DecisionLog,
         trace: bool,
         faults: &[FaultSpec],
         scenes: &'s [SceneLine],
     ) -> Result<RunRecorder<'s>, PipelineError> {
         let (frames, skipped) = split_scenes(scenes);
-        std::fs::create_dir_all(out).map_err(PipelineError::os("cannot create", out))?;
-        let decisions_path = out.join("decisions.jsonl");
-        let decisions =
-            create_output(&decisions_path).map_err(PipelineError::os("cannot create", &decisions_path))?;
+        let out = log.path().parent().unwrap_or(Path::new(".")).to_path_buf();
         let mut profiler = Profiler::new(trace);
         profiler.name_process(std::process::id(), process);
         Ok(RunRecorder {
@@ -120,9 +127,8 @@ impl<'s> RunRecorder<'s> {
             encoder: config.encoder.backend,
             frames,
             skipped,
-            decisions,
-            decisions_path,
-            out: out.to_path_buf(),
+            log,
+            out,
             trace,
             counts: DecisionCounts::new(config.gates.tau),
             written: 0,
@@ -143,9 +149,7 @@ impl<'s> RunRecorder<'s> {
         for mut d in ledger.drain_ready() {
             stamp(&mut d);
             self.profiler.record_frame(d.frame_id, &d.id, d.admitted_ns, d.decided_ns);
-            let line = serde_json::to_string(&d).expect("decision serializes") + "\n";
-            let flushed = self.decisions.write_all(line.as_bytes()).and_then(|_| self.decisions.flush());
-            flushed.map_err(PipelineError::os("cannot write", &self.decisions_path))?;
+            self.log.write_line(&serde_json::to_string(&d).expect("decision serializes"))?;
             self.counts.add(&d);
             self.written += 1;
             on_decision(&d, self.frames.len());
@@ -198,6 +202,8 @@ impl<'s> RunRecorder<'s> {
             frames: self.frames.len(),
             decisions,
             interrupted_by: crate::signal::stop_signal_name().map(str::to_string),
+            given_up_on: None,
+            decision_log: self.log.summary().clone(),
             skipped_lines: self.skipped.clone(),
             eval: None,
             counts: self.counts.clone(),

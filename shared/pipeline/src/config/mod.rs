@@ -289,6 +289,16 @@ impl PipelineConfig {
                 format!("decoder.max_context_tokens = {n} must exceed the answer budget ({most}) and be at most {}", 1 << 20),
             )?;
         }
+        // More threads than CPUs only queue behind each other; a huge count starves every
+        // stage past its deadline. 0 leaves candle's default (every CPU).
+        let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
+        ensure(
+            self.compute.threads <= cpus,
+            format!(
+                "compute.threads = {} is more than this machine's {cpus} CPUs (0: all of them)",
+                self.compute.threads
+            ),
+        )?;
         within("supervisor.heartbeat_interval_ms", s.heartbeat_interval_ms, 1, MINUTE_MS)?;
         within("supervisor.heartbeat_timeout_ms", s.heartbeat_timeout_ms, 1, 10 * MINUTE_MS)?;
         within("supervisor.startup_timeout_ms", s.startup_timeout_ms, 1, HOUR_MS)?;
@@ -425,6 +435,16 @@ mod tests {
     use super::*;
 
     const MIN: &str = "[models]\nplanner = \"p\"\narbiter = \"a\"\n";
+
+    #[test]
+    fn compute_threads_are_bounded_by_the_cpus() {
+        let cpus = std::thread::available_parallelism().unwrap().get();
+        let c =
+            |n: usize| PipelineConfig::from_toml(&format!("{MIN}[compute]\nthreads = {n}\n"), Path::new("."));
+        assert!(c(cpus).is_ok());
+        let e = c(100_000).unwrap_err().to_string();
+        assert!(e.contains("compute.threads = 100000 is more than this machine's"), "{e}");
+    }
 
     #[test]
     fn defaults_and_relative_paths() {

@@ -32,6 +32,10 @@ pub struct ServeConfig {
     pub decision_text: bool,
     /// Largest frame a client may send, bytes (it sizes the client's shared memory).
     pub max_frame_bytes: usize,
+    /// A stage past its restart bound ends the serving run (every frame answered first), and
+    /// `dualpath serve` exits with status 3, so a service manager restarts it from scratch;
+    /// `false` keeps serving, every frame that needs the stage decided `stage_down`.
+    pub exit_on_stage_down: bool,
 }
 
 impl Default for ServeConfig {
@@ -43,6 +47,7 @@ impl Default for ServeConfig {
             summary_every_s: 10,
             decision_text: false,
             max_frame_bytes: 1920 * 1080 * 4,
+            exit_on_stage_down: true,
         }
     }
 }

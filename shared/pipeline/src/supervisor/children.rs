@@ -239,6 +239,10 @@ impl Supervisor<'_, '_> {
                 let restarts = self.table.row(stage).restarts.len();
                 tracing::error!(stage = %stage, restarts, period_s = s.restart_period_s, "restart bound reached; stage stays down");
                 ledger.set_down(stage, true);
+                if self.source == Source::Camera && self.config.serve.exit_on_stage_down {
+                    // A serving run cannot recover it: end it so the service manager starts afresh.
+                    self.given_up_on.get_or_insert(stage);
+                }
             }
             Lost::RestartAfter(backoff) => {
                 tracing::warn!(stage = %stage, why, backoff_ms = ms(backoff), "stage lost; restart scheduled")

@@ -91,6 +91,10 @@ impl Supervisor<'_, '_> {
             let now = monotonic_ns();
             self.drain(&mut ledger, ports);
             self.supervise(&mut ledger, ports)?;
+            if let Some(stage) = self.given_up_on {
+                tracing::error!(stage = %stage, "a stage is past its restart bound; the serving run ends");
+                break;
+            }
             if let Feed::Camera(live) = &mut input {
                 // A capture stamp is checked against the time it is read: a frame captured
                 // after `now` is not from the future.

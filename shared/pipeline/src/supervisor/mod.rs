@@ -110,6 +110,8 @@ struct Supervisor<'a, 's> {
     notify: Notifier,
     /// The output folder.
     out: PathBuf,
+    /// The stage past its restart bound that ends a serving run (`serve.exit_on_stage_down`).
+    given_up_on: Option<StageId>,
 }
 
 /// A run's frames, as the event loop takes them.
@@ -228,7 +230,7 @@ pub fn run_live(
     if alive.is_empty() {
         purge_instance(&instance, &options)?;
     }
-    let recorder = RunRecorder::open("serve", "supervisor", config, &opts.out, false, &opts.faults, &[])?;
+    let recorder = RunRecorder::serving(config, &opts.out, &opts.faults)?;
     let plan =
         RunPlan { config, config_path, bin_dir, out: &opts.out, instance, recorder, source: Source::Camera };
     run_instance(plan, on_decision, on_ready)
@@ -316,6 +318,7 @@ fn run_instance(
         source,
         launch,
         layout: config.decoder.layout,
+        given_up_on: None,
         notify: Notifier::from_env(),
         out: out.to_path_buf(),
     };

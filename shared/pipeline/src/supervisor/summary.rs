@@ -52,6 +52,7 @@ impl Supervisor<'_, '_> {
                 .collect(),
             restarts: table.rows().iter().map(|r| (r.stage.name().to_string(), r.total_restarts)).collect(),
             stages_down: table.down().iter().map(|s| s.name().to_string()).collect(),
+            given_up_on: self.given_up_on.map(|s| s.name().to_string()),
             transport: Some(TransportSummary {
                 bytes_copied_per_frame: self
                     .copied

@@ -17,7 +17,7 @@ of the supervisor and every stage process once a second. It writes `<out>/soak.j
   MiB per 1,000 frames) over the run.
 
 With --check it exits 1 when an invariant fails (CI runs the 500-frame version this way;
-tests/pipeline.rs). Standard library only. It never changes the repository.
+services/tests/pipeline.rs). Standard library only. It never changes the repository.
 """
 
 import argparse

@@ -1,5 +1,6 @@
-//! `dualpath-supervisor`: the supervisor as its own program (for systemd units in `deploy/`):
-//! exactly `dualpath run` (the same `commands::run` module), without the other subcommands.
+//! `dualpath-supervisor`: the supervisor of a replay as its own program: exactly
+//! `dualpath run` (the same `commands::run` module), without the other subcommands. It does
+//! not serve: the units in `deploy/` run `dualpath serve`.
 
 use std::process::ExitCode;
 

@@ -1,5 +1,5 @@
 //! `dualpath run --config configs/default.toml --scenes DIR --out DIR [--trace] [--monolithic]
-//! [--fault STAGE:KIND@FRAME[:MS]]...`: the main job. The supervisor starts the five stage
+//! [--fault STAGE:KIND@FRAME[:MS]]...`: the main job. The supervisor starts the stage
 //! processes (or, with `--monolithic`, runs their code in this process), replays the scenes
 //! folder and writes `decisions.jsonl` (flushed per frame), `summary.json` and, with
 //! `--trace`, `trace.json` (Chrome trace; open it in Perfetto). The end-of-run table goes to

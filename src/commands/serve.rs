@@ -1,6 +1,7 @@
 //! `dualpath serve --config configs/default.toml --out DIR [--instance NAME]
-//! [--fault STAGE:KIND@FRAME[:MS]]...`: live serving. The supervisor starts the five stage
-//! processes and serves camera frames that clients publish on `dualpath/<instance>/frames`
+//! [--fault STAGE:KIND@FRAME[:MS]]...`: live serving. The supervisor starts the stage
+//! processes (or, under `supervisor.stages = "external"`, waits for those a service manager
+//! starts) and serves camera frames that clients publish on `dualpath/<instance>/frames`
 //! until SIGTERM or SIGINT, publishing every decision on `dualpath/<instance>/decisions`. It
 //! prints one ready line on stdout once every stage is up (with the service names and the
 //! connection file clients read), rewrites `<out>/summary.json` every `serve.summary_every_s`

@@ -1,5 +1,6 @@
 //! What the pipeline's integration tests share: the invariants every decision keeps, whether
-//! it came from a replay (`tests/pipeline.rs`) or a live client (`tests/serve.rs`).
+//! it came from a replay (`services/tests/pipeline.rs`) or a live client
+//! (`services/tests/serve.rs`).
 
 use std::path::{Path, PathBuf};
 

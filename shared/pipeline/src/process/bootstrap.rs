@@ -9,8 +9,8 @@ use crate::config::PipelineConfig;
 use crate::fault::FaultSpec;
 use crate::PipelineError;
 
-/// A stage process's arguments: `--config FILE --instance ID --key-fd FD [--fault SPEC]...`
-/// (parsed by the stage binaries).
+/// A stage process's arguments: `--config FILE --instance ID (--key-fd FD | --key-file FILE)
+/// [--live] [--fault SPEC]...` (parsed by `command_line`).
 #[derive(Debug, Clone)]
 pub struct StageArgs {
     /// The run config.

@@ -1,14 +1,16 @@
 //! The stage processes: what `dualpath-preprocess`, `dualpath-encoder`, `dualpath-arbiter`,
-//! `dualpath-fast-decoder` and `dualpath-slow-decoder` run ([`run_stage`]).
+//! `dualpath-fast-decoder` and `dualpath-slow-decoder` run ([`run_stage`]), and
+//! `dualpath-decoder`, both decoder roles in one process ([`run_shared_decoder`]).
 //!
 //! Every stage: loads its part of the config and its model, joins the instance's bus, beats
 //! `Starting` then `Ready`, and serves frames until told to stop (SIGTERM, a `Shutdown`
 //! control message, or its parent's death): it finishes the frame in hand, drops its ports and
 //! node, and exits 0. It waits on its inputs' iceoryx2 events (never a sleep loop), beats at
 //! least every `supervisor.heartbeat_interval_ms` (between decode tokens too), and sends one
-//! [`StageReport`](dualpath_tensorbus::StageReport) per frame beside its output. Tensors are read in place from the shared
-//! memory sample and written into a loaned sample; the copies candle needs (into and out of
-//! its own storage) are counted and reported.
+//! [`StageReport`](dualpath_tensorbus::StageReport) per frame, after its output is written
+//! and before it is sent. Tensors are read in place from the shared memory sample and
+//! written into a loaned sample; the copies candle needs (into and out of its own storage)
+//! are counted and reported.
 //!
 //! One generic runtime (the stage loop of `runtime`) does this for every stage: heartbeats,
 //! control messages, cancellation, reports and faults are handled once. What differs per stage is its

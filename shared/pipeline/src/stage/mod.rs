@@ -1,8 +1,9 @@
 //! The work of each stage, in pipeline order, independent of how frames arrive: every stage
-//! implements [`Stage`], and the stage processes (`crate::service`) and the monolithic runner
+//! implements [`Stage`], and the stage processes (`crate::process`) and the monolithic runner
 //! (`crate::monolithic`) call the same `work`, so both modes compute the same thing.
 //!
-//! 1. [`preprocess`]: image file -> pixel patches + grid (Qwen3-VL's processor).
+//! 1. [`preprocess`]: image file or camera frame -> pixel patches + grid (Qwen3-VL's
+//!    processor).
 //! 2. [`encoder`]: pixel patches -> the M = 4 feature maps (Qwen3-VL vision tower).
 //! 3. [`arbiter`]: feature maps -> P_complex.
 //! 4. [`decoder`]: feature maps + prompt -> answer text (fast: one action line; slow: S-CoT).

@@ -92,8 +92,9 @@ pub(crate) struct Done<O> {
     pub(crate) corrupt: bool,
 }
 
-/// The ports of a stage with one input and one output: preprocess (frame task -> pixels),
-/// encoder (pixels -> features) and arbiter (features -> P_complex).
+/// The ports of a stage with one input and one output: the encoder (pixels -> features) and
+/// the arbiter (features -> P_complex). The preprocess stage, which also reads camera
+/// frames, has `PreprocessPorts` (`ports/preprocess.rs`).
 pub(crate) struct Pipe<I: Decode, O: Encode> {
     pub(crate) input: I::Inbox,
     pub(crate) output: O::Outbox,

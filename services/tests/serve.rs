@@ -16,7 +16,7 @@
 //! * no shared-memory or iceoryx2 file of the instance is left.
 //!
 //! Every decision in `decisions.jsonl` keeps the invariants of `common::check_decision`.
-//! Servers run one at a time (one lock), as in `tests/pipeline.rs`.
+//! Servers run one at a time (one lock), as in `services/tests/pipeline.rs`.
 
 mod common;
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 import ctypes
 import json
 import os
+import re
 import secrets
 import time
 from typing import Any, Dict, List, Optional
@@ -71,6 +72,13 @@ CAMERA_VERSION: int = 1
 DECISION_MAGIC: int = int.from_bytes(b"DPDC", "little")
 #: Layout revision of :class:`DecisionMessage`.
 DECISION_VERSION: int = 1
+#: How often a client looks for its server (it notices a gone server within this much of its
+#: next send or while it waits for decisions), seconds.
+LIVENESS_CHECK_S = 0.5
+
+#: A record's sequence number; a key (quotes inside string values are escaped).
+_SEQUENCE = re.compile(r'"sequence":(\d+)')
+
 #: Capacity of :attr:`DecisionMessage.record`, bytes.
 DECISION_RECORD_CAP: int = 8192
 #: Largest width or height a camera frame may declare, pixels.
@@ -194,6 +202,11 @@ class LiveError(RuntimeError):
     """A connection file, layout or transport problem of a :class:`LiveClient`."""
 
 
+class ServerGoneError(LiveError):
+    """The server stopped or was killed: a frame sent now gets no decision, and none is
+    queued for this client."""
+
+
 class NotServedError(LiveError):
     """The instance of the connection file is not served (no ``dualpath serve`` running)."""
 
@@ -298,6 +311,11 @@ class LiveClient:
             raise LiveError(f"iceoryx2 node {node_name} on {root_path} prefix {prefix}: {e!r}") from e
 
         self._closed = False
+        #: Decisions the server published that this client never read (its queue of 64
+        #: overflowed): gaps in their sequence numbers, all clients' decisions counted.
+        self.missed_decisions = 0
+        self._seen_alive = time.monotonic()
+        self._last_sequence: Optional[int] = None
         try:
             frames_name = self._service_name(self.frames_service)
             decisions_name = self._service_name(self.decisions_service)
@@ -440,6 +458,7 @@ class LiveClient:
         length = stride * (height - 1) + row
 
         capture = monotonic_ns() if capture_ns is None else int(capture_ns)
+        self._check_server()
         # The answer must find this client connected to the server's publisher of now (a
         # restarted server's is new), or it is lost if that server stops before the next read.
         self._subscriber.has_samples()
@@ -486,6 +505,7 @@ class LiveClient:
             source_id, frame_id, capture_ns, decided_ns = m.source_id, m.frame_id, m.capture_ns, m.decided_ns
             text = m.record_text()
             del m, sample  # hand the sample back before parsing
+            self._saw_sequence(text)
             if source_id != self.source_id:
                 continue
             try:
@@ -502,6 +522,36 @@ class LiveClient:
                 }
             )
 
+    def server_alive(self) -> bool:
+        """Whether the instance's server is there: its ``dualpath-supervisor`` node is listed
+        and alive (a stopped server removed it; a killed one leaves it dead)."""
+        for state in iox2.Node.list(iox2.ServiceType.Ipc, self._config):
+            if isinstance(state, iox2.NodeState.Alive):
+                details = state[0].details
+                if details is not None and details.name.as_str() == "dualpath-supervisor":
+                    return True
+        return False
+
+    def _check_server(self) -> None:
+        """Raises :class:`ServerGoneError` when the server is not there, looked up at most every
+        :data:`LIVENESS_CHECK_S`."""
+        if time.monotonic() - self._seen_alive < LIVENESS_CHECK_S:
+            return
+        if not self.server_alive():
+            raise ServerGoneError(f"instance {self.instance!r}: the server is gone (no live dualpath-supervisor node)")
+        self._seen_alive = time.monotonic()
+
+    def _saw_sequence(self, text: str) -> None:
+        """Counts the gaps in the decisions' sequence numbers (every client's decisions are
+        numbered together); a lower number than the last is a new server run, from 0."""
+        m = _SEQUENCE.search(text)
+        if m is None:
+            return
+        n = int(m.group(1))
+        if self._last_sequence is not None and n > self._last_sequence:
+            self.missed_decisions += n - self._last_sequence - 1
+        self._last_sequence = n
+
     def decisions(self, timeout_s: float) -> List[Dict[str, Any]]:
         """Waits up to ``timeout_s`` for decisions of this client and returns them.
 
@@ -509,17 +559,21 @@ class LiveClient:
         queued), or an empty list after ``timeout_s``. Each is a dict: ``source_id``,
         ``frame_id``, ``capture_ns``, ``decided_ns`` (CLOCK_MONOTONIC ns) and ``record``
         (the JSON decision record, parsed; ``{"unparsed": text}`` if it is not JSON).
-        Decisions for other clients' ``source_id`` are skipped.
+        Decisions for other clients' ``source_id`` are skipped. Raises
+        :class:`ServerGoneError` when none is queued and the server is gone.
         """
         until = time.monotonic() + max(0.0, float(timeout_s))
         while True:
             got = self.try_decisions()
             if got:
                 return got
+            # Nothing queued: waiting on makes sense only while the server is there.
+            self._check_server()
             left = until - time.monotonic()
             if left <= 0:
                 return []
-            self._listener.timed_wait(iox2.Duration.from_secs_f64(left))
+            # In slices, so a server that goes meanwhile is noticed.
+            self._listener.timed_wait(iox2.Duration.from_secs_f64(min(left, LIVENESS_CHECK_S)))
 
     # -- lifetime --
 

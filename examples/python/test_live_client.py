@@ -268,3 +268,19 @@ def test_send_frame_refuses_bad_arrays(echo):
         got = _collect(client, 1)
         assert list(got) == [7] and len(got[7]) == 1
         assert got[7][0]["record"]["pixel_sum"] == 2 * 2 * 3 * 3
+
+
+def test_a_killed_server_is_noticed_within_a_second(echo):
+    with live.LiveClient(echo.conn) as client:
+        px = np.zeros((8, 8, 3), dtype=np.uint8)
+        client.send_frame(1, px, live.PIXEL_FORMAT_RGB8, 0.0, 0.0, 0.0, live.COMMAND_STRAIGHT)
+        assert list(_collect(client, 1)) == [1]
+        assert client.server_alive()
+        echo.stop()  # SIGTERM without a handler: the server dies where it is
+        t0 = time.monotonic()
+        with pytest.raises(live.ServerGoneError, match="the server is gone"):
+            client.decisions(30.0)
+        assert time.monotonic() - t0 < 2.0
+        time.sleep(live.LIVENESS_CHECK_S)
+        with pytest.raises(live.ServerGoneError):
+            client.send_frame(2, px, live.PIXEL_FORMAT_RGB8, 0.0, 0.0, 0.0, live.COMMAND_STRAIGHT)

@@ -200,8 +200,11 @@ fn collect_from(client: &Client, ids: &[u64], timeout: Duration, server: Option<
             got.push(d);
         }
     }
-    // Nothing more for this client: each frame once.
-    assert!(client.decision_timeout(Duration::from_millis(300)).unwrap().is_none());
+    // Nothing more for this client: each frame once (a stopped server has no more either).
+    match client.decision_timeout(Duration::from_millis(300)) {
+        Ok(None) | Err(dualpath_client::ClientError::ServerGone { .. }) => {}
+        other => panic!("a decision more than the frames sent: {other:?}"),
+    }
     let mut seen: Vec<u64> = got.iter().map(|d| d.frame_id).collect();
     seen.sort_unstable();
     let mut want = ids.to_vec();
@@ -409,6 +412,70 @@ fn a_stage_past_its_restart_bound_ends_serve_with_status_3_after_answering_every
     assert_eq!(summary["frames"], 6);
     assert_eq!(summary["decisions"], 6);
     assert_no_files_left(&server.instance);
+}
+
+#[test]
+fn decisions_are_numbered_and_a_client_that_reads_too_late_counts_what_it_missed() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(tmp.path(), "seq", "", &[], &[]);
+    let f = frames(2);
+    let c = server.client();
+    send(&c, 0, &f);
+    let first = collect_from(&c, &[0], Duration::from_secs(60), Some(&server));
+    let s0 = first[0].sequence().expect("a live decision has its sequence number");
+    // More frames than the client's queue holds, and no reading until all are answered.
+    for i in 1..=100 {
+        send(&c, i, &f);
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    server.wait_for_summary(Duration::from_secs(60), |s| {
+        s["decisions"].as_u64() >= Some(101) && s["decisions"] == s["frames"]
+    });
+    let answered = {
+        let s: Value =
+            serde_json::from_str(&std::fs::read_to_string(server.out.join("summary.json")).unwrap()).unwrap();
+        s["decisions"].as_u64().unwrap()
+    };
+    let mut got = Vec::new();
+    while let Some(d) = c.decision_timeout(Duration::from_millis(500)).unwrap() {
+        got.push(d.sequence().unwrap());
+    }
+    assert!(got.windows(2).all(|w| w[0] < w[1]), "in order: {got:?}");
+    assert!(got.iter().all(|&n| n > s0));
+    assert!(c.missed_decisions() > 0, "the queue of 64 overflowed");
+    assert_eq!(
+        got.len() as u64 + c.missed_decisions(),
+        answered - 1,
+        "every decision read or counted missed"
+    );
+    drop(c);
+    server.stop();
+}
+
+#[test]
+fn a_client_notices_a_killed_server_within_a_second() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let mut server = Server::start(tmp.path(), "gone", "", &[], &[]);
+    let f = frames(2);
+    let c = server.client();
+    send(&c, 0, &f);
+    collect_from(&c, &[0], Duration::from_secs(60), Some(&server));
+    kill(&mut server.child, libc::SIGKILL);
+    let gone =
+        |e: &dualpath_client::ClientError| matches!(e, dualpath_client::ClientError::ServerGone { .. });
+    // Waiting for a decision ends with the server's absence, not the full timeout.
+    let t0 = Instant::now();
+    let e = c.decision_timeout(Duration::from_secs(30)).unwrap_err();
+    assert!(gone(&e), "{e}");
+    assert!(t0.elapsed() < Duration::from_secs(2), "noticed after {:?}", t0.elapsed());
+    // And so does sending: the frame would get no decision.
+    let (w, h, rgb, ego, nav) = &f[0];
+    let meta = FrameMeta::packed(1, PixelFormat::Rgb8, *w, *h).with_ego(*ego, *nav);
+    std::thread::sleep(dualpath_client::LIVENESS_CHECK);
+    let e = c.send(&meta, rgb).unwrap_err();
+    assert!(gone(&e), "{e}");
 }
 
 /// The pids of the stage processes (not the supervisor) serving `instance`.

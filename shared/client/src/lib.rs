@@ -61,7 +61,18 @@ pub enum ClientError {
         /// What is wrong.
         reason: String,
     },
+    /// The server is not running any more (stopped, or killed): a frame sent now would get
+    /// no decision, and none is queued for this client.
+    #[error("instance {instance}: the server is gone (no live dualpath-supervisor node)")]
+    ServerGone {
+        /// The instance.
+        instance: String,
+    },
 }
+
+/// How often a client looks for its server: it notices a gone server within this much of
+/// its next `send` or while it waits for a decision.
+pub const LIVENESS_CHECK: Duration = Duration::from_millis(500);
 
 /// The ego state at capture.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -169,6 +180,40 @@ impl Decision {
     pub fn degraded(&self) -> Option<&str> {
         self.record.get("degraded").and_then(|d| d.as_str())
     }
+
+    /// The decision's sequence number among all the instance published (every client's).
+    pub fn sequence(&self) -> Option<u64> {
+        self.record.get("sequence").and_then(|s| s.as_u64())
+    }
+}
+
+/// Gaps in the sequence numbers of the decisions a client has read: each decision the
+/// server published that this client's queue lost (it holds 64; a slow reader loses the
+/// oldest). A number lower than the last means a new server run, which starts again at 0.
+#[derive(Debug, Default)]
+struct Gaps {
+    last: std::cell::Cell<Option<u64>>,
+    missed: std::cell::Cell<u64>,
+}
+
+impl Gaps {
+    fn saw(&self, sequence: u64) {
+        if let Some(last) = self.last.get() {
+            if sequence > last {
+                self.missed.set(self.missed.get() + (sequence - last - 1));
+            }
+        }
+        self.last.set(Some(sequence));
+    }
+}
+
+/// The sequence number of a record, read without keeping the rest of it.
+fn sequence_of(m: &dualpath_tensorbus::DecisionMessage) -> Option<u64> {
+    #[derive(serde::Deserialize)]
+    struct Numbered {
+        sequence: u64,
+    }
+    serde_json::from_str::<Numbered>(m.record().ok()?).ok().map(|n| n.sequence)
 }
 
 /// A connection to a serving instance (its own iceoryx2 node).
@@ -176,6 +221,9 @@ impl Decision {
 pub struct Client {
     live: LiveClient,
     source_id: u64,
+    gaps: Gaps,
+    /// When the server was last seen alive.
+    seen_alive: std::cell::Cell<std::time::Instant>,
 }
 
 /// The largest frame a client loans shared memory for before the first frame grows it.
@@ -188,7 +236,7 @@ impl Client {
     pub fn connect(instance: &str) -> Result<Client, ClientError> {
         let instance = InstanceId::new(instance)?;
         let live = LiveClient::connect(&instance, &BusOptions::default(), FIRST_FRAME_BYTES)?;
-        Ok(Client { live, source_id: fresh_source_id() })
+        Ok(Client::over(live))
     }
 
     /// Joins the instance a server's connection file (`<out>/serve.json`) names, with its
@@ -214,7 +262,26 @@ impl Client {
         let first =
             v.get("max_frame_bytes").and_then(|b| b.as_u64()).map_or(FIRST_FRAME_BYTES, |b| b as usize);
         let live = LiveClient::connect_with(&instance, &config, first)?;
-        Ok(Client { live, source_id: fresh_source_id() })
+        Ok(Client::over(live))
+    }
+
+    fn over(live: LiveClient) -> Client {
+        let seen_alive = std::cell::Cell::new(std::time::Instant::now());
+        Client { live, source_id: fresh_source_id(), gaps: Gaps::default(), seen_alive }
+    }
+
+    /// `Err(ServerGone)` when the server is not there, looked up at most every
+    /// [`LIVENESS_CHECK`].
+    fn check_server(&self) -> Result<(), ClientError> {
+        if self.seen_alive.get().elapsed() < LIVENESS_CHECK {
+            return Ok(());
+        }
+        if self.live.server_alive()? {
+            self.seen_alive.set(std::time::Instant::now());
+            Ok(())
+        } else {
+            Err(ClientError::ServerGone { instance: self.live.instance().to_string() })
+        }
     }
 
     /// The same client sending as `source_id`.
@@ -227,9 +294,17 @@ impl Client {
         self.source_id
     }
 
+    /// Decisions the server published that this client never read (gaps in their sequence
+    /// numbers, every client's decisions counted): some may have been its own, so a client
+    /// with frames unanswered and decisions missed knows they were lost, not pending.
+    pub fn missed_decisions(&self) -> u64 {
+        self.gaps.missed.get()
+    }
+
     /// Sends a frame whose pixels the caller holds: they are copied once, into the loaned
     /// shared memory. `pixels` must hold the rows `meta` describes.
     pub fn send(&self, meta: &FrameMeta, pixels: &[u8]) -> Result<(), ClientError> {
+        self.check_server()?;
         let header = meta.header(self.source_id);
         let need = header.pixel_bytes().unwrap_or(usize::MAX);
         if pixels.len() < need {
@@ -244,6 +319,7 @@ impl Client {
     /// Sends a frame whose pixels `fill` writes straight into shared memory (a camera driver
     /// that can capture or convert into a given buffer avoids even the one copy).
     pub fn send_with(&self, meta: &FrameMeta, fill: impl FnOnce(&mut [u8])) -> Result<(), ClientError> {
+        self.check_server()?;
         Ok(self.live.send_frame(meta.header(self.source_id), fill)?)
     }
 
@@ -255,10 +331,15 @@ impl Client {
     /// This client's next decision, without waiting (other clients' are skipped).
     pub fn try_decision(&self) -> Result<Option<Decision>, ClientError> {
         while let Some(m) = self.live.try_decision()? {
+            if let Some(n) = sequence_of(&m) {
+                self.gaps.saw(n);
+            }
             if m.source_id == self.source_id {
                 return parse(&m).map(Some);
             }
         }
+        // Nothing queued: say so only while the server is there to answer.
+        self.check_server()?;
         Ok(None)
     }
 
@@ -267,10 +348,19 @@ impl Client {
         let until = std::time::Instant::now() + timeout;
         loop {
             let left = until.saturating_duration_since(std::time::Instant::now());
-            match self.live.decision_timeout(left)? {
-                Some(m) if m.source_id == self.source_id => return parse(&m).map(Some),
-                Some(_) => continue,
-                None => return Ok(None),
+            // Waits in slices, so a server that goes meanwhile is noticed.
+            let Some(m) = self.live.decision_timeout(left.min(LIVENESS_CHECK))? else {
+                self.check_server()?;
+                if left <= LIVENESS_CHECK {
+                    return Ok(None);
+                }
+                continue;
+            };
+            if let Some(n) = sequence_of(&m) {
+                self.gaps.saw(n);
+            }
+            if m.source_id == self.source_id {
+                return parse(&m).map(Some);
             }
         }
     }

@@ -21,8 +21,8 @@
 use std::collections::{BTreeMap, HashSet, VecDeque};
 
 use dualpath_tensorbus::{
-    CameraFrameHeader, CameraSubscriber, DecisionMessage, DecisionPublisher, InstanceId, Listener,
-    DECISION_RECORD_CAP,
+    monotonic_ns, CameraFrameHeader, CameraSubscriber, DecisionMessage, DecisionPublisher, InstanceId,
+    Listener, DECISION_RECORD_CAP,
 };
 
 use crate::config::{ServeConfig, StalePolicy};
@@ -71,6 +71,8 @@ pub struct CameraFeed {
     pub received: u64,
     /// Frames answered `dropped_stale`.
     pub dropped: u64,
+    /// Decisions published: the next one's sequence number.
+    published: u64,
     // Ports last: dropped before the node that the caller owns.
     frames: CameraSubscriber,
     decisions: DecisionPublisher,
@@ -101,6 +103,7 @@ impl CameraFeed {
             open: HashSet::new(),
             received: 0,
             dropped: 0,
+            published: 0,
             frames: CameraSubscriber::new(node, instance)?,
             decisions: DecisionPublisher::new(node, instance)?,
         })
@@ -129,9 +132,13 @@ impl CameraFeed {
         fid
     }
 
-    /// Reads every frame sent since the last call (step 1 of the module docs).
-    pub fn receive(&mut self, ledger: &mut FrameLedger, now_ns: u64) -> Result<(), PipelineError> {
+    /// Reads every frame sent since the last call (step 1 of the module docs). Each capture
+    /// time is judged against the time its frame is read (at least `turn_ns`, when the
+    /// caller's turn began): under a flood, frames keep arriving while the queue is drained,
+    /// and one captured after the turn began is not from the future.
+    pub fn receive(&mut self, ledger: &mut FrameLedger, turn_ns: u64) -> Result<(), PipelineError> {
         while let Some(sample) = self.frames.next()? {
+            let now_ns = monotonic_ns().max(turn_ns);
             self.received += 1;
             let h = *sample.header();
             let payload = sample.payload().len();
@@ -143,6 +150,7 @@ impl CameraFeed {
                 frame_id: h.frame_id,
                 capture_ns: h.capture_ns,
                 decided_ns: 0,
+                sequence: 0,
             };
             let key = (h.source_id, h.frame_id);
             let checked = self.check(&h, payload, now_ns);
@@ -246,6 +254,9 @@ impl CameraFeed {
             self.open.remove(&(stamp.source_id, stamp.frame_id));
         }
         stamp.decided_ns = d.decided_ns;
+        stamp.sequence = self.published;
+        // Counted whether or not the send succeeds: a client sees a decision lost here as a gap.
+        self.published += 1;
         d.live = Some(stamp);
         let mut record = serde_json::to_value(&*d).expect("decision serializes");
         let strip_text = |r: &mut serde_json::Value| {

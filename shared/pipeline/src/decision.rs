@@ -36,6 +36,10 @@ pub struct LiveStamp {
     pub capture_ns: u64,
     /// When the decision was made.
     pub decided_ns: u64,
+    /// The decision's place among every decision the instance published since it started,
+    /// from 0 (all clients' together): a client that sees a number skipped knows it missed
+    /// a decision (its queue overflowed), not that the server was silent.
+    pub sequence: u64,
 }
 
 /// The decision for one frame.

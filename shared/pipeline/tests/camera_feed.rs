@@ -77,6 +77,19 @@ impl Rig {
 }
 
 #[test]
+fn a_frame_captured_after_the_turn_began_is_not_from_the_future() {
+    let mut r = rig(StalePolicy::Queue, 4, 5000);
+    // The supervisor's turn began a second ago; the frame was captured just now, while it
+    // drained the queue (a flood).
+    let turn_ns = monotonic_ns() - 1_000_000_000;
+    r.send(header(7, 0));
+    r.live.receive(&mut r.ledger, turn_ns).unwrap();
+    assert_eq!(r.live.waiting(), 1, "the frame waits: it is not bad_input");
+    assert!(r.emit(monotonic_ns()).is_empty());
+    r.finish();
+}
+
+#[test]
 fn latest_keeps_one_waiting_frame_and_answers_each_replaced_one_dropped_stale() {
     let mut r = rig(StalePolicy::Latest, 4, 5000);
     for id in 0..4 {

@@ -247,7 +247,7 @@ pub struct NodeInfo {
     pub alive: bool,
 }
 
-fn list_nodes(config: &Config) -> Result<Vec<NodeInfo>, BusError> {
+pub(crate) fn list_nodes(config: &Config) -> Result<Vec<NodeInfo>, BusError> {
     use iceoryx2::node::NodeView;
     let mut out = Vec::new();
     Node::<ipc::Service>::list(config, |state| {

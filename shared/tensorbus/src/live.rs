@@ -709,6 +709,17 @@ impl LiveClient {
         self.ports.as_ref().expect("the ports live until the client is dropped")
     }
 
+    /// Whether the instance's server is there: its supervisor's node (`dualpath-supervisor`)
+    /// is listed and its process alive. A server that stopped has removed its node; one that
+    /// was killed leaves it dead until a cleanup. It lists the instance's node folder, so a
+    /// caller checks it now and then, not per frame.
+    pub fn server_alive(&self) -> Result<bool, BusError> {
+        let supervisor = format!("dualpath-{}", crate::StageId::Supervisor.name());
+        Ok(crate::bus::list_nodes(&self.config)?
+            .iter()
+            .any(|n| n.alive && n.name.as_deref() == Some(supervisor.as_str())))
+    }
+
     /// The instance this client joined.
     pub fn instance(&self) -> &InstanceId {
         &self.instance

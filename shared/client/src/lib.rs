@@ -181,6 +181,12 @@ impl Decision {
         self.record.get("degraded").and_then(|d| d.as_str())
     }
 
+    /// Whether this answers a repeated send of a frame id still in the pipeline (a
+    /// `bad_input`), not the frame that holds the id: that frame's answer comes separately.
+    pub fn repeated(&self) -> bool {
+        self.record.get("repeated").and_then(|r| r.as_bool()).unwrap_or(false)
+    }
+
     /// The decision's sequence number among all the instance published (every client's).
     pub fn sequence(&self) -> Option<u64> {
         self.record.get("sequence").and_then(|s| s.as_u64())

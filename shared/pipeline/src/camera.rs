@@ -151,6 +151,7 @@ impl CameraFeed {
                 capture_ns: h.capture_ns,
                 decided_ns: 0,
                 sequence: 0,
+                repeated: false,
             };
             let key = (h.source_id, h.frame_id);
             let checked = self.check(&h, payload, now_ns);
@@ -175,8 +176,8 @@ impl CameraFeed {
                     let fid =
                         self.admit(ledger, LiveStamp { capture_ns: at, ..stamp }, &h.frame_id.to_string());
                     // Keep the client's capture stamp in the record; a repeated id leaves the
-                    // frame that holds it holding it.
-                    self.admitted.insert(fid, (stamp, !repeated));
+                    // frame that holds it holding it, and its answer says it is the repeat's.
+                    self.admitted.insert(fid, (LiveStamp { repeated, ..stamp }, !repeated));
                     ledger.bad_input(fid, &reason);
                 }
             }

@@ -40,6 +40,10 @@ pub struct LiveStamp {
     /// from 0 (all clients' together): a client that sees a number skipped knows it missed
     /// a decision (its queue overflowed), not that the server was silent.
     pub sequence: u64,
+    /// This answers a repeated send of a `(source_id, frame_id)` still in the pipeline
+    /// (`bad_input`), not the frame that holds the id, whose own answer comes separately.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub repeated: bool,
 }
 
 /// The decision for one frame.

@@ -170,6 +170,26 @@ fn a_bad_header_or_a_repeated_id_is_bad_input_and_the_held_id_stays_held() {
 }
 
 #[test]
+fn a_repeated_id_is_answered_as_the_repeat_and_the_frame_as_itself() {
+    let mut r = rig(StalePolicy::Queue, 4, 5000);
+    r.send(header(4, 10));
+    r.send(header(4, 10));
+    r.receive();
+    let repeat = r.emit(monotonic_ns());
+    assert_eq!(repeat.len(), 1);
+    let stamp = repeat[0].live.unwrap();
+    assert!(stamp.repeated && stamp.frame_id == 10, "{stamp:?}");
+    let line = serde_json::to_value(&repeat[0]).unwrap();
+    assert_eq!(line["repeated"], true);
+    let ten = r.live.next(&mut r.ledger).unwrap();
+    r.ledger.bad_input(ten.frame_id, "stands in for the frame's answer");
+    let own = r.emit(monotonic_ns());
+    assert!(!own[0].live.unwrap().repeated);
+    assert!(serde_json::to_value(&own[0]).unwrap().get("repeated").is_none(), "written only when true");
+    r.finish();
+}
+
+#[test]
 fn a_frame_that_waits_past_its_deadline_is_answered_deadline_and_a_stop_answers_the_rest() {
     let mut r = rig(StalePolicy::Queue, 4, 2000);
     let mut old = header(3, 0);

@@ -4,7 +4,8 @@
 //! This crate owns: Qwen3-VL's image preprocessing ([`preprocess`]), the Hugging Face
 //! checkpoint format ([`config`], [`checkpoint`], [`tokenizer`]), the vision tower with
 //! its DeepStack levels ([`vision`]), the text decoder with interleaved MRoPE, DeepStack
-//! injection, KV cache and sampling ([`text`]), and the prompt templates ([`prompts`]).
+//! injection, KV cache and sampling ([`text`]), and prompt template files ([`prompts`]; the
+//! templates themselves are `dualpath_scot::prompt`).
 //! It implements Qwen3-VL on candle-core/candle-nn itself rather than using
 //! candle-transformers' `qwen3_vl` (private vision tower, no causal prefill mask, 1-D
 //! RoPE). It must not touch transport, routing, validation or the Arbiter: those live in

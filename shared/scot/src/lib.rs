@@ -5,7 +5,8 @@
 //! decoders sample under ([`grammar`]), the nine validator rules ([`validate`]),
 //! the perception items ([`perception`]), the label and
 //! prediction records ([`records`]) and the evaluation metrics ([`metrics`]),
-//! exactly as `docs/scot.md` defines them.
+//! exactly as `docs/scot.md` defines them, and the decoder prompts that ask for
+//! the format ([`prompt`]).
 //!
 //! It must not do I/O (no files, sockets, clocks or logging): callers feed it
 //! text and get values back, so the run-time gate, the rewards, the data
@@ -16,6 +17,7 @@ pub mod grammar;
 pub mod metrics;
 pub mod parse;
 pub mod perception;
+pub mod prompt;
 pub mod records;
 pub mod types;
 pub mod validate;
@@ -24,6 +26,7 @@ pub mod vocab;
 pub use metrics::{evaluate, EvalReport, LatencyReport, LatencyStats, RoutingReport};
 pub use parse::{parse_output, parse_scot, ParseError, ParseErrorKind};
 pub use perception::{f1_per, PerceptionItem, PerceptionItems};
+pub use prompt::{ChatMessage, ContentPart, EgoState, PromptError, PromptTemplate};
 pub use records::{Label, LineOutcome, OutputRecord, Prediction, RecordDecoder, SkippedLine};
 pub use types::{
     CriticalObject, Environment, Intention, Lanes, MetaAction, Output, Reasoning, Scot, ScotValueError,

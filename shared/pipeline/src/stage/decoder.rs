@@ -15,7 +15,7 @@ use std::sync::Arc;
 
 use candle_core::Device;
 use dualpath_constrain::{Grammars, OutputConstraint};
-use dualpath_qwen3vl::prompts::{EgoState, PromptTemplate};
+use dualpath_qwen3vl::prompts::{read_template, EgoState, PromptTemplate};
 use dualpath_qwen3vl::text::{sample, sample_values};
 use dualpath_qwen3vl::tokenizer::Tokenizer;
 use dualpath_qwen3vl::{Checkpoint, GenerateOptions, TextModel};
@@ -139,7 +139,7 @@ fn template(config: &PipelineConfig, kind: DecodePath) -> Result<PromptTemplate,
         DecodePath::Slow => &config.decoder.slow_prompt,
     };
     Ok(match prompt {
-        Some(p) => PromptTemplate::from_file(&config.resolve(p))?,
+        Some(p) => read_template(&config.resolve(p))?,
         None => PromptTemplate::builtin(kind),
     })
 }

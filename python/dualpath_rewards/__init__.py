@@ -4,6 +4,18 @@ Every reward is computed in Rust by ``dualpath_rewards::score`` (shared/rewards)
 the same code ``dualpath reward`` runs; this package only turns completions into
 text and shapes results. docs/rewards.md writes out every formula.
 
+The module also carries the S-CoT text contract of the Rust runtime
+(shared/scot), so a Python trainer renders and reads text exactly as the
+runtime does and keeps no copy of its own:
+
+    render_prompt(kind, speed_mps, accel_mps2, yaw_rate_rps, command, image_tokens,
+                  template_path=None) -> str   (the decoder prompt, configs/prompts/<kind>.txt)
+    chat_messages(kind, speed_mps, accel_mps2, yaw_rate_rps, command, image=None,
+                  template_path=None) -> list[dict]   (the same prompt as chat messages)
+    parse_output(text) -> dict   (the strict parser; raises ParseError)
+    action_line(lateral, longitudinal) -> str   (the fast output)
+    vocabularies() -> dict[str, list[str]]   (every closed vocabulary, and `slow_keys`)
+
     score(label_json, completion, mode=None)  -> dict  (the `dualpath reward` line)
     score_batch(labels, completions, modes=None) -> list[dict]  (without the GIL)
     Rewards(labels_path=None, config_path=None)   a scorer with a labels file
@@ -23,18 +35,73 @@ import json
 from collections.abc import Sequence
 from typing import Any, Callable, Optional
 
-from ._native import DEFAULT_CONFIG_TOML, Scorer
+from . import _native
+from ._native import (
+    DEFAULT_CONFIG_TOML,
+    MAX_CRITICAL_OBJECTS,
+    MAX_REASONING_CHARS,
+    ParseError,
+    Scorer,
+    action_line,
+    render_prompt,
+    vocabularies,
+)
 
 __all__ = [
     "DEFAULT_CONFIG_TOML",
+    "MAX_CRITICAL_OBJECTS",
+    "MAX_REASONING_CHARS",
+    "ParseError",
     "Rewards",
     "Scorer",
+    "action_line",
+    "chat_messages",
     "completion_text",
     "make_reward_funcs",
     "make_total_reward",
+    "parse_output",
+    "render_prompt",
     "score",
     "score_batch",
+    "vocabularies",
 ]
+
+
+def parse_output(text: str) -> dict:
+    """A decoder output read by the runtime's strict parser (``dualpath_scot::parse_output``):
+    ``{"form": "fast" | "slow", "action": {"lateral", "longitudinal"}, "scot": dict | None,
+    "canonical": str}``, where ``scot`` holds the six lines' fields (``environment``,
+    ``critical_objects``, ``lanes``, ``intention``, ``reasoning``, ``action``) and
+    ``canonical`` is the text as the runtime writes it. A text that is neither form raises
+    ``ParseError`` (a ``ValueError``) with ``line``, ``field`` and ``reason``."""
+    return json.loads(_native.parse_output_json(text))
+
+
+def chat_messages(
+    kind: str,
+    speed_mps: float,
+    accel_mps2: float,
+    yaw_rate_rps: float,
+    command: str,
+    image: Any = None,
+    template_path: Optional[str] = None,
+) -> list[dict]:
+    """The prompt of ``render_prompt`` as chat messages for trainers that apply the
+    checkpoint's chat template (TRL): ``[{"role": str, "content": [{"type": "text",
+    "text": str} | {"type": "image", "image": image}]}]``. The Qwen chat template with
+    ``add_generation_prompt=True`` renders them to ``render_prompt(..., image_tokens=1)``;
+    ``image`` (a path or a PIL image) goes into the image part as given."""
+    messages = _native.chat_messages(kind, speed_mps, accel_mps2, yaw_rate_rps, command, template_path)
+    return [
+        {
+            "role": role,
+            "content": [
+                {"type": "text", "text": text} if part_type == "text" else {"type": "image", "image": image}
+                for part_type, text in parts
+            ],
+        }
+        for role, parts in messages
+    ]
 
 
 def completion_text(completion: Any, index: Optional[int] = None) -> str:

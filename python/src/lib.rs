@@ -4,7 +4,8 @@
 //! `dualpath_rewards::score`, the same function `dualpath reward` calls, and a
 //! score crosses as the exact JSON line the command writes. The Python package
 //! (`dualpath_rewards/__init__.py`) turns completions into text and exposes
-//! the TRL reward functions.
+//! the TRL reward functions. [`scot`] gives Python the runtime's prompt rendering,
+//! parser, action line and vocabularies.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -15,6 +16,8 @@ use dualpath_rewards::{
 use dualpath_scot::DecodePath;
 use pyo3::exceptions::{PyOSError, PyValueError};
 use pyo3::prelude::*;
+
+mod scot;
 
 fn config_error(e: ConfigError) -> PyErr {
     match e {
@@ -192,5 +195,6 @@ impl Scorer {
 fn native(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Scorer>()?;
     m.add("DEFAULT_CONFIG_TOML", dualpath_rewards::DEFAULT_CONFIG_TOML)?;
+    scot::register(m)?;
     Ok(())
 }

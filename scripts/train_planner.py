@@ -32,10 +32,12 @@ The Arbiter is trained in Rust (scripts/train_arbiter.sh), never here.
 Preprocessing: transformers' slow Qwen2VLImageProcessor, bit-exact with the Rust preprocessor
 (scripts/make_preprocess_fixtures.py), with min_pixels=16384 and max_pixels=65536 unless
 --min-pixels/--max-pixels say otherwise: 640x320 -> 352x160, grid (1, 10, 22), 55 visual
-tokens. Prompts are configs/prompts/*.txt as shared/qwen3vl/src/prompts.rs renders them
-(three decimals), never truncated, so the image tokens stay intact. The SFT target is the
-answer text then <|im_end|>, tokenized on its own as it is generated; the loss is on the
-answer tokens only.
+tokens. Prompts (configs/prompts/*.txt, three decimals), the action line, the output parser
+and the S-CoT vocabularies are the Rust runtime's own, through the `dualpath_rewards` module
+(shared/scot; docs/training.md installs it), so the script keeps no copy that could drift.
+Prompts are never truncated, so the image tokens stay intact. The SFT target is the answer
+text then <|im_end|>, tokenized on its own as it is generated; the loss is on the answer
+tokens only.
 """
 import argparse
 import json
@@ -43,7 +45,6 @@ import math
 import os
 import pathlib
 import random
-import re
 import subprocess
 import sys
 import time
@@ -60,13 +61,23 @@ from PIL import Image, ImageFilter
 from safetensors.torch import load_file, save_file
 from tokenizers import Tokenizer
 
+try:
+    from dualpath_rewards import (
+        ParseError, action_line, chat_messages, make_reward_funcs, parse_output, render_prompt, vocabularies,
+    )
+except ImportError:
+    sys.exit("train_planner.py: the dualpath_rewards module is not installed in this Python: "
+             "maturin build --release --manifest-path python/Cargo.toml, then pip install the wheel "
+             "(docs/training.md, Environment)")
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 # The pixel budget of the image processor: the Rust runtime's defaults (640x320 -> 352x160).
 # `--min-pixels`/`--max-pixels` of every command that preprocesses replace them (main).
 DEFAULT_MIN_PIXELS, DEFAULT_MAX_PIXELS = 16384, 65536
 MIN_PIXELS, MAX_PIXELS = DEFAULT_MIN_PIXELS, DEFAULT_MAX_PIXELS
 FEATURE_NAMES = ["embeds", "deepstack_0", "deepstack_1", "deepstack_2"]
-SCOT_LINES = ["environment", "critical_objects", "lanes", "intention", "reasoning", "action"]
+# The six S-CoT line keys in order, the runtime's (`dualpath_scot::parse::SLOW_KEYS`).
+SLOW_KEYS = vocabularies()["slow_keys"]
 LOG = None
 
 
@@ -83,7 +94,7 @@ def read_config(path):
     for section in ("sft", "grpo"):
         if section not in cfg:
             sys.exit(f"{path}: no [{section}] section")
-    missing = [k for k in SCOT_LINES if k not in cfg["sft"].get("segment_weights", {})]
+    missing = [k for k in SLOW_KEYS if k not in cfg["sft"].get("segment_weights", {})]
     if missing:
         sys.exit(f"{path}: [sft.segment_weights] lacks {', '.join(missing)}")
     return cfg
@@ -119,20 +130,14 @@ def read_jsonl(path):
     return [json.loads(l) for l in pathlib.Path(path).read_text().splitlines() if l.strip()]
 
 
-def render(kind, ego, command, image_tokens):
-    text = (ROOT / "configs/prompts" / f"{kind}.txt").read_text()
-    image = "<|vision_start|>" + "<|image_pad|>" * image_tokens + "<|vision_end|>"
-    return (
-        text.replace("{speed_mps}", f"{ego['speed_mps']:.3f}")
-        .replace("{accel_mps2}", f"{ego['accel_mps2']:.3f}")
-        .replace("{yaw_rate_rps}", f"{ego['yaw_rate_rps']:.3f}")
-        .replace("{command}", command)
-        .replace("{image}", image)
-    )
+def ego_values(ego):
+    """A scenes line's `ego` as the arguments `render_prompt` and `chat_messages` take."""
+    return ego["speed_mps"], ego["accel_mps2"], ego["yaw_rate_rps"]
 
 
-def action_line(a):
-    return f"action: lateral={a['lateral']}; longitudinal={a['longitudinal']}"
+def prompt_ids(tok, kind, frame, image_tokens):
+    """The token ids of a frame's `kind` prompt, rendered by the runtime's template."""
+    return tok.encode(render_prompt(kind, *ego_values(frame["ego"]), frame["command"], image_tokens)).ids
 
 
 def load_frames(frames_dir, labels_path=None):
@@ -267,11 +272,11 @@ def planner_examples(split_dir, frames, tok, cfg_sft, n_img):
 
     for f in frames:
         lab = f["label"]
-        a = tok.encode(action_line(lab["action"])).ids + [im_end]
-        add("fast", tok.encode(render("fast", f["ego"], f["command"], n_img)).ids, a, [1.0] * len(a), f)
+        a = tok.encode(action_line(lab["action"]["lateral"], lab["action"]["longitudinal"])).ids + [im_end]
+        add("fast", prompt_ids(tok, "fast", f, n_img), a, [1.0] * len(a), f)
         if lab.get("scot"):
             ids, ws = segment_weights(tok, lab["scot"], w)
-            add("slow", tok.encode(render("slow", f["ego"], f["command"], n_img)).ids, ids + [im_end],
+            add("slow", prompt_ids(tok, "slow", f, n_img), ids + [im_end],
                 [lam * x for x in ws] + [lam * w["action"]], f)
     return Dataset.from_dict(rows)
 
@@ -899,35 +904,20 @@ def cmd_sft(args):
 # ---------------------------------------------------------------- grpo
 
 
-def conversation(kind, ego, command, image):
-    """The prompt file as chat messages for TRL (configs/prompts/{kind}.txt is the one
-    source; `check_prompt` proves the chat template renders it token for token)."""
-    text = (ROOT / "configs/prompts" / f"{kind}.txt").read_text()
-    text = (
-        text.replace("{speed_mps}", f"{ego['speed_mps']:.3f}")
-        .replace("{accel_mps2}", f"{ego['accel_mps2']:.3f}")
-        .replace("{yaw_rate_rps}", f"{ego['yaw_rate_rps']:.3f}")
-        .replace("{command}", command)
-    )
-    msgs = []
-    for role, body in re.findall(r"<\|im_start\|>(\w+)\n(.*?)<\|im_end\|>", text, flags=re.S):
-        if "{image}" in body:
-            before, after = body.split("{image}", 1)
-            parts = ([{"type": "text", "text": before}] if before else []) + [{"type": "image", "image": image}]
-            parts += [{"type": "text", "text": after}] if after else []
-        else:
-            parts = [{"type": "text", "text": body}]
-        msgs.append({"role": role, "content": parts})
-    return msgs
+def conversation(kind, frame, image):
+    """A frame's prompt as chat messages for TRL, rendered by the runtime's template
+    (`chat_messages`); `check_prompt` proves the checkpoint's chat template renders them
+    token for token as the runtime's prompt."""
+    return chat_messages(kind, *ego_values(frame["ego"]), frame["command"], image=image)
 
 
 def check_prompt(proc, tok, frame, split_dir, n_img):
     img = Image.open(image_path(split_dir, frame))
     ids = proc.apply_chat_template(
-        conversation=[conversation("slow", frame["ego"], frame["command"], img)],
+        conversation=[conversation("slow", frame, img)],
         add_generation_prompt=True, tokenize=True, return_dict=True, return_tensors=None,
     )["input_ids"][0]
-    want = tok.encode(render("slow", frame["ego"], frame["command"], n_img)).ids
+    want = prompt_ids(tok, "slow", frame, n_img)
     if list(ids) != want:
         sys.exit("grpo: the chat template does not render configs/prompts/slow.txt as the runtime does "
                  f"({len(ids)} vs {len(want)} tokens); fix chat_template.jinja or the prompt")
@@ -937,13 +927,6 @@ def cmd_grpo(args):
     from datasets import Dataset, Image as HFImage
     from transformers import AutoProcessor
     from trl import GRPOConfig, GRPOTrainer
-
-    try:
-        from dualpath_rewards import make_reward_funcs
-    except ImportError:
-        sys.exit("grpo: the dualpath_rewards module is not installed in this Python: "
-                 "maturin build --release --manifest-path python/Cargo.toml, then pip install the wheel "
-                 "(docs/training.md)")
 
     work, cfg = open_run(args, "grpo")
     frames = [f for f in split_frames(args.split, args.labels) if f["label"].get("scot")]
@@ -956,7 +939,7 @@ def cmd_grpo(args):
     check_prompt(proc, tok, frames[0], args.split, n_img)
     rows = {"prompt": [], "id": [], "mode": []}
     for f in frames:
-        rows["prompt"].append(conversation("slow", f["ego"], f["command"], str(image_path(args.split, f))))
+        rows["prompt"].append(conversation("slow", f, str(image_path(args.split, f))))
         rows["id"].append(f["id"])
         rows["mode"].append("slow")
     ds = Dataset.from_dict(rows)
@@ -1103,7 +1086,7 @@ def generate(model, tok, frames, kind, max_new, bs):
     outs, lens = [None] * len(frames), [0] * len(frames)
     for s in range(0, len(frames), bs):
         chunk = frames[s : s + bs]
-        prompts = [tok.encode(render(kind, f["ego"], f["command"], f["n_img"])).ids for f in chunk]
+        prompts = [prompt_ids(tok, kind, f, f["n_img"]) for f in chunk]
         L = max(map(len, prompts))
         ids = torch.full((len(chunk), L), pad, dtype=torch.long)
         att = torch.zeros((len(chunk), L), dtype=torch.long)
@@ -1125,16 +1108,18 @@ def generate(model, tok, frames, kind, max_new, bs):
     return outs, lens
 
 
-def parse_action(text):
-    import re
+def parsed(text):
+    """An answer as the runtime reads it (`parse_output`), or None when it is neither form."""
+    try:
+        return parse_output(text)
+    except ParseError:
+        return None
 
-    lines = [l.strip() for l in text.replace("\r\n", "\n").split("\n") if l.strip()]
-    if not lines:
-        return None
-    m = re.fullmatch(r"action\s*:\s*lateral\s*=\s*(\w+)\s*;\s*longitudinal\s*=\s*(\w+)", lines[-1])
-    if not m or m.group(1) not in ("straight", "left", "right") or m.group(2) not in ("keep", "accelerate", "decelerate", "stop"):
-        return None
-    return m.group(1), m.group(2), len(lines)
+
+def predicted_action(output):
+    """The (lateral, longitudinal) of a parsed answer of either form, as `dualpath eval`
+    scores it: an answer that does not parse whole has none."""
+    return (output["action"]["lateral"], output["action"]["longitudinal"]) if output else None
 
 
 def cmd_eval(args):
@@ -1155,16 +1140,17 @@ def cmd_eval(args):
     feats = vision_features(model, frames)
     p = rust_p_complex(args.dualpath, args.arbiter, frames, feats, out / "features")
     res = {"frames": len(frames), "max_new_fast": args.max_fast, "max_new_slow": args.max_slow}
-    fa = [parse_action(t) for t in fast]
-    sa = [parse_action(t) for t in slow]
-    res["fast_parse_rate"] = sum(1 for a in fa if a and a[2] == 1) / len(frames)
-    res["slow_action_line_rate"] = sum(1 for a in sa if a and a[2] == 6) / len(frames)
+    # Parse rates: answers that parse whole as the form their decoder is asked for.
+    fo, so = [parsed(t) for t in fast], [parsed(t) for t in slow]
+    res["fast_parse_rate"] = sum(1 for o in fo if o and o["form"] == "fast") / len(frames)
+    res["slow_parse_rate"] = sum(1 for o in so if o and o["form"] == "slow") / len(frames)
+    fa, sa = [predicted_action(o) for o in fo], [predicted_action(o) for o in so]
     lab = [f["label"] for f in frames]
     ref = [(l["action"]["lateral"], l["action"]["longitudinal"]) for l in lab]
-    res["fast_action_acc"] = sum(1 for a, r in zip(fa, ref) if a and a[:2] == r) / len(frames)
-    res["slow_action_acc"] = sum(1 for a, r in zip(sa, ref) if a and a[:2] == r) / len(frames)
+    res["fast_action_acc"] = sum(1 for a, r in zip(fa, ref) if a == r) / len(frames)
+    res["slow_action_acc"] = sum(1 for a, r in zip(sa, ref) if a == r) / len(frames)
     cx = [i for i, l in enumerate(lab) if l["complex"]]
-    res["slow_action_acc_complex"] = sum(1 for i in cx if sa[i] and sa[i][:2] == ref[i]) / max(1, len(cx))
+    res["slow_action_acc_complex"] = sum(1 for i in cx if sa[i] == ref[i]) / max(1, len(cx))
     res["slow_exact_scot_complex"] = sum(1 for i in cx if slow[i].strip() == (lab[i].get("scot") or "").strip()) / max(1, len(cx))
     res["slow_tokens_max"], res["slow_tokens_mean"] = max(slen), float(np.mean([l for l in slen if l > 0] or [0]))
     tau = args.tau
@@ -1233,7 +1219,7 @@ def cmd_parity(args):
     for kind, max_new in (("fast", 24), ("slow", 400)):
         texts, _ = generate(model, tok, frames, kind, max_new, len(frames))
         for fr, t in zip(frames, texts):
-            prompt = tok.encode(render(kind, fr["ego"], fr["command"], fr["n_img"])).ids
+            prompt = prompt_ids(tok, kind, fr, fr["n_img"])
             ans = tok.encode(t).ids + [tok.token_to_id("<|im_end|>")]
             px = tmp / f"{fr['id']}_px.safetensors"
             subprocess.run([args.dualpath, "preprocess", "--image", str(pathlib.Path(args.frames) / fr["image"]),

@@ -225,6 +225,21 @@ impl VisionConfig {
     }
 }
 
+/// Largest `config.json` read (Qwen's are about 2 KB).
+pub const CONFIG_MAX_BYTES: u64 = 1 << 20;
+/// Largest vocabulary accepted (Qwen3's is 151,936).
+pub const MAX_VOCAB: usize = 1 << 22;
+/// Largest residual width of either tower (Qwen3-VL-235B's text width is 4,096).
+pub const MAX_WIDTH: usize = 1 << 15;
+/// Most layers of either tower.
+pub const MAX_LAYERS: usize = 512;
+/// Most attention heads.
+pub const MAX_HEADS: usize = 1024;
+/// Widest attention head.
+pub const MAX_HEAD_DIM: usize = 1024;
+/// Most positions (text) or position embeddings (vision).
+pub const MAX_POSITIONS: usize = 1 << 24;
+
 /// Top-level `config.json` of a Qwen3-VL checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Qwen3VLConfig {
@@ -476,9 +491,10 @@ impl Qwen3VLConfig {
         }
     }
 
-    /// Reads and validates a `config.json`.
+    /// Reads and validates a `config.json` (a regular file of at most 1 MiB: a FIFO or a
+    /// device is refused before it is read).
     pub fn from_file(path: &Path) -> Result<Self, Error> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = crate::file::read_regular_text(path, CONFIG_MAX_BYTES).map_err(|e| Error::io(path, e))?;
         let cfg: Self =
             serde_json::from_str(&text).map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
         cfg.validate().map_err(|e| Error::Config(format!("{}: {e}", path.display())))?;
@@ -490,10 +506,37 @@ impl Qwen3VLConfig {
         self.text_config.tie_word_embeddings.unwrap_or(self.tie_word_embeddings)
     }
 
-    /// Checks the shape relations the model code relies on; the message names the field.
+    /// Checks every size against its bound, then the shape relations the model code relies
+    /// on; the message names the field. The bounds come first, so a hostile size is refused
+    /// before anything is allocated for it (a `vocab_size` of 4e9 aborted on a 96 GB
+    /// allocation).
     pub fn validate(&self) -> Result<(), String> {
         let t = &self.text_config;
         let v = &self.vision_config;
+        for (name, value, most) in [
+            ("text_config.vocab_size", t.vocab_size, MAX_VOCAB),
+            ("text_config.hidden_size", t.hidden_size, MAX_WIDTH),
+            ("text_config.intermediate_size", t.intermediate_size, 4 * MAX_WIDTH),
+            ("text_config.num_hidden_layers", t.num_hidden_layers, MAX_LAYERS),
+            ("text_config.num_attention_heads", t.num_attention_heads, MAX_HEADS),
+            ("text_config.num_key_value_heads", t.num_key_value_heads, MAX_HEADS),
+            ("text_config.head_dim", t.head_dim, MAX_HEAD_DIM),
+            ("text_config.max_position_embeddings", t.max_position_embeddings, MAX_POSITIONS),
+            ("vision_config.depth", v.depth, MAX_LAYERS),
+            ("vision_config.hidden_size", v.hidden_size, MAX_WIDTH),
+            ("vision_config.intermediate_size", v.intermediate_size, 4 * MAX_WIDTH),
+            ("vision_config.num_heads", v.num_heads, MAX_HEADS),
+            ("vision_config.in_channels", v.in_channels, 4),
+            ("vision_config.patch_size", v.patch_size, 64),
+            ("vision_config.spatial_merge_size", v.spatial_merge_size, 8),
+            ("vision_config.temporal_patch_size", v.temporal_patch_size, 8),
+            ("vision_config.out_hidden_size", v.out_hidden_size, MAX_WIDTH),
+            ("vision_config.num_position_embeddings", v.num_position_embeddings, MAX_POSITIONS),
+        ] {
+            if value == 0 || value > most {
+                return Err(format!("{name} = {value} is outside 1..={most}"));
+            }
+        }
         if t.num_attention_heads == 0
             || t.num_key_value_heads == 0
             || !t.num_attention_heads.is_multiple_of(t.num_key_value_heads)
@@ -627,6 +670,26 @@ mod tests {
       "vision_start_token_id": 151652
     }"#;
 
+    #[test]
+    fn hostile_sizes_are_refused_before_anything_is_allocated() {
+        for (field, key, value) in [
+            ("text_config.vocab_size", "\"vocab_size\": 151936", "\"vocab_size\": 4000000000"),
+            (
+                "text_config.num_hidden_layers",
+                "\"num_hidden_layers\": 36",
+                "\"num_hidden_layers\": 1000000000",
+            ),
+            ("vision_config.depth", "\"depth\": 24", "\"depth\": 0"),
+        ] {
+            assert!(HF_4B.contains(key), "{key}");
+            let text = HF_4B.replacen(key, value, 1);
+            let cfg: Qwen3VLConfig = serde_json::from_str(&text).unwrap();
+            let e = cfg.validate().unwrap_err();
+            assert!(e.starts_with(&format!("{field} = ")) && e.contains("is outside 1..="), "{e}");
+        }
+        let cfg: Qwen3VLConfig = serde_json::from_str(HF_4B).unwrap();
+        assert_eq!(cfg.validate(), Ok(()));
+    }
     #[test]
     fn parses_the_real_4b_config_and_matches_the_preset_shapes() {
         let cfg: Qwen3VLConfig = serde_json::from_str(HF_4B).unwrap();

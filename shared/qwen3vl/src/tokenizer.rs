@@ -194,6 +194,9 @@ pub fn project_tokenizer_json() -> serde_json::Value {
     })
 }
 
+/// Largest `tokenizer.json` read (Qwen3's is about 11 MB).
+pub const TOKENIZER_MAX_BYTES: u64 = 64 << 20;
+
 /// A loaded `tokenizer.json`.
 pub struct Tokenizer {
     inner: tokenizers::Tokenizer,
@@ -206,15 +209,19 @@ impl std::fmt::Debug for Tokenizer {
 }
 
 impl Tokenizer {
-    /// Loads a Hugging Face `tokenizer.json`.
+    /// Loads a Hugging Face `tokenizer.json`: a regular file of at most
+    /// [`TOKENIZER_MAX_BYTES`], checked before it is read (a FIFO, a device or a huge file is
+    /// refused, named for what it is, instead of parsed for minutes).
     pub fn from_file(path: &Path) -> Result<Self, Error> {
-        if !path.is_file() {
-            return Err(Error::Checkpoint {
-                path: path.to_path_buf(),
-                reason: "tokenizer.json is missing".into(),
-            });
-        }
-        let inner = tokenizers::Tokenizer::from_file(path)
+        let text = crate::file::read_regular_text(path, TOKENIZER_MAX_BYTES).map_err(|e| {
+            let reason = match e.kind() {
+                std::io::ErrorKind::NotFound => "tokenizer.json is missing".to_string(),
+                _ => format!("tokenizer.json {e}"),
+            };
+            Error::Checkpoint { path: path.to_path_buf(), reason }
+        })?;
+        let inner = text
+            .parse::<tokenizers::Tokenizer>()
             .map_err(|e| Error::Tokenizer(format!("{}: {e}", path.display())))?;
         Ok(Self { inner })
     }
@@ -270,6 +277,26 @@ impl Tokenizer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_tokenizer_json_that_is_not_a_regular_file_or_too_large_is_named_before_it_is_read() {
+        let dir = std::env::temp_dir().join(format!("dualpath-tok-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let fifo = dir.join("tokenizer.json");
+        let c = std::ffi::CString::new(fifo.as_os_str().as_encoded_bytes()).unwrap();
+        // SAFETY: mkfifo on a NUL-terminated path.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        let e = Tokenizer::from_file(&fifo).unwrap_err().to_string();
+        assert!(e.contains("is a FIFO"), "{e}");
+        std::fs::remove_file(&fifo).unwrap();
+        std::fs::File::create(&fifo).unwrap().set_len(TOKENIZER_MAX_BYTES + 1).unwrap();
+        let e = Tokenizer::from_file(&fifo).unwrap_err().to_string();
+        assert!(e.contains("over the limit"), "{e}");
+        std::fs::remove_file(&fifo).unwrap();
+        let e = Tokenizer::from_file(&fifo).unwrap_err().to_string();
+        assert!(e.contains("tokenizer.json is missing"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn project_tokenizer_round_trips_scot_text_and_unknown_bytes() {

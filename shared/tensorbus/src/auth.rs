@@ -125,6 +125,13 @@ impl RunKey {
         if meta.mode() & 0o077 != 0 {
             return Err(bad(format!("mode {:o} lets others read it; chmod 600", meta.mode() & 0o777)));
         }
+        // Sized before it is read: a huge file is refused, not read whole first.
+        if meta.len() != KEY_LEN as u64 {
+            return Err(bad(format!(
+                "{} bytes, a key is {KEY_LEN} (e.g. head -c {KEY_LEN} /dev/urandom)",
+                meta.len()
+            )));
+        }
         let bytes = std::fs::read(path)
             .map_err(|e| BusError::Io { what: format!("run key file {}", path.display()), source: e })?;
         let key: [u8; KEY_LEN] = bytes.as_slice().try_into().map_err(|_| {
@@ -235,5 +242,22 @@ mod tests {
         assert_eq!(key.verify(&8u64, &tag), Err(RejectedMessage::BadMac));
         assert!(RunKey::from_bytes([1; KEY_LEN]).verify(&7u64, &tag).is_err());
         assert!(RunKey::read_from_fd(-1).is_err());
+    }
+
+    #[test]
+    fn a_key_file_of_the_wrong_size_is_refused_before_it_is_read() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("dualpath-key-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("huge.key");
+        // 200 MB, sparse: reading it whole is what the check avoids.
+        let f = std::fs::File::create(&path).unwrap();
+        f.set_len(200 << 20).unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
+        let e = RunKey::read_from_file(&path).unwrap_err().to_string();
+        assert!(e.contains("209715200 bytes, a key is 32"), "{e}");
+        f.set_len(KEY_LEN as u64).unwrap();
+        assert!(RunKey::read_from_file(&path).is_ok());
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

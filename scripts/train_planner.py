@@ -629,6 +629,14 @@ def cmd_perception(args):
     missing = [k for k in PERCEPTION_KEYS if k not in cfg]
     if missing:
         sys.exit(f"{args.config}: [perception] lacks {', '.join(missing)}")
+    field_weights = cfg.get("field_weights", {})
+    unknown = [k for k in field_weights if k not in DENSE_FIELDS]
+    bad = [k for k, v in field_weights.items() if not isinstance(v, (int, float)) or v < 0]
+    if unknown or bad:
+        sys.exit(f"{args.config}: [perception.field_weights] " + "; ".join(
+            [f"{k} is not a dense field ({', '.join(DENSE_FIELDS)})" for k in unknown]
+            + [f"{k} = {field_weights[k]!r} is not a weight >= 0" for k in bad]))
+    field_weights = {f: float(field_weights.get(f, 1.0)) for f in DENSE_FIELDS}
     torch.manual_seed(args.seed)
     rng = random.Random(args.seed)
     aug_rng = np.random.default_rng(args.seed)
@@ -693,8 +701,8 @@ def cmd_perception(args):
         terms = []
         for j, f in enumerate(DENSE_FIELDS):
             m = scored(f, tgt[:, j])
-            if m.any():
-                terms += [F.cross_entropy(dense[lvl][f][m], tgt[m, j]) for lvl in levels]
+            if m.any() and field_weights[f]:
+                terms += [field_weights[f] * F.cross_entropy(dense[lvl][f][m], tgt[m, j]) for lvl in levels]
         return frame, sum(terms) / len(levels)
 
     def evaluate():
@@ -743,7 +751,8 @@ def cmd_perception(args):
     state_path = work / "perception_state.pt"
     step, history = 0, []
     recent = []  # the losses since the last logged step, whose mean is logged
-    identity = {"classes": classes, "fields": fields, "levels": levels, "pixels": [MIN_PIXELS, MAX_PIXELS]}
+    identity = {"classes": classes, "fields": fields, "levels": levels, "pixels": [MIN_PIXELS, MAX_PIXELS],
+                "field_weights": field_weights}
     if state_path.is_file():
         st = torch.load(state_path, weights_only=False)
         if "dense_heads" not in st:
@@ -751,6 +760,8 @@ def cmd_perception(args):
                      "targets); it cannot be resumed with them: use another --work, or delete it to start over")
         if st["max_steps"] != args.max_steps:
             sys.exit(f"{state_path}: a run to step {st['max_steps']}, not {args.max_steps}; use another --work")
+        # A state written before the per-field weights weighted every field 1.
+        st.setdefault("field_weights", dict.fromkeys(DENSE_FIELDS, 1.0))
         for k, v in identity.items():
             if st[k] != v:
                 sys.exit(f"{state_path}: a run with {k} {st[k]}, this one has {v}; use another --work")

@@ -205,12 +205,32 @@ pub fn parse_scenes(bytes: &[u8], dir: &Path, images: ImagePaths) -> Vec<SceneLi
 /// The scenes folder as image paths are resolved and confined against it.
 struct Folder<'d> {
     dir: &'d Path,
+    /// The folder with its links resolved (`None` when it cannot be: then every image is
+    /// refused, as nothing can be shown to lie inside it).
+    real: Option<PathBuf>,
     images: ImagePaths,
 }
 
 impl<'d> Folder<'d> {
     fn new(dir: &'d Path, images: ImagePaths) -> Folder<'d> {
-        Folder { dir, images }
+        Folder { dir, real: std::fs::canonicalize(dir).ok(), images }
+    }
+
+    /// Whether `path` (inside the folder by its components) stays inside once its links are
+    /// resolved: the longest part of it that exists is resolved, so a link out of the folder
+    /// is refused whether or not what lies behind it exists.
+    fn resolves_inside(&self, path: &Path) -> bool {
+        let Some(real) = &self.real else { return false };
+        let mut existing = path;
+        loop {
+            if let Ok(resolved) = std::fs::canonicalize(existing) {
+                return resolved.starts_with(real);
+            }
+            match existing.parent() {
+                Some(parent) => existing = parent,
+                None => return false,
+            }
+        }
     }
 
     /// The image path of a line, resolved, or why it is refused.
@@ -232,7 +252,12 @@ impl<'d> Folder<'d> {
                 return Err(outside());
             }
         }
-        Ok(self.dir.join(image))
+        let path = self.dir.join(image);
+        // One message whatever the reason, so a refusal says nothing of what lies outside.
+        if !self.resolves_inside(&path) {
+            return Err(outside());
+        }
+        Ok(path)
     }
 }
 
@@ -374,6 +399,38 @@ not json
         assert!(refused.unwrap_err().contains("outside the scenes folder"), "{refused:?}");
         let lines = parse_scenes(text.as_bytes(), &dir, ImagePaths::Anywhere);
         assert!(frames(&lines).iter().all(|(_, input)| input.is_ok()));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_link_out_of_the_scenes_folder_is_refused_with_the_same_message_whatever_is_behind_it() {
+        let dir = std::env::temp_dir().join(format!("dualpath-links-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(dir.join("img/sub")).unwrap();
+        std::os::unix::fs::symlink("/", dir.join("img/rootlink")).unwrap();
+        std::os::unix::fs::symlink("sub", dir.join("img/inner")).unwrap();
+        let text: String = [
+            "img/rootlink/etc/passwd",
+            "img/rootlink/no/such/file.png",
+            "img/inner/ok.png",
+            "img/missing.png",
+        ]
+        .iter()
+        .enumerate()
+        .map(|(i, image)| format!("{{\"id\":\"f{i}\",\"image\":\"{image}\",{EGO}}}\n"))
+        .collect();
+        let lines = parse_scenes(text.as_bytes(), &dir, ImagePaths::Confined);
+        let got: Vec<Result<(), String>> = frames(&lines)
+            .iter()
+            .map(|(_, input)| input.as_ref().map(drop).map_err(|e| e.to_string()))
+            .collect();
+        for (i, image) in ["img/rootlink/etc/passwd", "img/rootlink/no/such/file.png"].iter().enumerate() {
+            let want =
+                format!("`image` = `{image}` is outside the scenes folder (--images-anywhere allows it)");
+            assert_eq!(got[i], Err(want));
+        }
+        // A link that stays inside, and a file not there yet, are the stage's to read.
+        assert!(got[2].is_ok() && got[3].is_ok(), "{got:?}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -73,6 +73,28 @@ fn the_one_unit_per_stage_config_parses_with_external_stages() {
 }
 
 #[test]
+fn every_unit_has_the_same_private_runtime_folder() {
+    // The fallback root under /tmp can be created first by another user; each unit gets
+    // /run/dualpath (0700) instead, and all name the same one, so the supervisor and the
+    // stages of the one-unit-per-stage layout meet in it.
+    for unit in [
+        "deploy/dualpath-serve.service",
+        "deploy/units/dualpath-stage@.service",
+        "deploy/units/dualpath-supervisor.service",
+    ] {
+        let text = std::fs::read_to_string(repo().join(unit)).unwrap();
+        for line in [
+            "RuntimeDirectory=dualpath",
+            "RuntimeDirectoryMode=0700",
+            "RuntimeDirectoryPreserve=yes",
+            "Environment=XDG_RUNTIME_DIR=/run/dualpath",
+        ] {
+            assert!(text.lines().any(|l| l == line), "{unit} lacks `{line}`");
+        }
+    }
+}
+
+#[test]
 fn the_container_file_copies_what_the_repository_has() {
     let text = std::fs::read_to_string(repo().join("deploy/Containerfile")).unwrap();
     let copies = text.split("\nCOPY ").skip(1).map(|c| {

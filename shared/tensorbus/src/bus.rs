@@ -552,6 +552,22 @@ mod tests {
     }
 
     #[test]
+    fn a_refused_root_folder_says_how_to_get_a_private_one() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("dualpath-squat-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir(&dir).unwrap();
+        // As a squatter leaves it: open to everyone (here, ours; another user's reads the same).
+        std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o777)).unwrap();
+        let e = ensure_private_root(&dir).unwrap_err().to_string();
+        assert!(
+            e.contains("set XDG_RUNTIME_DIR to an owner-only folder") && e.contains("RuntimeDirectory="),
+            "{e}"
+        );
+        std::fs::remove_dir(&dir).unwrap();
+    }
+
+    #[test]
     fn a_root_folder_of_another_user_or_open_to_others_is_refused() {
         use std::os::unix::fs::PermissionsExt;
         let dir = std::env::temp_dir().join(format!("dualpath-root-{}", std::process::id()));

@@ -79,7 +79,12 @@ pub enum BusError {
         source: Box<dyn std::error::Error + Send + Sync>,
     },
     /// The iceoryx2 root folder cannot be trusted (another user's, open to others, a link).
-    #[error("iceoryx2 root folder {path:?} {reason}; remove it or name another root in the iceoryx2 config")]
+    #[error(
+        "iceoryx2 root folder {path:?} {reason}; remove it if it is yours, or give this user a private \
+         one: set XDG_RUNTIME_DIR to an owner-only folder (systemd: RuntimeDirectory=, as the units \
+         in deploy/ do; a login session has /run/user/<uid>), or name another root-path in an \
+         iceoryx2 config (DUALPATH_IOX2_CONFIG)"
+    )]
     UnsafeRoot {
         /// The folder.
         path: std::path::PathBuf,

@@ -42,7 +42,16 @@ fn scenes(dir: &Path, n: usize) -> PathBuf {
         let lines: Vec<&str> = text.lines().take(n).collect();
         std::fs::write(out.join(file), lines.join("\n") + "\n").unwrap();
     }
-    std::os::unix::fs::symlink(src.join("images"), out.join("images")).unwrap();
+    // The image files themselves (hard links, else copies): a link to the folder resolves
+    // outside the scenes folder, where images are refused.
+    std::fs::create_dir_all(out.join("images")).unwrap();
+    for entry in std::fs::read_dir(src.join("images")).unwrap() {
+        let from = entry.unwrap().path();
+        let to = out.join("images").join(from.file_name().unwrap());
+        if std::fs::hard_link(&from, &to).is_err() {
+            std::fs::copy(&from, &to).unwrap();
+        }
+    }
     out
 }
 

@@ -59,7 +59,7 @@ fn scenes(dir: &Path, n: usize, extra: &[&str]) -> PathBuf {
     let labels = std::fs::read_to_string(src.join("labels.jsonl")).unwrap();
     let labels: Vec<&str> = labels.lines().take(n).collect();
     std::fs::write(out.join("labels.jsonl"), labels.join("\n") + "\n").unwrap();
-    std::os::unix::fs::symlink(src.join("images"), out.join("images")).unwrap();
+    common::link_images(&src.join("images"), &out.join("images"));
     out
 }
 
@@ -598,7 +598,8 @@ fn hostile_image_paths_are_bad_input_and_planted_output_links_are_not_followed()
     };
     let hostile = [
         ("fifo", "extra/fifo.png", "a FIFO"),
-        ("zero", "extra/zero.png", "character device"),
+        // A link out of the folder, to a device: refused before anything opens it.
+        ("zero", "extra/zero.png", "outside the scenes folder"),
         ("dir", "extra", "a directory"),
         ("climb", "../../../../etc/passwd", "outside the scenes folder"),
         ("absolute", "/proc/self/environ", "outside the scenes folder"),

@@ -27,6 +27,19 @@ pub fn bin_dir() -> PathBuf {
     dir
 }
 
+/// Gives `to` the image files of `from`: hard links (a copy across file systems). Not a link
+/// to the folder: a scenes folder's images must resolve inside it.
+pub fn link_images(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let src = entry.unwrap().path();
+        let dst = to.join(src.file_name().unwrap());
+        if std::fs::hard_link(&src, &dst).is_err() {
+            std::fs::copy(&src, &dst).unwrap();
+        }
+    }
+}
+
 /// The `dualpath` CLI: `run` and `serve` drive the pipeline in these tests.
 pub fn dualpath() -> PathBuf {
     bin_dir().join("dualpath")

@@ -154,6 +154,19 @@ impl RunKey {
         Ok(key)
     }
 
+    /// The key of one use of this key, named by `context`: HMAC-SHA256 of the context under
+    /// this key. Each topic of each instance signs with its own ([`crate::Bus::topic_key`]),
+    /// so a message signed for one topic or instance is refused on another, though every
+    /// process of a deployment shares one key file.
+    pub fn derive(&self, context: &str) -> RunKey {
+        let mut mac = <Hmac<Sha256>>::new_from_slice(&self.0).expect("HMAC takes a key of any length");
+        mac.update(b"dualpath-topic-key\0");
+        mac.update(context.as_bytes());
+        let mut key = [0u8; KEY_LEN];
+        key.copy_from_slice(&mac.finalize().into_bytes()[..KEY_LEN]);
+        RunKey(key)
+    }
+
     fn mac(&self, fields: &dyn MacFields) -> Hmac<Sha256> {
         let mut mac = <Hmac<Sha256>>::new_from_slice(&self.0).expect("HMAC takes a key of any length");
         fields.feed(&mut MacInput(&mut mac));

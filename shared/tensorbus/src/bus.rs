@@ -214,6 +214,13 @@ impl Bus {
         service_name(&self.instance, topic)
     }
 
+    /// The key messages of `topic` are signed with on this bus: the run key derived for the
+    /// topic's full service name (`None` on an unkeyed bus). Binding the MAC to the instance
+    /// and the topic refuses a message replayed onto another topic or instance.
+    pub fn topic_key(&self, topic: Topic) -> Option<crate::RunKey> {
+        self.options.key.as_ref().map(|k| k.derive(&self.service_name(topic)))
+    }
+
     pub(crate) fn iox_service_name(&self, topic: Topic) -> Result<ServiceName, BusError> {
         iox_service_name(&self.service_name(topic))
     }
@@ -549,6 +556,31 @@ mod tests {
         assert_eq!(c.global.prefix.as_string().to_string(), "dp_");
         assert_eq!(c.global.root_path().as_string().to_string(), format!("{}/", private_root().display()));
         assert_eq!(c.defaults.publish_subscribe.publisher_allocation_strategy, AllocationStrategy::Static);
+    }
+
+    #[test]
+    fn a_message_signed_for_one_topic_or_instance_is_refused_on_another() {
+        use crate::{FixedMessage, ReportStatus, StageReport};
+        let key = crate::RunKey::generate().unwrap();
+        let open = |tag: &str| {
+            let id = InstanceId::unique(tag);
+            Bus::open(
+                &id,
+                StageId::Supervisor,
+                BusOptions { key: Some(key.clone()), ..BusOptions::default() },
+            )
+            .unwrap()
+        };
+        let (a, b) = (open("topic-key-a"), open("topic-key-b"));
+        let encoder = Topic::Report(StageId::Encoder);
+        let arbiter = Topic::Report(StageId::Arbiter);
+        let mut report = StageReport::new(3, StageId::Encoder, ReportStatus::Ok, 1, 2);
+        report.sign(&a.topic_key(encoder).unwrap());
+        assert!(report.verify(&a.topic_key(encoder).unwrap()).is_ok());
+        // The same shared key, another topic or another instance: refused.
+        assert!(report.verify(&a.topic_key(arbiter).unwrap()).is_err());
+        assert!(report.verify(&b.topic_key(encoder).unwrap()).is_err());
+        assert!(report.verify(&key).is_err(), "the raw key signs nothing");
     }
 
     #[test]

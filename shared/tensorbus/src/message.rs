@@ -598,7 +598,7 @@ impl<T: FixedMessage> MessagePublisher<T> {
             .create()
             .map_err(BusError::port("publisher", &service_name))?;
         let notifier = ports::notifier(&bus.service_name(topic), &event)?;
-        let key = bus.options().key.clone();
+        let key = bus.topic_key(topic);
         Ok(MessagePublisher { service_name, key, publisher, notifier, _service: service, _event: event })
     }
 

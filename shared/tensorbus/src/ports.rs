@@ -148,7 +148,7 @@ impl<P: IceoryxSend + Debug + ?Sized + 'static, H: Debug + ZeroCopySend + 'stati
             service_name,
             tracker: RefCell::new(FrameTracker::default()),
             rejected: Cell::new(0),
-            key: bus.options().key.clone(),
+            key: bus.topic_key(topic),
             subscriber,
             listener,
             _service: service,

@@ -67,7 +67,7 @@ impl TensorPublisher {
             stage: bus.stage(),
             sequence: Cell::new(0),
             stats: Arc::new(TransportStats::default()),
-            key: bus.options().key.clone(),
+            key: bus.topic_key(topic),
             publisher,
             notifier,
             _service: service,

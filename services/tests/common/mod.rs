@@ -1,6 +1,8 @@
 //! What the pipeline's integration tests share: the invariants every decision keeps, whether
 //! it came from a replay (`services/tests/pipeline.rs`) or a live client
 //! (`services/tests/serve.rs`).
+// Each test crate uses part of it.
+#![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
 

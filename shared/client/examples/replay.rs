@@ -170,6 +170,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "missing": missing.len(),
         "missing_ids": missing.iter().take(20).collect::<Vec<_>>(),
         "answered_twice": twice.len(),
+        // Decisions the server published that this client never read (sequence gaps).
+        "missed_decisions": client.missed_decisions(),
         "degraded": degraded,
         "capture_to_decision_ms": {
             "decided_frames": latencies.len(),

@@ -57,6 +57,17 @@ struct Server {
     instance: String,
 }
 
+/// A test that fails before `stop` must not leave its server (and five stages) running.
+impl Drop for Server {
+    fn drop(&mut self) {
+        if matches!(self.child.try_wait(), Ok(None)) {
+            // SAFETY: kill(2) on our own child.
+            unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+            let _ = self.child.wait();
+        }
+    }
+}
+
 impl Server {
     /// Starts `dualpath serve` and waits for its ready line.
     fn start(dir: &Path, tag: &str, extra_toml: &str, args: &[&str], env: &[(&str, &str)]) -> Server {
@@ -476,6 +487,41 @@ fn a_client_notices_a_killed_server_within_a_second() {
     std::thread::sleep(dualpath_client::LIVENESS_CHECK);
     let e = c.send(&meta, rgb).unwrap_err();
     assert!(gone(&e), "{e}");
+}
+
+#[test]
+fn a_client_that_leaves_costs_the_stages_no_cpu() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(tmp.path(), "idle", "", &[], &[]);
+    let f = frames(2);
+    let c = server.client();
+    send(&c, 0, &f);
+    collect_from(&c, &[0], Duration::from_secs(60), Some(&server));
+    // Its going leaves events on the instance's event services (a notifier dropped): they
+    // must be read once, not wake a stage over and over.
+    drop(c);
+    std::thread::sleep(Duration::from_millis(500));
+    let mut pids = stage_processes_of(&server.instance);
+    assert_eq!(pids.len(), 5, "{pids:?}");
+    pids.push(server.child.id());
+    let before: Vec<u64> = pids.iter().map(|&p| cpu_ticks(p)).collect();
+    std::thread::sleep(Duration::from_secs(2));
+    for (&pid, b) in pids.iter().zip(before) {
+        let used = cpu_ticks(pid) - b;
+        // Clock ticks (1/100 s): heartbeats cost a few; a spinning wait costs about 200.
+        assert!(used < 40, "pid {pid} used {used} ticks of CPU in 2 s with no client");
+    }
+    server.stop();
+}
+
+/// User plus system CPU time of `pid`, clock ticks (/proc/<pid>/stat fields 14 and 15).
+fn cpu_ticks(pid: u32) -> u64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // The command name (field 2) may hold spaces; the fields after it do not.
+    let rest = &stat[stat.rfind(')').unwrap() + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    f[11].parse::<u64>().unwrap() + f[12].parse::<u64>().unwrap()
 }
 
 /// The pids of the stage processes (not the supervisor) serving `instance`.

@@ -575,6 +575,14 @@ impl CameraSubscriber {
         self.subscriber.has_samples().map_err(BusError::service(ServiceOp::Receive, &self.service_name))
     }
 
+    /// Reads the listener's pending events (frames sent, clients that came or went). A
+    /// caller that waits on [`CameraSubscriber::listener`] must read them each time it wakes,
+    /// or the wait returns at once, forever: a client that left made the preprocess stage
+    /// spin at 100 % CPU until the next frame.
+    pub fn drain_events(&self) -> Result<crate::EventSummary, BusError> {
+        ports::drain(&self.service_name, &self.listener)
+    }
+
     /// The next frame received (pending wake-ups are drained first), valid or not: the
     /// caller judges the header.
     pub fn next(&self) -> Result<Option<CameraSample>, BusError> {

@@ -37,6 +37,10 @@ impl PreprocessPorts {
     /// (one more may be in work): to make room for a new one, the oldest goes first.
     fn gather(&mut self) {
         let Some(camera) = &self.camera else { return };
+        // Every wake-up is read, a frame or not (a client that left notifies too).
+        if let Err(e) = camera.drain_events() {
+            tracing::warn!(error = %e, "camera events could not be read");
+        }
         loop {
             match camera.has_samples() {
                 Ok(true) => {}

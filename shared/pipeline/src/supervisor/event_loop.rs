@@ -78,7 +78,12 @@ impl Supervisor<'_, '_> {
                 tracing::warn!(signal = signal::stop_signal(), "stop requested; ending the run");
                 break;
             }
-            {
+            // A frame decided last turn may have made room for a waiting one: dispatch it now.
+            // Waiting first idled the pipeline until the next message or reaping tick, up to
+            // 25 ms a frame (a replay ran at 0.57 times the monolithic throughput).
+            let room =
+                ledger.open_frames() < g.frames_in_flight && self.table.settled() && input.has_waiting();
+            if !room {
                 let mut listeners = ports.listeners();
                 if let Feed::Camera(live) = &input {
                     listeners.push(live.listener());

@@ -130,6 +130,14 @@ impl Feed<'_> {
         }
     }
 
+    /// Whether a frame waits to be dispatched.
+    fn has_waiting(&self) -> bool {
+        match self {
+            Feed::Replay(queue) => !queue.is_empty(),
+            Feed::Camera(camera) => camera.waiting() > 0,
+        }
+    }
+
     /// Camera frames received so far (`None` for a replay).
     fn received(&self) -> Option<u64> {
         match self {

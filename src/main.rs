@@ -47,8 +47,9 @@ enum Command {
     Targets(commands::targets::Args),
     /// Rule-based baselines that `dualpath eval` scores (`idm-mobil`).
     Baseline(commands::baseline::Args),
-    /// Run the planner on a replay folder: five stage processes under the supervisor (or
-    /// `--monolithic`), decisions.jsonl + summary.json (docs/pipeline.md).
+    /// Run the planner on a replay folder: the stage processes under the supervisor (five;
+    /// four with `[decoder] layout = "shared"`) or `--monolithic`, decisions.jsonl +
+    /// summary.json (docs/pipeline.md).
     Run(commands::run::Args),
     /// Serve camera frames live until SIGTERM: the same stages and supervisor as `run`, frames
     /// in over iceoryx2 (`dualpath/<instance>/frames`), decisions out

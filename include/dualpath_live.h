@@ -101,7 +101,7 @@ typedef struct {
     uint32_t height;       /* rows, 1..DUALPATH_MAX_CAMERA_SIDE */
     uint32_t stride;       /* bytes from the start of one row to the next,
                               at least width * bytes_per_pixel */
-    uint32_t reserved;     /* zero */
+    uint32_t sequence;     /* frames sent from this source_id, from 1; 0: not counted */
 } dualpath_camera_frame_header;
 
 /* One decision, the payload of a decisions sample (8240 bytes, 8-byte aligned; the last

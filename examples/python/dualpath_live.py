@@ -147,7 +147,7 @@ class CameraFrameHeader(ctypes.Structure):
         ("width", ctypes.c_uint32),
         ("height", ctypes.c_uint32),
         ("stride", ctypes.c_uint32),
-        ("reserved", ctypes.c_uint32),
+        ("sequence", ctypes.c_uint32),
     ]
 
     @staticmethod
@@ -314,6 +314,7 @@ class LiveClient:
         #: Decisions the server published that this client never read (its queue of 64
         #: overflowed): gaps in their sequence numbers, all clients' decisions counted.
         self.missed_decisions = 0
+        self._sent = 0
         self._seen_alive = time.monotonic()
         self._last_sequence: Optional[int] = None
         try:
@@ -477,7 +478,10 @@ class LiveClient:
         h.width = width
         h.height = height
         h.stride = stride
-        h.reserved = 0
+        # This client's count of frames sent, from 1 (u32, wrapping past 0): the server
+        # counts the numbers it never read as frames lost before it read them.
+        self._sent = self._sent % 0xFFFFFFFF + 1
+        h.sequence = self._sent
         dst = sample.payload().as_ptr()
         if block:
             ctypes.memmove(dst, pixels.ctypes.data, length)

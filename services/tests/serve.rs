@@ -449,9 +449,14 @@ fn decisions_are_numbered_and_a_client_that_reads_too_late_counts_what_it_missed
         s["decisions"].as_u64().unwrap()
     };
     let mut got = Vec::new();
+    let mut sent = Vec::new();
     while let Some(d) = c.decision_timeout(Duration::from_millis(500)).unwrap() {
         got.push(d.sequence().unwrap());
+        sent.push(d.record["send_sequence"].as_u64().unwrap());
     }
+    // The client numbered its frames from 1; each answer echoes its frame's number.
+    assert_eq!(first[0].record["send_sequence"], 1);
+    assert!(sent.windows(2).all(|w| w[0] < w[1]) && sent.iter().all(|&n| (2..=101).contains(&n)), "{sent:?}");
     assert!(got.windows(2).all(|w| w[0] < w[1]), "in order: {got:?}");
     assert!(got.iter().all(|&n| n > s0));
     assert!(c.missed_decisions() > 0, "the queue of 64 overflowed");

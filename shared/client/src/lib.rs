@@ -230,6 +230,8 @@ pub struct Client {
     gaps: Gaps,
     /// When the server was last seen alive.
     seen_alive: std::cell::Cell<std::time::Instant>,
+    /// Frames sent: the next one's header carries this plus 1.
+    sent: std::cell::Cell<u32>,
 }
 
 /// The largest frame a client loans shared memory for before the first frame grows it.
@@ -273,7 +275,16 @@ impl Client {
 
     fn over(live: LiveClient) -> Client {
         let seen_alive = std::cell::Cell::new(std::time::Instant::now());
-        Client { live, source_id: fresh_source_id(), gaps: Gaps::default(), seen_alive }
+        let sent = std::cell::Cell::new(0);
+        Client { live, source_id: fresh_source_id(), gaps: Gaps::default(), seen_alive, sent }
+    }
+
+    /// `header` with this client's next send count (from 1, wrapping past 0).
+    fn numbered(&self, mut header: CameraFrameHeader) -> CameraFrameHeader {
+        let n = self.sent.get() % u32::MAX + 1;
+        self.sent.set(n);
+        header.sequence = n;
+        header
     }
 
     /// `Err(ServerGone)` when the server is not there, looked up at most every
@@ -311,7 +322,7 @@ impl Client {
     /// shared memory. `pixels` must hold the rows `meta` describes.
     pub fn send(&self, meta: &FrameMeta, pixels: &[u8]) -> Result<(), ClientError> {
         self.check_server()?;
-        let header = meta.header(self.source_id);
+        let header = self.numbered(meta.header(self.source_id));
         let need = header.pixel_bytes().unwrap_or(usize::MAX);
         if pixels.len() < need {
             return Err(ClientError::Pixels {
@@ -326,7 +337,7 @@ impl Client {
     /// that can capture or convert into a given buffer avoids even the one copy).
     pub fn send_with(&self, meta: &FrameMeta, fill: impl FnOnce(&mut [u8])) -> Result<(), ClientError> {
         self.check_server()?;
-        Ok(self.live.send_frame(meta.header(self.source_id), fill)?)
+        Ok(self.live.send_frame(self.numbered(meta.header(self.source_id)), fill)?)
     }
 
     /// The transport client (raw headers, for tests of the server's checks).

@@ -31,6 +31,9 @@ use crate::ledger::FrameLedger;
 use crate::scene::{ego_state, Command, FrameInput, ImageRef};
 use crate::PipelineError;
 
+/// Sources whose frame sequences are followed at once.
+const MAX_SOURCES: usize = 1024;
+
 /// How far in the future a capture time may lie (clock granularity between processes).
 const CAPTURE_SLACK_NS: u64 = 1_000_000;
 
@@ -73,6 +76,12 @@ pub struct CameraFeed {
     pub dropped: u64,
     /// Decisions published: the next one's sequence number.
     published: u64,
+    /// The last `sequence` read from each source that numbers its frames (at most
+    /// [`MAX_SOURCES`] sources are followed).
+    last_sequence: BTreeMap<u64, u32>,
+    /// Frames the sources numbered but this server never read (gaps in their sequences):
+    /// pushed out of the `frames` queue before the supervisor read them.
+    pub lost_before_read: u64,
     // Ports last: dropped before the node that the caller owns.
     frames: CameraSubscriber,
     decisions: DecisionPublisher,
@@ -104,6 +113,8 @@ impl CameraFeed {
             received: 0,
             dropped: 0,
             published: 0,
+            last_sequence: BTreeMap::new(),
+            lost_before_read: 0,
             frames: CameraSubscriber::new(node, instance)?,
             decisions: DecisionPublisher::new(node, instance)?,
         })
@@ -152,7 +163,9 @@ impl CameraFeed {
                 decided_ns: 0,
                 sequence: 0,
                 repeated: false,
+                send_sequence: h.sequence,
             };
+            self.count_sequence(h.source_id, h.sequence);
             let key = (h.source_id, h.frame_id);
             let checked = self.check(&h, payload, now_ns);
             let repeated = !self.open.insert(key);
@@ -183,6 +196,24 @@ impl CameraFeed {
             }
         }
         Ok(())
+    }
+
+    /// Counts the frames a source numbered before `n` that were never read (a flood pushed
+    /// them out of the queue). A number at or below the last one is a client that started
+    /// counting again: it counts from there.
+    fn count_sequence(&mut self, source: u64, n: u32) {
+        if n == 0 {
+            return;
+        }
+        if let Some(&last) = self.last_sequence.get(&source) {
+            if n > last {
+                self.lost_before_read += u64::from(n - last - 1);
+            }
+        } else if self.last_sequence.len() >= MAX_SOURCES {
+            // Bounded against a client that invents source ids: forget the lowest.
+            self.last_sequence.pop_first();
+        }
+        self.last_sequence.insert(source, n);
     }
 
     /// The frame's input, or why it is `bad_input`.

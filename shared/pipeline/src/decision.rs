@@ -44,6 +44,14 @@ pub struct LiveStamp {
     /// (`bad_input`), not the frame that holds the id, whose own answer comes separately.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub repeated: bool,
+    /// The frame header's `sequence`: the client's count of frames sent from this source
+    /// (0, not written: the client does not count).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub send_sequence: u32,
+}
+
+fn is_zero(n: &u32) -> bool {
+    *n == 0
 }
 
 /// The decision for one frame.

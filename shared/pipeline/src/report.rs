@@ -78,6 +78,10 @@ pub struct RunSummary {
     /// The signal (`SIGTERM`, `SIGINT`) that ended the run before every frame was decided;
     /// `null` for a run that finished. An interrupted run has no `eval`.
     pub interrupted_by: Option<String>,
+    /// Frames clients numbered (`sequence` of the frame header) that the server never read:
+    /// pushed out of its `frames` queue by a flood, so they have no decision. `null` for a
+    /// replay.
+    pub frames_lost_before_read: Option<u64>,
     /// The stage whose restart bound ended a serving run (`serve.exit_on_stage_down`);
     /// `null` otherwise.
     pub given_up_on: Option<String>,

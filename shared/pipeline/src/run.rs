@@ -203,6 +203,7 @@ impl<'s> RunRecorder<'s> {
             decisions,
             interrupted_by: crate::signal::stop_signal_name().map(str::to_string),
             given_up_on: None,
+            frames_lost_before_read: None,
             decision_log: self.log.summary().clone(),
             skipped_lines: self.skipped.clone(),
             eval: None,

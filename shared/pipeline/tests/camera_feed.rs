@@ -190,6 +190,30 @@ fn a_repeated_id_is_answered_as_the_repeat_and_the_frame_as_itself() {
 }
 
 #[test]
+fn frames_a_source_numbered_but_never_read_are_counted() {
+    let mut r = rig(StalePolicy::Queue, 4, 5000);
+    let numbered = |id: u64, n: u32| CameraFrameHeader { sequence: n, ..header(9, id) };
+    // Sent 1 to 5; 3 and 4 never reached the queue (as a flood pushes them out).
+    for (id, n) in [(0, 1), (1, 2), (4, 5)] {
+        r.send(numbered(id, n));
+    }
+    r.receive();
+    assert_eq!(r.live.lost_before_read, 2);
+    // A client that starts counting again, and one that does not count, add nothing.
+    r.send(numbered(10, 1));
+    r.send(header(5, 0));
+    r.receive();
+    assert_eq!(r.live.lost_before_read, 2);
+    // The number is echoed in the frame's decision.
+    let first = r.live.next(&mut r.ledger).unwrap();
+    r.ledger.bad_input(first.frame_id, "stands in for the frame's answer");
+    let d = r.emit(monotonic_ns());
+    assert_eq!(d[0].live.unwrap().send_sequence, 1);
+    assert_eq!(serde_json::to_value(&d[0]).unwrap()["send_sequence"], 1);
+    r.finish();
+}
+
+#[test]
 fn a_frame_that_waits_past_its_deadline_is_answered_deadline_and_a_stop_answers_the_rest() {
     let mut r = rig(StalePolicy::Queue, 4, 2000);
     let mut old = header(3, 0);

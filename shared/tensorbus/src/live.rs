@@ -197,8 +197,10 @@ pub struct CameraFrameHeader {
     pub height: u32,
     /// Bytes from the start of one row to the next (at least `width * bytes_per_pixel`).
     pub stride: u32,
-    /// Zero.
-    pub reserved: u32,
+    /// The client's count of the frames it sent from this `source_id`, from 1 (0: not
+    /// counted). The server counts the numbers it never read as frames lost before it read
+    /// them, and echoes the number in the frame's decision (`send_sequence`).
+    pub sequence: u32,
 }
 
 impl CameraFrameHeader {

@@ -94,7 +94,7 @@ const CAMERA_FIELDS: [&str; 14] = [
     "width",
     "height",
     "stride",
-    "reserved",
+    "sequence",
 ];
 
 const DECISION_FIELDS: [&str; 8] =
@@ -150,7 +150,7 @@ fn expected() -> BTreeMap<String, String> {
             width,
             height,
             stride,
-            reserved
+            sequence
         ]
     );
 

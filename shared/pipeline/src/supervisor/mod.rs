@@ -138,6 +138,14 @@ impl Feed<'_> {
         }
     }
 
+    /// Numbered camera frames never read (`None` for a replay).
+    fn lost_before_read(&self) -> Option<u64> {
+        match self {
+            Feed::Camera(camera) => Some(camera.lost_before_read),
+            Feed::Replay(_) => None,
+        }
+    }
+
     /// Camera frames received so far (`None` for a replay).
     fn received(&self) -> Option<u64> {
         match self {

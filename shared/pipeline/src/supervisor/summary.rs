@@ -15,6 +15,8 @@ pub(super) struct Served {
     pub(super) late_messages: u64,
     /// Live frames received (a serving run; a replay counts its scenes' frames).
     pub(super) received: Option<u64>,
+    /// Frames clients numbered that were never read (a serving run).
+    pub(super) lost_before_read: Option<u64>,
 }
 
 impl Served {
@@ -24,6 +26,7 @@ impl Served {
             wall_s: started.elapsed().as_secs_f64(),
             late_messages: ledger.counts().late_messages,
             received: input.received(),
+            lost_before_read: input.lost_before_read(),
         }
     }
 }
@@ -53,6 +56,7 @@ impl Supervisor<'_, '_> {
             restarts: table.rows().iter().map(|r| (r.stage.name().to_string(), r.total_restarts)).collect(),
             stages_down: table.down().iter().map(|s| s.name().to_string()).collect(),
             given_up_on: self.given_up_on.map(|s| s.name().to_string()),
+            frames_lost_before_read: served.lost_before_read,
             transport: Some(TransportSummary {
                 bytes_copied_per_frame: self
                     .copied

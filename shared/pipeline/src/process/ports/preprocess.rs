@@ -34,8 +34,11 @@ pub(crate) struct PreprocessPorts {
 
 impl PreprocessPorts {
     /// Takes every camera frame received into `held`, keeping at most `FRAME_BUFFER - 1`
-    /// (one more may be in work): to make room for a new one, the oldest goes first.
-    fn gather(&mut self) {
+    /// (one more may be in work): to make room for a new one, the oldest goes first, but
+    /// never `keep` (the `(source_id, frame_id)` of the task in hand: under a flood, the
+    /// frames queued while this stage waited would otherwise push out the very frame it was
+    /// just sent to work on).
+    fn gather(&mut self, keep: Option<(u64, u64)>) {
         let Some(camera) = &self.camera else { return };
         // Every wake-up is read, a frame or not (a client that left notifies too).
         if let Err(e) = camera.drain_events() {
@@ -51,7 +54,13 @@ impl PreprocessPorts {
                 }
             }
             if self.held.len() >= FRAME_BUFFER - 1 {
-                self.held.pop_front();
+                let kept = |s: &CameraSample| {
+                    let h = s.header();
+                    Some((h.source_id, h.frame_id)) == keep
+                };
+                if let Some(oldest) = self.held.iter().position(|s| !kept(s)) {
+                    self.held.remove(oldest);
+                }
             }
             match camera.next() {
                 Ok(Some(sample)) => self.held.push_back(sample),
@@ -131,10 +140,21 @@ impl StagePorts<Preprocessor> for PreprocessPorts {
     }
 
     fn next(&mut self, _: &mut Runtime, now: u64) -> Option<Arrival<ImageInput>> {
-        self.gather();
-        let task = self.tasks.take()?;
+        // The task first: the frames gathered after it must not push out the one it names.
+        let Some(task) = self.tasks.take() else {
+            self.gather(None);
+            return None;
+        };
+        let decoded = FrameInput::decode(&task);
+        let keep = match &decoded {
+            Ok((FrameInput { image: ImageRef::Camera { source_id, frame_id }, .. }, _)) => {
+                Some((*source_id, *frame_id))
+            }
+            _ => None,
+        };
+        self.gather(keep);
         let (frame_id, hop_ns) = <MessageSubscriber<FrameTask> as Inbox>::stamp(&task);
-        let input = FrameInput::decode(&task).and_then(|(frame, _)| match frame.image {
+        let input = decoded.and_then(|(frame, _)| match frame.image {
             ImageRef::File(path) => Ok(ImageInput::File(path)),
             ImageRef::Camera { source_id, frame_id: camera_id } => {
                 self.take_camera(source_id, camera_id).map(|frame| {

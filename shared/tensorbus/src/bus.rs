@@ -178,7 +178,7 @@ impl Bus {
     /// node (which cleans up dead nodes of the instance, iceoryx2's default).
     pub fn open(instance: &InstanceId, stage: StageId, options: BusOptions) -> Result<Bus, BusError> {
         let config = instance_config(instance, &options)?;
-        let node_name = options.node_name.clone().unwrap_or_else(|| format!("dualpath-{}", stage.name()));
+        let node_name = options.node_name.clone().unwrap_or_else(|| stage_node_name(stage));
         let node = create_node(&node_name, &config)?;
         tracing::debug!(instance = %instance, stage = %stage, node = %node_name, "joined pipeline bus");
         Ok(Bus { instance: instance.clone(), stage, config, options, node: Some(node) })
@@ -252,6 +252,12 @@ pub struct NodeInfo {
     pub pid: Option<i32>,
     /// Whether the owning process is alive.
     pub alive: bool,
+}
+
+/// The iceoryx2 node name a stage's process joins as, unless its options name another:
+/// `dualpath-<stage>` (the supervisor's is how clients find a live server).
+pub fn stage_node_name(stage: StageId) -> String {
+    format!("dualpath-{}", stage.name())
 }
 
 pub(crate) fn list_nodes(config: &Config) -> Result<Vec<NodeInfo>, BusError> {

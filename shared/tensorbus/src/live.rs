@@ -724,7 +724,7 @@ impl LiveClient {
     /// was killed leaves it dead until a cleanup. It lists the instance's node folder, so a
     /// caller checks it now and then, not per frame.
     pub fn server_alive(&self) -> Result<bool, BusError> {
-        let supervisor = format!("dualpath-{}", crate::StageId::Supervisor.name());
+        let supervisor = crate::bus::stage_node_name(crate::StageId::Supervisor);
         Ok(crate::bus::list_nodes(&self.config)?
             .iter()
             .any(|n| n.alive && n.name.as_deref() == Some(supervisor.as_str())))

@@ -56,11 +56,6 @@ use summary::Copied;
 /// How often children are reaped when nothing else wakes the supervisor.
 const REAP_TICK: Duration = Duration::from_millis(25);
 
-/// The binary of a stage: `dualpath-<stage>`.
-pub fn stage_binary(bin_dir: &Path, stage: StageId) -> PathBuf {
-    bin_dir.join(format!("dualpath-{}", stage.name()))
-}
-
 /// The binary of the shared decoder process (`[decoder] layout = "shared"`), which serves
 /// both decoder roles: `dualpath-decoder`.
 pub const SHARED_DECODER: &str = "decoder";

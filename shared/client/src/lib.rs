@@ -279,6 +279,22 @@ impl Client {
         Client { live, source_id: fresh_source_id(), gaps: Gaps::default(), seen_alive, sent }
     }
 
+    /// A decision read off the queue: its sequence number noted (every client's count), and
+    /// this client's own parsed (once) and returned.
+    fn read(&self, m: &dualpath_tensorbus::DecisionMessage) -> Result<Option<Decision>, ClientError> {
+        if m.source_id != self.source_id {
+            if let Some(n) = sequence_of(m) {
+                self.gaps.saw(n);
+            }
+            return Ok(None);
+        }
+        let d = parse(m)?;
+        if let Some(n) = d.sequence() {
+            self.gaps.saw(n);
+        }
+        Ok(Some(d))
+    }
+
     /// `header` with this client's next send count (from 1, wrapping past 0).
     fn numbered(&self, mut header: CameraFrameHeader) -> CameraFrameHeader {
         let n = self.sent.get() % u32::MAX + 1;
@@ -348,11 +364,8 @@ impl Client {
     /// This client's next decision, without waiting (other clients' are skipped).
     pub fn try_decision(&self) -> Result<Option<Decision>, ClientError> {
         while let Some(m) = self.live.try_decision()? {
-            if let Some(n) = sequence_of(&m) {
-                self.gaps.saw(n);
-            }
-            if m.source_id == self.source_id {
-                return parse(&m).map(Some);
+            if let Some(d) = self.read(&m)? {
+                return Ok(Some(d));
             }
         }
         // Nothing queued: say so only while the server is there to answer.
@@ -373,11 +386,8 @@ impl Client {
                 }
                 continue;
             };
-            if let Some(n) = sequence_of(&m) {
-                self.gaps.saw(n);
-            }
-            if m.source_id == self.source_id {
-                return parse(&m).map(Some);
+            if let Some(d) = self.read(&m)? {
+                return Ok(Some(d));
             }
         }
     }

@@ -17,7 +17,7 @@
 //!   the highest there, and a last line cut by a crash is removed and reported.
 
 use std::fs::File;
-use std::io::{self, Seek, SeekFrom, Write};
+use std::io::{self, Read, Seek, SeekFrom, Write};
 use std::os::unix::fs::MetadataExt;
 use std::path::{Path, PathBuf};
 
@@ -208,17 +208,28 @@ fn keep_earlier(out: &Path) -> Result<Option<(PathBuf, u64)>, PipelineError> {
 /// Cuts the bytes after the last newline of `path` (a line a crash left half written);
 /// returns how many.
 fn cut_partial_line(path: &Path) -> Result<u64, PipelineError> {
-    let text = std::fs::read(path).map_err(PipelineError::os("cannot read", path))?;
-    let whole = text.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
-    let cut = (text.len() - whole) as u64;
-    if cut > 0 {
-        let f = std::fs::OpenOptions::new()
-            .write(true)
-            .open(path)
-            .map_err(PipelineError::os("cannot open", path))?;
-        f.set_len(whole as u64).map_err(PipelineError::os("cannot cut", path))?;
+    let io = |what: &'static str| PipelineError::os(what, path);
+    let mut f = std::fs::OpenOptions::new().read(true).write(true).open(path).map_err(io("cannot open"))?;
+    let len = f.metadata().map_err(io("cannot read"))?.len();
+    // From the end, a block at a time: an earlier log can be hours long, and only its last
+    // line can be cut.
+    let mut buf = vec![0u8; 64 << 10];
+    let mut end = len;
+    let mut whole = 0;
+    while end > 0 {
+        let start = end.saturating_sub(buf.len() as u64);
+        let block = &mut buf[..(end - start) as usize];
+        f.seek(SeekFrom::Start(start)).and_then(|_| f.read_exact(block)).map_err(io("cannot read"))?;
+        if let Some(i) = block.iter().rposition(|&b| b == b'\n') {
+            whole = start + i as u64 + 1;
+            break;
+        }
+        end = start;
     }
-    Ok(cut)
+    if whole < len {
+        f.set_len(whole).map_err(io("cannot cut"))?;
+    }
+    Ok(len - whole)
 }
 
 /// One above the highest `n` of the `decisions.<n>.jsonl` in `out` (1 when there is none).

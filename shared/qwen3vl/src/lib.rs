@@ -20,6 +20,7 @@ use std::path::{Path, PathBuf};
 
 pub mod checkpoint;
 pub mod config;
+pub mod device;
 pub mod file;
 pub mod io;
 mod ops;
@@ -33,6 +34,7 @@ pub mod vision;
 pub use candle_core;
 pub use checkpoint::{init_checkpoint, Checkpoint};
 pub use config::{Preset, Qwen3VLConfig};
+pub use device::{DeviceSpec, Precision, TextWeights};
 pub use preprocess::{ImageProcessorConfig, Preprocessed};
 pub use text::{GenerateOptions, Generation, TextModel};
 pub use vision::{VisionModel, VisionOutput, FEATURE_MAP_NAMES};
@@ -96,6 +98,9 @@ pub enum Error {
     /// The tokenizer failed to load, encode or decode.
     #[error("tokenizer: {0}")]
     Tokenizer(String),
+    /// A device that cannot be opened: the build, a library or the device itself is missing.
+    #[error("{0}")]
+    Device(String),
     /// Inputs that do not fit the model (wrong shapes, token counts, ids).
     #[error("bad input: {0}")]
     Input(String),
@@ -112,22 +117,3 @@ impl Error {
 
 /// Result alias of this crate.
 pub type Result<T, E = Error> = std::result::Result<T, E>;
-
-/// The device the crate's models run on: CUDA 0 with the `cuda` feature when present,
-/// otherwise the CPU.
-pub fn default_device() -> candle_core::Device {
-    #[cfg(feature = "cuda")]
-    if let Ok(d) = candle_core::Device::new_cuda(0) {
-        return d;
-    }
-    candle_core::Device::Cpu
-}
-
-/// Compute dtype for a device: f32 on CPU (candle has no bf16 matmul there), bf16 on GPU.
-pub fn compute_dtype(device: &candle_core::Device) -> candle_core::DType {
-    if device.is_cpu() {
-        candle_core::DType::F32
-    } else {
-        candle_core::DType::BF16
-    }
-}

@@ -15,6 +15,7 @@ use rand::{Rng, SeedableRng};
 
 use crate::checkpoint::Weights;
 use crate::config::Qwen3VLConfig;
+use crate::device::TextWeights;
 use crate::ops::{attention, split_qkv, swiglu, HeadNorms, Heads, Visible};
 use crate::vision::{Linear, VisionOutput};
 use crate::Error;
@@ -331,11 +332,33 @@ impl TextModel {
         })
     }
 
+    /// Holds the decoder's linear layers (attention, MLP, LM head) in `weights`' block format;
+    /// the embedding table stays dense (a lookup reads a few rows), so a tied LM head gets its
+    /// own copy of it first. Forks made afterwards share the quantized layers.
+    pub fn quantize(&mut self, weights: TextWeights) -> Result<(), Error> {
+        let Some(dtype) = weights.ggml() else { return Ok(()) };
+        let named = |what: String| {
+            move |e: Error| Error::Config(format!("text_weights = \"{weights}\": {what}: {e}"))
+        };
+        if self.embed.is_none() {
+            self.embed = Some(self.lm_head.dense()?.t()?.contiguous()?);
+        }
+        for (i, layer) in self.layers.iter_mut().enumerate() {
+            let q = |l: &Linear, name: &str| l.quantize(dtype).map_err(named(format!("layer {i} {name}")));
+            layer.qkv = q(&layer.qkv, "q|k|v")?;
+            layer.o = q(&layer.o, "o_proj")?;
+            layer.gate_up = q(&layer.gate_up, "gate|up")?;
+            layer.down = q(&layer.down, "down_proj")?;
+        }
+        self.lm_head = self.lm_head.quantize(dtype).map_err(named("lm_head".into()))?;
+        Ok(())
+    }
+
     /// The embeddings of `ids`, `[n, d]`.
     fn embed(&self, ids: &Tensor) -> Result<Tensor, Error> {
         Ok(match &self.embed {
             Some(table) => table.index_select(ids, 0)?,
-            None => self.lm_head.weight_t().index_select(ids, 1)?.t()?.contiguous()?,
+            None => self.lm_head.dense()?.index_select(ids, 1)?.t()?.contiguous()?,
         })
     }
 
@@ -428,7 +451,7 @@ impl TextModel {
             x = layer.down.forward_add(&swiglu(&layer.gate_up.forward(&h)?)?, &x)?;
             if let Some((rows, levels)) = visual_rows {
                 if let Some(level) = levels.get(li) {
-                    x = x.index_add(rows, &level.to_dtype(self.dtype)?, 0)?;
+                    x = x.index_add(rows, &level.to_device(&self.device)?.to_dtype(self.dtype)?, 0)?;
                 }
             }
         }
@@ -495,8 +518,11 @@ impl TextModel {
                 // masked_scatter: zero the placeholder rows, then add the embeddings.
                 let keep: Vec<f32> = ids.iter().map(|&t| if t == image_tok { 0.0 } else { 1.0 }).collect();
                 let keep = Tensor::from_vec(keep, (ids.len(), 1), &self.device)?.to_dtype(self.dtype)?;
-                embeds =
-                    embeds.broadcast_mul(&keep)?.index_add(&rows_t, &v.embeds.to_dtype(self.dtype)?, 0)?;
+                embeds = embeds.broadcast_mul(&keep)?.index_add(
+                    &rows_t,
+                    &v.embeds.to_device(&self.device)?.to_dtype(self.dtype)?,
+                    0,
+                )?;
                 Some((&rows_t, v.deepstack.as_slice()))
             }
             _ => None,

@@ -7,6 +7,7 @@
 //! follow too. Output: the merged embeddings and one map per DeepStack index, each
 //! `[N / merge^2, out_hidden_size]`.
 
+use candle_core::quantized::{GgmlDType, QMatMul, QTensor};
 use candle_core::{DType, Device, Module, Tensor};
 
 use crate::checkpoint::Weights;
@@ -14,11 +15,22 @@ use crate::config::VisionConfig;
 use crate::ops::{attention, split_qkv, Heads, Visible};
 use crate::Error;
 
-/// A dense layer `x W^T + b` (weights as transformers stores them: `[out, in]`).
+/// A dense layer `x W^T + b` (weights as transformers stores them: `[out, in]`), or the same
+/// layer with block-quantized weights ([`Linear::quantize`]).
 #[derive(Debug, Clone)]
 pub(crate) struct Linear {
-    w_t: Tensor,
+    kernel: Kernel,
     b: Option<Tensor>,
+}
+
+/// How a [`Linear`] holds its weight.
+#[derive(Debug, Clone)]
+enum Kernel {
+    /// `W^T`, `[in, out]`, in the model's dtype.
+    Dense(Tensor),
+    /// ggml blocks of `W` (`[out, in]`), multiplied by candle's quantized kernels; the input
+    /// is f32 there, whatever the model's dtype.
+    Quantized(QMatMul),
 }
 
 impl Linear {
@@ -26,41 +38,71 @@ impl Linear {
         // Transposed once at load so every forward is a plain contiguous matmul.
         let w_t = w.get(&format!("{prefix}.weight"), &[out, inp])?.t()?.contiguous()?;
         let b = if bias { Some(w.get(&format!("{prefix}.bias"), &[out])?) } else { None };
-        Ok(Self { w_t, b })
+        Ok(Self { kernel: Kernel::Dense(w_t), b })
     }
 
     pub(crate) fn from_weight(weight: &Tensor) -> Result<Self, Error> {
-        Ok(Self { w_t: weight.t()?.contiguous()?, b: None })
+        Ok(Self { kernel: Kernel::Dense(weight.t()?.contiguous()?), b: None })
     }
 
     /// Layers that read the same input, fused into one (their outputs side by side, in
     /// order): one matmul instead of several, as q | k | v or gate | up.
     pub(crate) fn concat(parts: &[Linear]) -> Result<Self, Error> {
-        let ws: Vec<&Tensor> = parts.iter().map(|l| &l.w_t).collect();
+        let ws = parts.iter().map(Linear::dense).collect::<Result<Vec<_>, _>>()?;
         let w_t = Tensor::cat(&ws, 1)?;
         let b = match parts.iter().map(|l| l.b.as_ref()).collect::<Option<Vec<_>>>() {
             Some(bs) if !bs.is_empty() => Some(Tensor::cat(&bs, 0)?),
             _ if parts.iter().all(|l| l.b.is_none()) => None,
             _ => return Err(Error::Config("fused layers must all have a bias or none".into())),
         };
-        Ok(Self { w_t, b })
+        Ok(Self { kernel: Kernel::Dense(w_t), b })
     }
 
-    /// The weight as stored for the matmul, `[in, out]`.
-    pub(crate) fn weight_t(&self) -> &Tensor {
-        &self.w_t
+    /// The weight as stored for the matmul, `[in, out]`; an error once quantized.
+    pub(crate) fn dense(&self) -> Result<&Tensor, Error> {
+        match &self.kernel {
+            Kernel::Dense(w_t) => Ok(w_t),
+            Kernel::Quantized(_) => Err(Error::Config("a quantized layer has no dense weight".into())),
+        }
+    }
+
+    /// The same layer with its weight in ggml blocks of `dtype` (the bias stays dense). The
+    /// input width must be a multiple of the block size (32 for Q8_0, 256 for Q4_K).
+    pub(crate) fn quantize(&self, dtype: GgmlDType) -> Result<Self, Error> {
+        let w = self.dense()?.t()?.to_dtype(DType::F32)?.contiguous()?;
+        let (out, inp) = w.dims2()?;
+        if inp % dtype.block_size() != 0 {
+            return Err(Error::Config(format!(
+                "{dtype:?} needs a layer input width that is a multiple of {}, this one is {out} x {inp}",
+                dtype.block_size()
+            )));
+        }
+        let q = QTensor::quantize(&w, dtype)?;
+        Ok(Self { kernel: Kernel::Quantized(QMatMul::from_qtensor(q)?), b: self.b.clone() })
     }
 
     /// `residual + x W^T + b`, the add folded into the matmul.
     pub(crate) fn forward_add(&self, x: &Tensor, residual: &Tensor) -> candle_core::Result<Tensor> {
-        crate::ops::linear(x, &self.w_t, self.b.as_ref(), Some(residual))
+        match &self.kernel {
+            Kernel::Dense(w_t) => crate::ops::linear(x, w_t, self.b.as_ref(), Some(residual)),
+            Kernel::Quantized(_) => self.forward(x)? + residual,
+        }
     }
 }
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        // Leading dims are folded into rows: one 2-D GEMM, no broadcast copy of W.
-        crate::ops::linear(x, &self.w_t, self.b.as_ref(), None)
+        match &self.kernel {
+            // Leading dims are folded into rows: one 2-D GEMM, no broadcast copy of W.
+            Kernel::Dense(w_t) => crate::ops::linear(x, w_t, self.b.as_ref(), None),
+            Kernel::Quantized(q) => {
+                let y = q.forward(&x.to_dtype(DType::F32)?)?.to_dtype(x.dtype())?;
+                match &self.b {
+                    Some(b) => y.broadcast_add(b),
+                    None => Ok(y),
+                }
+            }
+        }
     }
 }
 
@@ -342,7 +384,8 @@ impl VisionModel {
         if let Some(g) = grids.iter().find(|g| g[1] % m != 0 || g[2] % m != 0 || g[0] == 0) {
             return Err(Error::Input(format!("grid {g:?} is not a multiple of the merge size {m}")));
         }
-        let x = pixel_values.to_dtype(self.dtype)?;
+        // Pixels arrive on the host (shared memory or a file): one copy to the model's device.
+        let x = pixel_values.to_device(&self.device)?.to_dtype(self.dtype)?;
         let mut x = x.matmul(&self.patch_w_t)?.broadcast_add(&self.patch_b)?;
         x = (x + self.pos_embeds(grids)?)?;
         let (cos, sin) = self.rotary(grids)?;

@@ -1,6 +1,6 @@
 //! `dualpath arbiter`: the scene-complexity Arbiter's tools (docs/arbiter.md).
 //!
-//! - `init --preset tiny|small|qwen3vl-4b|qwen3vl-4b-wide --out DIR [--seed N]` writes a random Arbiter folder.
+//! - `init --preset tiny|small|mid|qwen3vl-4b|qwen3vl-4b-wide --out DIR [--seed N]` writes a random Arbiter folder.
 //! - `score --model DIR --features FILE.safetensors ...` prints P_complex for each features file
 //!   (as `dualpath encode` writes them), one JSON line each.
 //! - `train --train F --val F --labels L --out DIR` fits it on feature dumps
@@ -40,7 +40,7 @@ pub enum Action {
     #[command(after_help = "Example:\n  dualpath arbiter init --preset tiny --out arbiter/")]
     Init {
         /// tiny (reads the tiny Qwen3-VL's 64-wide features), small (the small Qwen3-VL's
-        /// 128-wide ones), qwen3vl-2b (Qwen3-VL-2B's 2048-wide maps projected to 256),
+        /// 128-wide ones), mid (the mid benchmark preset's 512-wide ones), qwen3vl-2b (Qwen3-VL-2B's 2048-wide maps projected to 256),
         /// qwen3vl-4b (2560-wide maps projected to 256; 2.8 M parameters) or qwen3vl-4b-wide
         /// (the paper's d_model 2560).
         #[arg(long)]

@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use dualpath_encoder_onnx::{OnnxEncoder, OnnxEncoderConfig};
 use dualpath_qwen3vl::preprocess::{preprocess_file, ImageProcessorConfig};
-use dualpath_qwen3vl::{compute_dtype, default_device, Checkpoint, VisionModel};
+use dualpath_qwen3vl::{Checkpoint, VisionModel};
 
 /// Arguments of `dualpath encode`.
 #[derive(Debug, clap::Args)]
@@ -36,11 +36,14 @@ pub struct Args {
     /// Output safetensors file.
     #[arg(long)]
     pub out: PathBuf,
+    #[command(flatten)]
+    #[allow(missing_docs)]
+    pub compute: super::ComputeArgs,
 }
 
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let device = default_device();
+    let device = args.compute.open()?;
     let (pixels, grids) = match (&args.image, &args.pixels) {
         (Some(img), _) => {
             let pp = args.model.as_ref().map(|m| m.join("preprocessor_config.json"));
@@ -64,7 +67,7 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
             encoder.encode(&pixels, *grid)?
         }
         (None, Some(model)) => {
-            let ck = Checkpoint::load(model, &device, compute_dtype(&device))?;
+            let ck = Checkpoint::load(model, &device, args.compute.dtype.dtype())?;
             let vision = VisionModel::load(&ck.weights, &ck.config.vision_config, &device)?;
             vision.forward(&pixels, &grids)?
         }

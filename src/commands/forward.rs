@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context;
-use dualpath_qwen3vl::{compute_dtype, default_device, Checkpoint, TextModel, VisionModel};
+use dualpath_qwen3vl::{Checkpoint, TextModel, VisionModel};
 
 /// Arguments of `dualpath forward`.
 #[derive(Debug, clap::Args)]
@@ -26,12 +26,15 @@ pub struct Args {
     /// Output safetensors file.
     #[arg(long)]
     pub out: PathBuf,
+    #[command(flatten)]
+    #[allow(missing_docs)]
+    pub compute: super::ComputeArgs,
 }
 
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<ExitCode> {
-    let device = default_device();
-    let ck = Checkpoint::load(&args.model, &device, compute_dtype(&device))?;
+    let device = args.compute.open()?;
+    let ck = Checkpoint::load(&args.model, &device, args.compute.dtype.dtype())?;
     let vision_out = match &args.pixels {
         Some(px) => {
             let (pixels, grids) = dualpath_qwen3vl::io::load_pixels(px, &device)?;

@@ -21,6 +21,26 @@ use std::io::{self, BufRead, BufReader};
 use std::path::Path;
 
 use anyhow::Context;
+use dualpath_qwen3vl::candle_core as candle_core_device;
+
+/// `--device` and `--dtype` of the commands that run a model in their own process, as
+/// `[compute] device` and `dtype` are for a run's stages.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ComputeArgs {
+    /// Where the model runs: cpu, cuda or cuda:N (a CUDA build: scripts/build-cuda.sh).
+    #[arg(long, default_value = "cpu")]
+    pub device: dualpath_qwen3vl::DeviceSpec,
+    /// The model's precision: f32, bf16 or f16.
+    #[arg(long, default_value = "f32")]
+    pub dtype: dualpath_qwen3vl::Precision,
+}
+
+impl ComputeArgs {
+    /// Opens the device (an error names what is missing).
+    pub fn open(&self) -> anyhow::Result<candle_core_device::Device> {
+        Ok(self.device.open()?)
+    }
+}
 
 /// A progress bar over `len` `unit`s (frames, samples) on stderr, or a hidden one
 /// (`--no-progress`): one style for every long-running command.

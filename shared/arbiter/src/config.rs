@@ -61,6 +61,12 @@ impl ArbiterConfig {
         Self { feature_dim: 128, ..Self::tiny() }
     }
 
+    /// The `mid` preset: the tiny Arbiter reading the mid Qwen3-VL benchmark preset's
+    /// 512-wide features.
+    pub fn mid() -> Self {
+        Self { feature_dim: 512, ..Self::tiny() }
+    }
+
     /// The `qwen3vl-4b` preset, the lightweight Arbiter for Qwen3-VL-4B: the M = 4 maps of
     /// width 2560 are normalised and projected down to d_model = 256 once, before any
     /// attention, so every block runs at width 256; K = 16 (q_cls + 15 local), 2 blocks,
@@ -103,12 +109,13 @@ impl ArbiterConfig {
         }
     }
 
-    /// A preset by name: `tiny`, `small`, `qwen3vl-2b` (alias `2b`), `qwen3vl-4b` (alias
+    /// A preset by name: `tiny`, `small`, `mid`, `qwen3vl-2b` (alias `2b`), `qwen3vl-4b` (alias
     /// `4b`) or `qwen3vl-4b-wide`.
     pub fn preset(name: &str) -> Result<Self> {
         match name {
             "tiny" => Ok(Self::tiny()),
             "small" => Ok(Self::small()),
+            "mid" => Ok(Self::mid()),
             "qwen3vl-2b" | "2b" => Ok(Self::qwen3vl_2b()),
             "qwen3vl-4b" | "4b" => Ok(Self::qwen3vl_4b()),
             "qwen3vl-4b-wide" => Ok(Self::qwen3vl_4b_wide()),

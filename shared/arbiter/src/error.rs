@@ -25,7 +25,7 @@ pub enum ArbiterError {
     #[error("invalid Arbiter config: {0}")]
     InvalidConfig(String),
     /// An unknown preset name was asked for.
-    #[error("unknown Arbiter preset `{0}` (expected `tiny`, `small`, `qwen3vl-2b`, `qwen3vl-4b` or `qwen3vl-4b-wide`)")]
+    #[error("unknown Arbiter preset `{0}` (expected `tiny`, `small`, `mid`, `qwen3vl-2b`, `qwen3vl-4b` or `qwen3vl-4b-wide`)")]
     UnknownPreset(String),
     /// A tensor the model needs is not in the weights file.
     #[error("{path}: missing tensor `{name}` (expected shape {expected:?})")]

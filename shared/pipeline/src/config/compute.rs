@@ -1,5 +1,7 @@
-//! `[compute]`: the thread pools of every process of a run.
+//! `[compute]`: where each model stage runs, in what precision, and the thread pools of
+//! every process of a run.
 
+use dualpath_qwen3vl::{DeviceSpec, Precision, TextWeights};
 use serde::Deserialize;
 
 /// `[compute]`.
@@ -17,9 +19,41 @@ pub struct ComputeConfig {
     /// replay's p95 latency (docs/PERFORMANCE.md). The monolithic process keeps candle's
     /// default then: nothing else runs beside it.
     pub spin_limit: Option<u32>,
+    /// Where the model stages run: `"cpu"` (the default), `"cuda"` or `"cuda:N"`. Preprocessing
+    /// is always on the CPU. A CUDA device needs a CUDA build (scripts/build-cuda.sh); each
+    /// stage opens its device at start-up and fails there, naming what is missing.
+    pub device: DeviceSpec,
+    /// The encoder's device, over `device`.
+    pub encoder_device: Option<DeviceSpec>,
+    /// The Arbiter's device, over `device`.
+    pub arbiter_device: Option<DeviceSpec>,
+    /// The fast and slow decoders' device, over `device` (one for both: with
+    /// `[decoder] layout = "shared"` they are one process).
+    pub decoder_device: Option<DeviceSpec>,
+    /// The precision of the planner's vision tower and text decoder: `"f32"` (the default),
+    /// `"bf16"` or `"f16"`. The Arbiter runs f32 on the maps it reads, whatever this is.
+    pub dtype: Precision,
+    /// The text decoder's linear layers: `"dense"` (the default), or block-quantized
+    /// `"q8_0"` / `"q4k"`, which read 3.8x / 7.1x fewer bytes per token than f32.
+    pub text_weights: TextWeights,
 }
 
 impl ComputeConfig {
+    /// The encoder's device.
+    pub fn encoder_device(&self) -> DeviceSpec {
+        self.encoder_device.unwrap_or(self.device)
+    }
+
+    /// The Arbiter's device.
+    pub fn arbiter_device(&self) -> DeviceSpec {
+        self.arbiter_device.unwrap_or(self.device)
+    }
+
+    /// The decoders' device.
+    pub fn decoder_device(&self) -> DeviceSpec {
+        self.decoder_device.unwrap_or(self.device)
+    }
+
     /// The environment variable that carries [`ComputeConfig::threads`] to candle and rayon.
     pub const ENV: &'static str = "RAYON_NUM_THREADS";
     /// The environment variable that carries [`ComputeConfig::spin_limit`] to candle.

@@ -1,7 +1,7 @@
 //! Stage 3: the M feature maps -> P_complex, by the Arbiter (`dualpath_arbiter`), before any
 //! text is decoded.
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use dualpath_arbiter::{Arbiter, FeatureMaps};
 
 use crate::config::PipelineConfig;
@@ -15,10 +15,11 @@ pub struct ArbiterStage {
 }
 
 impl ArbiterStage {
-    /// Loads the Arbiter folder of the config.
+    /// Loads the Arbiter folder of the config onto `[compute] arbiter_device` (f32).
     pub fn load(config: &PipelineConfig) -> Result<ArbiterStage, PipelineError> {
         let dir = config.arbiter_dir();
-        let net = Arbiter::load(&dir, &Device::Cpu).map_err(|e| {
+        let device = config.compute.arbiter_device().open()?;
+        let net = Arbiter::load(&dir, &device).map_err(|e| {
             PipelineError::Model(format!("cannot load the Arbiter from {}: {e}", dir.display()))
         })?;
         Ok(ArbiterStage { net })

@@ -13,7 +13,6 @@
 
 use std::sync::Arc;
 
-use candle_core::Device;
 use dualpath_constrain::{Grammars, OutputConstraint};
 use dualpath_qwen3vl::prompts::{read_template, EgoState, PromptTemplate};
 use dualpath_qwen3vl::text::{sample, sample_values};
@@ -70,8 +69,8 @@ impl Shared {
         kind: DecodePath,
         template: &PromptTemplate,
     ) -> Result<(TextModel, Shared), PipelineError> {
-        let device = Device::Cpu;
-        let ck = Checkpoint::load(&config.planner_dir(), &device, candle_core::DType::F32)?;
+        let device = config.compute.decoder_device().open()?;
+        let ck = Checkpoint::load(&config.planner_dir(), &device, config.compute.dtype.dtype())?;
         // The grammars build their token table from the same file: read and parsed once.
         let (tokenizer, tokenizer_json) = match config.decoder.constrain {
             Constrain::None => (ck.tokenizer()?, None),
@@ -97,8 +96,17 @@ impl Shared {
         };
         let shared = Shared { tokenizer, grammars, merge, max_image_tokens };
         let capacity = shared.context_tokens(config, kind, template)?;
-        let text = TextModel::load(&ck.weights, &ck.config, &device, capacity)?;
-        tracing::info!(decoder = ?kind, kv_cache_tokens = capacity, constrain = ?config.decoder.constrain, "text model loaded");
+        let mut text = TextModel::load(&ck.weights, &ck.config, &device, capacity)?;
+        text.quantize(config.compute.text_weights)?;
+        tracing::info!(
+            decoder = ?kind,
+            kv_cache_tokens = capacity,
+            constrain = ?config.decoder.constrain,
+            device = %config.compute.decoder_device(),
+            dtype = %config.compute.dtype,
+            text_weights = %config.compute.text_weights,
+            "text model loaded"
+        );
         Ok((text, shared))
     }
 

@@ -4,7 +4,7 @@
 
 use candle_core::Device;
 use dualpath_encoder_onnx::{OnnxEncoder, OnnxEncoderConfig, OnnxEncoderError};
-use dualpath_qwen3vl::{Checkpoint, Qwen3VLConfig, VisionModel, VisionOutput};
+use dualpath_qwen3vl::{Checkpoint, Precision, Qwen3VLConfig, VisionModel, VisionOutput};
 
 use crate::config::{EncoderBackend, PipelineConfig};
 use crate::stage::{Cancelled, Features, Pixels, Stage};
@@ -26,14 +26,24 @@ enum Tower {
 }
 
 impl Encoder {
-    /// Loads the planner's vision tower (f32 on CPU) with the configured backend. An ONNX
+    /// Loads the planner's vision tower on `[compute] encoder_device` in `[compute] dtype`
+    /// with the configured backend (ONNX Runtime: the CPU, f32). An ONNX
     /// export must write maps as wide as the planner's config says, which is what the Arbiter
     /// and the decoders read.
     pub fn load(config: &PipelineConfig) -> Result<Encoder, PipelineError> {
-        let device = Device::Cpu;
         let dir = config.planner_dir();
         match (config.encoder.backend, config.onnx_model()) {
             (EncoderBackend::Onnx, Some(model_path)) => {
+                let device = Device::Cpu;
+                let compute = &config.compute;
+                if compute.encoder_device().is_cuda() || compute.dtype != Precision::F32 {
+                    return Err(PipelineError::Config(format!(
+                        "encoder.backend = \"onnx\" runs f32 on the CPU; [compute] gives the encoder {} in {}: \
+                         use encoder.backend = \"candle\" for another device or dtype",
+                        compute.encoder_device(),
+                        compute.dtype
+                    )));
+                }
                 let feature_dim =
                     Qwen3VLConfig::from_file(&dir.join("config.json"))?.vision_config.out_hidden_size;
                 let threads = config.compute.threads;
@@ -61,7 +71,8 @@ impl Encoder {
                 Err(PipelineError::Config("encoder.backend = \"onnx\" needs encoder.onnx_model".into()))
             }
             (EncoderBackend::Candle, _) => {
-                let ck = Checkpoint::load(&dir, &device, candle_core::DType::F32)?;
+                let device = config.compute.encoder_device().open()?;
+                let ck = Checkpoint::load(&dir, &device, config.compute.dtype.dtype())?;
                 let vision = VisionModel::load(&ck.weights, &ck.config.vision_config, &device)?;
                 let feature_dim = vision.config().out_hidden_size;
                 Ok(Encoder { tower: Tower::Candle(vision), feature_dim, device })

@@ -619,6 +619,34 @@ fn a_stage_crash_and_a_hang_under_serve_still_answer_every_frame_once() {
 }
 
 #[test]
+fn frames_a_restarted_preprocess_never_saw_are_dropped_stale_not_bad_input() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let server = Server::start(tmp.path(), "overrun", "", &["--fault", "preprocess:crash@0"], &[]);
+    let f = frames(3);
+    let c = server.client();
+    // All at once: the frames queued behind frame 0 were held by the preprocess process that
+    // crashed on it; the restarted one subscribes after they were sent and never sees them.
+    let ids: Vec<u64> = (0..6).collect();
+    for &i in &ids {
+        send(&c, i, &f);
+    }
+    let got = collect(&c, &ids, Duration::from_secs(120));
+    assert_eq!(got.len(), ids.len(), "one answer per frame");
+    for d in &got {
+        assert_ne!(d.degraded(), Some("bad_input"), "a genuine frame became bad_input: {:?}", d.record);
+    }
+    assert!(
+        got.iter().any(|d| d.degraded() == Some("dropped_stale")),
+        "the frames the crash took are answered dropped_stale: {:?}",
+        got.iter().map(|d| d.degraded()).collect::<Vec<_>>()
+    );
+    drop(c);
+    let (summary, _) = server.stop();
+    assert_eq!(summary["restarts"]["preprocess"], 1);
+}
+
+#[test]
 fn systemd_hears_ready_and_the_watchdog() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let tmp = tempfile::tempdir().unwrap();

@@ -59,6 +59,11 @@ pub enum PipelineError {
     /// `bad_input` rather than as its own failure.
     #[error("{0}")]
     BadInput(String),
+    /// One frame's input was gone before the stage could read it (a camera frame pushed out
+    /// by newer ones, or sent before the stage started): the frame is decided
+    /// `dropped_stale` with this reason, as any frame dropped for load.
+    #[error("{0}")]
+    Overrun(String),
     /// A model could not be loaded or run.
     #[error("model: {0}")]
     Model(String),

@@ -383,6 +383,11 @@ wire_codes! {
         Failed = 2,
         /// The frame was cancelled (deadline) before the stage finished it.
         Cancelled = 3,
+        /// The frame's input was gone before the stage could read it: a camera frame that
+        /// newer ones pushed out of the stage's hold under overload, or that came before the
+        /// stage (re)started. A genuine frame, dropped for load: the supervisor decides it
+        /// `dropped_stale`, never `bad_input`. Nothing was published for it.
+        Overrun = 4,
     }
 }
 

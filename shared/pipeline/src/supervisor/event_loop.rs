@@ -256,6 +256,7 @@ impl Supervisor<'_, '_> {
                 let text = r.text.as_str().unwrap_or_default();
                 match r.status() {
                     Some(ReportStatus::BadInput) => ledger.bad_input(r.frame_id, text),
+                    Some(ReportStatus::Overrun) => ledger.dropped_stale(r.frame_id, text),
                     Some(ReportStatus::Failed) if matches!(stage, StageId::Encoder | StageId::Arbiter) => {
                         ledger.stage_failed(r.frame_id, stage, text)
                     }

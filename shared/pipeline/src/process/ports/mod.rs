@@ -43,12 +43,12 @@ impl Published {
         Published { status: ReportStatus::Ok, text: String::new(), copied, end_ns: monotonic_ns() }
     }
 
-    /// Nothing published: the input was bad or the stage failed.
+    /// Nothing published: the input was bad or gone, or the stage failed.
     pub(crate) fn failed(e: &PipelineError) -> Published {
-        let status = if matches!(e, PipelineError::BadInput(_)) {
-            ReportStatus::BadInput
-        } else {
-            ReportStatus::Failed
+        let status = match e {
+            PipelineError::BadInput(_) => ReportStatus::BadInput,
+            PipelineError::Overrun(_) => ReportStatus::Overrun,
+            _ => ReportStatus::Failed,
         };
         Published { status, text: e.to_string(), copied: 0, end_ns: monotonic_ns() }
     }

@@ -99,7 +99,7 @@ impl PreprocessPorts {
             h.source_id == source_id && h.frame_id == frame_id
         });
         let Some(at) = at else {
-            return Err(PipelineError::BadInput(format!(
+            return Err(PipelineError::Overrun(format!(
                 "camera frame {frame_id} of source {source_id} is not in shared memory any more \
                  (sent before this stage started, or overwritten by {} newer frames)",
                 FRAME_BUFFER - 1

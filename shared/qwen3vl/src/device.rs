@@ -14,6 +14,54 @@ use candle_core::{DType, Device};
 
 use crate::Error;
 
+/// One spelling per variant of a setting, in one table: parsing, printing, serde and the
+/// error's list of choices all come from it, so they cannot drift apart.
+macro_rules! spellings {
+    ($ty:ident, $key:literal, { $($variant:ident => $text:literal),+ $(,)? }) => {
+        impl $ty {
+            /// Every spelling the setting accepts, in order.
+            pub const SPELLINGS: &'static [&'static str] = &[$($text),+];
+        }
+
+        impl FromStr for $ty {
+            type Err = Error;
+
+            fn from_str(s: &str) -> Result<Self, Error> {
+                match s {
+                    $($text => Ok(Self::$variant),)+
+                    _ => Err(Error::Config(format!("{} \"{s}\" is not {}", $key, choices(Self::SPELLINGS)))),
+                }
+            }
+        }
+
+        impl TryFrom<String> for $ty {
+            type Error = Error;
+
+            fn try_from(s: String) -> Result<Self, Error> {
+                s.parse()
+            }
+        }
+
+        impl fmt::Display for $ty {
+            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str(match self {
+                    $(Self::$variant => $text),+
+                })
+            }
+        }
+    };
+}
+
+/// `"a"`, `"a" or "b"`, `"a", "b" or "c"`.
+fn choices(spellings: &[&str]) -> String {
+    let quoted: Vec<String> = spellings.iter().map(|s| format!("\"{s}\"")).collect();
+    match quoted.split_last() {
+        Some((last, [])) => last.clone(),
+        Some((last, rest)) => format!("{} or {last}", rest.join(", ")),
+        None => String::new(),
+    }
+}
+
 /// `[compute] device`: the CPU, or one CUDA device by its ordinal.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
 #[serde(try_from = "String")]
@@ -156,36 +204,7 @@ impl Precision {
     }
 }
 
-impl TryFrom<String> for Precision {
-    type Error = Error;
-
-    fn try_from(s: String) -> Result<Self, Error> {
-        s.parse()
-    }
-}
-
-impl FromStr for Precision {
-    type Err = Error;
-
-    fn from_str(s: &str) -> Result<Self, Error> {
-        match s {
-            "f32" => Ok(Self::F32),
-            "bf16" => Ok(Self::Bf16),
-            "f16" => Ok(Self::F16),
-            _ => Err(Error::Config(format!("dtype \"{s}\" is not \"f32\", \"bf16\" or \"f16\""))),
-        }
-    }
-}
-
-impl fmt::Display for Precision {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            Self::F32 => "f32",
-            Self::Bf16 => "bf16",
-            Self::F16 => "f16",
-        })
-    }
-}
+spellings!(Precision, "dtype", { F32 => "f32", Bf16 => "bf16", F16 => "f16" });
 
 /// `[compute] text_weights`: how the text decoder's linear layers (attention, MLP and the
 /// LM head) hold their weights. Decoding one token reads every weight once, so it is bound
@@ -214,36 +233,7 @@ impl TextWeights {
     }
 }
 
-impl TryFrom<String> for TextWeights {
-    type Error = Error;
-
-    fn try_from(s: String) -> Result<Self, Error> {
-        s.parse()
-    }
-}
-
-impl FromStr for TextWeights {
-    type Err = Error;
-
-    fn from_str(s: &str) -> Result<Self, Error> {
-        match s {
-            "dense" => Ok(Self::Dense),
-            "q8_0" => Ok(Self::Q8_0),
-            "q4k" => Ok(Self::Q4K),
-            _ => Err(Error::Config(format!("text_weights \"{s}\" is not \"dense\", \"q8_0\" or \"q4k\""))),
-        }
-    }
-}
-
-impl fmt::Display for TextWeights {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            Self::Dense => "dense",
-            Self::Q8_0 => "q8_0",
-            Self::Q4K => "q4k",
-        })
-    }
-}
+spellings!(TextWeights, "text_weights", { Dense => "dense", Q8_0 => "q8_0", Q4K => "q4k" });
 
 #[cfg(test)]
 mod tests {

@@ -5,7 +5,9 @@ table and one PNG (docs/RESULTS.md).
 
 Each run is `FRAMES=WORK`, the number of training frames and the run's --work folder
 (its perception_report.json is read: per-frame facts beside their majority class, dense
-token accuracy per level and field beside the field's majority class):
+token accuracy per level and field beside the field's majority class). Runs are ordered by
+frames, then steps; a longer schedule on the same frames is its own column, and its own
+line in the PNG:
 
   /work/venvs/train/bin/python scripts/learning_curve.py \
       --run 5000=/work/train-data/runs/perc-5000/work --run 10000=/work/train-data/runs/perc-10000/work \
@@ -36,7 +38,7 @@ def main():
     ap.add_argument("--out-md", help="the markdown tables (also printed)")
     ap.add_argument("--out-png")
     args = ap.parse_args()
-    runs = sorted(load(s) for s in args.run)
+    runs = sorted((load(s) for s in args.run), key=lambda run: (run[0], run[1]["steps"]))
     first = runs[0][1]
     for n, r in runs[1:]:
         for key in ("val_frames", "min_pixels", "max_pixels", "grid_thw"):
@@ -66,17 +68,24 @@ def main():
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        xs = [n for n, _ in runs]
         fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5))
         colours = plt.cm.tab20.colors
-        for i, k in enumerate(facts):
-            a.plot(xs, [100 * r["facts"][k]["accuracy"] for _, r in runs], marker="o", label=k,
-                   color=colours[i % len(colours)], linestyle="-" if i < len(colours) else "--")
-        a.set_title("per-frame facts (val, complex frames)")
-        for field in first["dense"]:
-            lvl = levels[0]
-            b.plot(xs, [100 * r["dense"][field]["accuracy"][lvl] for _, r in runs], marker="o",
-                   label=f"{field} ({lvl})")
+        # One line per schedule (steps): the nested subsets at one schedule make the curve,
+        # a longer schedule is drawn beside it, dashed, in the same colours.
+        schedules = sorted({r["steps"] for _, r in runs})
+        for j, steps in enumerate(schedules):
+            group = [(n, r) for n, r in runs if r["steps"] == steps]
+            xs = [n for n, _ in group]
+            style = dict(linestyle="-" if j == 0 else "--", marker="o" if j == 0 else "s")
+            for i, k in enumerate(facts):
+                a.plot(xs, [100 * r["facts"][k]["accuracy"] for _, r in group], color=colours[i % len(colours)],
+                       label=k if j == 0 else None, **style)
+            for i, field in enumerate(first["dense"]):
+                lvl = levels[0]
+                b.plot(xs, [100 * r["dense"][field]["accuracy"][lvl] for _, r in group],
+                       color=colours[(2 * i) % len(colours)], label=f"{field} ({lvl}, {steps} steps)", **style)
+        a.set_title("per-frame facts (val, complex frames; dashed: " + ", ".join(f"{s} steps" for s in schedules[1:]) + ")"
+                    if len(schedules) > 1 else "per-frame facts (val, complex frames)")
         b.set_title("dense token accuracy (val)")
         for ax in (a, b):
             ax.set_xscale("log")

@@ -46,10 +46,9 @@ pub fn run(args: Args) -> anyhow::Result<ExitCode> {
     let device = args.compute.open()?;
     let (pixels, grids) = match (&args.image, &args.pixels) {
         (Some(img), _) => {
-            let pp = args.model.as_ref().map(|m| m.join("preprocessor_config.json"));
-            let cfg = match pp {
-                Some(pp) if pp.is_file() => ImageProcessorConfig::from_file(&pp)?,
-                _ => ImageProcessorConfig::default(),
+            let cfg = match &args.model {
+                Some(model) => ImageProcessorConfig::of_checkpoint(model)?,
+                None => ImageProcessorConfig::default(),
             };
             let p = preprocess_file(img, &cfg)?;
             (p.to_tensor(&device)?, vec![p.grid_thw])

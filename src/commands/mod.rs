@@ -21,7 +21,6 @@ use std::io::{self, BufRead, BufReader};
 use std::path::Path;
 
 use anyhow::Context;
-use dualpath_qwen3vl::candle_core as candle_core_device;
 
 /// `--device` and `--dtype` of the commands that run a model in their own process, as
 /// `[compute] device` and `dtype` are for a run's stages.
@@ -37,7 +36,7 @@ pub struct ComputeArgs {
 
 impl ComputeArgs {
     /// Opens the device (an error names what is missing).
-    pub fn open(&self) -> anyhow::Result<candle_core_device::Device> {
+    pub fn open(&self) -> anyhow::Result<dualpath_qwen3vl::candle_core::Device> {
         Ok(self.device.open()?)
     }
 }

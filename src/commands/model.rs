@@ -16,10 +16,10 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use dualpath_qwen3vl::candle_core::{Device, Tensor};
-use dualpath_qwen3vl::preprocess::{preprocess_rgb8, ImageProcessorConfig};
+use dualpath_qwen3vl::preprocess::{output_grid, preprocess_rgb8, ImageProcessorConfig};
 use dualpath_qwen3vl::{
-    init_checkpoint, Checkpoint, DeviceSpec, Precision, Preset, TextModel, TextWeights, VisionModel,
-    VisionOutput,
+    init_checkpoint, Checkpoint, DeviceSpec, Precision, Preset, Qwen3VLConfig, TextModel, TextWeights,
+    VisionModel, VisionOutput,
 };
 
 /// Arguments of `dualpath model`.
@@ -181,9 +181,7 @@ fn parity(model: &Path, device: DeviceSpec, dtypes: &[Precision]) -> anyhow::Res
 /// a prompt of text around its image tokens through one prefill.
 fn run_once(model: &Path, device: &Device, precision: Precision) -> anyhow::Result<Outputs> {
     let ck = Checkpoint::load(model, device, precision.dtype())?;
-    let pp = model.join("preprocessor_config.json");
-    let cfg =
-        if pp.is_file() { ImageProcessorConfig::from_file(&pp)? } else { ImageProcessorConfig::default() };
+    let cfg = ImageProcessorConfig::of_checkpoint(model)?;
     let (w, h) = (96usize, 64usize);
     let rgb: Vec<u8> = (0..w * h * 3)
         .map(|i| {
@@ -202,11 +200,7 @@ fn run_once(model: &Path, device: &Device, precision: Precision) -> anyhow::Resu
     let vision = VisionModel::load(&ck.weights, &ck.config.vision_config, device)?;
     let vis = vision.forward(&p.to_tensor(&Device::Cpu)?, &grids)?;
     let merge = ck.config.vision_config.spatial_merge_size;
-    let vocab = ck.config.text_config.vocab_size as u32;
-    let mut ids: Vec<u32> = (0..16u32).map(|i| (7 + i * 13) % vocab).collect();
-    ids.push(ck.config.vision_start_token_id);
-    ids.extend(std::iter::repeat_n(ck.config.image_token_id, p.num_patches() / (merge * merge)));
-    ids.extend((0..16u32).map(|i| (11 + i * 17) % vocab));
+    let ids = prompt_around_image(&ck.config, p.num_patches() / (merge * merge), 32);
     let mut text = TextModel::load(&ck.weights, &ck.config, device, ids.len())?;
     let logits = text.prefill_last(&ids, Some((&vis, &grids))).context("prefill")?;
     let host = |t: &Tensor| -> anyhow::Result<Tensor> {
@@ -216,6 +210,19 @@ fn run_once(model: &Path, device: &Device, precision: Precision) -> anyhow::Resu
         maps: vis.feature_maps().into_iter().map(host).collect::<anyhow::Result<_>>()?,
         logits: host(&logits)?,
     })
+}
+
+/// A prompt of token ids without a tokenizer: `text_tokens` fixed ids from the vocabulary,
+/// half before the image and half after, around `vision_start` and `image_tokens`
+/// placeholders, as a rendered prompt lays them out.
+fn prompt_around_image(cfg: &Qwen3VLConfig, image_tokens: usize, text_tokens: usize) -> Vec<u32> {
+    let vocab = cfg.text_config.vocab_size;
+    let before = text_tokens / 2;
+    let mut ids: Vec<u32> = (0..before).map(|i| ((7 + i * 13) % vocab) as u32).collect();
+    ids.push(cfg.vision_start_token_id);
+    ids.extend(std::iter::repeat_n(cfg.image_token_id, image_tokens));
+    ids.extend((0..text_tokens - before).map(|i| ((11 + i * 17) % vocab) as u32));
+    ids
 }
 
 /// max |a - b| over max |b|.
@@ -252,20 +259,15 @@ fn latency(args: &LatencyArgs) -> anyhow::Result<()> {
     let vision = VisionModel::load(&ck.weights, &ck.config.vision_config, &device)?;
     let arbiter = dualpath_arbiter::Arbiter::load(&args.arbiter, &device)
         .with_context(|| format!("the Arbiter in {}", args.arbiter.display()))?;
-    let pp = args.model.join("preprocessor_config.json");
-    let mut cfg =
-        if pp.is_file() { ImageProcessorConfig::from_file(&pp)? } else { ImageProcessorConfig::default() };
+    let mut cfg = ImageProcessorConfig::of_checkpoint(&args.model)?;
     cfg.max_pixels = args.max_pixels;
     cfg.min_pixels = cfg.min_pixels.min(args.max_pixels);
     let merge = ck.config.vision_config.spatial_merge_size;
-    let vocab = ck.config.text_config.vocab_size;
     let (w, h) = (640usize, 360usize);
-    let image = preprocess_rgb8(&vec![0u8; w * h * 3], w, h, &cfg).map_err(anyhow::Error::msg)?;
-    let image_tokens = image.num_patches() / (merge * merge);
-    let mut ids: Vec<u32> = (0..args.prompt_tokens / 2).map(|i| ((7 + i * 13) % vocab) as u32).collect();
-    ids.push(ck.config.vision_start_token_id);
-    ids.extend(std::iter::repeat_n(ck.config.image_token_id, image_tokens));
-    ids.extend((0..args.prompt_tokens - args.prompt_tokens / 2).map(|i| ((11 + i * 17) % vocab) as u32));
+    let [_, grid_h, grid_w] = output_grid(w, h, &cfg).map_err(anyhow::Error::msg)?;
+    let patches = grid_h * grid_w;
+    let image_tokens = patches / (merge * merge);
+    let ids = prompt_around_image(&ck.config, image_tokens, args.prompt_tokens);
     let longest = args.fast_tokens.max(args.slow_tokens);
     let mut fast = TextModel::load(&ck.weights, &ck.config, &device, ids.len() + longest + 1)?;
     fast.quantize(args.text_weights)?;
@@ -276,11 +278,9 @@ fn latency(args: &LatencyArgs) -> anyhow::Result<()> {
         // A new image each frame (a shifted gradient), so nothing is reused across frames.
         let rgb: Vec<u8> =
             (0..w * h * 3).map(|i| ((i / 3 % w + i / 3 / w + frame * 7 + i % 3 * 50) % 256) as u8).collect();
-        let start = Instant::now();
         let p = preprocess_rgb8(&rgb, w, h, &cfg).map_err(anyhow::Error::msg)?;
         let grids = [p.grid_thw];
         let pixels = p.to_tensor(&Device::Cpu)?;
-        let _preprocess_ms = start.elapsed().as_secs_f64() * 1e3;
         for (path, (text, tokens)) in
             [(&mut fast, args.fast_tokens), (&mut slow, args.slow_tokens)].into_iter().enumerate()
         {
@@ -322,6 +322,7 @@ fn latency(args: &LatencyArgs) -> anyhow::Result<()> {
         }
     }
     let d = ck.config.vision_config.out_hidden_size;
+    let vocab = ck.config.text_config.vocab_size;
     println!(
         "model latency: {} on {} in {} (text weights {}), {} frames a path after {} warm-up, {} image tokens, \
          prompt {} tokens, answers {} / {} tokens",
@@ -366,7 +367,7 @@ fn latency(args: &LatencyArgs) -> anyhow::Result<()> {
     // By shape: what each hop moves between host memory and the device for one frame.
     if args.compute.device.is_cuda() {
         let kib = |b: usize| b as f64 / 1024.0;
-        let pixels = image.num_patches() * image.patch_dim * 4;
+        let pixels = patches * cfg.patch_dim() * 4;
         let maps = 4 * image_tokens * d * 4;
         println!(
             "  host<->device per frame: encoder in {:.1} KiB, out {:.1} KiB; arbiter in {:.1} KiB; each decoder in {:.1} KiB, \

@@ -84,6 +84,17 @@ struct PreprocessorJson {
 }
 
 impl ImageProcessorConfig {
+    /// The image processor of a checkpoint folder: its `preprocessor_config.json`, or
+    /// Qwen3-VL's defaults when the folder has none.
+    pub fn of_checkpoint(dir: &Path) -> Result<Self, Error> {
+        let file = dir.join("preprocessor_config.json");
+        if file.is_file() {
+            Self::from_file(&file)
+        } else {
+            Ok(Self::default())
+        }
+    }
+
     /// Reads a Hugging Face `preprocessor_config.json`; absent keys keep Qwen3-VL's defaults.
     pub fn from_file(path: &Path) -> Result<Self, Error> {
         let text =

@@ -34,12 +34,7 @@ impl Preprocessor {
     /// The planner's `preprocessor_config.json` (Qwen3-VL's defaults when absent) with the
     /// run config's `[preprocess]` overrides.
     pub fn load(config: &PipelineConfig) -> Result<Preprocessor, PipelineError> {
-        let file = config.planner_dir().join("preprocessor_config.json");
-        let mut cfg = if file.is_file() {
-            ImageProcessorConfig::from_file(&file)?
-        } else {
-            ImageProcessorConfig::default()
-        };
+        let mut cfg = ImageProcessorConfig::of_checkpoint(&config.planner_dir())?;
         let p = &config.preprocess;
         cfg.min_pixels = p.min_pixels.unwrap_or(cfg.min_pixels);
         cfg.max_pixels = p.max_pixels.unwrap_or(cfg.max_pixels);

@@ -42,6 +42,9 @@ enum Command {
     Datagen(commands::datagen::Args),
     /// Run the data engine: facts, complexity labels, S-CoT annotation, splits, audit (docs/dataengine.md).
     Annotate(commands::annotate::Args),
+    /// Action-anchored labels over the planner's own decoded facts: its environment, objects
+    /// and lanes kept, the logged action's rationale written, rule breakers dropped.
+    Reanchor(commands::reanchor::Args),
     /// Dense per-visual-token training targets of a dataset folder on the planner's token grid:
     /// class, light state, depth bin, ego path and motion per token (docs/dense-targets.md).
     Targets(commands::targets::Args),
@@ -72,6 +75,7 @@ fn main() -> ExitCode {
         Command::Features(args) => commands::features::run(args),
         Command::Datagen(args) => commands::datagen::run(args),
         Command::Annotate(args) => commands::annotate::run(args),
+        Command::Reanchor(args) => commands::reanchor::run(args),
         Command::Targets(args) => commands::targets::run(args),
         Command::Baseline(args) => commands::baseline::run(args),
         Command::Run(args) => commands::run::run(args),

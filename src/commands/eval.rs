@@ -4,9 +4,9 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use dualpath_scot::{evaluate, EvalReport, LineOutcome, RecordDecoder, SkippedLine};
+use dualpath_scot::{evaluate, EvalReport, RecordDecoder};
 
-use super::{for_each_line, open_input, InputLine};
+use super::read_records;
 
 /// Arguments of `dualpath eval`.
 #[derive(Debug, clap::Args)]
@@ -23,30 +23,6 @@ pub struct Args {
     /// Do not print the table on standard error.
     #[arg(long)]
     pub quiet: bool,
-}
-
-/// Decodes every line of `path` with `decode`, reporting skipped lines on stderr.
-fn read_records<T>(
-    path: &Path,
-    mut decode: impl FnMut(&mut RecordDecoder, &str) -> LineOutcome<T>,
-) -> anyhow::Result<(Vec<T>, usize)> {
-    let name = path.display().to_string();
-    let mut decoder = RecordDecoder::new();
-    let mut records = Vec::new();
-    let mut skipped = 0;
-    let mut report = |s: SkippedLine| {
-        skipped += 1;
-        eprintln!("{name}:{}: skipped: {}", s.line, s.reason);
-    };
-    for_each_line(open_input(path)?, &name, |line| match line {
-        InputLine::NotUtf8 => report(decoder.undecodable("not valid UTF-8")),
-        InputLine::Text(text) => match decode(&mut decoder, &text) {
-            LineOutcome::Blank => {}
-            LineOutcome::Record(r) => records.push(r),
-            LineOutcome::Skipped(s) => report(s),
-        },
-    })?;
-    Ok((records, skipped))
 }
 
 /// The metrics of `predictions` (or a `decisions.jsonl`) against `labels`; skipped lines of

@@ -10,6 +10,7 @@ pub mod features;
 pub mod forward;
 pub mod model;
 pub mod preprocess;
+pub mod reanchor;
 pub mod reward;
 pub mod run;
 pub mod serve;
@@ -21,6 +22,7 @@ use std::io::{self, BufRead, BufReader};
 use std::path::Path;
 
 use anyhow::Context;
+use dualpath_scot::{LineOutcome, RecordDecoder, SkippedLine};
 
 /// `--device` and `--dtype` of the commands that run a model in their own process, as
 /// `[compute] device` and `dtype` are for a run's stages.
@@ -98,4 +100,29 @@ pub fn for_each_line(
             Err(_) => f(InputLine::NotUtf8),
         }
     }
+}
+
+/// Decodes every line of `path` with `decode` (labels, predictions: a [`RecordDecoder`]
+/// method), reporting skipped lines on stderr; the records and how many lines were skipped.
+pub fn read_records<T>(
+    path: &Path,
+    mut decode: impl FnMut(&mut RecordDecoder, &str) -> LineOutcome<T>,
+) -> anyhow::Result<(Vec<T>, usize)> {
+    let name = path.display().to_string();
+    let mut decoder = RecordDecoder::new();
+    let mut records = Vec::new();
+    let mut skipped = 0;
+    let mut report = |s: SkippedLine| {
+        skipped += 1;
+        eprintln!("{name}:{}: skipped: {}", s.line, s.reason);
+    };
+    for_each_line(open_input(path)?, &name, |line| match line {
+        InputLine::NotUtf8 => report(decoder.undecodable("not valid UTF-8")),
+        InputLine::Text(text) => match decode(&mut decoder, &text) {
+            LineOutcome::Blank => {}
+            LineOutcome::Record(r) => records.push(r),
+            LineOutcome::Skipped(s) => report(s),
+        },
+    })?;
+    Ok((records, skipped))
 }

@@ -13,8 +13,8 @@ use std::fmt::{self, Write as _};
 use std::path::PathBuf;
 
 use dualpath_scot::{
-    parse_output, CurrentLane, Intention, Lateral, Longitudinal, MetaAction, Motion, ObjectClass, Output,
-    Reasoning, Region, Route, Scot, Signal, Verb, Zone,
+    parse_output, CriticalObject, CurrentLane, Environment, Intention, Lanes, Lateral, Longitudinal,
+    MetaAction, Motion, ObjectClass, Output, Reasoning, Region, Route, Scot, Signal, Verb, Zone,
 };
 
 use crate::facts::EngineFacts;
@@ -253,6 +253,13 @@ fn command_str(c: dualpath_world::scene::NavCommand) -> &'static str {
     c.as_str()
 }
 
+/// The three fact lines the template expert writes an S-CoT over.
+struct FactLines<'a> {
+    environment: Environment,
+    critical_objects: &'a [CriticalObject],
+    lanes: Lanes,
+}
+
 /// The deterministic expert: writes the S-CoT from the filtered facts with
 /// fixed rules, anchored on the trajectory's meta-action. Its facts are the
 /// perception priors', so a re-ask has nothing to correct: where the anchored
@@ -263,6 +270,26 @@ pub struct TemplateExpert;
 impl TemplateExpert {
     /// The S-CoT this expert writes for `action`.
     pub fn scot(&self, f: &EngineFacts, action: MetaAction) -> Scot {
+        self.write(
+            &FactLines { environment: f.environment, critical_objects: &f.critical_objects, lanes: f.lanes },
+            action,
+        )
+    }
+
+    /// The S-CoT this expert writes for `action` over the facts another S-CoT states (its
+    /// environment, critical objects and lanes, kept as they are): the action-anchored
+    /// annotation of a planner's own decoded facts, which trains the slow action to follow
+    /// the logged action from what the planner believes it sees (docs/training.md).
+    pub fn reanchor(&self, stated: &Scot, action: MetaAction) -> Scot {
+        let facts = FactLines {
+            environment: stated.environment,
+            critical_objects: stated.critical_objects(),
+            lanes: stated.lanes,
+        };
+        self.write(&facts, action)
+    }
+
+    fn write(&self, f: &FactLines<'_>, action: MetaAction) -> Scot {
         let lateral = match action.lateral {
             Lateral::Straight => Verb::KeepLane,
             Lateral::Left if f.environment.zone == Zone::Intersection => Verb::TurnLeft,
@@ -292,11 +319,11 @@ impl TemplateExpert {
             Intention::new([lateral, longitudinal]).expect("one lateral and one longitudinal verb");
         let reasoning =
             Reasoning::new(self.reasoning(f, action)).expect("template reasoning is short and trimmed");
-        Scot::new(f.environment, f.critical_objects.clone(), f.lanes, intention, reasoning, action)
-            .expect("selection keeps at most 8 objects")
+        Scot::new(f.environment, f.critical_objects.to_vec(), f.lanes, intention, reasoning, action)
+            .expect("at most 8 objects: the engine's selection and a parsed S-CoT both hold to it")
     }
 
-    fn reasoning(&self, f: &EngineFacts, action: MetaAction) -> String {
+    fn reasoning(&self, f: &FactLines<'_>, action: MetaAction) -> String {
         let mut causes: Vec<String> = Vec::new();
         match f.environment.signal {
             Signal::Red => causes.push("the light governing our lane is red".into()),

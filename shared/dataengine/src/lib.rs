@@ -7,7 +7,8 @@
 //! ([`expert`]) and an OpenAI-compatible chat client ([`openai`]), and the run
 //! itself: resumable journal, splits by scene seed and report ([`engine`]), and
 //! the audit against the world's ground truth ([`audit`]); and, for training, the
-//! dense per-visual-token targets from the world's maps and truth ([`dense`]).
+//! dense per-visual-token targets from the world's maps and truth ([`dense`]) and the
+//! action-anchored labels over a planner's own decoded facts ([`reanchor`]).
 //!
 //! It must not write S-CoT logic of its own (parsing, validation, perception
 //! items are `dualpath-scot`'s) and must not read the world's ground truth to
@@ -22,6 +23,7 @@ pub mod expert;
 pub mod facts;
 pub mod input;
 pub mod openai;
+pub mod reanchor;
 pub mod road_frame;
 
 pub use audit::Audit;

@@ -16,7 +16,9 @@ never in CI. docs/training.md is the guide: the recipe, every setting, the 4B va
           action line (plain cross-entropy), slow prompt -> the S-CoT with the paper's
           segment-wise weighted cross-entropy (one weight per S-CoT line, a global lambda;
           configs/train.toml). SFTTrainer has no per-token weights, so a collator emits
-          them and `SegmentWeightedSFTTrainer.compute_loss` applies them.
+          them and `SegmentWeightedSFTTrainer.compute_loss` applies them. `--own-labels`
+          (`dualpath reanchor`) adds slow examples on the planner's own decoded facts,
+          which weigh 0, with the logged action's rationale.
   grpo    RLVR with TRL's GRPOTrainer on slow-path (complex) frames: G samples per prompt,
           the clipped ratio and a KL term to the frozen SFT model, rewards from
           `dualpath_rewards` (R_base, R_logic, R_risk: the Rust validator and reward code).
@@ -94,6 +96,8 @@ def read_config(path):
     for section in ("sft", "grpo"):
         if section not in cfg:
             sys.exit(f"{path}: no [{section}] section")
+    if "pixel_cache_gb" not in cfg["sft"]:
+        sys.exit(f"{path}: [sft] lacks pixel_cache_gb (the collator's pixel cache, GiB; configs/train.toml)")
     missing = [k for k in SLOW_KEYS if k not in cfg["sft"].get("segment_weights", {})]
     if missing:
         sys.exit(f"{path}: [sft.segment_weights] lacks {', '.join(missing)}")
@@ -231,6 +235,11 @@ def split_frames(split_dir, labels_path):
     return kept
 
 
+def labels_of(frames):
+    """id -> the logged action of each labelled frame."""
+    return {f["id"]: f["label"]["action"] for f in frames}
+
+
 def image_path(split_dir, scene):
     """A scene's image; split folders of `annotate` refer to the frames' folder."""
     p = pathlib.Path(split_dir) / scene["image"]
@@ -253,10 +262,18 @@ def segment_weights(tok, answer, weights):
     return enc.ids, out
 
 
-def planner_examples(split_dir, frames, tok, cfg_sft, n_img):
+# The S-CoT lines a re-anchored label keeps from the planner's own answer: never a target.
+OWN_FACT_LINES = ("environment", "critical_objects", "lanes")
+
+
+def planner_examples(split_dir, frames, tok, cfg_sft, n_img, own=None):
     """The SFT set as a `datasets.Dataset`: a fast example for every labelled frame and a
     slow one for every frame with an S-CoT, tokenized once, with per-token weights; the
-    collator preprocesses the images when a batch is drawn."""
+    collator preprocesses the images when a batch is drawn. `own` (id -> label of `dualpath
+    reanchor`) adds a second slow example for those frames: the planner's own fact lines,
+    weighted 0 (its mistakes are not taught), then the logged action's intention, reasoning
+    and action, so the action learns to follow the logged action from what the planner
+    states, as it will at run time."""
     from datasets import Dataset
 
     im_end = tok.token_to_id("<|im_end|>")
@@ -278,6 +295,10 @@ def planner_examples(split_dir, frames, tok, cfg_sft, n_img):
             ids, ws = segment_weights(tok, lab["scot"], w)
             add("slow", prompt_ids(tok, "slow", f, n_img), ids + [im_end],
                 [lam * x for x in ws] + [lam * w["action"]], f)
+        if own and f["id"] in own:
+            ids, ws = segment_weights(tok, own[f["id"]]["scot"], dict(w, **{k: 0.0 for k in OWN_FACT_LINES}))
+            add("own", prompt_ids(tok, "slow", f, n_img), ids + [im_end],
+                [lam * x for x in ws] + [lam * w["action"]], f)
     return Dataset.from_dict(rows)
 
 
@@ -285,11 +306,13 @@ class WeightedCollator:
     """Right-padded batch with `labels` (-100 outside the answer), `token_weights` and the
     preprocessed pixels of each example's image."""
 
-    def __init__(self, pad_id):
+    def __init__(self, pad_id, cache_gb):
         self.pad_id, self.proc = pad_id, processor()
         # Every image is drawn once per epoch per mode: keep its pixels after the first
-        # time (half precision, about 0.7 MB a frame; far below the pixels' own noise).
-        self.pixels = {}
+        # time, in half precision (about 0.7 MB a frame at 55 tokens; far below the pixels'
+        # own noise), up to cache_gb; images past it are preprocessed whenever drawn (30,000
+        # frames would need 20 GB).
+        self.pixels, self.free_bytes = {}, int(cache_gb * 2**30)
 
     def __call__(self, items):
         L = max(len(x["prompt_ids"]) + len(x["answer_ids"]) for x in items)
@@ -304,10 +327,7 @@ class WeightedCollator:
             att[b, : len(p) + len(a)] = 1
             labels[b, len(p) : len(p) + len(a)] = torch.tensor(a)
             weights[b, len(p) : len(p) + len(a)] = torch.tensor(x["answer_weights"])
-            if x["image_path"] not in self.pixels:
-                pv, grid = preprocess(self.proc, x["image_path"])
-                self.pixels[x["image_path"]] = (pv.half(), grid)
-            pv, grid = self.pixels[x["image_path"]]
+            pv, grid = self.pixels.get(x["image_path"]) or self.preprocess(x["image_path"])
             pvs.append(pv.float())
             grids.append(grid)
         return {
@@ -318,6 +338,16 @@ class WeightedCollator:
             "pixel_values": torch.cat(pvs),
             "image_grid_thw": torch.cat(grids),
         }
+
+    def preprocess(self, path):
+        """An image's pixels, rounded to half precision as the cache holds them (so an
+        image gives the same pixels cached or not), kept while the cache has room."""
+        pv, grid = preprocess(self.proc, path)
+        pv = pv.half()
+        if pv.numel() * pv.element_size() <= self.free_bytes:
+            self.pixels[path] = (pv, grid)
+            self.free_bytes -= pv.numel() * pv.element_size()
+        return pv, grid
 
 
 def last_checkpoint(work):
@@ -857,9 +887,21 @@ def cmd_sft(args):
     tok = Tokenizer.from_file(str(pathlib.Path(args.init) / "tokenizer.json"))
     frames = split_frames(args.split, args.labels)
     n_img = int(preprocess(processor(), image_path(args.split, frames[0]))[1].prod()) // 4
-    data = planner_examples(args.split, frames, tok, cfg, n_img)
+    own = None
+    if args.own_labels:
+        own = {l["id"]: l for l in read_jsonl(args.own_labels)}
+        logged = labels_of(frames)
+        for i, l in own.items():
+            if i in logged and l["action"] != logged[i]:
+                sys.exit(f"sft: {args.own_labels}: {i} states another action than {args.labels}; "
+                         "re-anchored labels keep the logged action")
+        log(f"sft: {args.own_labels}: {len(own)} re-anchored labels, {sum(i in logged for i in own)} "
+            f"of them on frames of {args.split}")
+    data = planner_examples(args.split, frames, tok, cfg, n_img, own)
     n_slow = sum(1 for k in data["kind"] if k == "slow")
-    log(f"sft: {len(data)} examples ({len(frames)} fast, {n_slow} slow), {n_img} image tokens, config {cfg}")
+    n_own = sum(1 for k in data["kind"] if k == "own")
+    log(f"sft: {len(data)} examples ({len(frames)} fast, {n_slow} slow, {n_own} re-anchored on the "
+        f"planner's own facts), {n_img} image tokens, config {cfg}")
 
     class SegmentWeightedSFTTrainer(SFTTrainer):
         """SFTTrainer whose loss is sum(w_t * CE_t) / (answer tokens): the paper's L_fast
@@ -905,7 +947,7 @@ def cmd_sft(args):
         model=model,
         args=targs,
         train_dataset=data,
-        data_collator=WeightedCollator(tok.token_to_id("<|endoftext|>")),
+        data_collator=WeightedCollator(tok.token_to_id("<|endoftext|>"), cfg["pixel_cache_gb"]),
         processing_class=hf_tok,
         callbacks=[WallClock(args.max_minutes)],
     )
@@ -1290,6 +1332,10 @@ def main():
                                 "always the complex frames")
             p.add_argument("--eval-every", type=int, default=500, help="report validation every N steps (0: at the end)")
             continue
+        if name == "sft":
+            p.add_argument("--own-labels", default=None,
+                           help="`dualpath reanchor` labels: a second slow example per frame on the "
+                                "planner's own facts (weighted 0) with the logged action's rationale")
         p.add_argument("--freeze-vision", action="store_true",
                        help="train the language model only, the vision tower (and so the Arbiter's "
                             "features) kept as --init has it: after the perception stage")

@@ -1,0 +1,118 @@
+#!/usr/bin/env python3
+"""What the slow path states, field by field, and whether its action follows it.
+
+For every complex frame of LABELS that a slow-path run decided (a `decisions.jsonl` of
+`dualpath run` at tau 0), the share whose S-CoT states each field exactly as the label does,
+beside the field's majority class among those labels; then the slow action's accuracy on
+the frames whose fact lines (environment, critical_objects, lanes) are all right and on the
+rest, and with --fast (the same frames' fast-path run, tau 1) the fast action's on the same
+two groups. Parsing is the runtime's own (`dualpath_rewards.parse_output`), so no second
+S-CoT parser exists here.
+
+    python scripts/stated_facts.py LABELS SLOW/decisions.jsonl [--fast FAST/decisions.jsonl]
+        [--json OUT.json]
+
+Markdown on stdout; --json writes the same figures. Not run in CI (docs/training.md's
+Python environment).
+"""
+import argparse
+import collections
+import json
+import sys
+
+try:
+    from dualpath_rewards import ParseError, parse_output
+except ImportError:
+    sys.exit("stated_facts.py: the dualpath_rewards module is not installed (docs/training.md, Environment)")
+
+FACT_LINES = ("environment", "critical_objects", "lanes")
+
+
+def fields(scot):
+    """The compared fields of a parsed S-CoT: each environment and lane value, the object
+    list whole, whether it is empty, whether an object is in the ego path, the intention."""
+    env, lanes, objs = scot["environment"], scot["lanes"], scot["critical_objects"]
+    out = {f"environment.{k}": v for k, v in env.items()}
+    out.update({f"lanes.{k}": v for k, v in lanes.items()})
+    out["critical_objects (whole list)"] = json.dumps(objs, sort_keys=True)
+    out["critical_objects: none or some"] = "some" if objs else "none"
+    out["object in the ego path"] = "yes" if any(o["region"] == "ego_path" for o in objs) else "no"
+    out["intention"] = ",".join(scot["intention"])
+    return out
+
+
+def parsed(text):
+    try:
+        r = parse_output(text)
+    except ParseError:
+        return None
+    return r["scot"] if r["form"] == "slow" else None
+
+
+def read(path):
+    with open(path) as f:
+        return {d["id"]: d for d in map(json.loads, filter(str.strip, f))}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("labels")
+    ap.add_argument("slow", help="decisions.jsonl of the slow path (tau 0)")
+    ap.add_argument("--fast", help="decisions.jsonl of the fast path (tau 1) on the same frames")
+    ap.add_argument("--json", help="write the figures here too")
+    args = ap.parse_args()
+    labels = {i: l for i, l in read(args.labels).items() if l["complex"]}
+    slow = read(args.slow)
+    fast = read(args.fast) if args.fast else {}
+    right = collections.Counter()
+    truth_values = collections.defaultdict(collections.Counter)
+    groups = {True: collections.Counter(), False: collections.Counter()}
+    n = unparsed = 0
+    for i, lab in labels.items():
+        if i not in slow:
+            continue
+        n += 1
+        truth = parse_output(lab["scot"])["scot"]
+        stated = parsed(slow[i]["output"])
+        want = fields(truth)
+        got = fields(stated) if stated else {}
+        unparsed += stated is None
+        for k, v in want.items():
+            truth_values[k][v] += 1
+            right[k] += got.get(k) == v
+        facts_ok = stated is not None and all(stated[k] == truth[k] for k in FACT_LINES)
+        g = groups[facts_ok]
+        g["frames"] += 1
+        g["slow"] += slow[i]["action"] == lab["action"]
+        if i in fast:
+            g["fast"] += fast[i]["action"] == lab["action"]
+    if n == 0:
+        sys.exit(f"stated_facts.py: no complex frame of {args.labels} is in {args.slow}")
+    report = {"complex_frames": n, "unparsed": unparsed, "fields": {}, "by_facts": {}}
+    print(f"{n} complex frames ({unparsed} slow answers not a valid S-CoT)\n")
+    print("| field | stated as the label (%) | majority class (%) |")
+    print("|---|---|---|")
+    for k in truth_values:
+        value, count = truth_values[k].most_common(1)[0]
+        shown = value if len(value) < 24 else "…"
+        acc, maj = 100 * right[k] / n, 100 * count / n
+        report["fields"][k] = {"accuracy": acc, "majority": maj, "majority_value": value}
+        print(f"| {k} | {acc:.2f} | {maj:.1f} ({shown}) |")
+    print("\n| fact lines | frames | slow action right (%) | fast action right (%) |")
+    print("|---|---|---|---|")
+    for ok in (True, False):
+        g = groups[ok]
+        if not g["frames"]:
+            continue
+        s = 100 * g["slow"] / g["frames"]
+        f = 100 * g["fast"] / g["frames"] if fast else None
+        report["by_facts"]["all right" if ok else "some wrong"] = {"frames": g["frames"], "slow": s, "fast": f}
+        print(f"| {'all right' if ok else 'some wrong'} | {g['frames']} | {s:.2f} | "
+              f"{'' if f is None else f'{f:.2f}'} |")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

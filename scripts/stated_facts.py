@@ -21,11 +21,12 @@ import json
 import sys
 
 try:
-    from dualpath_rewards import ParseError, parse_output
+    from dualpath_rewards import ParseError, parse_output, vocabularies
 except ImportError:
     sys.exit("stated_facts.py: the dualpath_rewards module is not installed (docs/training.md, Environment)")
 
-FACT_LINES = ("environment", "critical_objects", "lanes")
+# The S-CoT's fact lines: the runtime's first three line keys (environment, critical_objects, lanes).
+FACT_LINES = vocabularies()["slow_keys"][:3]
 
 
 def fields(scot):

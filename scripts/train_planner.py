@@ -235,11 +235,6 @@ def split_frames(split_dir, labels_path):
     return kept
 
 
-def labels_of(frames):
-    """id -> the logged action of each labelled frame."""
-    return {f["id"]: f["label"]["action"] for f in frames}
-
-
 def image_path(split_dir, scene):
     """A scene's image; split folders of `annotate` refer to the frames' folder."""
     p = pathlib.Path(split_dir) / scene["image"]
@@ -262,8 +257,9 @@ def segment_weights(tok, answer, weights):
     return enc.ids, out
 
 
-# The S-CoT lines a re-anchored label keeps from the planner's own answer: never a target.
-OWN_FACT_LINES = ("environment", "critical_objects", "lanes")
+# The S-CoT's fact lines (environment, critical_objects, lanes: the runtime's first three
+# keys), which a re-anchored label keeps from the planner's own answer: never a target.
+OWN_FACT_LINES = SLOW_KEYS[:3]
 
 
 def planner_examples(split_dir, frames, tok, cfg_sft, n_img, own=None):
@@ -287,18 +283,19 @@ def planner_examples(split_dir, frames, tok, cfg_sft, n_img, own=None):
         rows["kind"].append(kind)
         rows["image_path"].append(str(image_path(split_dir, frame)))
 
+    def add_slow(kind, scot, segment_w, frame):
+        ids, ws = segment_weights(tok, scot, segment_w)
+        add(kind, prompt_ids(tok, "slow", frame, n_img), ids + [im_end],
+            [lam * x for x in ws] + [lam * w["action"]], frame)
+
     for f in frames:
         lab = f["label"]
         a = tok.encode(action_line(lab["action"]["lateral"], lab["action"]["longitudinal"])).ids + [im_end]
         add("fast", prompt_ids(tok, "fast", f, n_img), a, [1.0] * len(a), f)
         if lab.get("scot"):
-            ids, ws = segment_weights(tok, lab["scot"], w)
-            add("slow", prompt_ids(tok, "slow", f, n_img), ids + [im_end],
-                [lam * x for x in ws] + [lam * w["action"]], f)
+            add_slow("slow", lab["scot"], w, f)
         if own and f["id"] in own:
-            ids, ws = segment_weights(tok, own[f["id"]]["scot"], dict(w, **{k: 0.0 for k in OWN_FACT_LINES}))
-            add("own", prompt_ids(tok, "slow", f, n_img), ids + [im_end],
-                [lam * x for x in ws] + [lam * w["action"]], f)
+            add_slow("own", own[f["id"]]["scot"], dict(w, **{k: 0.0 for k in OWN_FACT_LINES}), f)
     return Dataset.from_dict(rows)
 
 
@@ -890,7 +887,7 @@ def cmd_sft(args):
     own = None
     if args.own_labels:
         own = {l["id"]: l for l in read_jsonl(args.own_labels)}
-        logged = labels_of(frames)
+        logged = {f["id"]: f["label"]["action"] for f in frames}
         for i, l in own.items():
             if i in logged and l["action"] != logged[i]:
                 sys.exit(f"sft: {args.own_labels}: {i} states another action than {args.labels}; "

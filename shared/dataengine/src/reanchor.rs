@@ -9,7 +9,7 @@
 //! anchor that breaks a rule under its own facts, so training on these labels never
 //! teaches an inconsistent answer.
 
-use dualpath_scot::{check_output, FormatFailure, Label, Violations};
+use dualpath_scot::{parse_output, validate, Label, Output, Violations};
 
 use crate::expert::TemplateExpert;
 
@@ -29,23 +29,22 @@ pub enum Reanchored {
 /// Re-anchors the planner's decoded `output` for the frame of `label` on the label's
 /// (logged) action; `label.complex` is kept.
 pub fn reanchor(label: &Label, output: &str) -> Reanchored {
-    let stated = match check_output(output) {
-        Ok(checked) => checked.scot,
-        Err(FormatFailure::FastOutput(_)) => return Reanchored::FastOutput,
+    let stated = match parse_output(output) {
+        Ok(Output::Slow(scot)) => scot,
+        Ok(Output::Fast(_)) => return Reanchored::FastOutput,
         Err(e) => return Reanchored::Unparseable(e.to_string()),
     };
     let scot = TemplateExpert.reanchor(&stated, label.action);
-    // The one validator, on the text a trainer will read.
-    match check_output(&scot.to_string()) {
-        Ok(checked) if checked.passes() => Reanchored::Label(Label {
-            id: label.id.clone(),
-            complex: label.complex,
-            action: label.action,
-            scot: Some(scot),
-        }),
-        Ok(checked) => Reanchored::BreaksRules(checked.violations),
-        Err(e) => Reanchored::Unparseable(format!("the re-anchored S-CoT does not parse: {e}")),
+    let violations = validate(&scot);
+    if !violations.is_empty() {
+        return Reanchored::BreaksRules(violations);
     }
+    Reanchored::Label(Label {
+        id: label.id.clone(),
+        complex: label.complex,
+        action: label.action,
+        scot: Some(scot),
+    })
 }
 
 #[cfg(test)]

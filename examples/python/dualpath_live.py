@@ -314,6 +314,11 @@ class LiveClient:
         #: Decisions the server published that this client never read (its queue of 64
         #: overflowed): gaps in their sequence numbers, all clients' decisions counted.
         self.missed_decisions = 0
+        #: Decisions for this client's own frames that it never read, counted from its first
+        #: frame's (``source_sequence`` from 0), so a loss before the first decision read is
+        #: counted too: frames sent = decisions read + these + frames the server never read.
+        self.missed_own_decisions = 0
+        self._last_own_sequence: Optional[int] = None
         self._sent = 0
         self._seen_alive = time.monotonic()
         self._last_sequence: Optional[int] = None
@@ -516,6 +521,7 @@ class LiveClient:
                 record: Any = json.loads(text)
             except ValueError:
                 record = {"unparsed": text}
+            self._saw_own_sequence(record)
             out.append(
                 {
                     "source_id": source_id,
@@ -555,6 +561,17 @@ class LiveClient:
         if self._last_sequence is not None and n > self._last_sequence:
             self.missed_decisions += n - self._last_sequence - 1
         self._last_sequence = n
+
+    def _saw_own_sequence(self, record: Any) -> None:
+        """Counts the gaps in this client's own decisions (``source_sequence``), from 0: a
+        number at or below the last is a new server run, which numbers from 0 again."""
+        n = record.get("source_sequence") if isinstance(record, dict) else None
+        if not isinstance(n, int):
+            return
+        last = self._last_own_sequence
+        expected = last + 1 if last is not None and n > last else 0
+        self.missed_own_decisions += n - expected
+        self._last_own_sequence = n
 
     def decisions(self, timeout_s: float) -> List[Dict[str, Any]]:
         """Waits up to ``timeout_s`` for decisions of this client and returns them.

@@ -16,6 +16,7 @@ import secrets
 import subprocess
 import sys
 import time
+import types
 from pathlib import Path
 from typing import Any, Dict, List
 
@@ -284,3 +285,16 @@ def test_a_killed_server_is_noticed_within_a_second(echo):
         time.sleep(live.LIVENESS_CHECK_S)
         with pytest.raises(live.ServerGoneError):
             client.send_frame(2, px, live.PIXEL_FORMAT_RGB8, 0.0, 0.0, 0.0, live.COMMAND_STRAIGHT)
+
+
+def test_own_decisions_lost_at_the_head_of_the_stream_are_counted():
+    # The counting alone (no server): this client's decisions are numbered from 0 for it.
+    def missed(numbers: List[int]) -> int:
+        c: Any = types.SimpleNamespace(missed_own_decisions=0, _last_own_sequence=None)
+        for n in numbers:
+            live.LiveClient._saw_own_sequence(c, {"source_sequence": n})
+        return c.missed_own_decisions
+
+    assert missed([2, 3, 4]) == 2  # its first two never reached it
+    assert missed([0, 1, 3]) == 1
+    assert missed([0, 1, 2, 1, 2]) == 1  # a new server run numbers from 0 again

@@ -465,7 +465,18 @@ fn decisions_are_numbered_and_a_client_that_reads_too_late_counts_what_it_missed
         answered - 1,
         "every decision read or counted missed"
     );
-    drop(c);
+    // One client: its own stream is the instance's, numbered from its first frame.
+    assert_eq!(first[0].source_sequence(), Some(0));
+    assert_eq!(c.missed_own_decisions(), c.missed_decisions());
+    // A loss at the head of the stream: a client of the same source that reads nothing
+    // before its first decision still counts the 101 published before it.
+    let late = server.client().with_source_id(c.source_id());
+    send(&late, 101, &f);
+    let d = collect_from(&late, &[101], Duration::from_secs(60), Some(&server));
+    assert_eq!(d[0].source_sequence(), Some(101));
+    assert_eq!(late.missed_own_decisions(), 101);
+    assert_eq!(late.missed_decisions(), 0, "the instance's numbers cannot tell it from joining late");
+    drop((c, late));
     server.stop();
 }
 

@@ -172,6 +172,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "answered_twice": twice.len(),
         // Decisions the server published that this client never read (sequence gaps).
         "missed_decisions": client.missed_decisions(),
+        // This client's own decisions it never read, from its first (head losses too); the
+        // rest of `missing` the server never read (its `frames_lost_before_read`).
+        "missed_own_decisions": client.missed_own_decisions(),
+        "missing_not_published": (missing.len() as u64).saturating_sub(client.missed_own_decisions()),
         "degraded": degraded,
         "capture_to_decision_ms": {
             "decided_frames": latencies.len(),

@@ -191,29 +191,51 @@ impl Decision {
     pub fn sequence(&self) -> Option<u64> {
         self.record.get("sequence").and_then(|s| s.as_u64())
     }
-}
 
-/// Gaps in the sequence numbers of the decisions a client has read: each decision the
-/// server published that this client's queue lost (it holds 64; a slow reader loses the
-/// oldest). A number lower than the last means a new server run, which starts again at 0.
-#[derive(Debug, Default)]
-struct Gaps {
-    last: std::cell::Cell<Option<u64>>,
-    missed: std::cell::Cell<u64>,
-}
-
-impl Gaps {
-    fn saw(&self, sequence: u64) {
-        if let Some(last) = self.last.get() {
-            if sequence > last {
-                self.missed.set(self.missed.get() + (sequence - last - 1));
-            }
-        }
-        self.last.set(Some(sequence));
+    /// The decision's sequence number among those the instance published for this client's
+    /// source, from 0.
+    pub fn source_sequence(&self) -> Option<u64> {
+        self.record.get("source_sequence").and_then(|s| s.as_u64())
     }
 }
 
-/// The sequence number of a record, read without keeping the rest of it.
+/// Gaps in a stream of numbered decisions a client has read: each number skipped is a
+/// decision the server published that this client's queue lost (it holds 64; a slow reader
+/// loses the oldest). A number at or below the last means a new server run, which numbers
+/// from 0 again.
+#[derive(Debug)]
+struct Gaps {
+    last: std::cell::Cell<Option<u64>>,
+    missed: std::cell::Cell<u64>,
+    /// Whether the numbers before the first one read count as missed: this client's own
+    /// stream (`source_sequence`) starts at 0 with its first frame, while the instance's
+    /// (`sequence`) may have begun before the client joined.
+    from_zero: bool,
+}
+
+impl Gaps {
+    /// The instance's stream: the first number read is where this client joined it.
+    fn instance() -> Gaps {
+        Gaps { last: Default::default(), missed: Default::default(), from_zero: false }
+    }
+
+    /// This client's own stream: every number from 0 was for it.
+    fn own() -> Gaps {
+        Gaps { from_zero: true, ..Gaps::instance() }
+    }
+
+    fn saw(&self, n: u64) {
+        let expected = match self.last.get() {
+            Some(last) if n > last => last + 1,
+            _ if self.from_zero => 0,
+            _ => n,
+        };
+        self.missed.set(self.missed.get() + (n - expected));
+        self.last.set(Some(n));
+    }
+}
+
+/// The instance-wide sequence number of a record, read without keeping the rest of it.
 fn sequence_of(m: &dualpath_tensorbus::DecisionMessage) -> Option<u64> {
     #[derive(serde::Deserialize)]
     struct Numbered {
@@ -227,7 +249,10 @@ fn sequence_of(m: &dualpath_tensorbus::DecisionMessage) -> Option<u64> {
 pub struct Client {
     live: LiveClient,
     source_id: u64,
+    /// Gaps in the instance's decisions (every client's).
     gaps: Gaps,
+    /// Gaps in this client's own decisions, from its first.
+    own_gaps: Gaps,
     /// When the server was last seen alive.
     seen_alive: std::cell::Cell<std::time::Instant>,
     /// Frames sent: the next one's header carries this plus 1.
@@ -276,7 +301,14 @@ impl Client {
     fn over(live: LiveClient) -> Client {
         let seen_alive = std::cell::Cell::new(std::time::Instant::now());
         let sent = std::cell::Cell::new(0);
-        Client { live, source_id: fresh_source_id(), gaps: Gaps::default(), seen_alive, sent }
+        Client {
+            live,
+            source_id: fresh_source_id(),
+            gaps: Gaps::instance(),
+            own_gaps: Gaps::own(),
+            seen_alive,
+            sent,
+        }
     }
 
     /// A decision read off the queue: its sequence number noted (every client's count), and
@@ -291,6 +323,9 @@ impl Client {
         let d = parse(m)?;
         if let Some(n) = d.sequence() {
             self.gaps.saw(n);
+        }
+        if let Some(n) = d.source_sequence() {
+            self.own_gaps.saw(n);
         }
         Ok(Some(d))
     }
@@ -332,6 +367,15 @@ impl Client {
     /// with frames unanswered and decisions missed knows they were lost, not pending.
     pub fn missed_decisions(&self) -> u64 {
         self.gaps.missed.get()
+    }
+
+    /// Decisions for this client's own frames that the server published and this client
+    /// never read, counted from its first frame's (`source_sequence`): a loss at the head of
+    /// the stream, before the first decision read, is counted too, which
+    /// [`Client::missed_decisions`] cannot tell from having joined late. So the client's
+    /// frames sent = decisions read + these + the frames the server never read.
+    pub fn missed_own_decisions(&self) -> u64 {
+        self.own_gaps.missed.get()
     }
 
     /// Sends a frame whose pixels the caller holds: they are copied once, into the loaned
@@ -406,4 +450,33 @@ fn fresh_source_id() -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
     z ^ (z >> 31)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Gaps;
+
+    fn missed(g: &Gaps, numbers: &[u64]) -> u64 {
+        for &n in numbers {
+            g.saw(n);
+        }
+        g.missed.get()
+    }
+
+    #[test]
+    fn the_instance_stream_counts_gaps_after_the_first_number_read() {
+        // Joined at 5: what came before was never this client's to read.
+        assert_eq!(missed(&Gaps::instance(), &[5, 6, 9]), 2);
+        // A new server run starts at 0 again: nothing is counted across it.
+        assert_eq!(missed(&Gaps::instance(), &[7, 8, 0, 1]), 0);
+    }
+
+    #[test]
+    fn the_own_stream_counts_a_loss_at_its_head() {
+        // The first two decisions of this client's frames never reached it.
+        assert_eq!(missed(&Gaps::own(), &[2, 3, 4]), 2);
+        assert_eq!(missed(&Gaps::own(), &[0, 1, 3]), 1);
+        // A new server run: its own numbers from 0 count again.
+        assert_eq!(missed(&Gaps::own(), &[0, 1, 2, 1, 2]), 1);
+    }
 }

@@ -76,6 +76,9 @@ pub struct CameraFeed {
     pub dropped: u64,
     /// Decisions published: the next one's sequence number.
     published: u64,
+    /// Decisions published for each source: the next one's `source_sequence` (at most
+    /// [`MAX_SOURCES`] sources are followed).
+    published_by_source: BTreeMap<u64, u64>,
     /// The last `sequence` read from each source that numbers its frames (at most
     /// [`MAX_SOURCES`] sources are followed).
     last_sequence: BTreeMap<u64, u32>,
@@ -113,6 +116,7 @@ impl CameraFeed {
             received: 0,
             dropped: 0,
             published: 0,
+            published_by_source: BTreeMap::new(),
             last_sequence: BTreeMap::new(),
             lost_before_read: 0,
             frames: CameraSubscriber::new(node, instance)?,
@@ -162,6 +166,7 @@ impl CameraFeed {
                 capture_ns: h.capture_ns,
                 decided_ns: 0,
                 sequence: 0,
+                source_sequence: 0,
                 repeated: false,
                 send_sequence: h.sequence,
             };
@@ -214,6 +219,17 @@ impl CameraFeed {
             self.last_sequence.pop_first();
         }
         self.last_sequence.insert(source, n);
+    }
+
+    /// The `source_sequence` of `source`'s next decision, counted. A source forgotten for
+    /// room starts again at 0, which its client reads as a new server run.
+    fn next_of_source(&mut self, source: u64) -> u64 {
+        if !self.published_by_source.contains_key(&source) && self.published_by_source.len() >= MAX_SOURCES {
+            self.published_by_source.pop_first();
+        }
+        let n = self.published_by_source.entry(source).or_insert(0);
+        *n += 1;
+        *n - 1
     }
 
     /// The frame's input, or why it is `bad_input`.
@@ -287,6 +303,7 @@ impl CameraFeed {
         }
         stamp.decided_ns = d.decided_ns;
         stamp.sequence = self.published;
+        stamp.source_sequence = self.next_of_source(stamp.source_id);
         // Counted whether or not the send succeeds: a client sees a decision lost here as a gap.
         self.published += 1;
         d.live = Some(stamp);

@@ -40,6 +40,10 @@ pub struct LiveStamp {
     /// from 0 (all clients' together): a client that sees a number skipped knows it missed
     /// a decision (its queue overflowed), not that the server was silent.
     pub sequence: u64,
+    /// The decision's place among the decisions the instance published for this
+    /// `source_id`, from 0: a client whose first decision has a number above 0 knows it
+    /// lost the ones before, which `sequence` cannot tell from joining late.
+    pub source_sequence: u64,
     /// This answers a repeated send of a `(source_id, frame_id)` still in the pipeline
     /// (`bad_input`), not the frame that holds the id, whose own answer comes separately.
     #[serde(skip_serializing_if = "std::ops::Not::not")]

@@ -214,6 +214,26 @@ fn frames_a_source_numbered_but_never_read_are_counted() {
 }
 
 #[test]
+fn decisions_are_numbered_for_the_instance_and_for_each_source() {
+    let mut r = rig(StalePolicy::Queue, 4, 5000);
+    for (source, id) in [(1, 0), (2, 0), (1, 1)] {
+        r.send(header(source, id));
+    }
+    r.receive();
+    while let Some(a) = r.live.next(&mut r.ledger) {
+        r.ledger.bad_input(a.frame_id, "stands in for the frame's answer");
+    }
+    let d = r.emit(monotonic_ns());
+    let numbers: Vec<(u64, u64, u64)> =
+        d.iter().map(|d| d.live.unwrap()).map(|l| (l.source_id, l.sequence, l.source_sequence)).collect();
+    // Source 1's second decision is its number 1, whatever came between: a client that
+    // reads 1 first knows it lost its 0, which the instance-wide 2 cannot say.
+    assert_eq!(numbers, [(1, 0, 0), (2, 1, 0), (1, 2, 1)]);
+    assert_eq!(serde_json::to_value(&d[2]).unwrap()["source_sequence"], 1);
+    r.finish();
+}
+
+#[test]
 fn a_frame_that_waits_past_its_deadline_is_answered_deadline_and_a_stop_answers_the_rest() {
     let mut r = rig(StalePolicy::Queue, 4, 2000);
     let mut old = header(3, 0);

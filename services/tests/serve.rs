@@ -92,7 +92,14 @@ impl Server {
                 let _ = tx.send(line);
             }
         });
-        let line = rx.recv_timeout(Duration::from_secs(180)).expect("no ready line from dualpath serve");
+        let line = rx.recv_timeout(Duration::from_secs(180)).unwrap_or_else(|e| {
+            let log = std::fs::read_to_string(out.join("serve.stderr")).unwrap_or_default();
+            let stages: String = ["preprocess", "encoder", "arbiter", "fast-decoder", "slow-decoder", "decoder"]
+                .iter()
+                .filter_map(|s| Some(format!("{s}: {}", std::fs::read_to_string(cfg.with_file_name(format!("{s}.stderr"))).ok()?)))
+                .collect();
+            panic!("no ready line from dualpath serve ({e}); its stderr:\n{log}\nexternal stages' stderr:\n{stages}")
+        });
         assert!(line.starts_with("dualpath serve: ready"), "{line}");
         assert!(line.contains(&format!("frames=dualpath/{instance}/frames")), "{line}");
         assert!(out.join("serve.json").is_file());
@@ -711,7 +718,8 @@ fn start_stage(
         .envs(env.iter().copied())
         .stdin(Stdio::null())
         .stdout(Stdio::null())
-        .stderr(Stdio::null())
+        // Beside the config: a failing test's stage says why.
+        .stderr(std::fs::File::create(cfg.with_file_name(format!("{stage}.stderr"))).unwrap())
         .spawn()
         .unwrap()
 }
@@ -845,6 +853,45 @@ fn stages_started_by_a_service_manager_are_watched_and_a_hung_one_stops_feeding_
     assert!(encoder.try_wait().unwrap().is_none(), "an external stage outlives the supervisor");
     kill(&mut encoder, libc::SIGTERM);
     for (_, s) in &mut stages {
+        kill(s, libc::SIGTERM);
+    }
+    assert_no_files_left(&units.name);
+}
+
+/// A supervisor restarted over stages a service manager runs binds them to its new run: they
+/// follow its announcement and serve it with the models they loaded, and nothing signed in
+/// the earlier run is taken in the new one (frame ids restart at 0 in each). The binding
+/// itself is `bus.rs` `a_message_signed_in_one_supervisor_run_is_refused_in_the_next`.
+#[test]
+fn stages_started_by_a_service_manager_follow_a_restarted_supervisor_to_its_new_run() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let units = Units::new("rerun", "");
+    let mut stages: Vec<Child> = ["preprocess", "encoder", "arbiter", "fast-decoder", "slow-decoder"]
+        .into_iter()
+        .map(|s| units.start(s, &[], &[]))
+        .collect();
+    let f = frames(2);
+    for run in 1..=2 {
+        let out = units.tmp.path().join(format!("out-run{run}"));
+        let mut serve = units.serve(&out);
+        let c = serve.client();
+        for id in 0..2 {
+            send(&c, id, &f);
+        }
+        let d = collect(&c, &[0, 1], Duration::from_secs(60));
+        assert!(
+            d.iter().all(|d| d.degraded().is_none()),
+            "run {run}: {:?}",
+            d.iter().map(|d| &d.record).collect::<Vec<_>>()
+        );
+        drop(c);
+        kill(&mut serve.child, libc::SIGTERM);
+        let summary: Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+        assert_eq!(summary["transport"]["rejected_messages"], 0, "run {run}: {summary}");
+    }
+    for s in &mut stages {
+        assert!(s.try_wait().unwrap().is_none(), "a stage outlives both supervisor runs");
         kill(s, libc::SIGTERM);
     }
     assert_no_files_left(&units.name);

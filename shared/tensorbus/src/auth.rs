@@ -36,19 +36,7 @@ impl RunKey {
     /// A fresh key from the kernel's random source.
     pub fn generate() -> Result<RunKey, BusError> {
         let mut key = [0u8; KEY_LEN];
-        let mut filled = 0;
-        while filled < KEY_LEN {
-            // SAFETY: the pointer and length describe the unfilled tail of `key`.
-            let n = unsafe { libc::getrandom(key[filled..].as_mut_ptr().cast(), KEY_LEN - filled, 0) };
-            if n < 0 {
-                let e = std::io::Error::last_os_error();
-                if e.kind() == std::io::ErrorKind::Interrupted {
-                    continue;
-                }
-                return Err(BusError::Io { what: "drawing the run key (getrandom)".into(), source: e });
-            }
-            filled += n as usize;
-        }
+        fill_random(&mut key, "the run key")?;
         Ok(RunKey(key))
     }
 
@@ -167,6 +155,21 @@ impl RunKey {
         RunKey(key)
     }
 
+    /// The key of one supervisor run under this key (a key file that outlives supervisor
+    /// starts): HMAC-SHA256 of the session under this key. Every topic but
+    /// [`crate::Topic::Session`] signs with a key derived from it, so a message of one
+    /// supervisor run verifies in no other ([`crate::session`]).
+    pub fn for_session(&self, session: &crate::RunSession) -> RunKey {
+        let mut mac = <Hmac<Sha256>>::new_from_slice(&self.0).expect("HMAC takes a key of any length");
+        mac.update(b"dualpath-session-key\0");
+        mac.update(&session.boot_id);
+        mac.update(&session.started_ns.to_le_bytes());
+        mac.update(&session.nonce);
+        let mut key = [0u8; KEY_LEN];
+        key.copy_from_slice(&mac.finalize().into_bytes()[..KEY_LEN]);
+        RunKey(key)
+    }
+
     fn mac(&self, fields: &dyn MacFields) -> Hmac<Sha256> {
         let mut mac = <Hmac<Sha256>>::new_from_slice(&self.0).expect("HMAC takes a key of any length");
         fields.feed(&mut MacInput(&mut mac));
@@ -185,6 +188,24 @@ impl RunKey {
     pub(crate) fn verify(&self, fields: &dyn MacFields, tag: &[u8; MAC_LEN]) -> Result<(), RejectedMessage> {
         self.mac(fields).verify_truncated_left(tag).map_err(|_| RejectedMessage::BadMac)
     }
+}
+
+/// Fills `buf` from the kernel's random source (`getrandom`); `what` names it in an error.
+pub(crate) fn fill_random(buf: &mut [u8], what: &str) -> Result<(), BusError> {
+    let mut filled = 0;
+    while filled < buf.len() {
+        // SAFETY: the pointer and length describe the unfilled tail of `buf`.
+        let n = unsafe { libc::getrandom(buf[filled..].as_mut_ptr().cast(), buf.len() - filled, 0) };
+        if n < 0 {
+            let e = std::io::Error::last_os_error();
+            if e.kind() == std::io::ErrorKind::Interrupted {
+                continue;
+            }
+            return Err(BusError::Io { what: format!("drawing {what} (getrandom)"), source: e });
+        }
+        filled += n as usize;
+    }
+    Ok(())
 }
 
 /// What a message feeds to its MAC, field by field (never raw struct bytes, whose padding is

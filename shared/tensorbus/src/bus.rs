@@ -93,6 +93,10 @@ pub struct BusOptions {
     /// verify (`auth`); without, messages carry no MAC and none is checked. Every process of
     /// an instance must agree.
     pub key: Option<crate::RunKey>,
+    /// The supervisor run the key is bound to, where the key outlives runs (a key file):
+    /// every topic but [`Topic::Session`] then signs under [`crate::RunKey::for_session`]
+    /// (`crate::session`). `None`: the key is the run's own.
+    pub session: Option<crate::RunSession>,
 }
 
 impl BusOptions {
@@ -109,6 +113,7 @@ impl Default for BusOptions {
             heartbeat_deadline: Duration::from_millis(1000),
             node_name: None,
             key: None,
+            session: None,
         }
     }
 }
@@ -214,11 +219,18 @@ impl Bus {
         service_name(&self.instance, topic)
     }
 
-    /// The key messages of `topic` are signed with on this bus: the run key derived for the
-    /// topic's full service name (`None` on an unkeyed bus). Binding the MAC to the instance
-    /// and the topic refuses a message replayed onto another topic or instance.
+    /// The key messages of `topic` are signed with on this bus: the run key (of the session,
+    /// when the bus has one; [`Topic::Session`] itself is signed under the key as given)
+    /// derived for the topic's full service name (`None` on an unkeyed bus). Binding the MAC
+    /// to the instance, the topic and the supervisor run refuses a message replayed onto
+    /// another topic, instance or run.
     pub fn topic_key(&self, topic: Topic) -> Option<crate::RunKey> {
-        self.options.key.as_ref().map(|k| k.derive(&self.service_name(topic)))
+        let key = self.options.key.as_ref()?;
+        let name = self.service_name(topic);
+        Some(match &self.options.session {
+            Some(s) if topic != Topic::Session => key.for_session(s).derive(&name),
+            _ => key.derive(&name),
+        })
     }
 
     pub(crate) fn iox_service_name(&self, topic: Topic) -> Result<ServiceName, BusError> {
@@ -587,6 +599,35 @@ mod tests {
         assert!(report.verify(&a.topic_key(arbiter).unwrap()).is_err());
         assert!(report.verify(&b.topic_key(encoder).unwrap()).is_err());
         assert!(report.verify(&key).is_err(), "the raw key signs nothing");
+    }
+
+    #[test]
+    fn a_message_signed_in_one_supervisor_run_is_refused_in_the_next() {
+        use crate::{FixedMessage, ReportStatus, RunSession, SessionAnnouncement, StageReport};
+        // One instance, one key file's key, two supervisor runs (as a restart makes them).
+        let key = crate::RunKey::generate().unwrap();
+        let id = InstanceId::unique("session-key");
+        let open = |session: Option<RunSession>| {
+            let options = BusOptions { key: Some(key.clone()), session, ..BusOptions::default() };
+            Bus::open(&id, StageId::Supervisor, options).unwrap()
+        };
+        let (first, second) = (RunSession::begin().unwrap(), RunSession::begin().unwrap());
+        let (run1, run2, run2_again) = (open(Some(first)), open(Some(second)), open(Some(second)));
+        let encoder = Topic::Report(StageId::Encoder);
+        let mut report = StageReport::new(3, StageId::Encoder, ReportStatus::Ok, 1, 2);
+        report.sign(&run1.topic_key(encoder).unwrap());
+        assert!(report.verify(&run1.topic_key(encoder).unwrap()).is_ok());
+        // Recorded in run 1 (frame 3 of run 2 has the same id): refused in run 2.
+        assert!(report.verify(&run2.topic_key(encoder).unwrap()).is_err());
+        report.sign(&run2.topic_key(encoder).unwrap());
+        assert!(report.verify(&run2_again.topic_key(encoder).unwrap()).is_ok(), "one run, one key");
+        // The announcement itself is signed under the key alone: a stage that knows no run
+        // yet can check it.
+        let mut a = SessionAnnouncement::of(&second);
+        a.sign(&run2.topic_key(Topic::Session).unwrap());
+        assert!(a.verify(&open(None).topic_key(Topic::Session).unwrap()).is_ok());
+        assert!(a.verify(&run1.topic_key(Topic::Session).unwrap()).is_ok());
+        assert_eq!(a.session(), second);
     }
 
     #[test]

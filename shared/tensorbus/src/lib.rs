@@ -18,7 +18,10 @@
 //!   sleep or a spin), validate the header against the payload, then `&[f32]` in place, or a
 //!   [`RejectedMessage`] with the reason (logged).
 //! * Fixed messages ([`FrameTask`], [`PComplex`], [`DecoderAnswer`], [`Heartbeat`],
-//!   [`ControlMessage`]) on [`MessagePublisher`] / [`MessageSubscriber`].
+//!   [`ControlMessage`], [`SessionAnnouncement`]) on [`MessagePublisher`] /
+//!   [`MessageSubscriber`].
+//! * [`RunKey`] signs every message of a keyed bus; [`session`] binds it to one
+//!   supervisor run where the key is a file that outlives runs.
 //! * [`Heartbeater`] / [`HealthMonitor`]: heartbeat deadlines, dead-notifier events and
 //!   dead-node cleanup after every death.
 //! * [`live`]'s public services of a serving instance: [`CameraFrameHeader`] frames in
@@ -105,6 +108,7 @@ mod health;
 pub mod live;
 mod message;
 mod ports;
+pub mod session;
 mod stats;
 mod tensor;
 mod topic;
@@ -129,12 +133,13 @@ pub use live::{
 };
 pub use message::{
     path_code, path_from_code, BoundedText, ControlKind, ControlMessage, DecoderAnswer, FixedMessage,
-    FrameTask, Heartbeat, MessagePublisher, MessageSubscriber, PComplex, ReportStatus, StageReport,
-    StageState, ANSWER_TEXT_CAP, FRAME_LINE_CAP, MESSAGE_VERSION, REPORT_TEXT_CAP,
+    FrameTask, Heartbeat, MessagePublisher, MessageSubscriber, PComplex, ReportStatus, SessionAnnouncement,
+    StageReport, StageState, ANSWER_TEXT_CAP, FRAME_LINE_CAP, MESSAGE_VERSION, REPORT_TEXT_CAP,
 };
 pub use ports::{
     wait_any, EventSummary, EVENT_PRODUCER_CREATED, EVENT_PRODUCER_DEAD, EVENT_PRODUCER_DROPPED, EVENT_SAMPLE,
 };
+pub use session::RunSession;
 pub use stats::{StatsSnapshot, TransportStats};
 pub use tensor::{
     cast_slice_mut, DetachedTensorSample, RawTensorSample, TensorPublisher, TensorSample, TensorSampleMut,
@@ -162,6 +167,7 @@ pub fn check_raw_message(bytes: &[u8]) -> usize {
     accepted += fixed::<StageReport>(bytes, &key);
     accepted += fixed::<Heartbeat>(bytes, &key);
     accepted += fixed::<ControlMessage>(bytes, &key);
+    accepted += fixed::<SessionAnnouncement>(bytes, &key);
     accepted
 }
 

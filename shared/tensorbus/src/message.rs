@@ -152,6 +152,16 @@ impl FromCode for DecodePath {
     }
 }
 
+/// The frame id of an `ordered` message; an unordered one need not have the field.
+macro_rules! ordered_frame_id {
+    (true, $m:expr) => {
+        Some($m.frame_id)
+    };
+    (false, $m:expr) => {
+        None
+    };
+}
+
 /// Declares a fixed message: the `#[repr(C)]` struct, whose first fields are always `magic`
 /// and `version`, and its [`FixedMessage`] impl. `ordered` messages are one per frame (their
 /// `frame_id` is checked for monotonicity per producer). A field written `pub f: u32 as T` is
@@ -160,7 +170,7 @@ impl FromCode for DecodePath {
 macro_rules! fixed_message {
     (
         $(#[$meta:meta])*
-        pub struct $name:ident = $magic:literal, ordered = $ordered:literal {
+        pub struct $name:ident = $magic:literal, ordered = $ordered:tt {
             $( $(#[$fmeta:meta])* pub $field:ident : $ty:ty $(as $code:ty)?, )*
         }
         check($m:ident) $check:block
@@ -211,7 +221,7 @@ macro_rules! fixed_message {
                 self.version
             }
             fn frame_id(&self) -> Option<u64> {
-                $ordered.then_some(self.frame_id)
+                ordered_frame_id!($ordered, self)
             }
             fn sign(&mut self, key: &RunKey) {
                 self.mac = key.sign(self);
@@ -568,6 +578,46 @@ impl ControlMessage {
     /// Whether the message addresses `stage`.
     pub fn is_for(&self, stage: StageId) -> bool {
         self.target == 0 || self.target == stage.code()
+    }
+}
+
+fixed_message! {
+    /// Supervisor -> stages that share a key file: the supervisor run they now serve
+    /// ([`crate::session`]). Signed under the key file's own topic key, never a session's.
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+    #[type_name("dualpath.SessionAnnouncement.v2")]
+    pub struct SessionAnnouncement = b"DPSA", ordered = false {
+        /// [`crate::RunSession::boot_id`].
+        pub boot_id: [u8; 16],
+        /// [`crate::RunSession::started_ns`].
+        pub started_ns: u64,
+        /// [`crate::RunSession::nonce`].
+        pub nonce: [u8; crate::session::NONCE_LEN],
+        /// The supervisor's process id (for logs).
+        pub pid: u32,
+        /// Reserved, 0.
+        pub reserved: u32,
+    }
+    check(_m) {
+        Ok(())
+    }
+}
+
+impl SessionAnnouncement {
+    /// The announcement of `session` by this process.
+    pub fn of(session: &crate::RunSession) -> Self {
+        SessionAnnouncement {
+            boot_id: session.boot_id,
+            started_ns: session.started_ns,
+            nonce: session.nonce,
+            pid: std::process::id(),
+            ..Self::blank()
+        }
+    }
+
+    /// The session announced.
+    pub fn session(&self) -> crate::RunSession {
+        crate::RunSession { boot_id: self.boot_id, started_ns: self.started_ns, nonce: self.nonce }
     }
 }
 

@@ -68,7 +68,7 @@ impl fmt::Display for StageId {
 }
 
 /// How one process is wired: the data topics it reads and writes. Every worker also reads
-/// [`Topic::Control`] and writes its own [`Topic::Report`] and [`Topic::Heartbeat`] (the
+/// [`Topic::Control`] (and, sharing a key file, [`Topic::Session`]) and writes its own [`Topic::Report`] and [`Topic::Heartbeat`] (the
 /// stage runtime's business, not the table's).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Wiring {
@@ -173,6 +173,9 @@ pub enum Topic {
     SlowAnswer,
     /// Supervisor -> all stages: [`crate::ControlMessage`] (shutdown, cancel frame).
     Control,
+    /// Supervisor -> all stages: the [`crate::SessionAnnouncement`] of the supervisor run,
+    /// where the stages share a key file ([`crate::session`]); signed under the key itself.
+    Session,
     /// Stage -> supervisor: one [`crate::StageReport`] per frame a stage finished (timing, IPC
     /// hop, bytes copied, bad input); telemetry beside the data path, never on it.
     Report(StageId),
@@ -184,7 +187,7 @@ pub enum Topic {
 
 impl Topic {
     /// Every topic of an instance, heartbeats included.
-    pub const ALL: [Topic; 19] = [
+    pub const ALL: [Topic; 20] = [
         Topic::Tasks,
         Topic::Pixels,
         Topic::Features,
@@ -193,6 +196,7 @@ impl Topic {
         Topic::FastAnswer,
         Topic::SlowAnswer,
         Topic::Control,
+        Topic::Session,
         Topic::Heartbeat(StageId::Preprocess),
         Topic::Heartbeat(StageId::Encoder),
         Topic::Heartbeat(StageId::Arbiter),
@@ -217,6 +221,7 @@ impl Topic {
             Topic::FastAnswer => "answer/fast".into(),
             Topic::SlowAnswer => "answer/slow".into(),
             Topic::Control => "control".into(),
+            Topic::Session => "session".into(),
             Topic::Heartbeat(stage) => format!("heartbeat/{}", stage.name()),
             Topic::Report(stage) => format!("report/{}", stage.name()),
         }
@@ -235,6 +240,7 @@ impl Topic {
     pub fn producer(self) -> StageId {
         match self {
             Topic::Heartbeat(stage) | Topic::Report(stage) => stage,
+            Topic::Session => StageId::Supervisor,
             data => WIRING
                 .iter()
                 .find(|w| w.outputs.contains(&data))
@@ -248,7 +254,9 @@ impl Topic {
     pub fn consumers(self) -> Vec<StageId> {
         match self {
             // Stages may watch the supervisor (and exit when it is gone).
-            Topic::Heartbeat(StageId::Supervisor) | Topic::Control => StageId::WORKERS.to_vec(),
+            Topic::Heartbeat(StageId::Supervisor) | Topic::Control | Topic::Session => {
+                StageId::WORKERS.to_vec()
+            }
             Topic::Heartbeat(_) | Topic::Report(_) => vec![StageId::Supervisor],
             data => WIRING.iter().filter(|w| w.inputs.contains(&data)).map(|w| w.stage).collect(),
         }
@@ -289,6 +297,17 @@ impl Topic {
             // Heartbeats: only the latest one matters.
             Topic::Heartbeat(_) => Qos {
                 max_subscribers: 4,
+                max_publishers: 1,
+                buffer: 1,
+                borrowed: 1,
+                loaned: 1,
+                history: 1,
+                safe_overflow: true,
+            },
+            // The session: only the latest matters, and a stage that starts late gets it.
+            // Every worker reads it, with room for a dead one's port not yet cleaned.
+            Topic::Session => Qos {
+                max_subscribers: 8,
                 max_publishers: 1,
                 buffer: 1,
                 borrowed: 1,
@@ -369,7 +388,7 @@ mod tests {
         }
         for t in Topic::ALL {
             let producers = WIRING.iter().filter(|w| w.outputs.contains(&t)).count();
-            let expected = usize::from(!matches!(t, Topic::Heartbeat(_) | Topic::Report(_)));
+            let expected = usize::from(!matches!(t, Topic::Heartbeat(_) | Topic::Report(_) | Topic::Session));
             assert_eq!(producers, expected, "{t}");
         }
         assert_eq!(

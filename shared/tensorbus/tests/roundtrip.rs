@@ -236,7 +236,7 @@ fn tensor_topics_and_fixed_topics_are_not_interchangeable() {
     }
     assert_eq!(
         Topic::consumed_by(StageId::Arbiter),
-        vec![Topic::Features, Topic::Control, Topic::Heartbeat(StageId::Supervisor)]
+        vec![Topic::Features, Topic::Control, Topic::Session, Topic::Heartbeat(StageId::Supervisor)]
     );
 }
 

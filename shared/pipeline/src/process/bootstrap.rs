@@ -38,6 +38,15 @@ pub struct RunHandle {
     pub key_file: Option<PathBuf>,
 }
 
+impl RunHandle {
+    /// Whether the key is a file every process of the deployment shares (a stage a service
+    /// manager starts), which outlives supervisor runs: the stage then follows the runs
+    /// announced (`process::session`). A key on a descriptor is the run's own.
+    pub fn shares_key_file(&self) -> bool {
+        self.key_fd.is_none() && self.key_file.is_some()
+    }
+}
+
 /// The variable through which the supervisor gives the stages it starts its pid.
 pub const SUPERVISOR_PID_ENV: &str = "DUALPATH_SUPERVISOR_PID";
 

@@ -26,6 +26,7 @@
 //! | `inbox` | the subscribers a stage reads frames from |
 //! | `codec` | reading a stage's input in place, writing its output into a loaned sample |
 //! | `ports` | how each stage's inputs are joined and its output published |
+//! | `session` | the supervisor run a stage that shares a key file serves |
 //! | `shared_decoder` | [`run_shared_decoder`]: both decoder roles in one process |
 
 mod bootstrap;
@@ -34,6 +35,7 @@ mod command_line;
 mod inbox;
 mod ports;
 mod runtime;
+mod session;
 mod shared_decoder;
 
 pub use bootstrap::{RunHandle, StageArgs, SUPERVISOR_PID_ENV};

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use dualpath_tensorbus::{
     monotonic_ns, wait_any, Bus, BusOptions, ControlKind, ControlMessage, Heartbeater, InstanceId, Listener,
-    MessagePublisher, MessageSubscriber, RunKey, StageId, StageReport, StageState, Topic,
+    MessagePublisher, MessageSubscriber, RunKey, RunSession, StageId, StageReport, StageState, Topic,
 };
 
 use crate::config::{DecoderLayout, PipelineConfig};
@@ -17,6 +17,7 @@ use crate::process::inbox::Inbox;
 use crate::process::ports::decoder::DecoderPorts;
 use crate::process::ports::preprocess::PreprocessPorts;
 use crate::process::ports::{Done, Pipe, StagePorts};
+use crate::process::session::{first_session, SessionWatch};
 use crate::signal;
 use crate::stage::arbiter::ArbiterStage;
 use crate::stage::decoder::Decoder;
@@ -40,22 +41,39 @@ pub(crate) struct Runtime {
     /// systemd's socket, when the stage runs as a `Type=notify` unit of its own: its
     /// heartbeats feed the unit's watchdog (with the other role's, in the shared decoder).
     pub(crate) notify: crate::notify::RoleNotifier,
+    /// The supervisor runs announced, for a stage that shares a key file (`None`: the key
+    /// is this run's own).
+    pub(crate) session: Option<SessionWatch>,
     // Declared last: ports are dropped before their node.
     pub(crate) bus: Bus,
 }
 
+/// Why a stage loop ended.
+pub(crate) enum LoopEnd {
+    /// The stage was told to stop.
+    Stopped,
+    /// A newer supervisor run was announced: serve it.
+    NewSession(RunSession),
+}
+
 impl Runtime {
+    /// Joins the bus under `key`, bound to `session` when the key is a shared file's.
     pub(crate) fn new(
         stage: StageId,
         config: &PipelineConfig,
         args: &StageArgs,
         key: RunKey,
+        session: Option<RunSession>,
         notify: crate::notify::RoleNotifier,
     ) -> Result<Runtime, PipelineError> {
         let instance = InstanceId::new(&args.run.instance)?;
-        let bus =
-            Bus::open(&instance, stage, BusOptions { key: Some(key), ..config.supervisor.bus_options() })?;
+        let bus = Bus::open(
+            &instance,
+            stage,
+            BusOptions { key: Some(key), session, ..config.supervisor.bus_options() },
+        )?;
         let rt = Runtime {
+            session: session.map(|s| SessionWatch::open(&bus, Some(s))).transpose()?,
             stage,
             heartbeat: Heartbeater::new(&bus)?,
             control: MessageSubscriber::new(&bus, Topic::Control)?,
@@ -154,6 +172,7 @@ impl Runtime {
     pub(crate) fn wait(&self, listeners: &[&Listener]) {
         let mut all: Vec<_> = listeners.to_vec();
         all.push(self.control.listener());
+        all.extend(self.session.as_ref().map(SessionWatch::listener));
         let left = self.interval.saturating_sub(self.last_beat.elapsed()).max(Duration::from_millis(1));
         if let Err(e) = wait_any(&all, left) {
             tracing::warn!(error = %e, "wait failed");
@@ -196,19 +215,39 @@ pub fn run_stage(stage: StageId, args: &StageArgs) -> Result<(), PipelineError> 
     }
 }
 
-/// Joins the bus with a loaded stage, opens its ports and serves.
+/// Joins the bus with a loaded stage, opens its ports and serves. A stage that shares a key
+/// file first waits for a supervisor run, and joins again, with the same model, under each
+/// newer run announced (`process::session`).
 pub(crate) fn launch<S: Stage, P: StagePorts<S>>(
     id: StageId,
     mut stage: S,
     config: &PipelineConfig,
     args: &StageArgs,
     key: RunKey,
-    notify: crate::notify::RoleNotifier,
+    mut notify: crate::notify::RoleNotifier,
 ) -> Result<(), PipelineError> {
-    let mut rt = Runtime::new(id, config, args, key, notify)?;
-    // Declared after the runtime: dropped before its node.
-    let mut ports = P::open(&rt.bus, id.wiring(), config, args, &stage)?;
-    stage_loop(&mut rt, &mut stage, &mut ports)
+    let mut session = None;
+    if args.run.shares_key_file() {
+        match first_session(id, config, args, &key, &notify)? {
+            Some(s) => session = Some(s),
+            None => return Ok(()),
+        }
+    }
+    loop {
+        let mut rt = Runtime::new(id, config, args, key.clone(), session, notify)?;
+        // Declared after the runtime: dropped before its node.
+        let mut ports = P::open(&rt.bus, id.wiring(), config, args, &stage)?;
+        let end = stage_loop(&mut rt, &mut stage, &mut ports)?;
+        drop(ports);
+        notify = rt.notify;
+        match end {
+            LoopEnd::Stopped => return Ok(()),
+            LoopEnd::NewSession(s) => {
+                tracing::info!("joining the new supervisor run");
+                session = Some(s);
+            }
+        }
+    }
 }
 
 /// The loop of every stage: sleep on the inputs' events, and for each frame whose input is
@@ -219,10 +258,13 @@ pub(crate) fn stage_loop<S: Stage, P: StagePorts<S>>(
     rt: &mut Runtime,
     stage: &mut S,
     ports: &mut P,
-) -> Result<(), PipelineError> {
+) -> Result<LoopEnd, PipelineError> {
     rt.beat(StageState::Ready, None);
     rt.notify.ready();
     while !rt.should_stop() {
+        if let Some(s) = rt.session.as_mut().and_then(SessionWatch::newer) {
+            return Ok(LoopEnd::NewSession(s));
+        }
         for fid in rt.poll_control() {
             ports.forget(fid);
         }
@@ -261,5 +303,5 @@ pub(crate) fn stage_loop<S: Stage, P: StagePorts<S>>(
     }
     rt.beat(StageState::Stopping, None);
     rt.notify.stopping();
-    Ok(())
+    Ok(LoopEnd::Stopped)
 }

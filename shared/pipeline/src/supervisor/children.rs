@@ -150,6 +150,7 @@ impl Supervisor<'_, '_> {
         let timeout = Duration::from_millis(self.config.supervisor.startup_timeout_ms);
         let started = Instant::now();
         loop {
+            ports.announce_session();
             for ev in ports.health.poll()? {
                 if let HealthEvent::Beat(hb) = ev {
                     self.on_beat(hb.stage(), hb.state());

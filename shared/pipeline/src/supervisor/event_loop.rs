@@ -94,6 +94,7 @@ impl Supervisor<'_, '_> {
             // arrived up to then (even while this process was stopped or descheduled) is in
             // the ledger before any frame is decided on its deadline.
             let now = monotonic_ns();
+            ports.announce_session();
             self.drain(&mut ledger, ports);
             self.supervise(&mut ledger, ports)?;
             if let Some(stage) = self.given_up_on {
@@ -163,6 +164,7 @@ impl Supervisor<'_, '_> {
         while ledger.open_frames() > 0 && Instant::now() < grace {
             wait_any(&ports.listeners(), self.next_wake(ledger, ports))?;
             let now = monotonic_ns();
+            ports.announce_session();
             self.drain(ledger, ports);
             self.supervise(ledger, ports)?;
             Self::decide(ledger, ports, now);

@@ -36,7 +36,7 @@ use std::path::{Path, PathBuf};
 use std::process::Child;
 use std::time::Duration;
 
-use dualpath_tensorbus::{purge_instance, Bus, BusOptions, InstanceId, RunKey, StageId};
+use dualpath_tensorbus::{purge_instance, Bus, BusOptions, InstanceId, RunKey, RunSession, StageId};
 
 use crate::camera::CameraFeed;
 use crate::config::{DecoderLayout, PipelineConfig, StageLaunch};
@@ -314,7 +314,12 @@ fn run_instance(
         (Some(file), StageLaunch::External) => RunKey::read_from_file(&config.resolve(file))?,
         _ => RunKey::generate()?,
     };
-    let options = BusOptions { key: Some(key.clone()), ..config.supervisor.bus_options() };
+    // A key file outlives this run: bind every message to the run (dualpath_tensorbus::session).
+    let session = match launch {
+        StageLaunch::External => Some(RunSession::begin()?),
+        StageLaunch::Spawn => None,
+    };
+    let options = BusOptions { key: Some(key.clone()), session, ..config.supervisor.bus_options() };
     let mut sup = Supervisor {
         config,
         config_path: std::path::absolute(config_path).unwrap_or_else(|_| config_path.to_path_buf()),
@@ -335,7 +340,7 @@ fn run_instance(
     };
     let (result, rejected) = {
         let bus = Bus::open(&instance, StageId::Supervisor, options.clone())?;
-        let mut ports = Ports::open(&bus)?;
+        let mut ports = Ports::open(&bus, Duration::from_millis(config.supervisor.heartbeat_interval_ms))?;
         let outcome = (|| {
             let feed = match source {
                 Source::Camera => Feed::Camera(Box::new(CameraFeed::open(

@@ -2,8 +2,9 @@
 //! `dualpath-fast-decoder` and `dualpath-slow-decoder` run ([`run_stage`]), and
 //! `dualpath-decoder`, both decoder roles in one process ([`run_shared_decoder`]).
 //!
-//! Every stage: loads its part of the config and its model, joins the instance's bus, beats
-//! `Starting` then `Ready`, and serves frames until told to stop (SIGTERM, a `Shutdown`
+//! Every stage: loads its part of the config and its model, joins the instance's bus (a
+//! stage that shares a key file first waits for a supervisor run to join, and joins each
+//! newer one with the same model: `session`), beats `Starting` then `Ready`, and serves frames until told to stop (SIGTERM, a `Shutdown`
 //! control message, or its parent's death): it finishes the frame in hand, drops its ports and
 //! node, and exits 0. It waits on its inputs' iceoryx2 events (never a sleep loop), beats at
 //! least every `supervisor.heartbeat_interval_ms` (between decode tokens too), and sends one

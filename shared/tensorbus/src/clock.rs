@@ -5,11 +5,21 @@
 /// machine reads the same clock, so a producer's `end_ns` and a consumer's receive time give
 /// the hop latency.
 pub fn monotonic_ns() -> u64 {
+    clock_ns(libc::CLOCK_MONOTONIC)
+}
+
+/// Nanoseconds of CLOCK_BOOTTIME (since boot, suspend included): what orders the supervisor
+/// runs of one boot (`crate::session`), since a suspend between two starts still counts.
+pub fn boottime_ns() -> u64 {
+    clock_ns(libc::CLOCK_BOOTTIME)
+}
+
+fn clock_ns(clock: libc::clockid_t) -> u64 {
     let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC is supported on every
-    // Linux kernel, so the call cannot fail with valid arguments.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    debug_assert_eq!(rc, 0, "clock_gettime(CLOCK_MONOTONIC) failed");
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC and CLOCK_BOOTTIME exist on
+    // every supported Linux kernel, so the call cannot fail with valid arguments.
+    let rc = unsafe { libc::clock_gettime(clock, &mut ts) };
+    debug_assert_eq!(rc, 0, "clock_gettime({clock}) failed");
     (ts.tv_sec as u64) * 1_000_000_000 + ts.tv_nsec as u64
 }
 

@@ -43,7 +43,7 @@ impl RunSession {
     pub fn begin() -> Result<RunSession, BusError> {
         let mut nonce = [0u8; NONCE_LEN];
         fill_random(&mut nonce, "the run session")?;
-        Ok(RunSession { boot_id: this_boot()?, started_ns: boottime_ns(), nonce })
+        Ok(RunSession { boot_id: this_boot()?, started_ns: crate::clock::boottime_ns(), nonce })
     }
 
     /// Whether a stage that holds `current` (`None`: none yet) moves to this session: it is
@@ -75,15 +75,6 @@ fn parse_boot_id(text: &str) -> Option<[u8; 16]> {
         out[i] = u8::from_str_radix(std::str::from_utf8(pair).ok()?, 16).ok()?;
     }
     Some(out)
-}
-
-/// CLOCK_BOOTTIME, ns: monotonic across suspend, shared by every process of the boot.
-fn boottime_ns() -> u64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: `ts` is a valid, writable timespec; CLOCK_BOOTTIME exists since Linux 2.6.39.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_BOOTTIME, &mut ts) };
-    debug_assert_eq!(rc, 0, "clock_gettime(CLOCK_BOOTTIME) failed");
-    (ts.tv_sec as u64) * 1_000_000_000 + ts.tv_nsec as u64
 }
 
 pub use crate::message::SessionAnnouncement;

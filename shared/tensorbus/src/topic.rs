@@ -294,27 +294,11 @@ impl Topic {
                 history: 0,
                 safe_overflow: true,
             },
-            // Heartbeats: only the latest one matters.
-            Topic::Heartbeat(_) => Qos {
-                max_subscribers: 4,
-                max_publishers: 1,
-                buffer: 1,
-                borrowed: 1,
-                loaned: 1,
-                history: 1,
-                safe_overflow: true,
-            },
-            // The session: only the latest matters, and a stage that starts late gets it.
-            // Every worker reads it, with room for a dead one's port not yet cleaned.
-            Topic::Session => Qos {
-                max_subscribers: 8,
-                max_publishers: 1,
-                buffer: 1,
-                borrowed: 1,
-                loaned: 1,
-                history: 1,
-                safe_overflow: true,
-            },
+            // Heartbeats: only the latest one matters, and a late subscriber gets it.
+            Topic::Heartbeat(_) => LATEST_ONLY,
+            // The session likewise; every worker reads it, with room for a dead one's port
+            // not yet cleaned.
+            Topic::Session => Qos { max_subscribers: 8, ..LATEST_ONLY },
             _ => Qos {
                 max_subscribers: 8,
                 max_publishers: 1,
@@ -333,6 +317,18 @@ impl fmt::Display for Topic {
         f.write_str(&self.path())
     }
 }
+
+/// A topic whose latest message is all that matters: a queue of one, kept for a subscriber
+/// that connects later.
+const LATEST_ONLY: Qos = Qos {
+    max_subscribers: 4,
+    max_publishers: 1,
+    buffer: 1,
+    borrowed: 1,
+    loaned: 1,
+    history: 1,
+    safe_overflow: true,
+};
 
 /// Publish-subscribe quality of service of a topic.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

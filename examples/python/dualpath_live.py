@@ -228,6 +228,16 @@ def _is_does_not_exist(e: BaseException) -> bool:
     return any("DoesNotExist" in str(a) for a in (e.args or (e,)))
 
 
+def _skipped(last: Optional[int], n: int, from_zero: bool) -> int:
+    """Numbers skipped before ``n`` in a stream whose last number read was ``last`` (the Rust
+    client's ``Gaps::saw``). A number at or below the last is a new server run, numbered from
+    0 again; ``from_zero``: the numbers before the first one read count too (the client's own
+    stream), else the first number read is where the client joined."""
+    if last is not None and n > last:
+        return n - last - 1
+    return n if from_zero else 0
+
+
 class LiveClient:
     """A client of one serving instance: publishes camera frames, receives decisions.
 
@@ -558,8 +568,7 @@ class LiveClient:
         if m is None:
             return
         n = int(m.group(1))
-        if self._last_sequence is not None and n > self._last_sequence:
-            self.missed_decisions += n - self._last_sequence - 1
+        self.missed_decisions += _skipped(self._last_sequence, n, from_zero=False)
         self._last_sequence = n
 
     def _saw_own_sequence(self, record: Any) -> None:
@@ -568,9 +577,7 @@ class LiveClient:
         n = record.get("source_sequence") if isinstance(record, dict) else None
         if not isinstance(n, int):
             return
-        last = self._last_own_sequence
-        expected = last + 1 if last is not None and n > last else 0
-        self.missed_own_decisions += n - expected
+        self.missed_own_decisions += _skipped(self._last_own_sequence, n, from_zero=True)
         self._last_own_sequence = n
 
     def decisions(self, timeout_s: float) -> List[Dict[str, Any]]:

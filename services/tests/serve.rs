@@ -28,7 +28,7 @@ use std::time::{Duration, Instant};
 
 use common::{bin_dir, check_decision, repo};
 use dualpath_client::{monotonic_ns, Client, Command as Nav, Decision, Ego, FrameMeta, PixelFormat};
-use dualpath_tensorbus::{CameraFrameHeader, InstanceId};
+use dualpath_tensorbus::{CameraFrameHeader, InstanceId, StageId};
 use serde_json::Value;
 
 static SERIAL: Mutex<()> = Mutex::new(());
@@ -94,8 +94,10 @@ impl Server {
         });
         let line = rx.recv_timeout(Duration::from_secs(180)).unwrap_or_else(|e| {
             let log = std::fs::read_to_string(out.join("serve.stderr")).unwrap_or_default();
-            let stages: String = ["preprocess", "encoder", "arbiter", "fast-decoder", "slow-decoder", "decoder"]
+            let processes = StageId::WORKERS.map(StageId::name);
+            let stages: String = processes
                 .iter()
+                .chain([&dualpath_pipeline::supervisor::SHARED_DECODER])
                 .filter_map(|s| Some(format!("{s}: {}", std::fs::read_to_string(cfg.with_file_name(format!("{s}.stderr"))).ok()?)))
                 .collect();
             panic!("no ready line from dualpath serve ({e}); its stderr:\n{log}\nexternal stages' stderr:\n{stages}")

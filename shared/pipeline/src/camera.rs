@@ -37,6 +37,16 @@ const MAX_SOURCES: usize = 1024;
 /// How far in the future a capture time may lie (clock granularity between processes).
 const CAPTURE_SLACK_NS: u64 = 1_000_000;
 
+/// `map`'s entry for `source`, made (the default) if absent. At most [`MAX_SOURCES`] sources
+/// are followed, against a client that invents source ids: a new one past the bound makes
+/// the lowest forgotten.
+fn source_entry<V: Default>(map: &mut BTreeMap<u64, V>, source: u64) -> &mut V {
+    if !map.contains_key(&source) && map.len() >= MAX_SOURCES {
+        map.pop_first();
+    }
+    map.entry(source).or_default()
+}
+
 /// A frame that passed its checks and waits for room in the pipeline.
 #[derive(Debug, Clone)]
 struct Waiting {
@@ -210,24 +220,18 @@ impl CameraFeed {
         if n == 0 {
             return;
         }
-        if let Some(&last) = self.last_sequence.get(&source) {
-            if n > last {
-                self.lost_before_read += u64::from(n - last - 1);
-            }
-        } else if self.last_sequence.len() >= MAX_SOURCES {
-            // Bounded against a client that invents source ids: forget the lowest.
-            self.last_sequence.pop_first();
+        // 0: none read yet (a source that numbers its frames starts at 1).
+        let last = source_entry(&mut self.last_sequence, source);
+        if *last != 0 && n > *last {
+            self.lost_before_read += u64::from(n - *last - 1);
         }
-        self.last_sequence.insert(source, n);
+        *last = n;
     }
 
     /// The `source_sequence` of `source`'s next decision, counted. A source forgotten for
     /// room starts again at 0, which its client reads as a new server run.
     fn next_of_source(&mut self, source: u64) -> u64 {
-        if !self.published_by_source.contains_key(&source) && self.published_by_source.len() >= MAX_SOURCES {
-            self.published_by_source.pop_first();
-        }
-        let n = self.published_by_source.entry(source).or_insert(0);
+        let n = source_entry(&mut self.published_by_source, source);
         *n += 1;
         *n - 1
     }

@@ -180,6 +180,34 @@ def freeze_vision(model, frozen):
         log(f"vision tower frozen: {n} parameters kept as loaded")
 
 
+def vision_lr_optimizer(trainer, vision_lr):
+    """The trainer's own optimiser (class, betas, eps, weight-decay split), with the vision
+    tower's parameters in groups of their own at `vision_lr`: the tower already reads the
+    scene after the perception stage, so the text loss may only nudge it. The schedule scales
+    every group by the same factor, so the ratio holds through warm-up and decay."""
+    from transformers import Trainer
+
+    model = trainer.model
+    decay = set(trainer.get_decay_parameter_names(model))
+    vision = {id(p) for p in model.model.visual.parameters()}
+    groups = {}
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        key = (id(p) in vision, name in decay)
+        groups.setdefault(key, []).append(p)
+    cls, kwargs = Trainer.get_optimizer_cls_and_kwargs(trainer.args, model)
+    lr = kwargs.pop("lr")
+    param_groups = [
+        {"params": ps, "lr": vision_lr if is_vision else lr,
+         "weight_decay": trainer.args.weight_decay if decays else 0.0}
+        for (is_vision, decays), ps in sorted(groups.items())
+    ]
+    n_vision = sum(p.numel() for (v, _), ps in groups.items() if v for p in ps)
+    log(f"vision tower trainable: {n_vision} parameters at lr {vision_lr}, the rest at {lr}")
+    return cls(param_groups, lr=lr, **kwargs)
+
+
 def device_args(cfg):
     """CPU when no GPU is visible (the shipped model); bf16 where the config asks and a GPU runs."""
     gpu = torch.cuda.is_available()
@@ -653,6 +681,8 @@ def cmd_perception(args):
     from tqdm import tqdm
 
     work, cfg = open_run(args, "perception")
+    if args.heads_from and not pathlib.Path(args.heads_from).is_file():
+        sys.exit(f"--heads-from {args.heads_from}: no such perception state")
     missing = [k for k in PERCEPTION_KEYS if k not in cfg]
     if missing:
         sys.exit(f"{args.config}: [perception] lacks {', '.join(missing)}")
@@ -802,6 +832,18 @@ def cmd_perception(args):
         torch.set_rng_state(st["torch_rng"])
         step, history, recent = st["step"], st["history"], st["recent"]
         log(f"perception: resuming {state_path} at step {step}")
+    elif args.heads_from:
+        # A continued run starts its heads where an earlier run left them: random heads
+        # would push an already trained tower towards noise while they learn.
+        st = torch.load(args.heads_from, weights_only=False)
+        if "dense_heads" not in st:
+            sys.exit(f"{args.heads_from}: a perception state without per-token heads; nothing to start from")
+        for k in ("classes", "fields", "levels", "pixels"):
+            if st.get(k) != identity[k]:
+                sys.exit(f"{args.heads_from}: heads for {k} {st.get(k)}, this run has {identity[k]}")
+        heads.load_state_dict(st["heads"])
+        dense_heads.load_state_dict(st["dense_heads"])
+        log(f"perception: heads from {args.heads_from} (its step {st['step']}), the tower from {args.init}")
 
     def save_state():
         tmp = state_path.with_suffix(".tmp")
@@ -915,6 +957,14 @@ def cmd_sft(args):
             loss = (nll * w * mask).sum() / mask.sum().clamp(min=1)
             return (loss, out) if return_outputs else loss
 
+        def create_optimizer(self):
+            if args.vision_learning_rate is None or self.optimizer is not None:
+                return super().create_optimizer()
+            self.optimizer = vision_lr_optimizer(self, args.vision_learning_rate)
+            return self.optimizer
+
+    if args.vision_learning_rate is not None and args.freeze_vision:
+        sys.exit("sft: --vision-learning-rate trains the vision tower, --freeze-vision keeps it; give one")
     model = load_model(args.init, device_args(cfg)["bf16"]).train()
     freeze_vision(model, args.freeze_vision)
     hf_tok = PreTrainedTokenizerFast.from_pretrained(args.init)
@@ -1328,6 +1378,9 @@ def main():
                                 "the first N labelled frames (a learning curve's subsets); validation is "
                                 "always the complex frames")
             p.add_argument("--eval-every", type=int, default=500, help="report validation every N steps (0: at the end)")
+            p.add_argument("--heads-from", default=None,
+                           help="an earlier run's perception_state.pt: its fact and dense heads start this "
+                                "run (continuing a tower that --init already holds)")
             continue
         if name == "sft":
             p.add_argument("--own-labels", default=None,
@@ -1336,6 +1389,10 @@ def main():
         p.add_argument("--freeze-vision", action="store_true",
                        help="train the language model only, the vision tower (and so the Arbiter's "
                             "features) kept as --init has it: after the perception stage")
+        if name == "sft":
+            p.add_argument("--vision-learning-rate", type=float, default=None,
+                           help="train the vision tower too, at this learning rate (the rest at "
+                                "--learning-rate): after the perception stage, a small one")
         if name == "grpo":
             p.add_argument("--rewards", default=None, help="a rewards config (default: the shipped configs/rewards.toml)")
             p.add_argument("--rewards-upto", choices=["base", "logic", "risk"], default="risk",

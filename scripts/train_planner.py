@@ -672,6 +672,12 @@ def plot_perception(history, png, levels, majority):
     log(f"curves: losses, val fact and dense accuracies -> {png}")
 
 
+def other_run_key(state, identity, keys):
+    """The first of `keys` on which a saved perception state differs from this run's
+    `identity` (vocabularies, levels, pixel budget, field weights), or None."""
+    return next((k for k in keys if state.get(k) != identity[k]), None)
+
+
 def cmd_perception(args):
     """Pre-trains the vision tower on the world's perception facts: per frame, one linear
     head per fact on the mean- and max-pooled merged tokens; per token, one linear head per
@@ -819,9 +825,9 @@ def cmd_perception(args):
             sys.exit(f"{state_path}: a run to step {st['max_steps']}, not {args.max_steps}; use another --work")
         # A state written before the per-field weights weighted every field 1.
         st.setdefault("field_weights", dict.fromkeys(DENSE_FIELDS, 1.0))
-        for k, v in identity.items():
-            if st[k] != v:
-                sys.exit(f"{state_path}: a run with {k} {st[k]}, this one has {v}; use another --work")
+        k = other_run_key(st, identity, identity)
+        if k:
+            sys.exit(f"{state_path}: a run with {k} {st.get(k)}, this one has {identity[k]}; use another --work")
         visual.load_state_dict(st["visual"])
         heads.load_state_dict(st["heads"])
         dense_heads.load_state_dict(st["dense_heads"])
@@ -838,9 +844,10 @@ def cmd_perception(args):
         st = torch.load(args.heads_from, weights_only=False)
         if "dense_heads" not in st:
             sys.exit(f"{args.heads_from}: a perception state without per-token heads; nothing to start from")
-        for k in ("classes", "fields", "levels", "pixels"):
-            if st.get(k) != identity[k]:
-                sys.exit(f"{args.heads_from}: heads for {k} {st.get(k)}, this run has {identity[k]}")
+        # The heads' shapes follow these; the field weights are this run's to choose.
+        k = other_run_key(st, identity, ("classes", "fields", "levels", "pixels"))
+        if k:
+            sys.exit(f"{args.heads_from}: heads for {k} {st.get(k)}, this run has {identity[k]}")
         heads.load_state_dict(st["heads"])
         dense_heads.load_state_dict(st["dense_heads"])
         log(f"perception: heads from {args.heads_from} (its step {st['step']}), the tower from {args.init}")

@@ -44,7 +44,8 @@ def main():
         for key in ("val_frames", "min_pixels", "max_pixels", "grid_thw"):
             if r[key] != first[key]:
                 sys.exit(f"the {n}-frame run has {key} {r[key]}, the {runs[0][0]}-frame run {first[key]}")
-    facts = list(first["facts"])
+    # The facts every run reports (a run before a fact was added has none for it).
+    facts = [k for k in first["facts"] if all(k in r["facts"] for _, r in runs)]
     levels = list(next(iter(first["dense"].values()))["accuracy"])
     head = " | ".join(f"{n:,} frames ({r['steps']} steps)" for n, r in runs)
     lines = [f"Per-frame facts, {first['val_frames']} complex validation frames (%):", "",

@@ -164,19 +164,22 @@ def read_compare(path, n_val, majority):
     warning where its validation frames or pixel budget are not this run's."""
     rep = json.loads(pathlib.Path(path).read_text())
     facts = rep.get("facts", {})
+    if not isinstance(facts, dict) or not any(k in facts for k in tp.PERCEPTION_FACTS):
+        sys.exit(f"{path}: no per-fact accuracies (not a perception_report.json?)")
     missing = [k for k in tp.PERCEPTION_FACTS if k not in facts]
     if missing:
-        sys.exit(f"{path}: no accuracy for {', '.join(missing)} (not a perception_report.json?)")
+        # A report written before a fact was added: compared on the facts it has.
+        tp.log(f"warning: {path} has no accuracy for {', '.join(missing)}; those are not compared")
     if (rep.get("min_pixels"), rep.get("max_pixels")) != (tp.MIN_PIXELS, tp.MAX_PIXELS):
         tp.log(f"warning: {path} is of pixels {rep.get('min_pixels')}..{rep.get('max_pixels')}, "
                f"this run's are {tp.MIN_PIXELS}..{tp.MAX_PIXELS}")
     if rep.get("val_frames") != n_val:
         tp.log(f"warning: {path} validated on {rep.get('val_frames')} frames, this run on {n_val}")
-    off = [k for k in tp.PERCEPTION_FACTS if abs(facts[k]["majority"] - majority[k]) > 1e-9]
+    off = [k for k in tp.PERCEPTION_FACTS if k in facts and abs(facts[k]["majority"] - majority[k]) > 1e-9]
     if off:
         tp.log(f"warning: {path}'s majority shares differ from this run's for {', '.join(off)}: "
                "not the same validation frames")
-    return {k: facts[k]["accuracy"] for k in tp.PERCEPTION_FACTS}, rep
+    return {k: facts[k]["accuracy"] for k in tp.PERCEPTION_FACTS if k in facts}, rep
 
 
 def plot(history, png, majority, tower):
@@ -204,7 +207,7 @@ def plot(history, png, majority, tower):
     ax.plot(ep, [sum(h["val"].values()) / len(facts) for h in history], marker=".", label="val")
     ax.axhline(sum(majority.values()) / len(facts), color="grey", linestyle="--", linewidth=1, label="majority")
     if tower:
-        ax.axhline(sum(tower.values()) / len(facts), color="tab:red", linestyle=":", linewidth=1.5, label="tower")
+        ax.axhline(sum(tower.values()) / len(tower), color="tab:red", linestyle=":", linewidth=1.5, label="tower")
     ax.set_title("mean accuracy over the facts", fontsize=9)
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
@@ -217,10 +220,10 @@ def plot(history, png, majority, tower):
         ax.plot([e], [top], marker="*", color="tab:orange", markersize=10, linestyle="none",
                 label=f"ceiling {100 * top:.1f} (ep {e})")
         ax.axhline(majority[k], color="grey", linestyle="--", linewidth=1, label=f"majority {100 * majority[k]:.1f}")
-        if tower:
+        if tower and k in tower:
             ax.axhline(tower[k], color="tab:red", linestyle=":", linewidth=1.5, label=f"tower {100 * tower[k]:.1f}")
         ax.set_title(k, fontsize=9)
-        low = min([majority[k]] + [h["val"][k] for h in history] + ([tower[k]] if tower else []))
+        low = min([majority[k]] + [h["val"][k] for h in history] + ([tower[k]] if tower and k in tower else []))
         ax.set_ylim(min(0.9 * low, 0.95), 1.01)
         ax.legend(fontsize=6, loc="best", framealpha=0.6)
         ax.grid(alpha=0.3)
@@ -391,7 +394,7 @@ def main():
         for k in tp.PERCEPTION_FACTS:
             facts[k] = {"ceiling": best[k][0], "epoch": best[k][1], "majority": majority[k], "n_val": len(val),
                         "final": last[k], "classes": classes[k]}
-            if tower:
+            if tower and k in tower:
                 facts[k]["tower"] = tower[k]
         train_s = [h["s_train"] for h in history if h.get("s_train")]
         out = {"complete": complete, "stopped": stop, "epochs_done": history[-1]["epoch"], "epochs": args.epochs,
@@ -404,7 +407,11 @@ def main():
                "compare": str(args.compare) if args.compare else None,
                "mean": {"ceiling": sum(f["ceiling"] for f in facts.values()) / len(facts),
                         "majority": sum(majority.values()) / len(facts),
-                        **({"tower": sum(tower.values()) / len(facts)} if tower else {})},
+                        # The tower's mean against the ceiling's on the same facts: a report
+                        # from before a fact was added has fewer.
+                        **({"tower": sum(tower.values()) / len(tower),
+                            "ceiling_on_tower_facts": sum(facts[k]["ceiling"] for k in tower) / len(tower)}
+                           if tower else {})},
                "facts": facts}
         pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         pathlib.Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
@@ -474,12 +481,12 @@ def main():
     for k, f in out["facts"].items():
         row = f"| {k} | {pct(f['ceiling'])} | {f['epoch']} | {pct(f['majority'])} | {f['n_val']} |"
         if tower:
-            row += f" {pct(f['tower'])} | {100 * (f['tower'] - f['ceiling']):+.1f} |"
+            row += (f" {pct(f['tower'])} | {100 * (f['tower'] - f['ceiling']):+.1f} |" if "tower" in f else " – | – |")
         print(row)
     m = out["mean"]
     row = f"| mean | {pct(m['ceiling'])} | | {pct(m['majority'])} | |"
     if tower:
-        row += f" {pct(m['tower'])} | {100 * (m['tower'] - m['ceiling']):+.1f} |"
+        row += f" {pct(m['tower'])} | {100 * (m['tower'] - m['ceiling_on_tower_facts']):+.1f} |"
     print(row)
     tp.log(f"readability: report -> {args.out}, curves -> {work / 'readability_curves.png'}")
 

@@ -435,7 +435,10 @@ class WallClock:
 
 PERCEPTION_FACTS = ["zone", "signal", "lane_left", "lane_current", "lane_right", "any_critical_object",
                     "ego_path_object", "ego_path_object_class", "ego_path_object_motion",
-                    "ego_path_object_certainty", "left_lane_object", "right_lane_object"]
+                    "ego_path_object_certainty", "left_lane_object", "right_lane_object",
+                    "critical_object_count", "critical_object_classes"]
+# Counts of critical objects at or above this one share a class: few frames have more.
+MANY_OBJECTS = 4
 # The dense per-token fields `dualpath targets` writes; their vocabularies come from its index.json.
 DENSE_FIELDS = ["class", "light", "depth", "ego_path", "motion"]
 # Fields scored only on the tokens whose target is not class 0 (`none`): a light's state on the
@@ -474,6 +477,11 @@ def perception_facts(truth):
         "ego_path_object_certainty": ego["certainty"] if ego else "none",
         "left_lane_object": left["distance"] if left else "none",
         "right_lane_object": right["distance"] if right else "none",
+        # The whole list, which the S-CoT states and the nearest-per-region facts above do
+        # not cover: how many critical objects there are, and which classes (a multiset, so
+        # "pedestrian+pedestrian+vehicle"; "none" for an empty list).
+        "critical_object_count": str(len(objs)) if len(objs) < MANY_OBJECTS else f"{MANY_OBJECTS}+",
+        "critical_object_classes": "+".join(sorted(o["class"] for o in objs)) or "none",
     }
 
 
@@ -672,6 +680,19 @@ def plot_perception(history, png, levels, majority):
     log(f"curves: losses, val fact and dense accuracies -> {png}")
 
 
+def loss_weights(config, cfg, table, names, what):
+    """[perception.<table>]: one weight >= 0 per name of `names` (a `what`), 1 where left out;
+    an unknown name or a bad weight is refused with the config's path."""
+    given = cfg.get(table, {})
+    unknown = [k for k in given if k not in names]
+    bad = [k for k, v in given.items() if not isinstance(v, (int, float)) or isinstance(v, bool) or v < 0]
+    if unknown or bad:
+        sys.exit(f"{config}: [perception.{table}] " + "; ".join(
+            [f"{k} is not a {what} ({', '.join(names)})" for k in unknown]
+            + [f"{k} = {given[k]!r} is not a weight >= 0" for k in bad]))
+    return {k: float(given.get(k, 1.0)) for k in names}
+
+
 def other_run_key(state, identity, keys):
     """The first of `keys` on which a saved perception state differs from this run's
     `identity` (vocabularies, levels, pixel budget, field weights), or None."""
@@ -682,8 +703,9 @@ def cmd_perception(args):
     """Pre-trains the vision tower on the world's perception facts: per frame, one linear
     head per fact on the mean- and max-pooled merged tokens; per token, one linear head per
     dense field on each level the Arbiter and the decoder read (the merger's output and each
-    DeepStack merger's). The loss is the facts' cross-entropies plus dense_weight times the
-    dense ones. The heads are dropped afterwards; --out is the init with its trained tower."""
+    DeepStack merger's). The loss is the facts' cross-entropies, each times its
+    [perception.fact_weights] weight, plus dense_weight times the dense ones. The heads are
+    dropped afterwards; --out is the init with its trained tower."""
     from tqdm import tqdm
 
     work, cfg = open_run(args, "perception")
@@ -692,14 +714,8 @@ def cmd_perception(args):
     missing = [k for k in PERCEPTION_KEYS if k not in cfg]
     if missing:
         sys.exit(f"{args.config}: [perception] lacks {', '.join(missing)}")
-    field_weights = cfg.get("field_weights", {})
-    unknown = [k for k in field_weights if k not in DENSE_FIELDS]
-    bad = [k for k, v in field_weights.items() if not isinstance(v, (int, float)) or v < 0]
-    if unknown or bad:
-        sys.exit(f"{args.config}: [perception.field_weights] " + "; ".join(
-            [f"{k} is not a dense field ({', '.join(DENSE_FIELDS)})" for k in unknown]
-            + [f"{k} = {field_weights[k]!r} is not a weight >= 0" for k in bad]))
-    field_weights = {f: float(field_weights.get(f, 1.0)) for f in DENSE_FIELDS}
+    field_weights = loss_weights(args.config, cfg, "field_weights", DENSE_FIELDS, "dense field")
+    fact_weights = loss_weights(args.config, cfg, "fact_weights", PERCEPTION_FACTS, "perception fact")
     torch.manual_seed(args.seed)
     rng = random.Random(args.seed)
     aug_rng = np.random.default_rng(args.seed)
@@ -759,7 +775,8 @@ def cmd_perception(args):
 
     def losses(batch, pv, grid):
         facts, dense = forward(pv, grid, len(batch))
-        frame = sum(F.cross_entropy(facts[k], fact_target(batch, k)) for k in PERCEPTION_FACTS)
+        frame = sum(fact_weights[k] * F.cross_entropy(facts[k], fact_target(batch, k))
+                    for k in PERCEPTION_FACTS if fact_weights[k])
         tgt = dense_target(batch)
         terms = []
         for j, f in enumerate(DENSE_FIELDS):
@@ -815,7 +832,7 @@ def cmd_perception(args):
     step, history = 0, []
     recent = []  # the losses since the last logged step, whose mean is logged
     identity = {"classes": classes, "fields": fields, "levels": levels, "pixels": [MIN_PIXELS, MAX_PIXELS],
-                "field_weights": field_weights}
+                "field_weights": field_weights, "fact_weights": fact_weights}
     if state_path.is_file():
         st = torch.load(state_path, weights_only=False)
         if "dense_heads" not in st:
@@ -825,6 +842,7 @@ def cmd_perception(args):
             sys.exit(f"{state_path}: a run to step {st['max_steps']}, not {args.max_steps}; use another --work")
         # A state written before the per-field weights weighted every field 1.
         st.setdefault("field_weights", dict.fromkeys(DENSE_FIELDS, 1.0))
+        st.setdefault("fact_weights", dict.fromkeys(PERCEPTION_FACTS, 1.0))
         k = other_run_key(st, identity, identity)
         if k:
             sys.exit(f"{state_path}: a run with {k} {st.get(k)}, this one has {identity[k]}; use another --work")
@@ -844,13 +862,21 @@ def cmd_perception(args):
         st = torch.load(args.heads_from, weights_only=False)
         if "dense_heads" not in st:
             sys.exit(f"{args.heads_from}: a perception state without per-token heads; nothing to start from")
-        # The heads' shapes follow these; the field weights are this run's to choose.
-        k = other_run_key(st, identity, ("classes", "fields", "levels", "pixels"))
+        # The heads' shapes follow these; the weights are this run's to choose. A fact the
+        # state has no head for (one added since it was written) starts at random.
+        k = other_run_key(st, identity, ("fields", "levels", "pixels"))
         if k:
             sys.exit(f"{args.heads_from}: heads for {k} {st.get(k)}, this run has {identity[k]}")
-        heads.load_state_dict(st["heads"])
+        shared = [f for f in PERCEPTION_FACTS if f in st["classes"]]
+        other = [f for f in shared if st["classes"][f] != classes[f]]
+        if other:
+            sys.exit(f"{args.heads_from}: heads for the classes " + "; ".join(
+                f"{f} {st['classes'][f]}, this run has {classes[f]}" for f in other))
+        heads.load_state_dict({n: v for n, v in st["heads"].items() if n.split(".")[0] in shared}, strict=False)
         dense_heads.load_state_dict(st["dense_heads"])
-        log(f"perception: heads from {args.heads_from} (its step {st['step']}), the tower from {args.init}")
+        fresh = [f for f in PERCEPTION_FACTS if f not in shared]
+        log(f"perception: heads from {args.heads_from} (its step {st['step']}), the tower from {args.init}"
+            + (f"; new heads, at random, for {', '.join(fresh)}" if fresh else ""))
 
     def save_state():
         tmp = state_path.with_suffix(".tmp")

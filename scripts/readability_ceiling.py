@@ -220,10 +220,10 @@ def plot(history, png, majority, tower):
         ax.plot([e], [top], marker="*", color="tab:orange", markersize=10, linestyle="none",
                 label=f"ceiling {100 * top:.1f} (ep {e})")
         ax.axhline(majority[k], color="grey", linestyle="--", linewidth=1, label=f"majority {100 * majority[k]:.1f}")
-        if tower and k in tower:
+        if k in tower:
             ax.axhline(tower[k], color="tab:red", linestyle=":", linewidth=1.5, label=f"tower {100 * tower[k]:.1f}")
         ax.set_title(k, fontsize=9)
-        low = min([majority[k]] + [h["val"][k] for h in history] + ([tower[k]] if tower and k in tower else []))
+        low = min([majority[k]] + [h["val"][k] for h in history] + ([tower[k]] if k in tower else []))
         ax.set_ylim(min(0.9 * low, 0.95), 1.01)
         ax.legend(fontsize=6, loc="best", framealpha=0.6)
         ax.grid(alpha=0.3)
@@ -316,7 +316,7 @@ def main():
     train_y, val_y = targets(train), targets(val)
     majority = {k: max(sum(1 for f in val if f["facts"][k] == c) for c in classes[k]) / len(val)
                 for k in tp.PERCEPTION_FACTS}
-    tower, tower_report = read_compare(args.compare, len(val), majority) if args.compare else (None, None)
+    tower, tower_report = read_compare(args.compare, len(val), majority) if args.compare else ({}, None)
     h_img, w_img = val_x.shape[-2:]
     tp.log(f"readability: {len(train)} train frames ({args.train_frames}), {len(val)} complex val frames, "
            f"{w_img}x{h_img} pixels, grid {grid.tolist()} (pixels {tp.MIN_PIXELS}..{tp.MAX_PIXELS}), "
@@ -394,7 +394,7 @@ def main():
         for k in tp.PERCEPTION_FACTS:
             facts[k] = {"ceiling": best[k][0], "epoch": best[k][1], "majority": majority[k], "n_val": len(val),
                         "final": last[k], "classes": classes[k]}
-            if tower and k in tower:
+            if k in tower:
                 facts[k]["tower"] = tower[k]
         train_s = [h["s_train"] for h in history if h.get("s_train")]
         out = {"complete": complete, "stopped": stop, "epochs_done": history[-1]["epoch"], "epochs": args.epochs,

@@ -695,7 +695,7 @@ def loss_weights(config, cfg, table, names, what):
 
 def other_run_key(state, identity, keys):
     """The first of `keys` on which a saved perception state differs from this run's
-    `identity` (vocabularies, levels, pixel budget, field weights), or None."""
+    `identity` (vocabularies, levels, pixel budget, loss weights), or None."""
     return next((k for k in keys if state.get(k) != identity[k]), None)
 
 
@@ -955,6 +955,8 @@ def cmd_sft(args):
     from transformers import PreTrainedTokenizerFast
     from trl import SFTConfig, SFTTrainer
 
+    if args.vision_learning_rate is not None and args.freeze_vision:
+        sys.exit("sft: --vision-learning-rate trains the vision tower, --freeze-vision keeps it; give one")
     work, cfg = open_run(args, "sft")
     tok = Tokenizer.from_file(str(pathlib.Path(args.init) / "tokenizer.json"))
     frames = split_frames(args.split, args.labels)
@@ -996,8 +998,6 @@ def cmd_sft(args):
             self.optimizer = vision_lr_optimizer(self, args.vision_learning_rate)
             return self.optimizer
 
-    if args.vision_learning_rate is not None and args.freeze_vision:
-        sys.exit("sft: --vision-learning-rate trains the vision tower, --freeze-vision keeps it; give one")
     model = load_model(args.init, device_args(cfg)["bf16"]).train()
     freeze_vision(model, args.freeze_vision)
     hf_tok = PreTrainedTokenizerFast.from_pretrained(args.init)

@@ -1,5 +1,5 @@
-//! `dualpath model init --preset tiny|small|mid|2b|4b --out DIR [--seed N]`: writes a random
-//! Qwen3-VL checkpoint in Hugging Face's format and tensor naming.
+//! `dualpath model init --preset tiny|small|small-wide|mid|2b|4b --out DIR [--seed N]`: writes a
+//! random Qwen3-VL checkpoint in Hugging Face's format and tensor naming.
 //!
 //! `dualpath model parity --model DIR --device cuda --dtype f32,bf16`: the same image and
 //! prompt through the checkpoint on the CPU in f32 (the reference) and on a device in each
@@ -36,8 +36,9 @@ pub enum Action {
     /// Write a random checkpoint (config.json, model.safetensors, tokenizer.json, ...).
     #[command(after_help = "Example:\n  dualpath model init --preset tiny --out ckpt/")]
     Init {
-        /// tiny (tests, the shipped planner), small (tiny's depths, text 128 and vision 96 wide),
-        /// mid (benchmarks), 2b or 4b (real shapes; large).
+        /// tiny (tests), small (the shipped planner: tiny's depths, text 128 and vision 96
+        /// wide), small-wide (small with a vision tower 192 wide), mid (benchmarks), 2b or 4b
+        /// (real shapes; large).
         #[arg(long)]
         preset: String,
         /// Output folder (created).

@@ -351,8 +351,8 @@ fn bf16_bits(x: f32) -> u16 {
     ((b + round) >> 16) as u16
 }
 
-/// The configuration `init` writes for a preset: the tiny, small and mid presets use the
-/// project tokenizer (vocabulary rounded up to a multiple of 64, special-token ids
+/// The configuration `init` writes for a preset: the tiny, small, small-wide and mid presets
+/// use the project tokenizer (vocabulary rounded up to a multiple of 64, special-token ids
 /// from it); 2B/4B keep Qwen's real vocabulary and ids.
 pub fn preset_config(preset: Preset) -> Qwen3VLConfig {
     if !preset.uses_project_tokenizer() {

@@ -288,6 +288,9 @@ pub enum Preset {
     /// Tiny's depth, text width 128 and vision width 96, the project tokenizer's vocabulary:
     /// trainable on a 2-core CPU.
     Small,
+    /// Small's language model with a vision tower twice as wide (192, 4 heads): the next tower
+    /// size, trained by the same commands (at equal steps it read less than small's).
+    SmallWide,
     /// 8 text layers of width 512: CPU benchmarks.
     Mid,
     /// Qwen3-VL-2B shapes (benchmarks only; never written by tests).
@@ -300,7 +303,7 @@ impl Preset {
     /// Whether `init` fits the preset to the project tokenizer (its vocabulary, special-token
     /// ids and tokenizer files); the real-shape presets keep Qwen's.
     pub fn uses_project_tokenizer(self) -> bool {
-        matches!(self, Preset::Tiny | Preset::Small | Preset::Mid)
+        matches!(self, Preset::Tiny | Preset::Small | Preset::SmallWide | Preset::Mid)
     }
 }
 
@@ -310,12 +313,13 @@ impl std::str::FromStr for Preset {
         match s {
             "tiny" => Ok(Self::Tiny),
             "small" => Ok(Self::Small),
+            "small-wide" => Ok(Self::SmallWide),
             "mid" => Ok(Self::Mid),
             "2b" => Ok(Self::Qwen2B),
             "4b" => Ok(Self::Qwen4B),
-            other => {
-                Err(Error::Config(format!("unknown preset `{other}` (expected tiny, small, mid, 2b or 4b)")))
-            }
+            other => Err(Error::Config(format!(
+                "unknown preset `{other}` (expected tiny, small, small-wide, mid, 2b or 4b)"
+            ))),
         }
     }
 }
@@ -338,6 +342,25 @@ struct Shape {
     deepstack: [usize; 3],
     tie: bool,
 }
+
+/// The `small` preset's shape, which `small-wide` varies.
+const SMALL: Shape = Shape {
+    vocab: 512,
+    hidden: 128,
+    inter: 384,
+    layers: 4,
+    heads: 4,
+    kv_heads: 2,
+    head_dim: 32,
+    mrope: [8, 4, 4],
+    v_depth: 4,
+    v_hidden: 96,
+    v_inter: 192,
+    v_heads: 2,
+    v_npos: 64,
+    deepstack: [0, 1, 2],
+    tie: true,
+};
 
 impl Qwen3VLConfig {
     /// The shapes of a preset with Qwen's special-token ids. `vocab_size` overrides the
@@ -363,23 +386,9 @@ impl Qwen3VLConfig {
                 deepstack: [0, 1, 2],
                 tie: true,
             },
-            Preset::Small => Shape {
-                vocab: 512,
-                hidden: 128,
-                inter: 384,
-                layers: 4,
-                heads: 4,
-                kv_heads: 2,
-                head_dim: 32,
-                mrope: [8, 4, 4],
-                v_depth: 4,
-                v_hidden: 96,
-                v_inter: 192,
-                v_heads: 2,
-                v_npos: 64,
-                deepstack: [0, 1, 2],
-                tie: true,
-            },
+            Preset::Small => SMALL,
+            // Small with every vision width doubled; the text side is small's by construction.
+            Preset::SmallWide => Shape { v_hidden: 192, v_inter: 384, v_heads: 4, ..SMALL },
             Preset::Mid => Shape {
                 vocab: 512,
                 hidden: 512,
@@ -713,9 +722,26 @@ mod tests {
 
     #[test]
     fn every_preset_validates() {
-        for p in [Preset::Tiny, Preset::Small, Preset::Mid, Preset::Qwen2B, Preset::Qwen4B] {
+        for p in [Preset::Tiny, Preset::Small, Preset::SmallWide, Preset::Mid, Preset::Qwen2B, Preset::Qwen4B]
+        {
             crate::checkpoint::preset_config(p).validate().unwrap();
         }
+    }
+
+    #[test]
+    fn small_wide_differs_from_small_only_in_the_tower() {
+        // So a language model trained on small's tower can be moved onto small-wide's
+        // (train_planner.py sft --text-from): same text shape, vocabulary and token ids.
+        let small = crate::checkpoint::preset_config(Preset::Small);
+        let wide = crate::checkpoint::preset_config(Preset::SmallWide);
+        assert_eq!(small.text_config, wide.text_config);
+        assert_eq!(
+            (small.image_token_id, small.vision_start_token_id, small.vision_end_token_id),
+            (wide.image_token_id, wide.vision_start_token_id, wide.vision_end_token_id)
+        );
+        assert_eq!(wide.vision_config.hidden_size, 2 * small.vision_config.hidden_size);
+        assert_eq!(wide.vision_config.out_hidden_size, small.vision_config.out_hidden_size);
+        assert_eq!(wide.vision_config.depth, small.vision_config.depth);
     }
 
     #[test]

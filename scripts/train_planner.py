@@ -170,6 +170,36 @@ def load_model(path, bf16=False):
     return Qwen3VLForConditionalGeneration.from_pretrained(path, dtype=dtype, attn_implementation="sdpa")
 
 
+def graft_language_model(model, init, donor):
+    """Replaces `model`'s language model (embeddings, layers, norm; the head is tied) with
+    `donor`'s, keeping `init`'s vision tower: a new tower under a language model already taught
+    the S-CoT, so SFT teaches it only to read the new tower. The two text configs and the
+    image token ids must be the same, or the weights would not mean the same tokens."""
+    from safetensors.torch import load_file
+
+    def read(folder, name):
+        return json.loads((pathlib.Path(folder) / name).read_text())
+
+    mine, theirs = read(init, "config.json"), read(donor, "config.json")
+    for key in ("text_config", "image_token_id", "vision_start_token_id", "vision_end_token_id",
+                "tie_word_embeddings"):
+        if mine.get(key) != theirs.get(key):
+            sys.exit(f"sft: --text-from {donor}: its config.json `{key}` differs from --init {init}'s; "
+                     "the language model moves only between planners of the same text shape and tokens")
+    if read(init, "tokenizer.json") != read(donor, "tokenizer.json"):
+        sys.exit(f"sft: --text-from {donor}: its tokenizer.json differs from --init {init}'s")
+    weights = load_file(str(pathlib.Path(donor) / "model.safetensors"))
+    text = {k: v for k, v in weights.items() if not k.startswith("model.visual.")}
+    missing, unexpected = model.load_state_dict(text, strict=False)
+    # The head is tied to the embeddings, so it may be absent from the file.
+    left = [k for k in missing if not k.startswith("model.visual.") and k != "lm_head.weight"]
+    if left or unexpected:
+        sys.exit(f"sft: --text-from {donor}: its language model does not fit --init {init}'s "
+                 f"(missing {left[:3]}, unexpected {unexpected[:3]})")
+    log(f"sft: language model from {donor} ({sum(v.numel() for v in text.values())} parameters), "
+        f"vision tower from {init}")
+
+
 def freeze_vision(model, frozen):
     """Keeps the vision tower as loaded (no gradient, so no backward through it either);
     the trainers' optimisers take only parameters that require a gradient."""
@@ -999,6 +1029,8 @@ def cmd_sft(args):
             return self.optimizer
 
     model = load_model(args.init, device_args(cfg)["bf16"]).train()
+    if args.text_from:
+        graft_language_model(model, args.init, args.text_from)
     freeze_vision(model, args.freeze_vision)
     hf_tok = PreTrainedTokenizerFast.from_pretrained(args.init)
     targs = SFTConfig(
@@ -1426,6 +1458,10 @@ def main():
             p.add_argument("--vision-learning-rate", type=float, default=None,
                            help="train the vision tower too, at this learning rate (the rest at "
                                 "--learning-rate): after the perception stage, a small one")
+            p.add_argument("--text-from", default=None,
+                           help="start the language model from this planner (same text config and "
+                                "tokens) and the vision tower from --init: a new tower under a "
+                                "language model that already writes the S-CoT")
         if name == "grpo":
             p.add_argument("--rewards", default=None, help="a rewards config (default: the shipped configs/rewards.toml)")
             p.add_argument("--rewards-upto", choices=["base", "logic", "risk"], default="risk",

@@ -9,8 +9,15 @@ rest, and with --fast (the same frames' fast-path run, tau 1) the fast action's 
 two groups. Parsing is the runtime's own (`dualpath_rewards.parse_output`), so no second
 S-CoT parser exists here.
 
+With --reanchored (`dualpath reanchor --labels LABELS --decisions SLOW/decisions.jsonl --out
+FILE`), the same frames split once more: those whose stated facts forbid the logged action
+(reanchor dropped the frame: the logged action breaks a rule under them, so a consistent slow
+action cannot be right) and those whose facts allow it; a slow answer that is not a valid
+S-CoT is in neither. The rules are the validator's own, through reanchor, so no second copy
+of them exists here either.
+
     python scripts/stated_facts.py LABELS SLOW/decisions.jsonl [--fast FAST/decisions.jsonl]
-        [--json OUT.json]
+        [--reanchored FILE] [--json OUT.json]
 
 Markdown on stdout; --json writes the same figures. Not run in CI (docs/training.md's
 Python environment).
@@ -50,6 +57,31 @@ def parsed(text):
     return r["scot"] if r["form"] == "slow" else None
 
 
+def tally(group, slow_right, fast_right):
+    """Counts one frame into a group of `split_table`: its slow and (where run) fast action."""
+    group["frames"] += 1
+    group["slow"] += slow_right
+    if fast_right is not None:
+        group["fast"] += fast_right
+
+
+def split_table(title, groups, names, fast):
+    """Prints the slow and fast action's accuracy per group (`groups[True]`, `groups[False]`,
+    named by `names`) as markdown, and returns the same figures; empty groups are left out."""
+    print(f"\n| {title} | frames | slow action right (%) | fast action right (%) |")
+    print("|---|---|---|---|")
+    out = {}
+    for ok in (True, False):
+        g = groups[ok]
+        if not g["frames"]:
+            continue
+        s = 100 * g["slow"] / g["frames"]
+        f = 100 * g["fast"] / g["frames"] if fast else None
+        out[names[ok]] = {"frames": g["frames"], "slow": s, "fast": f}
+        print(f"| {names[ok]} | {g['frames']} | {s:.2f} | {'' if f is None else f'{f:.2f}'} |")
+    return out
+
+
 def read(path):
     with open(path) as f:
         return {d["id"]: d for d in map(json.loads, filter(str.strip, f))}
@@ -60,6 +92,7 @@ def main():
     ap.add_argument("labels")
     ap.add_argument("slow", help="decisions.jsonl of the slow path (tau 0)")
     ap.add_argument("--fast", help="decisions.jsonl of the fast path (tau 1) on the same frames")
+    ap.add_argument("--reanchored", help="`dualpath reanchor` of the slow run's answers on LABELS")
     ap.add_argument("--json", help="write the figures here too")
     args = ap.parse_args()
     labels = {i: l for i, l in read(args.labels).items() if l["complex"]}
@@ -68,6 +101,8 @@ def main():
     right = collections.Counter()
     truth_values = collections.defaultdict(collections.Counter)
     groups = {True: collections.Counter(), False: collections.Counter()}
+    allowed = set(read(args.reanchored)) if args.reanchored else None
+    by_logged = {True: collections.Counter(), False: collections.Counter()}
     n = unparsed = 0
     for i, lab in labels.items():
         if i not in slow:
@@ -82,14 +117,14 @@ def main():
             truth_values[k][v] += 1
             right[k] += got.get(k) == v
         facts_ok = stated is not None and all(stated[k] == truth[k] for k in FACT_LINES)
-        g = groups[facts_ok]
-        g["frames"] += 1
-        g["slow"] += slow[i]["action"] == lab["action"]
-        if i in fast:
-            g["fast"] += fast[i]["action"] == lab["action"]
+        slow_right = slow[i]["action"] == lab["action"]
+        fast_right = fast[i]["action"] == lab["action"] if i in fast else None
+        tally(groups[facts_ok], slow_right, fast_right)
+        if allowed is not None and stated is not None:
+            tally(by_logged[i in allowed], slow_right, fast_right)
     if n == 0:
         sys.exit(f"stated_facts.py: no complex frame of {args.labels} is in {args.slow}")
-    report = {"complex_frames": n, "unparsed": unparsed, "fields": {}, "by_facts": {}}
+    report = {"complex_frames": n, "unparsed": unparsed, "fields": {}}
     print(f"{n} complex frames ({unparsed} slow answers not a valid S-CoT)\n")
     print("| field | stated as the label (%) | majority class (%) |")
     print("|---|---|---|")
@@ -99,17 +134,11 @@ def main():
         acc, maj = 100 * right[k] / n, 100 * count / n
         report["fields"][k] = {"accuracy": acc, "majority": maj, "majority_value": value}
         print(f"| {k} | {acc:.2f} | {maj:.1f} ({shown}) |")
-    print("\n| fact lines | frames | slow action right (%) | fast action right (%) |")
-    print("|---|---|---|---|")
-    for ok in (True, False):
-        g = groups[ok]
-        if not g["frames"]:
-            continue
-        s = 100 * g["slow"] / g["frames"]
-        f = 100 * g["fast"] / g["frames"] if fast else None
-        report["by_facts"]["all right" if ok else "some wrong"] = {"frames": g["frames"], "slow": s, "fast": f}
-        print(f"| {'all right' if ok else 'some wrong'} | {g['frames']} | {s:.2f} | "
-              f"{'' if f is None else f'{f:.2f}'} |")
+    report["by_facts"] = split_table("fact lines", groups, {True: "all right", False: "some wrong"}, fast)
+    if allowed is not None:
+        report["by_logged_action"] = split_table(
+            "the stated facts", by_logged,
+            {True: "allow the logged action", False: "forbid the logged action"}, fast)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=1)

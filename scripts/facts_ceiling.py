@@ -31,10 +31,10 @@ longitudinal-only accuracy are read off the joint prediction.
 Input: a folder as `dualpath annotate --out OUT` writes it:
 OUT/{train,val,test}/{scenes,world}.jsonl and OUT/annotations.jsonl.
 
-Usage:
-    python3 -m venv /work/venvs/ceiling
-    /work/venvs/ceiling/bin/pip install scikit-learn numpy
-    /work/venvs/ceiling/bin/python scripts/facts_ceiling.py OUT [--json F] [--cv 5]
+Usage (CEILING_VENV is a venv folder of your choice):
+    python3 -m venv $CEILING_VENV
+    $CEILING_VENV/bin/pip install scikit-learn numpy
+    $CEILING_VENV/bin/python scripts/facts_ceiling.py OUT [--json F] [--cv 5]
 
 Writes a JSON report (to --json, or after the markdown on stdout with
 --json -) and markdown tables to stdout. Not run in CI (it needs sklearn and

@@ -9,9 +9,9 @@ token accuracy per level and field beside the field's majority class). Runs are 
 frames, then steps; a longer schedule on the same frames is its own column, and its own
 line in the PNG:
 
-  /work/venvs/train/bin/python scripts/learning_curve.py \
-      --run 5000=/work/train-data/runs/perc-5000/work --run 10000=/work/train-data/runs/perc-10000/work \
-      --run 30154=/work/train-data/runs/perc-all/work --out-md curve.md --out-png curve.png
+  $VENV/bin/python scripts/learning_curve.py \
+      --run 5000=$DATA/runs/perc-5000/work --run 10000=$DATA/runs/perc-10000/work \
+      --run 30154=$DATA/runs/perc-all/work --out-md curve.md --out-png curve.png
 
 The runs must share their validation frames and pixel budget (checked). matplotlib is
 needed for the PNG only.

@@ -10,8 +10,8 @@ channel's maximum. A softmax regression on half of the tokens is scored on the o
 beside the majority state. It is a floor on readability, not a ceiling: what a vision tower
 should reach on the same tokens at least.
 
-  /work/venvs/train/bin/python scripts/light_probe.py --data /work/train-data/d38k \
-      --targets /work/train-data/d38k/targets/px65536 --shards 6
+  $VENV/bin/python scripts/light_probe.py --data $DATA/d38k \
+      --targets $DATA/d38k/targets/px65536 --shards 6
 
 numpy, pillow and safetensors only.
 """

@@ -2,10 +2,11 @@
 """Regenerates docs/RESULTS-tables.md, the tables docs/RESULTS.md discusses, from the
 commands that measure them.
 
-    python scripts/results.py --work /work/train-data --dualpath target/release/dualpath \
-        [--python /work/venvs/train/bin/python] [--ceiling-python /work/venvs/ceiling/bin/python]
+    python scripts/results.py --work DATA --dualpath target/release/dualpath \
+        [--python VENV/bin/python] [--ceiling-python CEILING_VENV/bin/python]
 
---work is the training folder of docs/training.md:
+--work is the training folder of docs/training.md (its DATA); VENV and CEILING_VENV are the
+venvs of docs/training.md and scripts/facts_ceiling.py:
 
     WORK/data                   datagen output (world.jsonl, priors.jsonl)
     WORK/ann/{train,val,test}   annotate splits, WORK/ann/labels.jsonl

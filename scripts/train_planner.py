@@ -175,7 +175,6 @@ def graft_language_model(model, init, donor):
     `donor`'s, keeping `init`'s vision tower: a new tower under a language model already taught
     the S-CoT, so SFT teaches it only to read the new tower. The two text configs and the
     image token ids must be the same, or the weights would not mean the same tokens."""
-    from safetensors.torch import load_file
 
     def read(folder, name):
         return json.loads((pathlib.Path(folder) / name).read_text())

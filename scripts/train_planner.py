@@ -177,7 +177,10 @@ def graft_language_model(model, init, donor):
     image token ids must be the same, or the weights would not mean the same tokens."""
 
     def read(folder, name):
-        return json.loads((pathlib.Path(folder) / name).read_text())
+        path = pathlib.Path(folder) / name
+        if not path.is_file():
+            sys.exit(f"sft: {path}: no such file (--init and --text-from name Hugging Face folders)")
+        return json.loads(path.read_text())
 
     mine, theirs = read(init, "config.json"), read(donor, "config.json")
     for key in ("text_config", "image_token_id", "vision_start_token_id", "vision_end_token_id",
@@ -187,8 +190,7 @@ def graft_language_model(model, init, donor):
                      "the language model moves only between planners of the same text shape and tokens")
     if read(init, "tokenizer.json") != read(donor, "tokenizer.json"):
         sys.exit(f"sft: --text-from {donor}: its tokenizer.json differs from --init {init}'s")
-    weights = load_file(str(pathlib.Path(donor) / "model.safetensors"))
-    text = {k: v for k, v in weights.items() if not k.startswith("model.visual.")}
+    text = language_model_weights(donor)
     missing, unexpected = model.load_state_dict(text, strict=False)
     # The head is tied to the embeddings, so it may be absent from the file.
     left = [k for k in missing if not k.startswith("model.visual.") and k != "lm_head.weight"]
@@ -197,6 +199,29 @@ def graft_language_model(model, init, donor):
                  f"(missing {left[:3]}, unexpected {unexpected[:3]})")
     log(f"sft: language model from {donor} ({sum(v.numel() for v in text.values())} parameters), "
         f"vision tower from {init}")
+
+
+def language_model_weights(folder):
+    """Every tensor of a Hugging Face folder but the vision tower's, from its one
+    model.safetensors or from the shards its model.safetensors.index.json names (a released
+    Qwen3-VL is sharded)."""
+    folder = pathlib.Path(folder)
+    single, index = folder / "model.safetensors", folder / "model.safetensors.index.json"
+    if single.is_file():
+        files = [single]
+    elif index.is_file():
+        try:
+            files = sorted({folder / f for f in json.loads(index.read_text())["weight_map"].values()})
+        except (ValueError, KeyError, AttributeError) as e:
+            sys.exit(f"sft: {index}: not a safetensors index with a weight_map ({e})")
+    else:
+        sys.exit(f"sft: {folder}: neither model.safetensors nor model.safetensors.index.json")
+    out = {}
+    for f in files:
+        if not f.is_file():
+            sys.exit(f"sft: {index} names the shard {f.name}, which {folder} does not hold")
+        out.update((k, v) for k, v in load_file(str(f)).items() if not k.startswith("model.visual."))
+    return out
 
 
 def freeze_vision(model, frozen):

@@ -283,7 +283,11 @@ fn precompute_coeffs(in_size: usize, out_size: usize) -> Coeffs {
     Coeffs { ksize, bounds, taps }
 }
 
-fn clip8(v: i64) -> u8 {
+/// Rounding offset of a fixed-point sum. PIL sums in 32 bits, as here: 255 times the
+/// positive taps of a normalised bicubic kernel stays below 2^31 at these precision bits.
+const HALF: i32 = 1 << (PRECISION_BITS - 1);
+
+fn clip8(v: i32) -> u8 {
     (v >> PRECISION_BITS).clamp(0, 255) as u8
 }
 
@@ -345,6 +349,21 @@ impl<'a> PixelView<'a> {
         self.data[y * self.stride + x * self.bytes_per_pixel + self.rgb_offsets[c]]
     }
 
+    /// Row `y` as packed RGB8: the view's own bytes where its pixels are packed RGB, else
+    /// a copy in `scratch`.
+    fn rgb8_row<'s>(&'s self, y: usize, scratch: &'s mut Vec<u8>) -> &'s [u8] {
+        let start = y * self.stride;
+        if self.bytes_per_pixel == 3 && self.rgb_offsets == [0, 1, 2] {
+            return &self.data[start..start + self.width * 3];
+        }
+        scratch.clear();
+        let line = &self.data[start..start + self.width * self.bytes_per_pixel];
+        for p in line.chunks_exact(self.bytes_per_pixel) {
+            scratch.extend(self.rgb_offsets.iter().map(|&o| p[o]));
+        }
+        scratch
+    }
+
     /// Packed RGB8 copy of the view.
     fn to_rgb8(self) -> Vec<u8> {
         let mut out = Vec::with_capacity(self.width * self.height * 3);
@@ -374,54 +393,60 @@ pub fn resize_bicubic(src: &PixelView, out_w: usize, out_h: usize) -> Vec<u8> {
     let vert = precompute_coeffs(height, out_h);
     let need_h = out_w != width;
     let need_v = out_h != height;
-    let half = 1i64 << (PRECISION_BITS - 1);
 
     // Horizontal pass, only over the rows the vertical pass reads.
-    let (tmp, tmp_w, row0) = if need_h {
+    let (tmp, row0) = if need_h {
         let first = vert.bounds[0].0;
         let last = vert.bounds[out_h - 1].0 + vert.bounds[out_h - 1].1;
         let rows = if need_v { first..last } else { 0..height };
         let mut out = vec![0u8; rows.len() * out_w * 3];
-        for (oy, y) in rows.clone().enumerate() {
-            for xx in 0..out_w {
-                let (xmin, n) = horiz.bounds[xx];
-                let k = &horiz.taps[xx * horiz.ksize..xx * horiz.ksize + n];
-                let mut ss = [half; 3];
-                for (x, &kx) in k.iter().enumerate() {
-                    for (c, s) in ss.iter_mut().enumerate() {
-                        *s += src.at(xmin + x, y, c) as i64 * kx as i64;
-                    }
-                }
-                for c in 0..3 {
-                    out[(oy * out_w + xx) * 3 + c] = clip8(ss[c]);
-                }
-            }
+        let mut packed = Vec::new();
+        for (line_out, y) in out.chunks_exact_mut(out_w * 3).zip(rows.clone()) {
+            resample_row(src.rgb8_row(y, &mut packed), &horiz, line_out);
         }
-        (out, out_w, rows.start)
+        (out, rows.start)
     } else {
-        (src.to_rgb8(), width, 0)
+        (src.to_rgb8(), 0)
     };
     if !need_v {
         return tmp;
     }
-    let mut out = vec![0u8; out_w * out_h * 3];
-    for yy in 0..out_h {
+    // Vertical pass: a whole output row at a time, tap by tap over contiguous input rows.
+    let line = out_w * 3;
+    let mut out = vec![0u8; line * out_h];
+    let mut acc = vec![0i32; line];
+    for (yy, line_out) in out.chunks_exact_mut(line).enumerate() {
         let (ymin, n) = vert.bounds[yy];
-        let k = &vert.taps[yy * vert.ksize..yy * vert.ksize + n];
-        for xx in 0..out_w {
-            let mut ss = [half; 3];
-            for (y, &ky) in k.iter().enumerate() {
-                let p = &tmp[((ymin - row0 + y) * tmp_w + xx) * 3..][..3];
-                for c in 0..3 {
-                    ss[c] += p[c] as i64 * ky as i64;
-                }
+        acc.fill(HALF);
+        for (j, &ky) in vert.taps[yy * vert.ksize..][..n].iter().enumerate() {
+            let row = &tmp[(ymin - row0 + j) * line..][..line];
+            for (a, &v) in acc.iter_mut().zip(row) {
+                *a += v as i32 * ky;
             }
-            for c in 0..3 {
-                out[(yy * out_w + xx) * 3 + c] = clip8(ss[c]);
-            }
+        }
+        for (o, &a) in line_out.iter_mut().zip(&acc) {
+            *o = clip8(a);
         }
     }
     out
+}
+
+/// One row of the horizontal pass: packed RGB8 `line` resampled by `coeffs` into `out`
+/// (`3 * out_w` bytes).
+fn resample_row(line: &[u8], coeffs: &Coeffs, out: &mut [u8]) {
+    for (xx, o) in out.chunks_exact_mut(3).enumerate() {
+        let (xmin, n) = coeffs.bounds[xx];
+        let taps = &coeffs.taps[xx * coeffs.ksize..][..n];
+        let (mut r, mut g, mut b) = (HALF, HALF, HALF);
+        for (p, &k) in line[xmin * 3..][..n * 3].chunks_exact(3).zip(taps) {
+            r += p[0] as i32 * k;
+            g += p[1] as i32 * k;
+            b += p[2] as i32 * k;
+        }
+        o[0] = clip8(r);
+        o[1] = clip8(g);
+        o[2] = clip8(b);
+    }
 }
 
 /// Runs the processor on an already decoded RGB8 image (`width * height * 3` bytes).
@@ -767,6 +792,42 @@ mod tests {
         let flat = vec![77u8; 9 * 4 * 3];
         let out = resize_bicubic_rgb8(&flat, 9, 4, 32, 13);
         assert!(out.iter().all(|&v| v == 77));
+    }
+
+    #[test]
+    fn a_strided_bgra_view_gives_the_packed_rgb_result() {
+        // The camera path reads pixels in place; its patches must be the file path's, bit
+        // for bit, for a down- and an up-scale.
+        let (w, h) = (150usize, 70usize);
+        let rgb: Vec<u8> = (0..w * h * 3).map(|i| ((i * 131 + i / 7) % 256) as u8).collect();
+        let stride = w * 4 + 12;
+        let mut bgra = vec![0xAAu8; stride * h];
+        for y in 0..h {
+            for x in 0..w {
+                let (s, d) = ((y * w + x) * 3, y * stride + x * 4);
+                bgra[d..d + 4].copy_from_slice(&[rgb[s + 2], rgb[s + 1], rgb[s], 0x55]);
+            }
+        }
+        let view = PixelView {
+            data: &bgra,
+            width: w,
+            height: h,
+            stride,
+            bytes_per_pixel: 4,
+            rgb_offsets: [2, 1, 0],
+        };
+        for (ow, oh) in [(64, 32), (320, 96), (150, 33)] {
+            assert_eq!(resize_bicubic(&view, ow, oh), resize_bicubic_rgb8(&rgb, w, h, ow, oh), "{ow} x {oh}");
+        }
+        let cfg = ImageProcessorConfig { min_pixels: 1024, max_pixels: 8192, ..Default::default() };
+        let packed = preprocess_rgb8(&rgb, w, h, &cfg).unwrap();
+        let in_place = preprocess_pixels(&view, &cfg).unwrap();
+        assert_eq!(in_place.grid_thw, packed.grid_thw);
+        assert!(in_place
+            .pixel_values
+            .iter()
+            .zip(&packed.pixel_values)
+            .all(|(a, b)| a.to_bits() == b.to_bits()));
     }
 
     #[test]

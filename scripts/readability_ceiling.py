@@ -6,10 +6,18 @@ on the same resized pixels and the same frames as the perception stage
 per fact is the ceiling the planner's vision tower is reported against. Run by hand, never
 in CI.
 
-  facts   zone, signal, the three lane states, whether any critical object is there, the
-          nearest critical object's distance per region and the ego path's one's class,
-          motion and certainty: `train_planner.PERCEPTION_FACTS`, from each frame's truth
-          by `train_planner.perception_facts`. Nothing is redefined here.
+  facts   --facts perception (the default): zone, signal, the three lane states, whether any
+          critical object is there, the nearest critical object's distance per region and
+          the ego path's one's class, motion and certainty, the list's count and classes:
+          `train_planner.PERCEPTION_FACTS`, from each frame's truth by
+          `train_planner.perception_facts`. --facts object-list: the whole critical-object
+          list as eight slots, nearest first, of class, region, distance, motion and
+          certainty (`none` past the list's end; `train_planner.OBJECT_LIST_FACTS`), and
+          beside them the derived fact "whole_list": every slot right, which is the list
+          right as the S-CoT states it. The list is read consistently from the heads: slot
+          i is there where its class head says so and slot i-1 is there; a slot that is
+          there takes each key's best value but `none`, one that is not `none` for all.
+          Nothing is redefined here.
   frames  `train_planner.perception_frames`: the labelled frames of --split (all of them,
           the complex ones, or the first N), validated on the complex frames of --val, as
           the perception stage does.
@@ -64,7 +72,9 @@ import train_planner as tp  # noqa: E402  the facts, frames, processor and augme
 
 WIDTHS = (24, 48, 96, 128, 192)
 EXTRA = 2  # stride-1 blocks after the last EXTRA stride-2 ones
-STATE_VERSION = 1
+STATE_VERSION = 2
+# The derived fact of --facts object-list: every slot right.
+WHOLE_LIST = "whole_list"
 
 
 # ---------------------------------------------------------------- pixels
@@ -152,7 +162,7 @@ def pct(v):
 def best_per_fact(history):
     """Per fact: the best validation accuracy over the epochs and the first epoch reaching it."""
     out = {}
-    for k in tp.PERCEPTION_FACTS:
+    for k in history[0]["val"]:
         accs = [(h["val"][k], h["epoch"]) for h in history]
         top = max(a for a, _ in accs)
         out[k] = (top, min(e for a, e in accs if a == top))
@@ -182,16 +192,16 @@ def read_compare(path, n_val, majority):
     return {k: facts[k]["accuracy"] for k in tp.PERCEPTION_FACTS if k in facts}, rep
 
 
-def plot(history, png, majority, tower):
-    """readability_curves.png: the losses, then one panel per fact with its validation accuracy
-    per epoch, the best epoch marked, the majority class and (with --compare) the tower."""
+def plot(history, png, majority, tower, facts):
+    """readability_curves.png: the losses, then one panel per fact of `facts` with its
+    validation accuracy per epoch, the best epoch marked, the majority class and (with
+    --compare) the tower."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.ticker import MaxNLocator
 
-    facts = tp.PERCEPTION_FACTS
     cols = 3
     rows = 1 + (len(facts) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 2.3 * rows), squeeze=False)
@@ -204,11 +214,11 @@ def plot(history, png, majority, tower):
     ax.grid(alpha=0.3)
     ax = axes[0, 1]
     ax.plot(ep, [h["train_mean_accuracy"] for h in history], marker=".", label="train (augmented)")
-    ax.plot(ep, [sum(h["val"].values()) / len(facts) for h in history], marker=".", label="val")
-    ax.axhline(sum(majority.values()) / len(facts), color="grey", linestyle="--", linewidth=1, label="majority")
+    ax.plot(ep, [sum(h["val"][k] for k in facts) / len(facts) for h in history], marker=".", label="val")
+    ax.axhline(sum(majority[k] for k in facts) / len(facts), color="grey", linestyle="--", linewidth=1, label="majority")
     if tower:
         ax.axhline(sum(tower.values()) / len(tower), color="tab:red", linestyle=":", linewidth=1.5, label="tower")
-    ax.set_title("mean accuracy over the facts", fontsize=9)
+    ax.set_title("mean accuracy over the facts shown", fontsize=9)
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     axes[0, 2].axis("off")
@@ -268,9 +278,15 @@ def main():
                     help="stop after the epoch that passes this wall clock (0: never); rerun to resume")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--facts", choices=["perception", "object-list"], default="perception",
+                    help="the perception stage's per-frame facts, or the whole critical-object list as slots")
     tp.add_pixel_args(ap)
     args = ap.parse_args()
     tp.set_pixel_budget(args.min_pixels, args.max_pixels)
+    if args.compare and args.facts != "perception":
+        sys.exit("--compare: the perception stage reports the perception facts only (--facts perception)")
+    names = tp.PERCEPTION_FACTS if args.facts == "perception" else tp.OBJECT_LIST_FACTS
+    key = "facts" if args.facts == "perception" else "object_list"
 
     work = pathlib.Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -308,14 +324,22 @@ def main():
     val_x = torch.cat([unpatchify(f["pixels"].float(), grid, 1, proc) for f in val]).half()
     for f in val:
         del f["pixels"]
-    classes = {k: sorted({f["facts"][k] for f in train + val}) for k in tp.PERCEPTION_FACTS}
+    classes = {k: sorted({f[key][k] for f in train + val}) for k in names}
 
     def targets(frames):
-        return torch.tensor([[classes[k].index(f["facts"][k]) for k in tp.PERCEPTION_FACTS] for f in frames])
+        return torch.tensor([[classes[k].index(f[key][k]) for k in names] for f in frames])
 
     train_y, val_y = targets(train), targets(val)
-    majority = {k: max(sum(1 for f in val if f["facts"][k] == c) for c in classes[k]) / len(val)
-                for k in tp.PERCEPTION_FACTS}
+    majority = {k: max(sum(1 for f in val if f[key][k] == c) for c in classes[k]) / len(val) for k in names}
+    # The facts reported: the trained ones and, for the list, the derived one (its majority
+    # is the commonest whole list of the validation frames).
+    reported = list(names)
+    if args.facts == "object-list":
+        lists = [tuple(f[key][k] for k in names) for f in val]
+        majority[WHOLE_LIST] = max(lists.count(v) for v in set(lists)) / len(val)
+        reported = [WHOLE_LIST] + reported
+    # The panels: every perception fact; of the list, the whole list and the first two slots.
+    shown = reported if args.facts == "perception" else reported[: 1 + 2 * len(tp.OBJECT_KEYS)]
     tower, tower_report = read_compare(args.compare, len(val), majority) if args.compare else ({}, None)
     h_img, w_img = val_x.shape[-2:]
     tp.log(f"readability: {len(train)} train frames ({args.train_frames}), {len(val)} complex val frames, "
@@ -325,7 +349,7 @@ def main():
     torch.manual_seed(args.seed)
     rng = random.Random(args.seed)
     aug_rng = np.random.default_rng(args.seed)
-    model = ReadabilityCNN(classes)
+    model = ReadabilityCNN(classes)  # one head per trained fact (the derived one has none)
     n_params = sum(p.numel() for p in model.parameters())
     bs = cfg["batch_size"]
     # The last batch of an epoch is dropped only where it would hold a single frame (BatchNorm).
@@ -339,7 +363,8 @@ def main():
     state_path = work / "readability_state.pt"
     identity = {"version": STATE_VERSION, "classes": classes, "pixels": [tp.MIN_PIXELS, tp.MAX_PIXELS],
                 "train": ids_digest(train), "val": ids_digest(val), "epochs": args.epochs, "batch_size": bs,
-                "learning_rate": cfg["learning_rate"], "seed": args.seed, "widths": list(WIDTHS), "extra": EXTRA}
+                "learning_rate": cfg["learning_rate"], "seed": args.seed, "widths": list(WIDTHS), "extra": EXTRA,
+                "facts": args.facts}
     epoch, history = 0, []
     if state_path.is_file():
         st = torch.load(state_path, weights_only=False)
@@ -358,19 +383,47 @@ def main():
     tp.log(f"readability: CNN widths {list(WIDTHS)} (+{EXTRA} stride-1), {n_params} parameters, "
            f"{steps_per_epoch} steps of {bs} per epoch, {args.epochs} epochs, lr {cfg['learning_rate']}")
 
+    none = {k: classes[k].index("none") if "none" in classes[k] else None for k in names}
+
+    def list_prediction(logits):
+        """The slots' values [n, len(names)] read as one list (the docstring's rule)."""
+        cols, present = [], None
+        for i in range(tp.OBJECT_SLOTS):
+            cls = logits[f"object_{i}_class"]
+            no = none[f"object_{i}_class"]
+            here = cls.argmax(-1) != no if no is not None else torch.ones(len(cls), dtype=torch.bool)
+            present = here if present is None else present & here
+            for k in tp.OBJECT_KEYS:
+                name = f"object_{i}_{k}"
+                scores, no = logits[name].clone(), none[name]
+                if no is None:
+                    cols.append(scores.argmax(-1))
+                    continue
+                if scores.shape[1] > 1:
+                    scores[:, no] = float("-inf")
+                cols.append(torch.where(present, scores.argmax(-1), torch.full_like(scores[:, 0], no, dtype=torch.long)))
+        return torch.stack(cols, 1)
+
     def evaluate():
         model.eval()
-        hits = torch.zeros(len(tp.PERCEPTION_FACTS), dtype=torch.long)
+        hits = torch.zeros(len(names), dtype=torch.long)
+        whole = 0
         loss = 0.0
         with torch.no_grad():
             for i in range(0, len(val), 64):
                 logits = model(val_x[i : i + 64].float())
                 y = val_y[i : i + 64]
-                for j, k in enumerate(tp.PERCEPTION_FACTS):
-                    hits[j] += int((logits[k].argmax(-1) == y[:, j]).sum())
+                right = torch.stack([logits[k].argmax(-1) == y[:, j] for j, k in enumerate(names)], 1)
+                hits += right.sum(0)
+                if args.facts == "object-list":
+                    whole += int((list_prediction(logits) == y).all(1).sum())
+                for j, k in enumerate(names):
                     loss += F.cross_entropy(logits[k], y[:, j], reduction="sum").item()
         model.train()
-        return {k: int(hits[j]) / len(val) for j, k in enumerate(tp.PERCEPTION_FACTS)}, loss / len(val)
+        acc = {k: int(hits[j]) / len(val) for j, k in enumerate(names)}
+        if args.facts == "object-list":
+            acc = {WHOLE_LIST: whole / len(val), **acc}
+        return acc, loss / len(val)
 
     def save_state():
         tmp = state_path.with_suffix(".tmp")
@@ -385,21 +438,22 @@ def main():
             return False
         before = history[: -args.patience]
         return all(max(h["val"][k] for h in history[-args.patience:]) <= max(h["val"][k] for h in before)
-                   for k in tp.PERCEPTION_FACTS)
+                   for k in reported)
 
     def report(complete, stop):
         best = best_per_fact(history)
         last = history[-1]["val"]
         facts = {}
-        for k in tp.PERCEPTION_FACTS:
+        for k in reported:
             facts[k] = {"ceiling": best[k][0], "epoch": best[k][1], "majority": majority[k], "n_val": len(val),
-                        "final": last[k], "classes": classes[k]}
+                        "final": last[k], "classes": classes.get(k)}
             if k in tower:
                 facts[k]["tower"] = tower[k]
         train_s = [h["s_train"] for h in history if h.get("s_train")]
         out = {"complete": complete, "stopped": stop, "epochs_done": history[-1]["epoch"], "epochs": args.epochs,
                "train_frames": len(train), "train_selection": args.train_frames, "val_frames": len(val),
-               "split": str(args.split), "val": str(args.val), "min_pixels": tp.MIN_PIXELS,
+               "split": str(args.split), "val": str(args.val), "facts_read": args.facts,
+               "min_pixels": tp.MIN_PIXELS,
                "max_pixels": tp.MAX_PIXELS, "grid_thw": grid.tolist(), "image": [int(w_img), int(h_img)],
                "model": {"widths": list(WIDTHS), "extra_stride1": EXTRA, "parameters": n_params, "coord_conv": True},
                "batch_size": bs, "learning_rate": cfg["learning_rate"], "seed": args.seed,
@@ -431,13 +485,13 @@ def main():
         batches = [order[i : i + bs] for i in range(0, len(order), bs)]
         if len(batches[-1]) < 2:
             batches.pop()
-        loss_sum, hits, seen = 0.0, torch.zeros(len(tp.PERCEPTION_FACTS)), 0
+        loss_sum, hits, seen = 0.0, torch.zeros(len(names)), 0
         bar = tqdm(batches, desc=f"epoch {epoch + 1}/{args.epochs}", mininterval=10, leave=False)
         for idx in bar:
             x = train_batch(proc, [train[i] for i in idx], cfg, aug_rng)
             y = train_y[idx]
             logits = model(x)
-            loss = sum(F.cross_entropy(logits[k], y[:, j]) for j, k in enumerate(tp.PERCEPTION_FACTS))
+            loss = sum(F.cross_entropy(logits[k], y[:, j]) for j, k in enumerate(names))
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg["max_grad_norm"])
@@ -447,7 +501,7 @@ def main():
             seen += len(idx)
             with torch.no_grad():
                 hits += torch.stack([(logits[k].argmax(-1) == y[:, j]).sum()
-                                     for j, k in enumerate(tp.PERCEPTION_FACTS)]).float()
+                                     for j, k in enumerate(names)]).float()
             bar.set_postfix(loss=f"{loss_sum / seen:.3f}", refresh=False)
         bar.close()
         s_train = time.time() - t_ep
@@ -455,12 +509,12 @@ def main():
         acc, val_loss = evaluate()
         epoch += 1
         history.append({"epoch": epoch, "loss": loss_sum / seen, "val_loss": val_loss,
-                        "train_mean_accuracy": float(hits.sum()) / seen / len(tp.PERCEPTION_FACTS),
+                        "train_mean_accuracy": float(hits.sum()) / seen / len(names),
                         "val": acc, "lr": sched.get_last_lr()[0], "s_train": round(s_train, 2),
                         "s_eval": round(time.time() - t_ev, 2)})
         save_state()
         report(epoch == args.epochs, None)
-        plot(history, work / "readability_curves.png", majority, tower)
+        plot(history, work / "readability_curves.png", majority, tower, shown)
         tp.log(f"readability: epoch {epoch}/{args.epochs} loss {loss_sum / seen:.3f} val_loss {val_loss:.3f} "
                f"train {s_train:.0f} s ({1000 * s_train / len(train):.1f} s/1000 frames), eval "
                f"{history[-1]['s_eval']:.0f} s; val " + " ".join(f"{k} {100 * v:.1f}" for k, v in acc.items()))
@@ -472,7 +526,7 @@ def main():
     if stop:
         tp.log(f"readability: stopped after epoch {epoch}: {stop}")
     out = report(True, stop)
-    plot(history, work / "readability_curves.png", majority, tower)
+    plot(history, work / "readability_curves.png", majority, tower, shown)
 
     head = "| fact | CNN ceiling | epoch | majority | n_val |" + (" tower | tower - ceiling |" if tower else "")
     print(f"\nreadability ceiling: {len(train)} train frames, {len(val)} complex val frames, "

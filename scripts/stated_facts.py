@@ -16,8 +16,13 @@ action cannot be right) and those whose facts allow it; a slow answer that is no
 S-CoT is in neither. The rules are the validator's own, through reanchor, so no second copy
 of them exists here either.
 
+With --world (the split's world.jsonl), the stated object list against the world's truth
+rather than the label, slot by slot: the slots of `scripts/readability_ceiling.py --facts
+object-list` (`train_planner.object_list_facts`), so the slow path and that CNN are scored by
+one definition on the same frames.
+
     python scripts/stated_facts.py LABELS SLOW/decisions.jsonl [--fast FAST/decisions.jsonl]
-        [--reanchored FILE] [--json OUT.json]
+        [--reanchored FILE] [--world WORLD.jsonl] [--json OUT.json]
 
 Markdown on stdout; --json writes the same figures. Not run in CI (docs/training.md's
 Python environment).
@@ -25,6 +30,7 @@ Python environment).
 import argparse
 import collections
 import json
+import pathlib
 import sys
 
 try:
@@ -82,6 +88,38 @@ def split_table(title, groups, names, fast):
     return out
 
 
+def object_list_table(labels, slow, world):
+    """The stated object list against the world's truth on the complex frames decided: the
+    whole list and each slot's keys (right, and the majority value's share), printed for the
+    whole list and the first two slots, all of them returned."""
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+    import train_planner as tp  # the slots' one definition (needs the training environment)
+
+    right, values, n = collections.Counter(), collections.defaultdict(collections.Counter), 0
+    for i in labels:
+        if i not in slow:
+            continue
+        if i not in world:
+            sys.exit(f"stated_facts.py: --world has no truth for frame {i}")
+        n += 1
+        want = tp.object_list_facts(world[i]["truth"])
+        stated = parsed(slow[i]["output"])
+        got = tp.object_list_facts({"critical_objects": stated["critical_objects"]}) if stated else {}
+        want["whole_list"] = tuple(want[k] for k in tp.OBJECT_LIST_FACTS)
+        got["whole_list"] = tuple(got[k] for k in tp.OBJECT_LIST_FACTS) if got else None
+        for k, v in want.items():
+            values[k][v] += 1
+            right[k] += got.get(k) == v
+    names = ["whole_list"] + tp.OBJECT_LIST_FACTS
+    out = {k: {"accuracy": 100 * right[k] / n, "majority": 100 * values[k].most_common(1)[0][1] / n}
+           for k in names}
+    print(f"\n| object list against the truth ({n} frames) | stated (%) | majority (%) |")
+    print("|---|---|---|")
+    for k in names[: 1 + 2 * len(tp.OBJECT_KEYS)]:
+        print(f"| {k} | {out[k]['accuracy']:.2f} | {out[k]['majority']:.1f} |")
+    return out
+
+
 def read(path):
     with open(path) as f:
         return {d["id"]: d for d in map(json.loads, filter(str.strip, f))}
@@ -93,6 +131,7 @@ def main():
     ap.add_argument("slow", help="decisions.jsonl of the slow path (tau 0)")
     ap.add_argument("--fast", help="decisions.jsonl of the fast path (tau 1) on the same frames")
     ap.add_argument("--reanchored", help="`dualpath reanchor` of the slow run's answers on LABELS")
+    ap.add_argument("--world", help="world.jsonl of the frames: the stated object list against the truth, by slot")
     ap.add_argument("--json", help="write the figures here too")
     args = ap.parse_args()
     labels = {i: l for i, l in read(args.labels).items() if l["complex"]}
@@ -139,6 +178,8 @@ def main():
         report["by_logged_action"] = split_table(
             "the stated facts", by_logged,
             {True: "allow the logged action", False: "forbid the logged action"}, fast)
+    if args.world:
+        report["object_list_vs_truth"] = object_list_table(labels, slow, read(args.world))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(report, f, indent=1)

@@ -539,6 +539,24 @@ def perception_facts(truth):
     }
 
 
+# The whole critical-object list as fixed slots, nearest first as the list is ordered: slot
+# i's five keys, each `none` past the list's end. Every slot right is the whole list right, as
+# the S-CoT states it (scot.md: at most eight objects). Read by scripts/readability_ceiling.py
+# --facts object-list; the perception stage does not train on them.
+OBJECT_KEYS = ["class", "region", "distance", "motion", "certainty"]
+OBJECT_SLOTS = 8
+OBJECT_LIST_FACTS = [f"object_{i}_{k}" for i in range(OBJECT_SLOTS) for k in OBJECT_KEYS]
+
+
+def object_list_facts(truth):
+    """The slot facts of one frame's critical-object list (OBJECT_LIST_FACTS)."""
+    objs = truth["critical_objects"]
+    if len(objs) > OBJECT_SLOTS:
+        sys.exit(f"{len(objs)} critical objects in one frame; the S-CoT states at most {OBJECT_SLOTS}")
+    return {f"object_{i}_{k}": objs[i][k] if i < len(objs) else "none"
+            for i in range(OBJECT_SLOTS) for k in OBJECT_KEYS}
+
+
 def dense_targets(folder):
     """The dense per-token targets `dualpath targets` wrote to `folder` (<data>/targets/
     px<max_pixels>/): its index.json and, per frame id, a u8 [tokens, DENSE_FIELDS] tensor
@@ -627,11 +645,12 @@ def train_frames_arg(value):
 
 def perception_frames(split_dir, labels_path, complex_only, targets, keep_images, limit=None):
     """A split's labelled frames (or its complex ones only) as dicts: id, facts
-    (perception_facts), dense (the frame's row of `targets`), grid and either `image`, the
-    image at the processor's size (uint8; `keep_images`, the training frames: augmented and
-    preprocessed at every draw), or `pixels`, its preprocessed pixels (half precision, the
-    validation frames). `targets` None: no dense row (scripts/readability_ceiling.py);
-    `limit`: the first `limit` such frames only."""
+    (perception_facts), object_list (object_list_facts), dense (the frame's row of
+    `targets`), grid and either `image`, the image at the processor's size (uint8;
+    `keep_images`, the training frames: augmented and preprocessed at every draw), or
+    `pixels`, its preprocessed pixels (half precision, the validation frames). `targets`
+    None: no dense row (scripts/readability_ceiling.py); `limit`: the first `limit` such
+    frames only."""
     from transformers.models.qwen2_vl.image_processing_qwen2_vl import smart_resize
 
     split_dir = pathlib.Path(split_dir)
@@ -651,7 +670,8 @@ def perception_frames(split_dir, labels_path, complex_only, targets, keep_images
         if targets is not None:
             same_data(targets, split_dir, frame)
         img = Image.open(image_path(split_dir, frame)).convert("RGB")
-        d = {"id": frame["id"], "facts": perception_facts(world[frame["id"]]["truth"])}
+        truth = world[frame["id"]]["truth"]
+        d = {"id": frame["id"], "facts": perception_facts(truth), "object_list": object_list_facts(truth)}
         if targets is not None:
             d["dense"] = targets["rows"][frame["id"]]
         h, w = smart_resize(img.height, img.width, factor=proc.patch_size * proc.merge_size,

@@ -356,9 +356,8 @@ def main():
     steps_per_epoch = len(train) // bs + (1 if len(train) % bs > 1 else 0)
     total = steps_per_epoch * args.epochs
     opt = torch.optim.AdamW(model.parameters(), lr=cfg["learning_rate"], weight_decay=cfg["weight_decay"])
-    # OneCycleLR divides by (warm-up steps - 1): a short run warms up over 2 steps at least.
-    warmup = min(0.5, max(cfg["warmup_fraction"], 2 / total))
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg["learning_rate"], total_steps=total, pct_start=warmup)
+    sched = tp.one_cycle(opt, cfg["learning_rate"], total, cfg["warmup_fraction"],
+                         f"--epochs {args.epochs} of {steps_per_epoch} steps")
 
     state_path = work / "readability_state.pt"
     identity = {"version": STATE_VERSION, "classes": classes, "pixels": [tp.MIN_PIXELS, tp.MAX_PIXELS],

@@ -224,6 +224,16 @@ def language_model_weights(folder):
     return out
 
 
+def one_cycle(opt, lr, total, warmup_fraction, what):
+    """A one-cycle schedule of `total` steps warming up over `warmup_fraction` of them. Its
+    warm-up and its decay each need two steps (OneCycleLR divides by a phase's steps - 1), so
+    a run of fewer than four steps is refused, naming `what` sets the length."""
+    if total < 4:
+        sys.exit(f"{what}: {total} optimiser steps; the one-cycle schedule needs at least 4")
+    warmup = min(0.5, max(warmup_fraction, 2 / total))
+    return torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=total, pct_start=warmup)
+
+
 def freeze_vision(model, frozen):
     """Keeps the vision tower as loaded (no gradient, so no backward through it either);
     the trainers' optimisers take only parameters that require a gradient."""
@@ -821,10 +831,7 @@ def cmd_perception(args):
         for lvl in levels})
     params = list(visual.parameters()) + list(heads.parameters()) + list(dense_heads.parameters())
     opt = torch.optim.AdamW(params, lr=cfg["learning_rate"], weight_decay=cfg["weight_decay"])
-    # OneCycleLR divides by (warm-up steps - 1): a short run warms up over 2 steps at least.
-    warmup = min(0.5, max(cfg["warmup_fraction"], 2 / args.max_steps))
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg["learning_rate"], total_steps=args.max_steps,
-                                                pct_start=warmup)
+    sched = one_cycle(opt, cfg["learning_rate"], args.max_steps, cfg["warmup_fraction"], "--max-steps")
     proc = processor()
 
     def forward(pv, grid, n):

@@ -769,6 +769,11 @@ mod tests {
         let got = preprocess_pixels(&view, &cfg).unwrap();
         assert_eq!(got.grid_thw, want.grid_thw);
         assert_eq!(got.pixel_values, want.pixel_values);
+        // The resize alone, down and up each way: the view's rows are copied to packed RGB,
+        // packed rows are read in place, and both must sum the same.
+        for (ow, oh) in [(16, 9), (80, 50), (37, 11), (12, 23)] {
+            assert_eq!(resize_bicubic(&view, ow, oh), resize_bicubic_rgb8(&rgb, w, h, ow, oh), "{ow} x {oh}");
+        }
         // A buffer one byte short of the last row is refused, naming the layout.
         let short = PixelView { data: &bgra[..stride * (h - 1) + w * 4 - 1], ..view };
         assert!(preprocess_pixels(&short, &cfg).unwrap_err().contains("stride 200"));
@@ -792,42 +797,6 @@ mod tests {
         let flat = vec![77u8; 9 * 4 * 3];
         let out = resize_bicubic_rgb8(&flat, 9, 4, 32, 13);
         assert!(out.iter().all(|&v| v == 77));
-    }
-
-    #[test]
-    fn a_strided_bgra_view_gives_the_packed_rgb_result() {
-        // The camera path reads pixels in place; its patches must be the file path's, bit
-        // for bit, for a down- and an up-scale.
-        let (w, h) = (150usize, 70usize);
-        let rgb: Vec<u8> = (0..w * h * 3).map(|i| ((i * 131 + i / 7) % 256) as u8).collect();
-        let stride = w * 4 + 12;
-        let mut bgra = vec![0xAAu8; stride * h];
-        for y in 0..h {
-            for x in 0..w {
-                let (s, d) = ((y * w + x) * 3, y * stride + x * 4);
-                bgra[d..d + 4].copy_from_slice(&[rgb[s + 2], rgb[s + 1], rgb[s], 0x55]);
-            }
-        }
-        let view = PixelView {
-            data: &bgra,
-            width: w,
-            height: h,
-            stride,
-            bytes_per_pixel: 4,
-            rgb_offsets: [2, 1, 0],
-        };
-        for (ow, oh) in [(64, 32), (320, 96), (150, 33)] {
-            assert_eq!(resize_bicubic(&view, ow, oh), resize_bicubic_rgb8(&rgb, w, h, ow, oh), "{ow} x {oh}");
-        }
-        let cfg = ImageProcessorConfig { min_pixels: 1024, max_pixels: 8192, ..Default::default() };
-        let packed = preprocess_rgb8(&rgb, w, h, &cfg).unwrap();
-        let in_place = preprocess_pixels(&view, &cfg).unwrap();
-        assert_eq!(in_place.grid_thw, packed.grid_thw);
-        assert!(in_place
-            .pixel_values
-            .iter()
-            .zip(&packed.pixel_values)
-            .all(|(a, b)| a.to_bits() == b.to_bits()));
     }
 
     #[test]

@@ -51,6 +51,7 @@ perception_report.json (in its --work).
       --work rc/work --out rc/readability.json --epochs 30 [--compare perception/work/perception_report.json]
 """
 import argparse
+import collections
 import hashlib
 import json
 import os
@@ -73,8 +74,6 @@ import train_planner as tp  # noqa: E402  the facts, frames, processor and augme
 WIDTHS = (24, 48, 96, 128, 192)
 EXTRA = 2  # stride-1 blocks after the last EXTRA stride-2 ones
 STATE_VERSION = 2
-# The derived fact of --facts object-list: every slot right.
-WHOLE_LIST = "whole_list"
 
 
 # ---------------------------------------------------------------- pixels
@@ -285,8 +284,8 @@ def main():
     tp.set_pixel_budget(args.min_pixels, args.max_pixels)
     if args.compare and args.facts != "perception":
         sys.exit("--compare: the perception stage reports the perception facts only (--facts perception)")
-    names = tp.PERCEPTION_FACTS if args.facts == "perception" else tp.OBJECT_LIST_FACTS
-    key = "facts" if args.facts == "perception" else "object_list"
+    names, facts_of = ((tp.PERCEPTION_FACTS, tp.perception_facts) if args.facts == "perception"
+                       else (tp.OBJECT_LIST_FACTS, tp.object_list_facts))
 
     work = pathlib.Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -307,8 +306,8 @@ def main():
     t_load = time.time()
     limit = int(args.train_frames) if args.train_frames.isdigit() else None
     train = tp.perception_frames(args.split, args.labels, args.train_frames == "complex", None,
-                                 keep_images=True, limit=limit)
-    val = tp.perception_frames(args.val, args.labels, True, None, keep_images=False)
+                                 keep_images=True, limit=limit, facts=facts_of)
+    val = tp.perception_frames(args.val, args.labels, True, None, keep_images=False, facts=facts_of)
     if not train or not val:
         sys.exit(f"readability: no frames to train on ({len(train)} in {args.split}) or to validate "
                  f"on ({len(val)} complex in {args.val})")
@@ -324,20 +323,20 @@ def main():
     val_x = torch.cat([unpatchify(f["pixels"].float(), grid, 1, proc) for f in val]).half()
     for f in val:
         del f["pixels"]
-    classes = {k: sorted({f[key][k] for f in train + val}) for k in names}
+    classes = {k: sorted({f["facts"][k] for f in train + val}) for k in names}
 
     def targets(frames):
-        return torch.tensor([[classes[k].index(f[key][k]) for k in names] for f in frames])
+        return torch.tensor([[classes[k].index(f["facts"][k]) for k in names] for f in frames])
 
     train_y, val_y = targets(train), targets(val)
-    majority = {k: max(sum(1 for f in val if f[key][k] == c) for c in classes[k]) / len(val) for k in names}
+    majority = {k: max(sum(1 for f in val if f["facts"][k] == c) for c in classes[k]) / len(val) for k in names}
     # The facts reported: the trained ones and, for the list, the derived one (its majority
     # is the commonest whole list of the validation frames).
     reported = list(names)
     if args.facts == "object-list":
-        lists = [tuple(f[key][k] for k in names) for f in val]
-        majority[WHOLE_LIST] = max(lists.count(v) for v in set(lists)) / len(val)
-        reported = [WHOLE_LIST] + reported
+        lists = collections.Counter(tuple(f["facts"][k] for k in names) for f in val)
+        majority[tp.WHOLE_LIST] = lists.most_common(1)[0][1] / len(val)
+        reported = [tp.WHOLE_LIST] + reported
     # The panels: every perception fact; of the list, the whole list and the first two slots.
     shown = reported if args.facts == "perception" else reported[: 1 + 2 * len(tp.OBJECT_KEYS)]
     tower, tower_report = read_compare(args.compare, len(val), majority) if args.compare else ({}, None)
@@ -382,25 +381,24 @@ def main():
     tp.log(f"readability: CNN widths {list(WIDTHS)} (+{EXTRA} stride-1), {n_params} parameters, "
            f"{steps_per_epoch} steps of {bs} per epoch, {args.epochs} epochs, lr {cfg['learning_rate']}")
 
-    none = {k: classes[k].index("none") if "none" in classes[k] else None for k in names}
+    if args.facts == "object-list":
+        # Every slot key has `none` among its values unless every frame lists eight objects.
+        lacking = [k for k in names if "none" not in classes[k]]
+        if lacking:
+            sys.exit(f"readability: no frame leaves {lacking[0]} empty; the list cannot be read as shorter")
+        none = {k: classes[k].index("none") for k in names}
 
     def list_prediction(logits):
         """The slots' values [n, len(names)] read as one list (the docstring's rule)."""
-        cols, present = [], None
+        cols, present = [], True
         for i in range(tp.OBJECT_SLOTS):
-            cls = logits[f"object_{i}_class"]
-            no = none[f"object_{i}_class"]
-            here = cls.argmax(-1) != no if no is not None else torch.ones(len(cls), dtype=torch.bool)
-            present = here if present is None else present & here
+            cls = f"object_{i}_class"
+            present = present & (logits[cls].argmax(-1) != none[cls])
             for k in tp.OBJECT_KEYS:
                 name = f"object_{i}_{k}"
-                scores, no = logits[name].clone(), none[name]
-                if no is None:
-                    cols.append(scores.argmax(-1))
-                    continue
-                if scores.shape[1] > 1:
-                    scores[:, no] = float("-inf")
-                cols.append(torch.where(present, scores.argmax(-1), torch.full_like(scores[:, 0], no, dtype=torch.long)))
+                scores = logits[name].clone()
+                scores[:, none[name]] = float("-inf")
+                cols.append(torch.where(present, scores.argmax(-1), none[name]))
         return torch.stack(cols, 1)
 
     def evaluate():
@@ -421,7 +419,7 @@ def main():
         model.train()
         acc = {k: int(hits[j]) / len(val) for j, k in enumerate(names)}
         if args.facts == "object-list":
-            acc = {WHOLE_LIST: whole / len(val), **acc}
+            acc = {tp.WHOLE_LIST: whole / len(val), **acc}
         return acc, loss / len(val)
 
     def save_state():

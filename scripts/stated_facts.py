@@ -105,12 +105,12 @@ def object_list_table(labels, slow, world):
         want = tp.object_list_facts(world[i]["truth"])
         stated = parsed(slow[i]["output"])
         got = tp.object_list_facts({"critical_objects": stated["critical_objects"]}) if stated else {}
-        want["whole_list"] = tuple(want[k] for k in tp.OBJECT_LIST_FACTS)
-        got["whole_list"] = tuple(got[k] for k in tp.OBJECT_LIST_FACTS) if got else None
+        want[tp.WHOLE_LIST] = tuple(want[k] for k in tp.OBJECT_LIST_FACTS)
+        got[tp.WHOLE_LIST] = tuple(got[k] for k in tp.OBJECT_LIST_FACTS) if got else None
         for k, v in want.items():
             values[k][v] += 1
             right[k] += got.get(k) == v
-    names = ["whole_list"] + tp.OBJECT_LIST_FACTS
+    names = [tp.WHOLE_LIST] + tp.OBJECT_LIST_FACTS
     out = {k: {"accuracy": 100 * right[k] / n, "majority": 100 * values[k].most_common(1)[0][1] / n}
            for k in names}
     print(f"\n| object list against the truth ({n} frames) | stated (%) | majority (%) |")

@@ -556,6 +556,8 @@ def perception_facts(truth):
 OBJECT_KEYS = ["class", "region", "distance", "motion", "certainty"]
 OBJECT_SLOTS = 8
 OBJECT_LIST_FACTS = [f"object_{i}_{k}" for i in range(OBJECT_SLOTS) for k in OBJECT_KEYS]
+# The derived fact of the slots: every one right, the list right.
+WHOLE_LIST = "whole_list"
 
 
 def object_list_facts(truth):
@@ -653,14 +655,15 @@ def train_frames_arg(value):
     raise argparse.ArgumentTypeError(f"{value!r}: all, complex or a positive count")
 
 
-def perception_frames(split_dir, labels_path, complex_only, targets, keep_images, limit=None):
-    """A split's labelled frames (or its complex ones only) as dicts: id, facts
-    (perception_facts), object_list (object_list_facts), dense (the frame's row of
-    `targets`), grid and either `image`, the image at the processor's size (uint8;
-    `keep_images`, the training frames: augmented and preprocessed at every draw), or
-    `pixels`, its preprocessed pixels (half precision, the validation frames). `targets`
-    None: no dense row (scripts/readability_ceiling.py); `limit`: the first `limit` such
-    frames only."""
+def perception_frames(split_dir, labels_path, complex_only, targets, keep_images, limit=None,
+                      facts=perception_facts):
+    """A split's labelled frames (or its complex ones only) as dicts: id, facts (`facts` of
+    the frame's truth: perception_facts, or object_list_facts for the readability ceiling),
+    dense (the frame's row of `targets`), grid and either `image`, the image at the
+    processor's size (uint8; `keep_images`, the training frames: augmented and preprocessed
+    at every draw), or `pixels`, its preprocessed pixels (half precision, the validation
+    frames). `targets` None: no dense row (scripts/readability_ceiling.py); `limit`: the
+    first `limit` such frames only."""
     from transformers.models.qwen2_vl.image_processing_qwen2_vl import smart_resize
 
     split_dir = pathlib.Path(split_dir)
@@ -680,8 +683,7 @@ def perception_frames(split_dir, labels_path, complex_only, targets, keep_images
         if targets is not None:
             same_data(targets, split_dir, frame)
         img = Image.open(image_path(split_dir, frame)).convert("RGB")
-        truth = world[frame["id"]]["truth"]
-        d = {"id": frame["id"], "facts": perception_facts(truth), "object_list": object_list_facts(truth)}
+        d = {"id": frame["id"], "facts": facts(world[frame["id"]]["truth"])}
         if targets is not None:
             d["dense"] = targets["rows"][frame["id"]]
         h, w = smart_resize(img.height, img.width, factor=proc.patch_size * proc.merge_size,

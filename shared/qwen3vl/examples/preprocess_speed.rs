@@ -10,7 +10,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use dualpath_qwen3vl::preprocess::{
-    decode_rgb8, preprocess_rgb8, resize_bicubic_rgb8, smart_resize, ImageProcessorConfig,
+    decode_rgb8, preprocess_rgb8, resize_bicubic_rgb8, ImageProcessorConfig, TokenGrid,
 };
 
 fn arg(name: &str, default: &str) -> String {
@@ -43,7 +43,8 @@ fn main() {
     let path = Path::new(&image);
     let img = decode_rgb8(&bytes, path, cfg.max_input_pixels).unwrap();
     let (w, h) = (img.width() as usize, img.height() as usize);
-    let (rh, rw) = smart_resize(h, w, cfg.factor(), cfg.min_pixels, cfg.max_pixels).unwrap();
+    let grid = TokenGrid::new(w, h, &cfg).unwrap();
+    let (rw, rh) = (grid.resized_width, grid.resized_height);
     let rgb = img.into_raw();
 
     let decode = time(runs, || {

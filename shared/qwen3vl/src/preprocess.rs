@@ -343,12 +343,6 @@ impl<'a> PixelView<'a> {
         Ok(())
     }
 
-    /// Channel `c` (0 red, 1 green, 2 blue) of pixel `(x, y)`.
-    #[inline(always)]
-    fn at(&self, x: usize, y: usize, c: usize) -> u8 {
-        self.data[y * self.stride + x * self.bytes_per_pixel + self.rgb_offsets[c]]
-    }
-
     /// Row `y` as packed RGB8: the view's own bytes where its pixels are packed RGB, else
     /// a copy in `scratch`.
     fn rgb8_row<'s>(&'s self, y: usize, scratch: &'s mut Vec<u8>) -> &'s [u8] {
@@ -367,10 +361,9 @@ impl<'a> PixelView<'a> {
     /// Packed RGB8 copy of the view.
     fn to_rgb8(self) -> Vec<u8> {
         let mut out = Vec::with_capacity(self.width * self.height * 3);
+        let mut scratch = Vec::new();
         for y in 0..self.height {
-            for x in 0..self.width {
-                out.extend((0..3).map(|c| self.at(x, y, c)));
-            }
+            out.extend_from_slice(self.rgb8_row(y, &mut scratch));
         }
         out
     }

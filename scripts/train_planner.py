@@ -42,6 +42,7 @@ text then <|im_end|>, tokenized on its own as it is generated; the loss is on th
 tokens only.
 """
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -682,8 +683,14 @@ def perception_frames(split_dir, labels_path, complex_only, targets, keep_images
                      "(the targets of another data folder? --targets and --val-targets name each split's)")
         if targets is not None:
             same_data(targets, split_dir, frame)
-        img = Image.open(image_path(split_dir, frame)).convert("RGB")
-        d = {"id": frame["id"], "facts": facts(world[frame["id"]]["truth"])}
+        path = image_path(split_dir, frame)
+        img = Image.open(path).convert("RGB")
+        # A frame is its image and its world record (scene, rollout, truth) whatever its id:
+        # two scenes may render the same image (an empty road), two annotate runs of one data
+        # folder give one frame two split folders.
+        record = json.dumps({k: v for k, v in world[frame["id"]].items() if k != "id"}, sort_keys=True)
+        d = {"id": frame["id"], "facts": facts(world[frame["id"]]["truth"]),
+             "frame_digest": hashlib.sha256(path.read_bytes() + record.encode()).hexdigest()}
         if targets is not None:
             d["dense"] = targets["rows"][frame["id"]]
         h, w = smart_resize(img.height, img.width, factor=proc.patch_size * proc.merge_size,
@@ -705,6 +712,18 @@ def perception_frames(split_dir, labels_path, complex_only, targets, keep_images
             checked.add(tuple(d["grid"][0].tolist()))
         out.append(d)
     return out
+
+
+def refuse_shared_frames(train, val, train_dir, val_dir):
+    """Exit when a validation frame is also a training frame: the same image and world record
+    (the frames of `perception_frames`). The splits of one annotate run never share a frame,
+    but --split and --val may come from two runs over one data folder."""
+    trained = {f["frame_digest"]: f["id"] for f in train}
+    shared = [(f["id"], trained[f["frame_digest"]]) for f in val if f["frame_digest"] in trained]
+    if shared:
+        sys.exit(f"{val_dir}: {len(shared)} validation frames are also training frames of {train_dir} "
+                 f"(the same image and world record; first {shared[0][0]}, trained as {shared[0][1]}); "
+                 "validate on frames the run does not train on")
 
 
 def pixels(proc, images):
@@ -819,6 +838,7 @@ def cmd_perception(args):
     if not train or not val:
         sys.exit(f"perception: no frames to train on ({len(train)} in {args.split}) or to validate "
                  f"on ({len(val)} complex in {args.val})")
+    refuse_shared_frames(train, val, args.split, args.val)
     n_tok = int(train[0]["grid"].prod()) // 4
     log(f"perception: {len(train)} train frames ({args.train_frames}), {len(val)} complex val frames, "
         f"{n_tok} visual tokens (pixels {MIN_PIXELS}..{MAX_PIXELS}), config {cfg}")

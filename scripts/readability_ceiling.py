@@ -45,7 +45,11 @@ of the same command continues from it), readability_curves.png (each fact's vali
 accuracy per epoch beside its majority class, and the losses), readability.log; --out: the
 JSON report (written after every epoch, "complete" once the last one is done); a markdown
 table on stdout at the end. --compare adds the tower's accuracies from a perception stage's
-perception_report.json (in its --work).
+perception_report.json (in its --work). --score SPLIT=LABELS (repeatable) scores the CNN as
+trained to the end on the complex frames of another split, against that split's own truth
+(a test split, or a fresh seed annotated apart): the report's "scored", and a table. A value
+the heads never saw in training counts as wrong there. Rerun a finished command with it to
+score a run already done.
 
   $P scripts/readability_ceiling.py --split ann/train --val ann/val --labels ann/labels.jsonl \
       --work rc/work --out rc/readability.json --epochs 30 [--compare perception/work/perception_report.json]
@@ -279,6 +283,9 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--facts", choices=["perception", "object-list"], default="perception",
                     help="the perception stage's per-frame facts, or the whole critical-object list as slots")
+    ap.add_argument("--score", action="append", default=[], metavar="SPLIT=LABELS",
+                    help="after training, score the final CNN on SPLIT's complex frames (LABELS: its "
+                         "annotate run's labels.jsonl); repeatable")
     tp.add_pixel_args(ap)
     args = ap.parse_args()
     tp.set_pixel_budget(args.min_pixels, args.max_pixels)
@@ -286,6 +293,12 @@ def main():
         sys.exit("--compare: the perception stage reports the perception facts only (--facts perception)")
     names, facts_of = ((tp.PERCEPTION_FACTS, tp.perception_facts) if args.facts == "perception"
                        else (tp.OBJECT_LIST_FACTS, tp.object_list_facts))
+    scored_splits = []
+    for spec in args.score:
+        split, _, labels = spec.partition("=")
+        if not split or not labels:
+            sys.exit(f"--score {spec!r}: expected SPLIT=LABELS")
+        scored_splits.append((split, labels))
 
     work = pathlib.Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
@@ -311,6 +324,7 @@ def main():
     if not train or not val:
         sys.exit(f"readability: no frames to train on ({len(train)} in {args.split}) or to validate "
                  f"on ({len(val)} complex in {args.val})")
+    tp.refuse_shared_frames(train, val, args.split, args.val)
     if limit is not None and len(train) < limit:
         tp.log(f"readability: --train-frames {limit}, but {args.split} has {len(train)} labelled frames: all of them")
     grids = {tuple(f["grid"][0].tolist()) for f in train + val}
@@ -326,7 +340,9 @@ def main():
     classes = {k: sorted({f["facts"][k] for f in train + val}) for k in names}
 
     def targets(frames):
-        return torch.tensor([[classes[k].index(f["facts"][k]) for k in names] for f in frames])
+        # -1 for a value no training or validation frame has: no head can predict it.
+        return torch.tensor([[classes[k].index(f["facts"][k]) if f["facts"][k] in classes[k] else -1
+                              for k in names] for f in frames])
 
     train_y, val_y = targets(train), targets(val)
     majority = {k: max(sum(1 for f in val if f["facts"][k] == c) for c in classes[k]) / len(val) for k in names}
@@ -401,26 +417,50 @@ def main():
                 cols.append(torch.where(present, scores.argmax(-1), none[name]))
         return torch.stack(cols, 1)
 
-    def evaluate():
+    def evaluate(xs=None, ys=None):
+        """Accuracy per reported fact and mean loss on the validation frames, or on `xs`, `ys`
+        (a --score split's; the loss skips the values the heads cannot predict)."""
+        xs, ys = (val_x, val_y) if xs is None else (xs, ys)
         model.eval()
         hits = torch.zeros(len(names), dtype=torch.long)
         whole = 0
         loss = 0.0
         with torch.no_grad():
-            for i in range(0, len(val), 64):
-                logits = model(val_x[i : i + 64].float())
-                y = val_y[i : i + 64]
+            for i in range(0, len(xs), 64):
+                logits = model(xs[i : i + 64].float())
+                y = ys[i : i + 64]
                 right = torch.stack([logits[k].argmax(-1) == y[:, j] for j, k in enumerate(names)], 1)
                 hits += right.sum(0)
                 if args.facts == "object-list":
                     whole += int((list_prediction(logits) == y).all(1).sum())
                 for j, k in enumerate(names):
-                    loss += F.cross_entropy(logits[k], y[:, j], reduction="sum").item()
+                    loss += F.cross_entropy(logits[k], y[:, j], reduction="sum", ignore_index=-1).item()
         model.train()
-        acc = {k: int(hits[j]) / len(val) for j, k in enumerate(names)}
+        acc = {k: int(hits[j]) / len(xs) for j, k in enumerate(names)}
         if args.facts == "object-list":
-            acc = {tp.WHOLE_LIST: whole / len(val), **acc}
-        return acc, loss / len(val)
+            acc = {tp.WHOLE_LIST: whole / len(xs), **acc}
+        return acc, loss / len(xs)
+
+    def score(split, labels):
+        """The final CNN on one --score split's complex frames, beside their majority classes."""
+        frames = tp.perception_frames(split, labels, True, None, keep_images=False, facts=facts_of)
+        if not frames:
+            sys.exit(f"--score {split}: no complex frames")
+        tp.refuse_shared_frames(train, frames, args.split, split)
+        other = {tuple(f["grid"][0].tolist()) for f in frames} - {tuple(grid.tolist())}
+        if other:
+            sys.exit(f"--score {split}: grid {sorted(other)[0]}, the CNN was trained on {grid.tolist()}")
+        xs = torch.cat([unpatchify(f["pixels"].float(), grid, 1, proc) for f in frames]).half()
+        acc, loss = evaluate(xs, targets(frames))
+        votes = collections.Counter(tuple(f["facts"][k] for k in names) for f in frames)
+        maj = {k: collections.Counter(f["facts"][k] for f in frames).most_common(1)[0][1] / len(frames)
+               for k in names}
+        if args.facts == "object-list":
+            maj = {tp.WHOLE_LIST: votes.most_common(1)[0][1] / len(frames), **maj}
+        unseen = {k: sum(1 for f in frames if f["facts"][k] not in classes[k]) for k in names}
+        return {"labels": labels, "frames": len(frames), "after_epoch": history[-1]["epoch"], "loss": loss,
+                "facts": {k: {"accuracy": acc[k], "majority": maj[k]} for k in acc},
+                "unseen_values": {k: n for k, n in unseen.items() if n}}
 
     def save_state():
         tmp = state_path.with_suffix(".tmp")
@@ -524,6 +564,9 @@ def main():
         tp.log(f"readability: stopped after epoch {epoch}: {stop}")
     out = report(True, stop)
     plot(history, work / "readability_curves.png", majority, tower, shown)
+    if scored_splits:
+        out["scored"] = {split: score(split, labels) for split, labels in scored_splits}
+        pathlib.Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
 
     head = "| fact | CNN ceiling | epoch | majority | n_val |" + (" tower | tower - ceiling |" if tower else "")
     print(f"\nreadability ceiling: {len(train)} train frames, {len(val)} complex val frames, "
@@ -539,6 +582,13 @@ def main():
     if tower:
         row += f" {pct(m['tower'])} | {100 * (m['tower'] - m['ceiling_on_tower_facts']):+.1f} |"
     print(row)
+    for split, sc in out.get("scored", {}).items():
+        print(f"\nthe CNN after epoch {sc['after_epoch']} on {split}: {sc['frames']} complex frames, against "
+              "their truth\n\n| fact | CNN | majority |\n|---|---|---|")
+        for k in shown:
+            print(f"| {k} | {pct(sc['facts'][k]['accuracy'])} | {pct(sc['facts'][k]['majority'])} |")
+        if sc["unseen_values"]:
+            print(f"(values no training frame has, counted wrong: {sc['unseen_values']})")
     tp.log(f"readability: report -> {args.out}, curves -> {work / 'readability_curves.png'}")
 
 

@@ -333,10 +333,13 @@ def main():
     grid = train[0]["grid"][0]
     proc = tp.processor()
     check_unpatchify(proc, train[0])
-    # The validation images, once: the stage's preprocessed pixels (half precision) as images.
-    val_x = torch.cat([unpatchify(f["pixels"].float(), grid, 1, proc) for f in val]).half()
-    for f in val:
-        del f["pixels"]
+
+    def images(frames):
+        """Unaugmented frames' images, once: the stage's preprocessed pixels (half precision)
+        put back as images; the pixels are dropped from the frames."""
+        return torch.cat([unpatchify(f.pop("pixels").float(), grid, 1, proc) for f in frames]).half()
+
+    val_x = images(val)
     classes = {k: sorted({f["facts"][k] for f in train + val}) for k in names}
 
     def targets(frames):
@@ -344,15 +347,20 @@ def main():
         return torch.tensor([[classes[k].index(f["facts"][k]) if f["facts"][k] in classes[k] else -1
                               for k in names] for f in frames])
 
+    def majority_of(frames):
+        """Each reported fact's commonest value's share of `frames`; for the list's derived
+        fact, the commonest whole list's."""
+        share = {k: collections.Counter(f["facts"][k] for f in frames).most_common(1)[0][1] / len(frames)
+                 for k in names}
+        if args.facts == "object-list":
+            lists = collections.Counter(tuple(f["facts"][k] for k in names) for f in frames)
+            share[tp.WHOLE_LIST] = lists.most_common(1)[0][1] / len(frames)
+        return share
+
     train_y, val_y = targets(train), targets(val)
-    majority = {k: max(sum(1 for f in val if f["facts"][k] == c) for c in classes[k]) / len(val) for k in names}
-    # The facts reported: the trained ones and, for the list, the derived one (its majority
-    # is the commonest whole list of the validation frames).
-    reported = list(names)
-    if args.facts == "object-list":
-        lists = collections.Counter(tuple(f["facts"][k] for k in names) for f in val)
-        majority[tp.WHOLE_LIST] = lists.most_common(1)[0][1] / len(val)
-        reported = [tp.WHOLE_LIST] + reported
+    majority = majority_of(val)
+    # The facts reported: the trained ones and, for the list, the derived one.
+    reported = ([tp.WHOLE_LIST] if args.facts == "object-list" else []) + list(names)
     # The panels: every perception fact; of the list, the whole list and the first two slots.
     shown = reported if args.facts == "perception" else reported[: 1 + 2 * len(tp.OBJECT_KEYS)]
     tower, tower_report = read_compare(args.compare, len(val), majority) if args.compare else ({}, None)
@@ -450,17 +458,13 @@ def main():
         other = {tuple(f["grid"][0].tolist()) for f in frames} - {tuple(grid.tolist())}
         if other:
             sys.exit(f"--score {split}: grid {sorted(other)[0]}, the CNN was trained on {grid.tolist()}")
-        xs = torch.cat([unpatchify(f["pixels"].float(), grid, 1, proc) for f in frames]).half()
-        acc, loss = evaluate(xs, targets(frames))
-        votes = collections.Counter(tuple(f["facts"][k] for k in names) for f in frames)
-        maj = {k: collections.Counter(f["facts"][k] for f in frames).most_common(1)[0][1] / len(frames)
-               for k in names}
-        if args.facts == "object-list":
-            maj = {tp.WHOLE_LIST: votes.most_common(1)[0][1] / len(frames), **maj}
-        unseen = {k: sum(1 for f in frames if f["facts"][k] not in classes[k]) for k in names}
+        ys = targets(frames)
+        acc, loss = evaluate(images(frames), ys)
+        maj = majority_of(frames)
+        unseen = (ys == -1).sum(0).tolist()
         return {"labels": labels, "frames": len(frames), "after_epoch": history[-1]["epoch"], "loss": loss,
                 "facts": {k: {"accuracy": acc[k], "majority": maj[k]} for k in acc},
-                "unseen_values": {k: n for k, n in unseen.items() if n}}
+                "unseen_values": {k: n for k, n in zip(names, unseen) if n}}
 
     def save_state():
         tmp = state_path.with_suffix(".tmp")
@@ -477,7 +481,7 @@ def main():
         return all(max(h["val"][k] for h in history[-args.patience:]) <= max(h["val"][k] for h in before)
                    for k in reported)
 
-    def report(complete, stop):
+    def report(complete, stop, scored=None):
         best = best_per_fact(history)
         last = history[-1]["val"]
         facts = {}
@@ -503,7 +507,7 @@ def main():
                         **({"tower": sum(tower.values()) / len(tower),
                             "ceiling_on_tower_facts": sum(facts[k]["ceiling"] for k in tower) / len(tower)}
                            if tower else {})},
-               "facts": facts}
+               "facts": facts, **({"scored": scored} if scored else {})}
         pathlib.Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         pathlib.Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
         return out
@@ -562,11 +566,8 @@ def main():
         sys.exit("readability: no epoch trained")
     if stop:
         tp.log(f"readability: stopped after epoch {epoch}: {stop}")
-    out = report(True, stop)
+    out = report(True, stop, {split: score(split, labels) for split, labels in scored_splits})
     plot(history, work / "readability_curves.png", majority, tower, shown)
-    if scored_splits:
-        out["scored"] = {split: score(split, labels) for split, labels in scored_splits}
-        pathlib.Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
 
     head = "| fact | CNN ceiling | epoch | majority | n_val |" + (" tower | tower - ceiling |" if tower else "")
     print(f"\nreadability ceiling: {len(train)} train frames, {len(val)} complex val frames, "

@@ -43,6 +43,7 @@ tokens only.
 """
 import argparse
 import hashlib
+import io
 import json
 import math
 import os
@@ -683,14 +684,15 @@ def perception_frames(split_dir, labels_path, complex_only, targets, keep_images
                      "(the targets of another data folder? --targets and --val-targets name each split's)")
         if targets is not None:
             same_data(targets, split_dir, frame)
-        path = image_path(split_dir, frame)
-        img = Image.open(path).convert("RGB")
+        encoded = image_path(split_dir, frame).read_bytes()
+        img = Image.open(io.BytesIO(encoded)).convert("RGB")
         # A frame is its image and its world record (scene, rollout, truth) whatever its id:
         # two scenes may render the same image (an empty road), two annotate runs of one data
         # folder give one frame two split folders.
-        record = json.dumps({k: v for k, v in world[frame["id"]].items() if k != "id"}, sort_keys=True)
-        d = {"id": frame["id"], "facts": facts(world[frame["id"]]["truth"]),
-             "frame_digest": hashlib.sha256(path.read_bytes() + record.encode()).hexdigest()}
+        record = world[frame["id"]]
+        record_json = json.dumps({k: v for k, v in record.items() if k != "id"}, sort_keys=True)
+        d = {"id": frame["id"], "facts": facts(record["truth"]),
+             "frame_digest": hashlib.sha256(encoded + record_json.encode()).hexdigest()}
         if targets is not None:
             d["dense"] = targets["rows"][frame["id"]]
         h, w = smart_resize(img.height, img.width, factor=proc.patch_size * proc.merge_size,

@@ -6,8 +6,9 @@ never in CI. docs/training.md is the guide: the recipe, every setting, the 4B va
   perception
           pre-trains the vision tower on the world's perception facts: per frame (zone,
           signal, lanes, the nearest critical object per region and the ego path's one's
-          class, motion and certainty) one linear head per fact on the pooled visual
-          tokens; per visual token (`dualpath targets`: class, light, depth bin, ego path,
+          class, motion and certainty, the list's count and classes, and with
+          --object-slots its first slots' keys) one linear head per fact on the pooled
+          visual tokens; per visual token (`dualpath targets`: class, light, depth bin, ego path,
           motion) one linear head per field on every level the Arbiter and the decoder read,
           the merger's output and each DeepStack merger's. Training images are
           photometrically augmented. The planner learnt from scratch does not learn to see
@@ -554,7 +555,7 @@ def perception_facts(truth):
 # The whole critical-object list as fixed slots, nearest first as the list is ordered: slot
 # i's five keys, each `none` past the list's end. Every slot right is the whole list right, as
 # the S-CoT states it (scot.md: at most eight objects). Read by scripts/readability_ceiling.py
-# --facts object-list; the perception stage does not train on them.
+# --facts object-list; the perception stage trains heads on the first --object-slots of them.
 OBJECT_KEYS = ["class", "region", "distance", "motion", "certainty"]
 OBJECT_SLOTS = 8
 OBJECT_LIST_FACTS = [f"object_{i}_{k}" for i in range(OBJECT_SLOTS) for k in OBJECT_KEYS]
@@ -569,6 +570,26 @@ def object_list_facts(truth):
         sys.exit(f"{len(objs)} critical objects in one frame; the S-CoT states at most {OBJECT_SLOTS}")
     return {f"object_{i}_{k}": objs[i][k] if i < len(objs) else "none"
             for i in range(OBJECT_SLOTS) for k in OBJECT_KEYS}
+
+
+def perception_fact_names(object_slots):
+    """The perception stage's per-frame facts: PERCEPTION_FACTS, then the keys of the list's
+    first `object_slots` slots (OBJECT_LIST_FACTS' order)."""
+    if not 0 <= object_slots <= OBJECT_SLOTS:
+        sys.exit(f"--object-slots {object_slots}: 0 to {OBJECT_SLOTS} (the S-CoT states at most {OBJECT_SLOTS} objects)")
+    return PERCEPTION_FACTS + OBJECT_LIST_FACTS[: object_slots * len(OBJECT_KEYS)]
+
+
+def perception_slot_facts(object_slots):
+    """A frame's facts of perception_fact_names(object_slots), from its truth."""
+    names = perception_fact_names(object_slots)
+
+    def facts(truth):
+        f = perception_facts(truth)
+        if object_slots:
+            f.update(object_list_facts(truth))
+        return {k: f[k] for k in names}
+    return facts
 
 
 def dense_targets(folder):
@@ -812,7 +833,11 @@ def cmd_perception(args):
     dense field on each level the Arbiter and the decoder read (the merger's output and each
     DeepStack merger's). The loss is the facts' cross-entropies, each times its
     [perception.fact_weights] weight, plus dense_weight times the dense ones. The heads are
-    dropped afterwards; --out is the init with its trained tower."""
+    dropped afterwards; --out is the init with its trained tower. --object-slots N adds a
+    head per key of the critical-object list's first N slots (class, region, distance,
+    motion, certainty, nearest first: the list as the S-CoT states it); --heads-only-steps
+    trains the heads alone first, the tower frozen, so heads that start at random do not
+    push a trained tower towards noise while they learn."""
     from tqdm import tqdm
 
     work, cfg = open_run(args, "perception")
@@ -822,7 +847,10 @@ def cmd_perception(args):
     if missing:
         sys.exit(f"{args.config}: [perception] lacks {', '.join(missing)}")
     field_weights = loss_weights(args.config, cfg, "field_weights", DENSE_FIELDS, "dense field")
-    fact_weights = loss_weights(args.config, cfg, "fact_weights", PERCEPTION_FACTS, "perception fact")
+    fact_names = perception_fact_names(args.object_slots)
+    fact_weights = loss_weights(args.config, cfg, "fact_weights", fact_names, "perception fact")
+    if not 0 <= args.heads_only_steps < args.max_steps:
+        sys.exit(f"--heads-only-steps {args.heads_only_steps}: at least 0 and below --max-steps ({args.max_steps})")
     torch.manual_seed(args.seed)
     rng = random.Random(args.seed)
     aug_rng = np.random.default_rng(args.seed)
@@ -834,9 +862,10 @@ def cmd_perception(args):
     if val_targets["index"]["fields"] != fields:
         sys.exit(f"perception: the vocabularies of {args.targets} ({fields}) and {args.val_targets} "
                  f"({val_targets['index']['fields']}) differ")
+    facts_of = perception_slot_facts(args.object_slots)
     train = perception_frames(args.split, args.labels, args.train_frames == "complex", targets, keep_images=True,
-                              limit=int(args.train_frames) if args.train_frames.isdigit() else None)
-    val = perception_frames(args.val, args.labels, True, val_targets, keep_images=False)
+                              limit=int(args.train_frames) if args.train_frames.isdigit() else None, facts=facts_of)
+    val = perception_frames(args.val, args.labels, True, val_targets, keep_images=False, facts=facts_of)
     if not train or not val:
         sys.exit(f"perception: no frames to train on ({len(train)} in {args.split}) or to validate "
                  f"on ({len(val)} complex in {args.val})")
@@ -844,7 +873,7 @@ def cmd_perception(args):
     n_tok = int(train[0]["grid"].prod()) // 4
     log(f"perception: {len(train)} train frames ({args.train_frames}), {len(val)} complex val frames, "
         f"{n_tok} visual tokens (pixels {MIN_PIXELS}..{MAX_PIXELS}), config {cfg}")
-    classes = {k: sorted({f["facts"][k] for f in train + val}) for k in PERCEPTION_FACTS}
+    classes = {k: sorted({f["facts"][k] for f in train + val}) for k in fact_names}
     model = load_model(args.init)
     visual = model.model.visual.train()
     width = model.config.vision_config.out_hidden_size
@@ -858,9 +887,10 @@ def cmd_perception(args):
     sched = one_cycle(opt, cfg["learning_rate"], args.max_steps, cfg["warmup_fraction"], "--max-steps")
     proc = processor()
 
-    def forward(pv, grid, n):
+    def forward(pv, grid, n, tower_learns=True):
         """Fact logits per fact, dense logits per level and field ([n * tokens, classes])."""
-        emb, deepstack = visual(pv, grid_thw=grid)
+        with torch.set_grad_enabled(tower_learns and torch.is_grad_enabled()):
+            emb, deepstack = visual(pv, grid_thw=grid)
         e = emb.view(n, -1, emb.shape[-1])
         pooled = torch.cat([e.mean(1), e.max(1).values], -1)
         facts = {k: h(pooled) for k, h in heads.items()}
@@ -878,10 +908,10 @@ def cmd_perception(args):
         """The tokens a field is scored on: every token, or those with a target for the masked ones."""
         return t != 0 if field in MASKED_FIELDS else torch.ones_like(t, dtype=torch.bool)
 
-    def losses(batch, pv, grid):
-        facts, dense = forward(pv, grid, len(batch))
+    def losses(batch, pv, grid, tower_learns):
+        facts, dense = forward(pv, grid, len(batch), tower_learns)
         frame = sum(fact_weights[k] * F.cross_entropy(facts[k], fact_target(batch, k))
-                    for k in PERCEPTION_FACTS if fact_weights[k])
+                    for k in fact_names if fact_weights[k])
         tgt = dense_target(batch)
         terms = []
         for j, f in enumerate(DENSE_FIELDS):
@@ -892,14 +922,14 @@ def cmd_perception(args):
 
     def evaluate():
         visual.eval()
-        hits = {k: 0 for k in PERCEPTION_FACTS}
+        hits = {k: 0 for k in fact_names}
         dense_hits = {(lvl, f): 0 for lvl in levels for f in DENSE_FIELDS}
         with torch.no_grad():
             for i in range(0, len(val), cfg["batch_size"]):
                 b = val[i : i + cfg["batch_size"]]
                 pv, grid = torch.cat([x["pixels"].float() for x in b]), torch.cat([x["grid"] for x in b])
                 facts, dense = forward(pv, grid, len(b))
-                for k in PERCEPTION_FACTS:
+                for k in fact_names:
                     hits[k] += int((facts[k].argmax(-1) == fact_target(b, k)).sum())
                 tgt = dense_target(b)
                 for j, f in enumerate(DENSE_FIELDS):
@@ -907,7 +937,7 @@ def cmd_perception(args):
                     for lvl in levels:
                         dense_hits[lvl, f] += int((dense[lvl][f].argmax(-1)[m] == tgt[m, j]).sum())
         visual.train()
-        acc = {k: hits[k] / len(val) for k in PERCEPTION_FACTS}
+        acc = {k: hits[k] / len(val) for k in fact_names}
         dense_acc = {lvl: {f: dense_hits[lvl, f] / dense_tokens[f] if dense_tokens[f] else None
                            for f in DENSE_FIELDS} for lvl in levels}
         return acc, dense_acc
@@ -937,7 +967,8 @@ def cmd_perception(args):
     step, history = 0, []
     recent = []  # the losses since the last logged step, whose mean is logged
     identity = {"classes": classes, "fields": fields, "levels": levels, "pixels": [MIN_PIXELS, MAX_PIXELS],
-                "field_weights": field_weights, "fact_weights": fact_weights}
+                "field_weights": field_weights, "fact_weights": fact_weights,
+                "heads_only_steps": args.heads_only_steps}
     if state_path.is_file():
         st = torch.load(state_path, weights_only=False)
         if "dense_heads" not in st:
@@ -948,6 +979,7 @@ def cmd_perception(args):
         # A state written before the per-field weights weighted every field 1.
         st.setdefault("field_weights", dict.fromkeys(DENSE_FIELDS, 1.0))
         st.setdefault("fact_weights", dict.fromkeys(PERCEPTION_FACTS, 1.0))
+        st.setdefault("heads_only_steps", 0)
         k = other_run_key(st, identity, identity)
         if k:
             sys.exit(f"{state_path}: a run with {k} {st.get(k)}, this one has {identity[k]}; use another --work")
@@ -972,14 +1004,14 @@ def cmd_perception(args):
         k = other_run_key(st, identity, ("fields", "levels", "pixels"))
         if k:
             sys.exit(f"{args.heads_from}: heads for {k} {st.get(k)}, this run has {identity[k]}")
-        shared = [f for f in PERCEPTION_FACTS if f in st["classes"]]
+        shared = [f for f in fact_names if f in st["classes"]]
         other = [f for f in shared if st["classes"][f] != classes[f]]
         if other:
             sys.exit(f"{args.heads_from}: heads for the classes " + "; ".join(
                 f"{f} {st['classes'][f]}, this run has {classes[f]}" for f in other))
         heads.load_state_dict({n: v for n, v in st["heads"].items() if n.split(".")[0] in shared}, strict=False)
         dense_heads.load_state_dict(st["dense_heads"])
-        fresh = [f for f in PERCEPTION_FACTS if f not in shared]
+        fresh = [f for f in fact_names if f not in shared]
         log(f"perception: heads from {args.heads_from} (its step {st['step']}), the tower from {args.init}"
             + (f"; new heads, at random, for {', '.join(fresh)}" if fresh else ""))
 
@@ -998,7 +1030,9 @@ def cmd_perception(args):
     while step < args.max_steps:
         batch = rng.sample(train, min(cfg["batch_size"], len(train)))
         # Augmented afresh at every draw: only the resized image is kept between steps.
-        frame_loss, dense_loss = losses(batch, *pixels(proc, [augment(b["image"], cfg, aug_rng) for b in batch]))
+        tower_learns = step >= args.heads_only_steps
+        frame_loss, dense_loss = losses(batch, *pixels(proc, [augment(b["image"], cfg, aug_rng) for b in batch]),
+                                        tower_learns)
         loss = frame_loss + cfg["dense_weight"] * dense_loss
         opt.zero_grad()
         loss.backward()
@@ -1034,7 +1068,7 @@ def cmd_perception(args):
               "min_pixels": MIN_PIXELS, "max_pixels": MAX_PIXELS, "grid_thw": train[0]["grid"][0].tolist(),
               "dense_weight": cfg["dense_weight"], "facts": {}, "dense": {}}
     print("| fact | val accuracy | majority class |\n|---|---|---|")
-    for k in PERCEPTION_FACTS:
+    for k in fact_names:
         majority = max(sum(1 for f in val if f["facts"][k] == c) for c in classes[k]) / len(val)
         report["facts"][k] = {"accuracy": acc[k], "majority": majority}
         print(f"| {k} | {100 * acc[k]:.1f} | {100 * majority:.1f} |")
@@ -1518,6 +1552,11 @@ def main():
                                 "the first N labelled frames (a learning curve's subsets); validation is "
                                 "always the complex frames")
             p.add_argument("--eval-every", type=int, default=500, help="report validation every N steps (0: at the end)")
+            p.add_argument("--object-slots", type=int, default=0,
+                           help=f"per-frame heads on the critical-object list's first N slots too "
+                                f"(0 to {OBJECT_SLOTS}; five keys a slot; default 0)")
+            p.add_argument("--heads-only-steps", type=int, default=0,
+                           help="train the heads alone for the first N steps, the tower frozen (default 0)")
             p.add_argument("--heads-from", default=None,
                            help="an earlier run's perception_state.pt: its fact and dense heads start this "
                                 "run (continuing a tower that --init already holds)")

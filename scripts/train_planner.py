@@ -572,24 +572,20 @@ def object_list_facts(truth):
             for i in range(OBJECT_SLOTS) for k in OBJECT_KEYS}
 
 
-def perception_fact_names(object_slots):
-    """The perception stage's per-frame facts: PERCEPTION_FACTS, then the keys of the list's
-    first `object_slots` slots (OBJECT_LIST_FACTS' order)."""
+def perception_facts_of(object_slots):
+    """The perception stage's per-frame facts with --object-slots: their names
+    (PERCEPTION_FACTS, then the keys of the list's first `object_slots` slots in
+    OBJECT_LIST_FACTS' order) and the function that gives a frame's from its truth."""
     if not 0 <= object_slots <= OBJECT_SLOTS:
         sys.exit(f"--object-slots {object_slots}: 0 to {OBJECT_SLOTS} (the S-CoT states at most {OBJECT_SLOTS} objects)")
-    return PERCEPTION_FACTS + OBJECT_LIST_FACTS[: object_slots * len(OBJECT_KEYS)]
-
-
-def perception_slot_facts(object_slots):
-    """A frame's facts of perception_fact_names(object_slots), from its truth."""
-    names = perception_fact_names(object_slots)
+    names = PERCEPTION_FACTS + OBJECT_LIST_FACTS[: object_slots * len(OBJECT_KEYS)]
 
     def facts(truth):
         f = perception_facts(truth)
         if object_slots:
             f.update(object_list_facts(truth))
         return {k: f[k] for k in names}
-    return facts
+    return names, facts
 
 
 def dense_targets(folder):
@@ -847,7 +843,7 @@ def cmd_perception(args):
     if missing:
         sys.exit(f"{args.config}: [perception] lacks {', '.join(missing)}")
     field_weights = loss_weights(args.config, cfg, "field_weights", DENSE_FIELDS, "dense field")
-    fact_names = perception_fact_names(args.object_slots)
+    fact_names, facts_of = perception_facts_of(args.object_slots)
     fact_weights = loss_weights(args.config, cfg, "fact_weights", fact_names, "perception fact")
     if not 0 <= args.heads_only_steps < args.max_steps:
         sys.exit(f"--heads-only-steps {args.heads_only_steps}: at least 0 and below --max-steps ({args.max_steps})")
@@ -862,7 +858,6 @@ def cmd_perception(args):
     if val_targets["index"]["fields"] != fields:
         sys.exit(f"perception: the vocabularies of {args.targets} ({fields}) and {args.val_targets} "
                  f"({val_targets['index']['fields']}) differ")
-    facts_of = perception_slot_facts(args.object_slots)
     train = perception_frames(args.split, args.labels, args.train_frames == "complex", targets, keep_images=True,
                               limit=int(args.train_frames) if args.train_frames.isdigit() else None, facts=facts_of)
     val = perception_frames(args.val, args.labels, True, val_targets, keep_images=False, facts=facts_of)

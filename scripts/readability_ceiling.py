@@ -350,8 +350,7 @@ def main():
     def majority_of(frames):
         """Each reported fact's commonest value's share of `frames`; for the list's derived
         fact, the commonest whole list's."""
-        share = {k: collections.Counter(f["facts"][k] for f in frames).most_common(1)[0][1] / len(frames)
-                 for k in names}
+        share = tp.majority_shares(frames, names)
         if args.facts == "object-list":
             lists = collections.Counter(tuple(f["facts"][k] for k in names) for f in frames)
             share[tp.WHOLE_LIST] = lists.most_common(1)[0][1] / len(frames)

@@ -43,6 +43,7 @@ text then <|im_end|>, tokenized on its own as it is generated; the loss is on th
 tokens only.
 """
 import argparse
+import collections
 import hashlib
 import io
 import json
@@ -588,6 +589,13 @@ def perception_facts_of(object_slots):
     return names, facts
 
 
+def majority_shares(frames, names):
+    """Each named fact's commonest value's share of `frames` (each with its "facts"): the
+    accuracy of always answering that value, which every reported accuracy stands beside."""
+    return {k: collections.Counter(f["facts"][k] for f in frames).most_common(1)[0][1] / len(frames)
+            for k in names}
+
+
 def dense_targets(folder):
     """The dense per-token targets `dualpath targets` wrote to `folder` (<data>/targets/
     px<max_pixels>/): its index.json and, per frame id, a u8 [tokens, DENSE_FIELDS] tensor
@@ -1063,10 +1071,10 @@ def cmd_perception(args):
               "min_pixels": MIN_PIXELS, "max_pixels": MAX_PIXELS, "grid_thw": train[0]["grid"][0].tolist(),
               "dense_weight": cfg["dense_weight"], "facts": {}, "dense": {}}
     print("| fact | val accuracy | majority class |\n|---|---|---|")
+    majority = majority_shares(val, fact_names)
     for k in fact_names:
-        majority = max(sum(1 for f in val if f["facts"][k] == c) for c in classes[k]) / len(val)
-        report["facts"][k] = {"accuracy": acc[k], "majority": majority}
-        print(f"| {k} | {100 * acc[k]:.1f} | {100 * majority:.1f} |")
+        report["facts"][k] = {"accuracy": acc[k], "majority": majority[k]}
+        print(f"| {k} | {100 * acc[k]:.1f} | {100 * majority[k]:.1f} |")
     pct = lambda v: "-" if v is None else f"{100 * v:.1f}"
     print("\n| val token accuracy | " + " | ".join(DENSE_FIELDS) + " |\n|---|" + "---|" * len(DENSE_FIELDS))
     for lvl in levels:

@@ -14,12 +14,14 @@ cd "$root"
 venv="${DUALPATH_SERVE_VENV:-$root/target/venv-serve}"
 if [ ! -x "$venv/bin/transformers" ]; then
     echo "openai-real-server-test: installing transformers[serving] into $venv (once)" >&2
-    # No registry, no real server: the test is skipped with a message, not failed.
+    # A failed install fails the test, so a full disk or an outage cannot pass CI unseen. A
+    # machine without PyPI leaves the test out on purpose (DUALPATH_SKIP_REAL_SERVER=1).
     if ! { python3 -m venv "$venv" && "$venv/bin/pip" install --quiet --disable-pip-version-check \
         'transformers[serving]>=5.27,<6' torch torchvision pillow; }; then
-        echo "openai-real-server-test: SKIPPED: could not install transformers[serving] from PyPI" >&2
+        echo "openai-real-server-test: could not install transformers[serving] into $venv (pip's error above);" \
+            "free disk space or reach PyPI, or set DUALPATH_SKIP_REAL_SERVER=1 to leave this test out" >&2
         rm -rf "$venv"
-        exit 0
+        exit 1
     fi
 fi
 port="${DUALPATH_SERVE_PORT:-$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')}"

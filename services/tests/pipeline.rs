@@ -340,6 +340,38 @@ fn monolithic_decides_what_the_pipeline_decides() {
     }
 }
 
+#[test]
+fn voted_slow_samples_decide_every_frame_alike_in_both_modes_and_one_sample_is_greedy() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let tmp = tempfile::tempdir().unwrap();
+    let sc = scenes(tmp.path(), 4, &[]);
+    let gates = "tau = 0.0\ndeadline_ms = 20000";
+    let greedy = run(tmp.path(), &write_config(tmp.path(), gates), &sc, &[]);
+    let one = tmp.path().join("one");
+    std::fs::create_dir_all(&one).unwrap();
+    let cfg = write_config_with(&one, gates, "[decoder]\nslow_samples = 1\nslow_temperature = 3.0\n");
+    let explicit = run(&one, &cfg, &sc, &[]);
+    let voted_dir = tmp.path().join("voted");
+    std::fs::create_dir_all(&voted_dir).unwrap();
+    let cfg = write_config_with(&voted_dir, gates, "[decoder]\nslow_samples = 3\nslow_temperature = 1.5\n");
+    let p = run(&voted_dir, &cfg, &sc, &[]);
+    let m = run(&voted_dir, &cfg, &sc, &["--monolithic"]);
+    assert_eq!(ids(&p), shipped_ids(4));
+    for (((g, e), a), b) in
+        greedy.decisions.iter().zip(&explicit.decisions).zip(&p.decisions).zip(&m.decisions)
+    {
+        assert_eq!(g["output"], e["output"], "one sample is the greedy answer, whatever the temperature");
+        for d in [a, b] {
+            assert_eq!(d["route"], "slow", "{d}");
+            check_decision(d, 0.0);
+        }
+        // The samples are seeded per answer: the same frame gets the same vote in either mode.
+        for key in ["output", "action", "degraded", "validation"] {
+            assert_eq!(a[key], b[key], "{key}: pipeline {a} vs monolithic {b}");
+        }
+    }
+}
+
 /// The ONNX export the encoder backend's own tests run (`shared/encoder-onnx`).
 fn onnx_fixture() -> PathBuf {
     repo().join("shared/encoder-onnx/tests/fixtures/tiny_vision_f16.onnx")

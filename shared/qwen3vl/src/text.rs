@@ -373,6 +373,20 @@ impl TextModel {
         self.rope_delta = 0;
     }
 
+    /// Drops the cached tokens after the first `len`, so decoding goes on from there: a
+    /// second answer to the same prompt reuses its prefill. `len` must be at least 1 and at
+    /// most [`cache_len`](Self::cache_len); the rope offset of the prefill is kept.
+    pub fn truncate(&mut self, len: usize) -> Result<(), Error> {
+        if len == 0 || len > self.cache.len {
+            return Err(Error::Input(format!(
+                "can't truncate the KV cache to {len} tokens: it holds {}",
+                self.cache.len
+            )));
+        }
+        self.cache.len = len;
+        Ok(())
+    }
+
     /// Tokens in the KV cache.
     pub fn cache_len(&self) -> usize {
         self.cache.len

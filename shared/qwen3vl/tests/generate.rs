@@ -65,6 +65,20 @@ fn cached_decode_equals_full_prefill_and_generation_behaves() {
     assert!(s.stopped);
     assert_eq!(s.tokens, g.tokens[..1].to_vec());
 
+    // Truncated back to the prompt, decoding goes on as from a fresh prefill of it.
+    let first = text.prefill_last(&ids, Some((&vis, &grids))).unwrap();
+    let a = text.decode_step(seq[ids.len()]).unwrap();
+    text.decode_step(0).unwrap();
+    text.truncate(ids.len()).unwrap();
+    assert_eq!(text.cache_len(), ids.len());
+    let b = text.decode_step(seq[ids.len()]).unwrap();
+    assert!(max_diff(&a, &b) < 1e-5, "a truncated cache decodes differently");
+    assert_eq!(first.argmax(0).unwrap().to_scalar::<u32>().unwrap(), seq[ids.len()]);
+    for bad in [0, text.cache_len() + 1] {
+        let err = text.truncate(bad).unwrap_err();
+        assert!(err.to_string().contains("truncate the KV cache"), "{err}");
+    }
+
     // Seeded sampling: same seed, same tokens.
     let hot =
         GenerateOptions { max_new_tokens: 8, temperature: 1.5, top_p: 0.95, seed: 11, stop_tokens: vec![] };

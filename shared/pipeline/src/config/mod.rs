@@ -135,6 +135,13 @@ pub struct DecoderConfig {
     pub slow_prompt: Option<PathBuf>,
     /// What the decoders may sample (docs/decoding.md).
     pub constrain: Constrain,
+    /// S-CoTs the slow decoder writes per frame, the first greedy, the others sampled; the
+    /// frame gets the one whose action most of them end with (docs/decoding.md). 1: greedy.
+    pub slow_samples: usize,
+    /// Temperature of the slow samples after the first.
+    pub slow_temperature: f64,
+    /// Nucleus mass of the slow samples after the first.
+    pub slow_top_p: f64,
     /// One process per decoder, or one process holding the weights once for both.
     pub layout: DecoderLayout,
     /// Most tokens of a decoder's KV cache, prompt and answer together; allocated once at
@@ -151,6 +158,9 @@ impl Default for DecoderConfig {
             fast_prompt: None,
             slow_prompt: None,
             constrain: Constrain::GrammarRules,
+            slow_samples: 1,
+            slow_temperature: 0.7,
+            slow_top_p: 0.95,
             layout: DecoderLayout::Separate,
             max_context_tokens: None,
         }
@@ -281,6 +291,15 @@ impl PipelineConfig {
         ensure(
             d.fast_max_new_tokens > 0 && d.slow_max_new_tokens > 0,
             "decoder.fast_max_new_tokens and decoder.slow_max_new_tokens must be positive".into(),
+        )?;
+        within("decoder.slow_samples", d.slow_samples as u64, 1, 32)?;
+        ensure(
+            d.slow_temperature.is_finite() && d.slow_temperature > 0.0 && d.slow_temperature <= 4.0,
+            format!("decoder.slow_temperature = {} is outside (0, 4]", d.slow_temperature),
+        )?;
+        ensure(
+            d.slow_top_p.is_finite() && d.slow_top_p > 0.0 && d.slow_top_p <= 1.0,
+            format!("decoder.slow_top_p = {} is outside (0, 1]", d.slow_top_p),
         )?;
         if let Some(n) = d.max_context_tokens {
             let most = d.fast_max_new_tokens.max(d.slow_max_new_tokens);
@@ -542,6 +561,28 @@ mod tests {
             let e = e.unwrap_err().to_string();
             assert!(e.contains(key), "{body}: {e}");
         }
+    }
+
+    #[test]
+    fn slow_samples_and_their_sampling_are_bounded() {
+        let c = PipelineConfig::from_toml(MIN, Path::new(".")).unwrap();
+        assert_eq!(c.decoder.slow_samples, 1, "greedy unless asked");
+        for (body, key) in [
+            ("slow_samples = 0", "decoder.slow_samples = 0 is outside 1..=32"),
+            ("slow_samples = 33", "decoder.slow_samples = 33 is outside 1..=32"),
+            ("slow_temperature = 0.0", "decoder.slow_temperature = 0 is outside (0, 4]"),
+            ("slow_temperature = nan", "decoder.slow_temperature = NaN"),
+            ("slow_top_p = 1.5", "decoder.slow_top_p = 1.5 is outside (0, 1]"),
+        ] {
+            let e = PipelineConfig::from_toml(&format!("{MIN}[decoder]\n{body}\n"), Path::new("."));
+            let e = e.unwrap_err().to_string();
+            assert!(e.contains(key), "{body}: {e}");
+        }
+        let ok = "[decoder]\nslow_samples = 8\nslow_temperature = 0.7\nslow_top_p = 1.0\n";
+        assert_eq!(
+            PipelineConfig::from_toml(&format!("{MIN}{ok}"), Path::new(".")).unwrap().decoder.slow_samples,
+            8
+        );
     }
 
     #[test]

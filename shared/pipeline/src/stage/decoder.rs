@@ -2,7 +2,9 @@
 //! one action line, the slow decoder with the six-line S-CoT; both are the planner's Qwen3-VL
 //! text model with the frame's visual embeddings and DeepStack levels injected, greedy, ending
 //! at `<|im_end|>` (the fast one also at its first line break). Decoding checks a cancel hook
-//! between tokens, so a frame past its deadline stops costing compute.
+//! between tokens, so a frame past its deadline stops costing compute. With `[decoder]
+//! slow_samples` above 1 the slow decoder also samples more S-CoTs from the same prefill and
+//! answers with the voted one.
 //!
 //! With `[decoder] constrain` on, each step samples only the tokens the answer's grammar
 //! allows next (`dualpath-constrain`), and with the rules on, a slow answer's intention and
@@ -18,7 +20,7 @@ use dualpath_qwen3vl::prompts::{read_template, EgoState, PromptTemplate};
 use dualpath_qwen3vl::text::{sample, sample_values};
 use dualpath_qwen3vl::tokenizer::Tokenizer;
 use dualpath_qwen3vl::{Checkpoint, GenerateOptions, TextModel};
-use dualpath_scot::DecodePath;
+use dualpath_scot::{parse_output, DecodePath, MetaAction};
 
 use crate::config::{Constrain, PipelineConfig};
 use crate::fault::GARBAGE_TEXT;
@@ -49,6 +51,7 @@ pub struct Decoder {
     image_tokens_per_merge: usize,
     grammars: Option<Grammars>,
     rules: bool,
+    samples: Samples,
 }
 
 /// What the fast and slow decoders both read besides the weights.
@@ -195,6 +198,11 @@ impl Decoder {
             image_tokens_per_merge: shared.merge * shared.merge,
             grammars: shared.grammars.clone(),
             rules: config.decoder.constrain == Constrain::GrammarRules,
+            samples: Samples {
+                count: if kind == DecodePath::Slow { config.decoder.slow_samples } else { 1 },
+                temperature: config.decoder.slow_temperature,
+                top_p: config.decoder.slow_top_p,
+            },
         })
     }
 
@@ -205,48 +213,41 @@ impl Decoder {
 
     /// Samples the next token: under the constraint's mask when there is one.
     fn next_token(
-        &self,
         logits: &candle_core::Tensor,
+        opts: &GenerateOptions,
         constraint: Option<&mut OutputConstraint>,
         rng: &mut rand::rngs::StdRng,
     ) -> Result<u32, PipelineError> {
         match constraint {
-            None => Ok(sample(logits, &self.opts, rng)?),
+            None => Ok(sample(logits, opts, rng)?),
             Some(c) => {
                 let mut v: Vec<f32> = logits.to_vec1()?;
                 c.mask(&mut v).map_err(|e| PipelineError::Stage(e.to_string()))?;
-                Ok(sample_values(&v, &self.opts, rng)?)
+                Ok(sample_values(&v, opts, rng)?)
             }
         }
     }
-}
 
-impl Stage for Decoder {
-    type Input = DecodeInput;
-    type Output = DecodeResult;
-
-    /// Decodes the answer for the frame over its feature maps; `cancelled` is polled between
-    /// tokens.
-    fn work(&mut self, i: DecodeInput, cancelled: Cancelled) -> Result<DecodeResult, PipelineError> {
-        i.features.check_finite()?;
-        let (frame, grid) = (&i.frame, i.features.grid);
-        let image_tokens = grid.iter().product::<usize>() / self.image_tokens_per_merge;
-        let prompt = self.template.render(&frame.ego, frame.command.name(), image_tokens);
-        let ids = self.tokenizer.encode(&prompt)?;
-        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(self.opts.seed);
+    /// One answer, from the prompt's last `logits` onwards (the prompt is in the KV cache).
+    fn answer(
+        &mut self,
+        mut logits: candle_core::Tensor,
+        opts: &GenerateOptions,
+        cancelled: &mut Cancelled,
+    ) -> Result<DecodeResult, PipelineError> {
+        let mut rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(opts.seed);
         let mut constraint = self.grammars.as_ref().map(|g| g.start(self.kind, self.rules));
-        let mut logits = self.text.prefill_last(&ids, Some((&i.features.vision, &[grid])))?;
         let mut tokens: Vec<u32> = Vec::new();
         let mut was_cancelled = false;
         // An unconstrained fast answer ends at its first line break; the grammar offers none.
         let watch_line_break = constraint.is_none() && self.kind == DecodePath::Fast;
-        while tokens.len() < self.opts.max_new_tokens {
+        while tokens.len() < opts.max_new_tokens {
             if cancelled() {
                 was_cancelled = true;
                 break;
             }
-            let tok = self.next_token(&logits, constraint.as_mut(), &mut rng)?;
-            if self.opts.stop_tokens.contains(&tok) {
+            let tok = Self::next_token(&logits, opts, constraint.as_mut(), &mut rng)?;
+            if opts.stop_tokens.contains(&tok) {
                 break;
             }
             tokens.push(tok);
@@ -256,7 +257,7 @@ impl Stage for Decoder {
             if watch_line_break && self.tokenizer.decode(&tokens, true)?.contains('\n') {
                 break;
             }
-            if tokens.len() == self.opts.max_new_tokens {
+            if tokens.len() == opts.max_new_tokens {
                 break;
             }
             logits = self.text.decode_step(tok)?;
@@ -270,9 +271,153 @@ impl Stage for Decoder {
         }
         Ok(DecodeResult { text: text.trim().to_string(), tokens: tokens.len(), cancelled: was_cancelled })
     }
+}
+
+/// How many answers a decoder writes per frame, and how the ones after the first are sampled.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Samples {
+    /// 1 for the fast decoder; `[decoder] slow_samples` for the slow one.
+    count: usize,
+    temperature: f64,
+    top_p: f64,
+}
+
+impl Samples {
+    /// Answer `k`'s options: the first is greedy, so one sample is the plain decoder; the
+    /// others draw at the set temperature, each from its own seed, so a frame's answers are
+    /// the same on every run.
+    fn options(&self, base: &GenerateOptions, k: usize) -> GenerateOptions {
+        if k == 0 {
+            return base.clone();
+        }
+        GenerateOptions {
+            temperature: self.temperature,
+            top_p: self.top_p,
+            seed: base.seed + k as u64,
+            ..base.clone()
+        }
+    }
+}
+
+/// The answer the frame gets from several of one prompt (self-consistency): the action most
+/// answers that parse end with, ties to the earliest (the greedy one first), and the text of
+/// the earliest answer with that action, so the S-CoT returned is one the model wrote whole
+/// and its action is its own. With no answer that parses, the first answer stands (the
+/// validation gate then sees what it is). A cancelled answer does not vote; the frame is
+/// cancelled only when no answer finished. `tokens` counts every answer's tokens: that is
+/// the compute spent.
+fn vote(answers: Vec<DecodeResult>) -> DecodeResult {
+    let tokens = answers.iter().map(|a| a.tokens).sum();
+    let finished: Vec<&DecodeResult> = answers.iter().filter(|a| !a.cancelled).collect();
+    let actions: Vec<Option<MetaAction>> =
+        finished.iter().map(|a| parse_output(&a.text).ok().map(|o| o.action())).collect();
+    let count = |x: MetaAction| actions.iter().filter(|a| **a == Some(x)).count();
+    // max_by_key keeps the last of equal keys: rank by (count, earliness).
+    let chosen = actions
+        .iter()
+        .enumerate()
+        .filter_map(|(k, a)| a.map(|a| (k, count(a))))
+        .max_by_key(|&(k, n)| (n, std::cmp::Reverse(k)))
+        .map(|(k, _)| finished[k]);
+    let pick = chosen.or(finished.first().copied()).unwrap_or(&answers[0]);
+    DecodeResult { text: pick.text.clone(), tokens, cancelled: finished.is_empty() }
+}
+
+impl Stage for Decoder {
+    type Input = DecodeInput;
+    type Output = DecodeResult;
+
+    /// Decodes the answer for the frame over its feature maps; `cancelled` is polled between
+    /// tokens. A slow decoder with `[decoder] slow_samples` above 1 writes that many S-CoTs
+    /// from one prefill and answers with the voted one ([`vote`]).
+    fn work(&mut self, i: DecodeInput, mut cancelled: Cancelled) -> Result<DecodeResult, PipelineError> {
+        i.features.check_finite()?;
+        let (frame, grid) = (&i.frame, i.features.grid);
+        let image_tokens = grid.iter().product::<usize>() / self.image_tokens_per_merge;
+        let prompt = self.template.render(&frame.ego, frame.command.name(), image_tokens);
+        let ids = self.tokenizer.encode(&prompt)?;
+        let first = self.text.prefill_last(&ids, Some((&i.features.vision, &[grid])))?;
+        let mut answers = Vec::with_capacity(self.samples.count);
+        for k in 0..self.samples.count {
+            if k > 0 {
+                // The next answer starts from the same prompt: its prefill is kept.
+                self.text.truncate(ids.len())?;
+            }
+            let opts = self.samples.options(&self.opts, k);
+            let answer = self.answer(first.clone(), &opts, &mut cancelled)?;
+            let stop = answer.cancelled;
+            answers.push(answer);
+            if stop {
+                break;
+            }
+        }
+        Ok(vote(answers))
+    }
 
     /// The junk replaces the answer; no time is spent decoding it.
     fn garbage(&self) -> Option<DecodeResult> {
         Some(DecodeResult { text: GARBAGE_TEXT.to_string(), tokens: 0, cancelled: false })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const FACTS: &str = "environment: weather=clear; lighting=day; visibility=good; signal=none; zone=none\n\
+        critical_objects: none\nlanes: left=none; current=free; right=none; route=keep";
+
+    fn scot(intention: &str, action: &str) -> DecodeResult {
+        let text = format!("{FACTS}\nintention: {intention}\nreasoning: r.\naction: {action}");
+        assert!(parse_output(&text).is_ok(), "{text}");
+        DecodeResult { text, tokens: 10, cancelled: false }
+    }
+
+    const KEEP: &str = "lateral=straight; longitudinal=keep";
+    const SLOW: &str = "lateral=straight; longitudinal=decelerate";
+
+    #[test]
+    fn the_vote_takes_the_most_common_action_and_the_earliest_text_with_it() {
+        let answers = vec![
+            scot("keep_lane, keep_speed", KEEP),
+            scot("keep_lane, decelerate", SLOW),
+            scot("keep_lane, yield", SLOW),
+        ];
+        let second = answers[1].text.clone();
+        let v = vote(answers);
+        assert_eq!((v.text, v.tokens, v.cancelled), (second, 30, false));
+    }
+
+    #[test]
+    fn a_tie_goes_to_the_earliest_answer_so_one_sample_is_the_greedy_decoder() {
+        let first = scot("keep_lane, keep_speed", KEEP);
+        let v = vote(vec![first.clone(), scot("keep_lane, decelerate", SLOW)]);
+        assert_eq!(v.text, first.text);
+        assert_eq!(vote(vec![first.clone()]), first);
+    }
+
+    #[test]
+    fn answers_that_do_not_parse_or_were_cancelled_do_not_vote() {
+        let junk = DecodeResult { text: "environment: weather=".into(), tokens: 4, cancelled: false };
+        let cut = DecodeResult { cancelled: true, ..scot("keep_lane, keep_speed", KEEP) };
+        let good = scot("keep_lane, decelerate", SLOW);
+        let v = vote(vec![junk.clone(), junk.clone(), cut.clone(), good.clone()]);
+        assert_eq!((v.text, v.tokens, v.cancelled), (good.text, 28, false));
+        // Nothing parses: the first answer stands, for the validation gate to judge.
+        assert_eq!(vote(vec![junk.clone(), junk.clone()]).text, junk.text);
+        // Nothing finished: the frame was cancelled.
+        let v = vote(vec![cut.clone()]);
+        assert!(v.cancelled, "{v:?}");
+    }
+
+    #[test]
+    fn the_first_sample_is_greedy_and_the_others_are_seeded_apart() {
+        let s = Samples { count: 3, temperature: 0.7, top_p: 0.9 };
+        let base = GenerateOptions { max_new_tokens: 5, seed: 7, ..Default::default() };
+        assert_eq!(s.options(&base, 0), base);
+        let (a, b) = (s.options(&base, 1), s.options(&base, 2));
+        assert_eq!((a.temperature, a.top_p, a.max_new_tokens), (0.7, 0.9, 5));
+        assert_ne!(a.seed, b.seed);
+        assert_eq!(a, s.options(&base, 1), "the same sample, the same options");
     }
 }

@@ -306,7 +306,12 @@ impl Samples {
 /// validation gate then sees what it is). A cancelled answer does not vote; the frame is
 /// cancelled only when no answer finished. `tokens` counts every answer's tokens: that is
 /// the compute spent.
-fn vote(answers: Vec<DecodeResult>) -> DecodeResult {
+fn vote(mut answers: Vec<DecodeResult>) -> DecodeResult {
+    // One answer (every fast frame, a greedy slow one) has nothing to vote on: no parse on
+    // that path, the gate parses it once.
+    if answers.len() == 1 {
+        return answers.remove(0);
+    }
     let tokens = answers.iter().map(|a| a.tokens).sum();
     let finished: Vec<&DecodeResult> = answers.iter().filter(|a| !a.cancelled).collect();
     let actions: Vec<Option<MetaAction>> =
